@@ -1,1 +1,145 @@
-fn main() {}
+//! Cost of the per-agent control step and of a whole reference run.
+//!
+//! - `step::one_agent`: one agent's step (cell, integrals, control law, normalisation)
+//!   for `N` = 4, 16, 64 agents, taking the agent whose cell holds the density peak,
+//!   the most expensive to integrate. For TVD-D1 the neighbours' `w_j` (the round-0
+//!   messages it hears) are computed beforehand.
+//! - `step::all_agents`: the same step for every agent of the swarm, TVD-D1's round
+//!   included.
+//! - `ideal_run`: the paper's ideal study (4 agents, lemniscate target, 1500 steps)
+//!   run in process by [`Engine`], true cost included.
+//!
+//! Agents are placed by the scenario loader (`count = N`, `placement = "random"`,
+//! `seed = 1`); the density has its mean at (1.2, 0) moving at (0, 0.1) m/s.
+//!
+//! Run with `cargo bench -p coverage-shared --bench control_step`. Absolute times
+//! depend on the machine: quote figures in the README or issue notes as ratios
+//! between rows measured in one run.
+
+use coverage::cell::Cell;
+use coverage::controller::{self, Controller};
+use coverage::density::Density;
+use coverage::engine::Engine;
+use coverage::geom::{Arena, Vec2};
+use coverage::integrals::{CellIntegrals, integrate_cell};
+use coverage::quadrature::Tolerance;
+use coverage::scenario::Scenario;
+use divan::{Bencher, black_box};
+use std::path::Path;
+
+/// The scenario defaults: gain `k` and speed limit.
+const GAIN: f64 = 0.9;
+const V_MAX: f64 = 0.2;
+
+fn main() {
+    divan::main();
+}
+
+/// Everything the agents of one step know.
+struct Swarm {
+    arena: Arena,
+    sites: Vec<(usize, Vec2)>,
+    density: Density,
+}
+
+impl Swarm {
+    fn new(n: usize) -> Swarm {
+        let text = format!("seed = 1\n[agents]\ncount = {n}\nplacement = \"random\"\n");
+        let scenario = Scenario::parse(&text, Path::new("bench.toml")).unwrap();
+        let (mean, mean_rate) = (Vec2::new(1.2, 0.0), Vec2::new(0.0, 0.1));
+        Swarm {
+            arena: scenario.arena,
+            sites: scenario.starts.into_iter().enumerate().collect(),
+            density: Density::isotropic(1.0, 1e-5, mean, mean_rate, 10.0, 0.0).unwrap(),
+        }
+    }
+
+    /// The agent nearest the density's mean, i.e. whose Voronoi cell holds the peak.
+    fn peak_owner(&self) -> usize {
+        let d = |p: Vec2| (p - self.density.mean()).norm();
+        let nearest = self.sites.iter().min_by(|a, b| d(a.1).total_cmp(&d(b.1)));
+        nearest.expect("at least one agent").0
+    }
+
+    fn integrals(&self, i: usize) -> CellIntegrals {
+        let (id, p) = self.sites[i];
+        let cell = Cell::build(id, p, &self.sites, &self.arena).unwrap();
+        integrate_cell(&cell, &self.density, Tolerance::default())
+    }
+
+    /// Agent `i`'s command; `w` holds every agent's round-0 message for TVD-D1.
+    fn command(&self, controller: Controller, i: usize, ints: &CellIntegrals, w: &[Vec2]) -> Vec2 {
+        let p = self.sites[i].1;
+        let u = match controller {
+            Controller::Lloyd => controller::lloyd(p, ints, GAIN),
+            Controller::TvdCortes => controller::tvd_cortes(p, ints, GAIN),
+            Controller::TvdD(1) => {
+                let w_i = controller::tvd_w(p, ints, GAIN);
+                controller::tvd_round(i, w_i, w_i, ints, |j| w.get(j).copied())
+            }
+            other => unimplemented!("{other} is not benchmarked"),
+        };
+        controller::normalise(u, V_MAX)
+    }
+
+    /// Every agent's round-0 message `w_j`.
+    fn round_zero(&self, ints: &[CellIntegrals]) -> Vec<Vec2> {
+        self.sites
+            .iter()
+            .zip(ints)
+            .map(|(&(_, p), c)| controller::tvd_w(p, c, GAIN))
+            .collect()
+    }
+}
+
+mod step {
+    use super::*;
+
+    #[divan::bench(consts = [4, 16, 64], args = Controller::PAPER)]
+    fn one_agent<const N: usize>(bencher: Bencher, controller: Controller) {
+        let swarm = Swarm::new(N);
+        let i = swarm.peak_owner();
+        let all: Vec<_> = (0..N).map(|j| swarm.integrals(j)).collect();
+        let w = swarm.round_zero(&all);
+        bencher.bench(|| {
+            let swarm = black_box(&swarm);
+            swarm.command(controller, i, &swarm.integrals(i), &w)
+        });
+    }
+
+    #[divan::bench(consts = [4, 16, 64], args = Controller::PAPER)]
+    fn all_agents<const N: usize>(bencher: Bencher, controller: Controller) {
+        let swarm = Swarm::new(N);
+        bencher.bench(|| {
+            let swarm = black_box(&swarm);
+            let ints: Vec<_> = (0..N).map(|i| swarm.integrals(i)).collect();
+            let w = swarm.round_zero(&ints);
+            (0..N)
+                .map(|i| swarm.command(controller, i, &ints[i], &w))
+                .collect::<Vec<_>>()
+        });
+    }
+}
+
+const IDEAL: &str = r#"
+steps = 1500
+dt = 0.033
+[agents]
+starts = [[-1.2, -0.6], [1.1, -0.7], [1.0, 0.7], [-1.0, 0.8]]
+[target]
+path = "lemniscate"
+amplitude = 1.2
+peak_speed = 0.10
+"#;
+
+#[divan::bench(args = Controller::PAPER, sample_count = 3, sample_size = 1)]
+fn ideal_run(bencher: Bencher, controller: Controller) {
+    let scenario = Scenario::parse(IDEAL, Path::new("bench.toml")).unwrap();
+    bencher.bench(|| {
+        let mut e = Engine::new(black_box(&scenario), controller);
+        while !e.is_done() {
+            e.step().unwrap();
+        }
+        e.final_state().unwrap()
+    });
+}

@@ -1,0 +1,166 @@
+//! A run's files, written as the run goes: `costs.csv`, `trajectories.csv` and
+//! `agents.csv` get one flushed batch of rows per step, so a crash keeps every step
+//! completed before it; `summary.json` and the plot are written at the end, the
+//! summary through a temporary file and a rename so it is never half-written.
+
+use anyhow::{Context, Result};
+use coverage::agent::AgentReport;
+use coverage::engine::RunTotals;
+use coverage::geom::Vec2;
+use serde::Serialize;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::Path;
+
+/// The streaming CSV writers of one run.
+pub struct RunWriter {
+    costs: csv::Writer<BufWriter<File>>,
+    trajectories: csv::Writer<BufWriter<File>>,
+    agents: csv::Writer<BufWriter<File>>,
+    /// `(t, H)` kept for the plot.
+    pub series: Vec<(f64, f64)>,
+}
+
+fn writer(dir: &Path, name: &str, header: &[&str]) -> Result<csv::Writer<BufWriter<File>>> {
+    let path = dir.join(name);
+    let file = File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
+    let mut w = csv::Writer::from_writer(BufWriter::new(file));
+    w.write_record(header)
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(w)
+}
+
+impl RunWriter {
+    /// Creates `dir` if needed and opens the per-step files.
+    pub fn create(dir: &Path) -> Result<RunWriter> {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("cannot create output folder {}", dir.display()))?;
+        Ok(RunWriter {
+            costs: writer(dir, "costs.csv", &["step", "t", "cost", "target_x", "target_y"])?,
+            trajectories: writer(dir, "trajectories.csv", &["step", "agent", "x", "y"])?,
+            agents: writer(
+                dir,
+                "agents.csv",
+                &[
+                    "step",
+                    "agent",
+                    "mass",
+                    "centroid_x",
+                    "centroid_y",
+                    "cost",
+                    "mass_dot",
+                    "centroid_dot_x",
+                    "centroid_dot_y",
+                    "u_x",
+                    "u_y",
+                    "command_x",
+                    "command_y",
+                    "neighbours",
+                    "quadrature_error",
+                ],
+            )?,
+            series: Vec::new(),
+        })
+    }
+
+    /// One step's rows: the cost, the positions and (when given) each agent's report.
+    pub fn write_step(
+        &mut self,
+        step: usize,
+        t: f64,
+        cost: f64,
+        target: Vec2,
+        positions: &[(usize, Vec2)],
+        reports: &[AgentReport],
+    ) -> Result<()> {
+        self.costs
+            .serialize((step, t, cost, target.x, target.y))
+            .context("cannot write costs.csv")?;
+        for &(id, p) in positions {
+            self.trajectories
+                .serialize((step, id, p.x, p.y))
+                .context("cannot write trajectories.csv")?;
+        }
+        for r in reports {
+            let i = &r.integrals;
+            self.agents
+                .serialize((
+                    step,
+                    r.id,
+                    i.mass,
+                    i.centroid.x,
+                    i.centroid.y,
+                    i.cost,
+                    i.mass_rate,
+                    i.centroid_rate.x,
+                    i.centroid_rate.y,
+                    r.u.x,
+                    r.u.y,
+                    r.command.x,
+                    r.command.y,
+                    r.cell.neighbours().len(),
+                    i.area_error.max(i.edge_error),
+                ))
+                .context("cannot write agents.csv")?;
+        }
+        self.series.push((t, cost));
+        self.flush()
+    }
+
+    /// The final state's rows (costs and trajectories only: no control was computed).
+    pub fn write_final(&mut self, step: usize, t: f64, cost: f64, target: Vec2, positions: &[(usize, Vec2)]) -> Result<()> {
+        self.write_step(step, t, cost, target, positions, &[])
+    }
+
+    fn flush(&mut self) -> Result<()> {
+        self.costs.flush().context("cannot write costs.csv")?;
+        self.trajectories.flush().context("cannot write trajectories.csv")?;
+        self.agents.flush().context("cannot write agents.csv")?;
+        Ok(())
+    }
+}
+
+/// `summary.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    pub scenario: String,
+    pub controller: String,
+    pub agents: usize,
+    pub steps: usize,
+    pub dt: f64,
+    #[serde(rename = "H_tot")]
+    pub h_tot: f64,
+    #[serde(rename = "H_final")]
+    pub h_final: f64,
+    #[serde(rename = "H_min")]
+    pub h_min: f64,
+    /// Step at which the run stopped (== steps when complete).
+    pub completed_steps: usize,
+    pub wall_seconds: f64,
+}
+
+impl Summary {
+    pub fn new(scenario: &str, controller: &str, agents: usize, dt: f64, totals: &RunTotals, wall: f64) -> Self {
+        Summary {
+            scenario: scenario.to_string(),
+            controller: controller.to_string(),
+            agents,
+            steps: totals.steps,
+            dt,
+            h_tot: totals.h_tot,
+            h_final: totals.h_final,
+            h_min: totals.h_min,
+            completed_steps: totals.steps,
+            wall_seconds: wall,
+        }
+    }
+}
+
+/// Writes `value` as pretty JSON to `path` through a temporary file and a rename.
+pub fn write_json_atomically<T: Serialize>(path: &Path, value: &T) -> Result<()> {
+    let tmp = path.with_extension("json.tmp");
+    let text = serde_json::to_string_pretty(value).context("cannot encode JSON")?;
+    std::fs::write(&tmp, text + "\n").with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(())
+}

@@ -1,0 +1,84 @@
+//! `coordinator simulate`: the in-process reference engine on one scenario, writing
+//! the run's files as it goes.
+
+use crate::output::{RunWriter, Summary, write_json_atomically};
+use crate::plot::{Series, line_plot};
+use anyhow::{Context, Result};
+use coverage::controller::Controller;
+use coverage::engine::{Engine, RunTotals};
+use coverage::scenario::Scenario;
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::Path;
+use std::time::Instant;
+
+/// A progress bar on stderr for long runs; hidden when stderr is not a terminal.
+pub fn progress(steps: usize, label: &str) -> ProgressBar {
+    if steps < 200 {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(steps as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{prefix:>12} [{bar:40}] {pos}/{len} steps, {eta} left")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_prefix(label.to_string());
+    bar
+}
+
+/// Runs `scenario` with `controller`, writes into `out`, returns the summary.
+pub fn simulate(scenario: &Scenario, controller: Controller, out: &Path, bar: &ProgressBar) -> Result<Summary> {
+    let started = Instant::now();
+    let mut writer = RunWriter::create(out)?;
+    let mut engine = Engine::new(scenario, controller);
+    let mut totals = RunTotals::default();
+    while !engine.is_done() {
+        let r = engine
+            .step()
+            .with_context(|| format!("{} with {controller}", scenario.name))?;
+        let positions: Vec<_> = r.positions.iter().copied().enumerate().collect();
+        writer.write_step(r.step, r.t, r.cost, r.target, &positions, &r.reports)?;
+        totals.add_step(r.cost, scenario.dt);
+        bar.inc(1);
+    }
+    let f = engine.final_state()?;
+    let positions: Vec<_> = f.positions.iter().copied().enumerate().collect();
+    writer.write_final(f.step, f.t, f.cost, f.target, &positions)?;
+    totals.finish(f.cost);
+    bar.finish_and_clear();
+    let summary = Summary::new(
+        &scenario.name,
+        &controller.to_string(),
+        scenario.agents(),
+        scenario.dt,
+        &totals,
+        started.elapsed().as_secs_f64(),
+    );
+    write_json_atomically(&out.join("summary.json"), &summary)?;
+    line_plot(
+        &out.join("cost.svg"),
+        &format!("{}: H(t), {controller}", scenario.name),
+        "t [s]",
+        "H",
+        &[Series {
+            label: &controller.to_string(),
+            points: &writer.series,
+        }],
+    )?;
+    Ok(summary)
+}
+
+/// The one-line summary printed after a run.
+pub fn one_line(s: &Summary, out: &Path) -> String {
+    format!(
+        "{} / {}: {} agents, {} steps, H_tot = {:.6}, H_final = {:.6} ({:.2} s) -> {}",
+        s.scenario,
+        s.controller,
+        s.agents,
+        s.steps,
+        s.h_tot,
+        s.h_final,
+        s.wall_seconds,
+        out.display()
+    )
+}

@@ -1,0 +1,295 @@
+//! One agent's control step, free of any transport: the same code runs inside the
+//! in-process reference engine and inside an agent process.
+//!
+//! Contract: a step is a fixed sequence of calls, each fed only messages.
+//! 1. [`AgentCore::begin_step`] with the agent's own position and target belief;
+//!    returns the [`StateMsg`] to send to the others.
+//! 2. [`AgentCore::receive_states`] with the state messages heard; builds the cell
+//!    and its integrals and, for TVD-D1/Dk, returns the first [`RoundMsg`] (`w_i`).
+//! 3. For each of the controller's rounds, [`AgentCore::receive_round`] with the
+//!    round messages heard; returns the next round's message until the last.
+//! 4. [`AgentCore::command`]: the normalised velocity command.
+//!
+//! A message from an unknown sender, with a non-finite value or from the wrong
+//! round is dropped and counted, never trusted.
+
+use crate::cell::{Cell, CellError};
+use crate::controller::{self, Controller};
+use crate::density::{Density, DensityError};
+use crate::geom::{Arena, Vec2};
+use crate::integrals::{CellIntegrals, integrate_cell};
+use crate::quadrature::Tolerance;
+use crate::target::TargetBelief;
+
+/// What an agent is configured with; the same for every agent of a run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AgentConfig {
+    pub arena: Arena,
+    pub controller: Controller,
+    pub gain: f64,
+    pub v_max: f64,
+    pub density_height: f64,
+    pub density_floor: f64,
+    pub tolerance: Tolerance,
+}
+
+/// "Here I am": the state round's message.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StateMsg {
+    pub sender: usize,
+    pub position: Vec2,
+}
+
+/// A TVD-D1/Dk round's message: `u_i^(round)` (round 0 carries `w_i`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RoundMsg {
+    pub sender: usize,
+    pub round: u32,
+    pub value: Vec2,
+}
+
+/// Why an agent cannot take its step.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum AgentError {
+    #[error(transparent)]
+    Cell(#[from] CellError),
+    #[error("agent {agent}: bad target belief: {source}")]
+    Density { agent: usize, source: DensityError },
+    #[error("agent {agent}: {call} called out of order (phase {phase:?})")]
+    OutOfOrder {
+        agent: usize,
+        call: &'static str,
+        phase: Phase,
+    },
+}
+
+/// Where the agent is in its step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Phase {
+    Idle,
+    AwaitingStates,
+    AwaitingRound(u32),
+    Ready,
+}
+
+/// Everything the agent computed this step, for logs and `inspect`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AgentReport {
+    pub id: usize,
+    pub position: Vec2,
+    pub cell: Cell,
+    pub integrals: CellIntegrals,
+    /// `w_i = -k (p_i - c_i) + c_i,t`.
+    pub w: Vec2,
+    /// The law's velocity before normalisation.
+    pub u: Vec2,
+    /// `v_max g(u)`.
+    pub command: Vec2,
+}
+
+/// Messages dropped this step, by reason.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Dropped {
+    pub non_finite: usize,
+    pub wrong_round: usize,
+    pub unknown_sender: usize,
+}
+
+/// One agent's control logic.
+#[derive(Debug, Clone)]
+pub struct AgentCore {
+    id: usize,
+    config: AgentConfig,
+    phase: Phase,
+    position: Vec2,
+    density: Option<Density>,
+    cell: Option<Cell>,
+    integrals: Option<CellIntegrals>,
+    w: Vec2,
+    u: Vec2,
+    dropped: Dropped,
+}
+
+impl AgentCore {
+    pub fn new(id: usize, config: AgentConfig) -> Self {
+        AgentCore {
+            id,
+            config,
+            phase: Phase::Idle,
+            position: Vec2::zeros(),
+            density: None,
+            cell: None,
+            integrals: None,
+            w: Vec2::zeros(),
+            u: Vec2::zeros(),
+            dropped: Dropped::default(),
+        }
+    }
+
+    pub fn id(&self) -> usize {
+        self.id
+    }
+
+    pub fn config(&self) -> &AgentConfig {
+        &self.config
+    }
+
+    pub fn phase(&self) -> Phase {
+        self.phase
+    }
+
+    /// Messages dropped since the step began.
+    pub fn dropped(&self) -> Dropped {
+        self.dropped
+    }
+
+    /// Step 1: take the own position and belief; returns the state message.
+    pub fn begin_step(
+        &mut self,
+        position: Vec2,
+        belief: &TargetBelief,
+    ) -> Result<StateMsg, AgentError> {
+        let density = belief
+            .density(self.config.density_height, self.config.density_floor)
+            .map_err(|source| AgentError::Density {
+                agent: self.id,
+                source,
+            })?;
+        self.position = position;
+        self.density = Some(density);
+        self.cell = None;
+        self.integrals = None;
+        self.dropped = Dropped::default();
+        self.phase = Phase::AwaitingStates;
+        Ok(StateMsg {
+            sender: self.id,
+            position,
+        })
+    }
+
+    /// Step 2: build the cell from the states heard (own message ignored) and
+    /// integrate; returns the first round message if the controller has rounds.
+    pub fn receive_states(&mut self, states: &[StateMsg]) -> Result<Option<RoundMsg>, AgentError> {
+        if self.phase != Phase::AwaitingStates {
+            return Err(self.out_of_order("receive_states"));
+        }
+        let mut known = Vec::with_capacity(states.len());
+        for s in states {
+            if s.sender == self.id {
+                continue;
+            }
+            if !s.position.iter().all(|v| v.is_finite()) {
+                self.dropped.non_finite += 1;
+                continue;
+            }
+            known.push((s.sender, s.position));
+        }
+        let cell = Cell::build(self.id, self.position, &known, &self.config.arena)?;
+        let density = self.density.as_ref().expect("set in begin_step");
+        let ints = integrate_cell(&cell, density, self.config.tolerance);
+        let (p, k) = (self.position, self.config.gain);
+        self.w = controller::tvd_w(p, &ints, k);
+        self.u = match self.config.controller {
+            Controller::Lloyd => controller::lloyd(p, &ints, k),
+            Controller::TvdCortes => controller::tvd_cortes(p, &ints, k),
+            // u^(0) = w; the central law's u is set by the engine.
+            Controller::TvdD(_) | Controller::TvdCentral => self.w,
+        };
+        self.cell = Some(cell);
+        self.integrals = Some(ints);
+        match self.config.controller.rounds() {
+            0 => {
+                self.phase = Phase::Ready;
+                Ok(None)
+            }
+            _ => {
+                self.phase = Phase::AwaitingRound(0);
+                Ok(Some(RoundMsg {
+                    sender: self.id,
+                    round: 0,
+                    value: self.w,
+                }))
+            }
+        }
+    }
+
+    /// Step 3: one TVD-Dk round, `u^(r+1) = w + sum_j (dc_i/dp_j) u_j^(r)`; returns
+    /// the next round's message, or `None` after the last round.
+    pub fn receive_round(&mut self, msgs: &[RoundMsg]) -> Result<Option<RoundMsg>, AgentError> {
+        let Phase::AwaitingRound(r) = self.phase else {
+            return Err(self.out_of_order("receive_round"));
+        };
+        let ints = self.integrals.as_ref().expect("set in receive_states");
+        let mut heard: Vec<(usize, Vec2)> = Vec::with_capacity(msgs.len());
+        for m in msgs {
+            if m.sender == self.id {
+                continue;
+            }
+            if m.round != r {
+                self.dropped.wrong_round += 1;
+            } else if !m.value.iter().all(|v| v.is_finite()) {
+                self.dropped.non_finite += 1;
+            } else if !ints.dcdp.iter().any(|(j, _)| *j == m.sender) {
+                // Not a Voronoi neighbour: its value would multiply a zero block.
+                self.dropped.unknown_sender += 1;
+            } else {
+                heard.push((m.sender, m.value));
+            }
+        }
+        self.u = controller::tvd_round(self.id, self.w, self.u, ints, |j| {
+            heard.iter().find(|(k, _)| *k == j).map(|&(_, v)| v)
+        });
+        let next = r + 1;
+        if next < self.config.controller.rounds() {
+            self.phase = Phase::AwaitingRound(next);
+            Ok(Some(RoundMsg {
+                sender: self.id,
+                round: next,
+                value: self.u,
+            }))
+        } else {
+            self.phase = Phase::Ready;
+            Ok(None)
+        }
+    }
+
+    /// For the centralised reference law only: the engine solved `u` for everyone.
+    pub fn set_central_velocity(&mut self, u: Vec2) {
+        self.u = u;
+    }
+
+    /// The agent's integrals this step (after `receive_states`).
+    pub fn integrals(&self) -> Option<&CellIntegrals> {
+        self.integrals.as_ref()
+    }
+
+    /// Step 4: the normalised command, `v_max u / (1 + |u|)`.
+    pub fn command(&mut self) -> Result<Vec2, AgentError> {
+        if self.phase != Phase::Ready {
+            return Err(self.out_of_order("command"));
+        }
+        self.phase = Phase::Idle;
+        Ok(controller::normalise(self.u, self.config.v_max))
+    }
+
+    /// What the agent computed this step.
+    pub fn report(&self) -> Option<AgentReport> {
+        Some(AgentReport {
+            id: self.id,
+            position: self.position,
+            cell: self.cell.clone()?,
+            integrals: self.integrals.clone()?,
+            w: self.w,
+            u: self.u,
+            command: controller::normalise(self.u, self.config.v_max),
+        })
+    }
+
+    fn out_of_order(&self, call: &'static str) -> AgentError {
+        AgentError::OutOfOrder {
+            agent: self.id,
+            call,
+            phase: self.phase,
+        }
+    }
+}

@@ -1,0 +1,332 @@
+//! The in-process reference engine: a whole scenario in one process, every agent's
+//! [`AgentCore`] stepped in lockstep with messages passed in memory.
+//!
+//! Contract: step `n` is (1) the true cost `H(p_n, t_n)` with the true density,
+//! (2) every agent begins its step with its own position and what it is told, (3) the
+//! state round, (4) the controller's extra rounds, (5) commands, (6) physics to
+//! `p_{n+1}`. The same per-agent code runs in the agent processes, so a distributed
+//! run can be compared with this one step by step.
+
+use crate::agent::{AgentConfig, AgentCore, AgentError, AgentReport, RoundMsg, StateMsg};
+use crate::cell::CellError;
+use crate::central::{self, CentralError};
+use crate::controller::Controller;
+use crate::cost::coverage_cost;
+use crate::density::DensityError;
+use crate::geom::Vec2;
+use crate::physics;
+use crate::quadrature::Tolerance;
+use crate::scenario::{Dynamics, Scenario};
+
+/// Why a run stops early.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum EngineError {
+    #[error("step {step}: {source}")]
+    Agent { step: usize, source: AgentError },
+    #[error("step {step}: cost: {source}")]
+    Cost { step: usize, source: CellError },
+    #[error("step {step}: true density: {source}")]
+    Density { step: usize, source: DensityError },
+    #[error("step {step}: central law: {source}")]
+    Central { step: usize, source: CentralError },
+    #[error("the run has already taken all {0} steps")]
+    Finished(usize),
+}
+
+/// What one step produced.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepRecord {
+    pub step: usize,
+    pub t: f64,
+    /// `H(p_n, t_n)` with the true density.
+    pub cost: f64,
+    pub target: Vec2,
+    /// `p_n`, by agent id.
+    pub positions: Vec<Vec2>,
+    pub reports: Vec<AgentReport>,
+}
+
+/// The state after the last step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FinalState {
+    pub step: usize,
+    pub t: f64,
+    pub cost: f64,
+    pub target: Vec2,
+    pub positions: Vec<Vec2>,
+}
+
+/// Running totals every run reports: `H_tot = sum_{n < steps} H_n dt`, `H_final`.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RunTotals {
+    pub h_tot: f64,
+    pub h_final: f64,
+    pub h_min: f64,
+    pub steps: usize,
+}
+
+impl RunTotals {
+    pub fn add_step(&mut self, cost: f64, dt: f64) {
+        self.h_min = if self.steps == 0 { cost } else { self.h_min.min(cost) };
+        self.h_tot += cost * dt;
+        self.steps += 1;
+    }
+
+    pub fn finish(&mut self, final_cost: f64) {
+        self.h_final = final_cost;
+        self.h_min = self.h_min.min(final_cost);
+    }
+}
+
+/// Accuracy of the logged cost; the same for every run so runs compare.
+pub const COST_TOLERANCE: Tolerance = Tolerance {
+    rtol: 1e-9,
+    max_regions: crate::quadrature::DEFAULT_MAX_REGIONS,
+};
+
+/// The configuration every agent of `scenario` runs with.
+pub fn agent_config(scenario: &Scenario, controller: Controller) -> AgentConfig {
+    AgentConfig {
+        arena: scenario.arena,
+        controller,
+        gain: scenario.gain,
+        v_max: scenario.v_max,
+        density_height: scenario.density_height,
+        density_floor: scenario.density_floor,
+        tolerance: Tolerance::default(),
+    }
+}
+
+/// True cost of `positions` at step `step` of `scenario`.
+pub fn true_cost(scenario: &Scenario, step: usize, positions: &[Vec2]) -> Result<f64, EngineError> {
+    let t = scenario.time(step);
+    let density = scenario
+        .target
+        .truth(t)
+        .density(scenario.density_height, scenario.density_floor)
+        .map_err(|source| EngineError::Density { step, source })?;
+    let indexed: Vec<(usize, Vec2)> = positions.iter().copied().enumerate().collect();
+    coverage_cost(&indexed, &density, &scenario.arena, COST_TOLERANCE)
+        .map_err(|source| EngineError::Cost { step, source })
+}
+
+/// A scenario being run in one process.
+pub struct Engine {
+    scenario: Scenario,
+    controller: Controller,
+    agents: Vec<AgentCore>,
+    positions: Vec<Vec2>,
+    step: usize,
+}
+
+impl Engine {
+    /// Starts `scenario` with `controller` (which may differ from the file's).
+    pub fn new(scenario: &Scenario, controller: Controller) -> Engine {
+        let config = agent_config(scenario, controller);
+        Engine {
+            scenario: scenario.clone(),
+            controller,
+            agents: (0..scenario.agents())
+                .map(|i| AgentCore::new(i, config.clone()))
+                .collect(),
+            positions: scenario.starts.clone(),
+            step: 0,
+        }
+    }
+
+    pub fn scenario(&self) -> &Scenario {
+        &self.scenario
+    }
+
+    pub fn controller(&self) -> Controller {
+        self.controller
+    }
+
+    /// Steps taken so far.
+    pub fn steps_taken(&self) -> usize {
+        self.step
+    }
+
+    pub fn is_done(&self) -> bool {
+        self.step >= self.scenario.steps
+    }
+
+    /// Takes step `n` and returns what it produced.
+    pub fn step(&mut self) -> Result<StepRecord, EngineError> {
+        let n = self.step;
+        if self.is_done() {
+            return Err(EngineError::Finished(self.scenario.steps));
+        }
+        let t = self.scenario.time(n);
+        let cost = true_cost(&self.scenario, n, &self.positions)?;
+        let belief = self.scenario.target.told(t, &self.scenario.told);
+        let agent_err = |source| EngineError::Agent { step: n, source };
+
+        let states: Vec<StateMsg> = self
+            .agents
+            .iter_mut()
+            .zip(&self.positions)
+            .map(|(a, &p)| a.begin_step(p, &belief))
+            .collect::<Result<_, _>>()
+            .map_err(agent_err)?;
+        let mut round: Vec<RoundMsg> = Vec::new();
+        for a in &mut self.agents {
+            if let Some(m) = a.receive_states(&states).map_err(agent_err)? {
+                round.push(m);
+            }
+        }
+        while !round.is_empty() {
+            let mut next = Vec::with_capacity(round.len());
+            for a in &mut self.agents {
+                if let Some(m) = a.receive_round(&round).map_err(agent_err)? {
+                    next.push(m);
+                }
+            }
+            round = next;
+        }
+        if self.controller == Controller::TvdCentral {
+            self.solve_central(n)?;
+        }
+        let reports: Vec<AgentReport> = self.agents.iter().filter_map(AgentCore::report).collect();
+        let commands: Vec<Vec2> = self
+            .agents
+            .iter_mut()
+            .map(AgentCore::command)
+            .collect::<Result<_, _>>()
+            .map_err(agent_err)?;
+        let record = StepRecord {
+            step: n,
+            t,
+            cost,
+            target: self.scenario.target.truth(t).position,
+            positions: self.positions.clone(),
+            reports,
+        };
+        let (dt, arena) = (self.scenario.dt, self.scenario.arena);
+        for (p, u) in self.positions.iter_mut().zip(&commands) {
+            *p = match self.scenario.dynamics {
+                Dynamics::SingleIntegrator => physics::single_integrator(*p, *u, dt, &arena),
+            };
+        }
+        self.step += 1;
+        Ok(record)
+    }
+
+    fn solve_central(&mut self, step: usize) -> Result<(), EngineError> {
+        let ints: Vec<_> = self
+            .agents
+            .iter()
+            .map(|a| a.integrals().cloned().expect("integrated this step"))
+            .collect();
+        let w: Vec<Vec2> = self
+            .agents
+            .iter()
+            .zip(&self.positions)
+            .zip(&ints)
+            .map(|((_, &p), i)| crate::controller::tvd_w(p, i, self.scenario.gain))
+            .collect();
+        let u = central::solve(&w, |i, j| ints[i].block(i, j))
+            .map_err(|source| EngineError::Central { step, source })?;
+        for (a, u) in self.agents.iter_mut().zip(u) {
+            a.set_central_velocity(u);
+        }
+        Ok(())
+    }
+
+    /// The state after the last step (or now), with its true cost.
+    pub fn final_state(&self) -> Result<FinalState, EngineError> {
+        let t = self.scenario.time(self.step);
+        Ok(FinalState {
+            step: self.step,
+            t,
+            cost: true_cost(&self.scenario, self.step, &self.positions)?,
+            target: self.scenario.target.truth(t).position,
+            positions: self.positions.clone(),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    fn ideal(v: f64, steps: usize) -> Scenario {
+        let text = format!(
+            "steps = {steps}\n[agents]\nstarts = [[-1.2, -0.6], [1.1, -0.7], [1.0, 0.7], [-1.0, 0.8]]\n\
+             [target]\npath = \"lemniscate\"\namplitude = 1.2\npeak_speed = {v}\n"
+        );
+        Scenario::parse(&text, Path::new("ideal.toml")).unwrap()
+    }
+
+    fn run(s: &Scenario, c: Controller) -> (RunTotals, Vec<StepRecord>) {
+        let mut e = Engine::new(s, c);
+        let mut totals = RunTotals::default();
+        let mut recs = Vec::new();
+        while !e.is_done() {
+            let r = e.step().unwrap();
+            totals.add_step(r.cost, s.dt);
+            recs.push(r);
+        }
+        totals.finish(e.final_state().unwrap().cost);
+        (totals, recs)
+    }
+
+    #[test]
+    fn lloyd_reduces_the_cost_of_a_static_target() {
+        let s = ideal(0.0, 300);
+        let (t, recs) = run(&s, Controller::Lloyd);
+        assert!(t.h_final < 0.5 * recs[0].cost, "{} vs {}", t.h_final, recs[0].cost);
+        assert!((t.h_tot - recs.iter().map(|r| r.cost * s.dt).sum::<f64>()).abs() < 1e-15);
+    }
+
+    #[test]
+    fn commands_respect_v_max_and_positions_stay_inside() {
+        let s = ideal(0.18, 60);
+        for c in [Controller::Lloyd, Controller::TvdCortes, Controller::TvdD(1), Controller::TvdD(3), Controller::TvdCentral] {
+            let (_, recs) = run(&s, c);
+            for r in &recs {
+                for rep in &r.reports {
+                    assert!(rep.command.norm() < s.v_max);
+                    assert!(s.arena.contains(rep.position, 0.0));
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn tvd_dk_approaches_the_central_law() {
+        // One step from the same positions: the gap to the central velocity shrinks
+        // with k when the Neumann series converges.
+        let s = ideal(0.1, 1);
+        let u_of = |c| run(&s, c).1[0].reports.iter().map(|r| r.u).collect::<Vec<_>>();
+        let central = u_of(Controller::TvdCentral);
+        let gap = |k| {
+            u_of(Controller::TvdD(k))
+                .iter()
+                .zip(&central)
+                .map(|(a, b)| (a - b).norm())
+                .fold(0.0, f64::max)
+        };
+        let (g1, g4, g16) = (gap(1), gap(4), gap(16));
+        assert!(g4 < g1 && g16 < g4, "{g1} {g4} {g16}");
+        assert!(g16 < 1e-3 * central.iter().map(|v| v.norm()).fold(0.0, f64::max).max(1e-12) || g16 < 1e-9);
+    }
+
+    #[test]
+    fn runs_repeat_exactly() {
+        let s = ideal(0.1, 40);
+        let (a, ra) = run(&s, Controller::TvdD(1));
+        let (b, rb) = run(&s, Controller::TvdD(1));
+        assert_eq!(a, b);
+        assert_eq!(ra, rb);
+    }
+
+    #[test]
+    fn stepping_past_the_end_is_an_error() {
+        let s = ideal(0.0, 1);
+        let mut e = Engine::new(&s, Controller::Lloyd);
+        e.step().unwrap();
+        assert_eq!(e.step().unwrap_err(), EngineError::Finished(1));
+    }
+}

@@ -1,0 +1,670 @@
+//! Scenario files: a TOML format, parsed and validated once into typed values.
+//!
+//! Contract: [`Scenario::load`] and [`Scenario::parse`] either return a scenario
+//! every later module can trust, or an error naming the file and the field
+//! (`dynamics.v_max`, `agents.starts[2]`, ...). Unknown fields are refused so a typo
+//! never silently falls back to a default. `scenarios/` holds the shipped files; the
+//! format is documented field by field on [`ScenarioFile`].
+
+use crate::controller::Controller;
+use crate::geom::{Arena, Vec2};
+use crate::target::{SpreadSchedule, Target, TargetPath, Told};
+use rand::{Rng, SeedableRng, rngs::StdRng};
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+
+/// Why a scenario is refused.
+#[derive(Debug, thiserror::Error)]
+pub enum ScenarioError {
+    #[error("{file}: cannot read: {source}")]
+    Read {
+        file: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{file}: field `{field}`: {message}")]
+    Field {
+        file: PathBuf,
+        field: String,
+        message: String,
+    },
+}
+
+impl ScenarioError {
+    fn field(file: &Path, field: impl Into<String>, message: impl Into<String>) -> Self {
+        ScenarioError::Field {
+            file: file.to_path_buf(),
+            field: field.into(),
+            message: message.into(),
+        }
+    }
+
+    /// The offending field, if the error is about one.
+    pub fn field_name(&self) -> Option<&str> {
+        match self {
+            ScenarioError::Field { field, .. } => Some(field),
+            ScenarioError::Read { .. } => None,
+        }
+    }
+}
+
+/// The file as written. Every table but `agents` is optional and defaults to the
+/// paper's ideal study.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScenarioFile {
+    /// Short name, used in output; defaults to the file stem.
+    pub name: Option<String>,
+    pub description: Option<String>,
+    /// Number of control steps (default 1500).
+    pub steps: Option<usize>,
+    /// Step length in seconds (default 0.033).
+    pub dt: Option<f64>,
+    /// Seed of every random choice in the run (default 0).
+    pub seed: Option<u64>,
+    pub arena: Option<ArenaSection>,
+    pub agents: AgentsSection,
+    pub dynamics: Option<DynamicsSection>,
+    pub controller: Option<ControllerSection>,
+    pub density: Option<DensitySection>,
+    pub target: Option<TargetSection>,
+    pub told: Option<ToldSection>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ArenaSection {
+    pub xmin: f64,
+    pub xmax: f64,
+    pub ymin: f64,
+    pub ymax: f64,
+}
+
+/// Either explicit `starts`, or `count` agents placed by `placement`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AgentsSection {
+    pub starts: Option<Vec<[f64; 2]>>,
+    pub count: Option<usize>,
+    /// `random` (uniform, seeded, at least `min_spacing` apart) or `grid`.
+    pub placement: Option<String>,
+    pub min_spacing: Option<f64>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DynamicsSection {
+    /// `single-integrator`.
+    pub model: Option<String>,
+    /// Speed limit in m/s (default 0.2).
+    pub v_max: Option<f64>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControllerSection {
+    /// `lloyd`, `tvd-cortes`, `tvd-d1`, `tvd-d<k>`, `tvd-central` (default tvd-d1).
+    pub name: Option<String>,
+    /// Gain `k` (default 0.9).
+    pub k: Option<f64>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DensitySection {
+    /// Bump height (default 1).
+    pub a: Option<f64>,
+    /// Floor (default 1e-5).
+    pub b: Option<f64>,
+    pub spread: Option<SpreadSection>,
+}
+
+/// `schedule = "constant"` with `gamma` or `sigma`; or `schedule = "linear"` with
+/// `sigma_start`, `sigma_end` and `over_steps` (default: the run's steps).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SpreadSection {
+    pub schedule: Option<String>,
+    pub gamma: Option<f64>,
+    pub sigma: Option<f64>,
+    pub sigma_start: Option<f64>,
+    pub sigma_end: Option<f64>,
+    pub over_steps: Option<usize>,
+}
+
+/// `path = "static"` with `position`; or `path = "lemniscate"` with `amplitude`,
+/// `peak_speed`, optional `centre` and `phase` (radians).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TargetSection {
+    pub path: Option<String>,
+    pub position: Option<[f64; 2]>,
+    pub amplitude: Option<f64>,
+    pub peak_speed: Option<f64>,
+    pub centre: Option<[f64; 2]>,
+    pub phase: Option<f64>,
+}
+
+/// What the controllers are told: `velocity_scale`, `velocity_rotation_deg`,
+/// `spread_rate` (whether the spread's rate is known).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ToldSection {
+    pub velocity_scale: Option<f64>,
+    pub velocity_rotation_deg: Option<f64>,
+    pub spread_rate: Option<bool>,
+}
+
+/// The robots' motion model.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Dynamics {
+    /// `p += dt * u_cmd`, then clipped to the arena.
+    SingleIntegrator,
+}
+
+/// A validated scenario.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scenario {
+    pub name: String,
+    pub description: String,
+    pub steps: usize,
+    pub dt: f64,
+    pub seed: u64,
+    pub arena: Arena,
+    pub starts: Vec<Vec2>,
+    pub dynamics: Dynamics,
+    pub v_max: f64,
+    pub controller: Controller,
+    pub gain: f64,
+    pub density_height: f64,
+    pub density_floor: f64,
+    pub target: Target,
+    pub told: Told,
+}
+
+/// Largest number of agents a scenario may ask for.
+pub const MAX_AGENTS: usize = 1024;
+
+impl Scenario {
+    /// Reads and validates a scenario file.
+    pub fn load(path: &Path) -> Result<Scenario, ScenarioError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read {
+            file: path.to_path_buf(),
+            source,
+        })?;
+        Scenario::parse(&text, path)
+    }
+
+    /// Parses and validates scenario text; `file` names it in errors.
+    pub fn parse(text: &str, file: &Path) -> Result<Scenario, ScenarioError> {
+        let de = toml::Deserializer::parse(text).map_err(|e| {
+            ScenarioError::field(file, "(syntax)", e.to_string().trim().replace('\n', " "))
+        })?;
+        let raw: ScenarioFile = serde_path_to_error::deserialize(de).map_err(|e| {
+            let path = e.path().to_string();
+            let message = e.into_inner().message().to_string();
+            // serde reports a missing field at its parent: name the field itself.
+            let missing = message
+                .strip_prefix("missing field `")
+                .and_then(|m| m.split('`').next());
+            let field = match (path.as_str(), missing) {
+                (".", Some(m)) => m.to_string(),
+                (p, Some(m)) => format!("{p}.{m}"),
+                (".", None) => "(top level)".to_string(),
+                (p, None) => p.to_string(),
+            };
+            ScenarioError::field(file, field, message)
+        })?;
+        validate(raw, file)
+    }
+
+    /// Number of agents.
+    pub fn agents(&self) -> usize {
+        self.starts.len()
+    }
+
+    /// Time of step `n`.
+    pub fn time(&self, step: usize) -> f64 {
+        step as f64 * self.dt
+    }
+}
+
+fn positive(file: &Path, field: &str, v: f64) -> Result<f64, ScenarioError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(v)
+    } else {
+        Err(ScenarioError::field(file, field, format!("must be a positive number, got {v}")))
+    }
+}
+
+fn finite(file: &Path, field: &str, v: f64) -> Result<f64, ScenarioError> {
+    if v.is_finite() {
+        Ok(v)
+    } else {
+        Err(ScenarioError::field(file, field, format!("must be finite, got {v}")))
+    }
+}
+
+fn validate(raw: ScenarioFile, file: &Path) -> Result<Scenario, ScenarioError> {
+    let name = raw.name.unwrap_or_else(|| {
+        file.file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "scenario".into())
+    });
+    let steps = raw.steps.unwrap_or(1500);
+    if steps == 0 || steps > 10_000_000 {
+        return Err(ScenarioError::field(file, "steps", format!("must be in 1..=10000000, got {steps}")));
+    }
+    let dt = positive(file, "dt", raw.dt.unwrap_or(0.033))?;
+    if dt > 1.0 {
+        return Err(ScenarioError::field(file, "dt", format!("must be at most 1 s, got {dt}")));
+    }
+    let seed = raw.seed.unwrap_or(0);
+    let arena = match raw.arena {
+        None => Arena::ROBOTARIUM,
+        Some(a) => Arena::new(a.xmin, a.xmax, a.ymin, a.ymax)
+            .map_err(|e| ScenarioError::field(file, "arena", e.to_string()))?,
+    };
+    let starts = agent_starts(&raw.agents, &arena, seed, file)?;
+
+    let dynamics_section = raw.dynamics.unwrap_or(DynamicsSection {
+        model: None,
+        v_max: None,
+    });
+    let dynamics = match dynamics_section.model.as_deref().unwrap_or("single-integrator") {
+        "single-integrator" => Dynamics::SingleIntegrator,
+        other => {
+            return Err(ScenarioError::field(
+                file,
+                "dynamics.model",
+                format!("unknown model `{other}`: expected single-integrator"),
+            ));
+        }
+    };
+    let v_max = positive(file, "dynamics.v_max", dynamics_section.v_max.unwrap_or(0.2))?;
+
+    let (controller, gain) = match raw.controller {
+        None => (Controller::TvdD(1), 0.9),
+        Some(c) => {
+            let controller = match c.name {
+                None => Controller::TvdD(1),
+                Some(n) => n
+                    .parse()
+                    .map_err(|e: crate::controller::UnknownController| {
+                        ScenarioError::field(file, "controller.name", e.to_string())
+                    })?,
+            };
+            (controller, positive(file, "controller.k", c.k.unwrap_or(0.9))?)
+        }
+    };
+
+    let density = raw.density.unwrap_or(DensitySection {
+        a: None,
+        b: None,
+        spread: None,
+    });
+    let density_height = finite(file, "density.a", density.a.unwrap_or(1.0))?;
+    if density_height < 0.0 {
+        return Err(ScenarioError::field(file, "density.a", "must be >= 0"));
+    }
+    let density_floor = positive(file, "density.b", density.b.unwrap_or(1e-5))?;
+    let spread = spread_schedule(density.spread, steps, dt, file)?;
+
+    let path = target_path(raw.target, file)?;
+    let told = match raw.told {
+        None => Told::default(),
+        Some(t) => Told {
+            velocity_scale: finite(file, "told.velocity_scale", t.velocity_scale.unwrap_or(1.0))?,
+            velocity_rotation: finite(
+                file,
+                "told.velocity_rotation_deg",
+                t.velocity_rotation_deg.unwrap_or(0.0),
+            )?
+            .to_radians(),
+            spread_rate: t.spread_rate.unwrap_or(true),
+        },
+    };
+    Ok(Scenario {
+        name,
+        description: raw.description.unwrap_or_default(),
+        steps,
+        dt,
+        seed,
+        arena,
+        starts,
+        dynamics,
+        v_max,
+        controller,
+        gain,
+        density_height,
+        density_floor,
+        target: Target { path, spread },
+        told,
+    })
+}
+
+fn agent_starts(
+    agents: &AgentsSection,
+    arena: &Arena,
+    seed: u64,
+    file: &Path,
+) -> Result<Vec<Vec2>, ScenarioError> {
+    match (&agents.starts, agents.count) {
+        (Some(_), Some(_)) => Err(ScenarioError::field(
+            file,
+            "agents",
+            "give either `starts` or `count`, not both",
+        )),
+        (None, None) => Err(ScenarioError::field(file, "agents", "give `starts` or `count`")),
+        (Some(starts), None) => {
+            if starts.is_empty() || starts.len() > MAX_AGENTS {
+                return Err(ScenarioError::field(
+                    file,
+                    "agents.starts",
+                    format!("needs 1..={MAX_AGENTS} agents, got {}", starts.len()),
+                ));
+            }
+            starts
+                .iter()
+                .enumerate()
+                .map(|(i, &[x, y])| {
+                    let p = Vec2::new(x, y);
+                    if !(x.is_finite() && y.is_finite()) || !arena.contains(p, 0.0) {
+                        Err(ScenarioError::field(
+                            file,
+                            format!("agents.starts[{i}]"),
+                            format!("({x}, {y}) is not a finite point inside the arena"),
+                        ))
+                    } else {
+                        Ok(p)
+                    }
+                })
+                .collect()
+        }
+        (None, Some(count)) => {
+            if count == 0 || count > MAX_AGENTS {
+                return Err(ScenarioError::field(
+                    file,
+                    "agents.count",
+                    format!("must be in 1..={MAX_AGENTS}, got {count}"),
+                ));
+            }
+            let placement = agents.placement.as_deref().unwrap_or("random");
+            match placement {
+                "grid" => Ok(grid(count, arena)),
+                "random" => {
+                    let area = arena.width() * arena.height();
+                    let default_spacing = 0.5 * (area / count as f64).sqrt();
+                    let spacing = agents.min_spacing.unwrap_or(default_spacing);
+                    if !spacing.is_finite() || spacing < 0.0 {
+                        return Err(ScenarioError::field(file, "agents.min_spacing", "must be >= 0"));
+                    }
+                    random_starts(count, arena, spacing, seed).ok_or_else(|| {
+                        ScenarioError::field(
+                            file,
+                            "agents.min_spacing",
+                            format!("cannot place {count} agents {spacing} m apart in the arena"),
+                        )
+                    })
+                }
+                other => Err(ScenarioError::field(
+                    file,
+                    "agents.placement",
+                    format!("unknown placement `{other}`: expected random or grid"),
+                )),
+            }
+        }
+    }
+}
+
+/// `count` points on the most square grid that fits, cell-centred.
+fn grid(count: usize, arena: &Arena) -> Vec<Vec2> {
+    let aspect = arena.width() / arena.height();
+    let cols = ((count as f64 * aspect).sqrt().ceil() as usize).max(1);
+    let rows = count.div_ceil(cols);
+    (0..count)
+        .map(|k| {
+            let (r, c) = (k / cols, k % cols);
+            Vec2::new(
+                arena.xmin + arena.width() * (c as f64 + 0.5) / cols as f64,
+                arena.ymin + arena.height() * (r as f64 + 0.5) / rows as f64,
+            )
+        })
+        .collect()
+}
+
+/// Uniform points at least `spacing` apart and from the walls, by seeded rejection.
+fn random_starts(count: usize, arena: &Arena, spacing: f64, seed: u64) -> Option<Vec<Vec2>> {
+    let mut rng = StdRng::seed_from_u64(seed ^ 0x5eed_57a7);
+    let margin = (0.5 * spacing).min(0.25 * arena.width().min(arena.height()));
+    let mut out: Vec<Vec2> = Vec::with_capacity(count);
+    let mut tries = 0;
+    while out.len() < count {
+        tries += 1;
+        if tries > 200_000 {
+            return None;
+        }
+        let p = Vec2::new(
+            rng.random_range(arena.xmin + margin..=arena.xmax - margin),
+            rng.random_range(arena.ymin + margin..=arena.ymax - margin),
+        );
+        if out.iter().all(|q| (q - p).norm() >= spacing) {
+            out.push(p);
+        }
+    }
+    Some(out)
+}
+
+fn spread_schedule(
+    spread: Option<SpreadSection>,
+    steps: usize,
+    dt: f64,
+    file: &Path,
+) -> Result<SpreadSchedule, ScenarioError> {
+    let Some(s) = spread else {
+        return Ok(SpreadSchedule::Constant {
+            sigma: (0.5f64 / 10.0).sqrt(),
+        });
+    };
+    match s.schedule.as_deref().unwrap_or("constant") {
+        "constant" => {
+            let sigma = match (s.gamma, s.sigma) {
+                (Some(_), Some(_)) => {
+                    return Err(ScenarioError::field(
+                        file,
+                        "density.spread",
+                        "give either `gamma` or `sigma`, not both",
+                    ));
+                }
+                (Some(g), None) => (0.5 / positive(file, "density.spread.gamma", g)?).sqrt(),
+                (None, Some(sg)) => positive(file, "density.spread.sigma", sg)?,
+                (None, None) => (0.5f64 / 10.0).sqrt(),
+            };
+            for (name, v) in [("sigma_start", s.sigma_start), ("sigma_end", s.sigma_end)] {
+                if v.is_some() {
+                    return Err(ScenarioError::field(
+                        file,
+                        format!("density.spread.{name}"),
+                        "only for schedule = \"linear\"",
+                    ));
+                }
+            }
+            Ok(SpreadSchedule::Constant { sigma })
+        }
+        "linear" => {
+            let need = |name: &str, v: Option<f64>| {
+                let field = format!("density.spread.{name}");
+                v.ok_or_else(|| ScenarioError::field(file, &field, "required for schedule = \"linear\""))
+                    .and_then(|v| positive(file, &field, v))
+            };
+            let start = need("sigma_start", s.sigma_start)?;
+            let end = need("sigma_end", s.sigma_end)?;
+            let over = s.over_steps.unwrap_or(steps);
+            if over == 0 {
+                return Err(ScenarioError::field(file, "density.spread.over_steps", "must be positive"));
+            }
+            Ok(SpreadSchedule::Linear {
+                start,
+                end,
+                duration: over as f64 * dt,
+            })
+        }
+        other => Err(ScenarioError::field(
+            file,
+            "density.spread.schedule",
+            format!("unknown schedule `{other}`: expected constant or linear"),
+        )),
+    }
+}
+
+fn target_path(target: Option<TargetSection>, file: &Path) -> Result<TargetPath, ScenarioError> {
+    let Some(t) = target else {
+        return Ok(TargetPath::Static {
+            position: Vec2::new(1.2, 0.0),
+        });
+    };
+    let point = |field: &str, v: [f64; 2]| {
+        if v.iter().all(|c| c.is_finite()) {
+            Ok(Vec2::new(v[0], v[1]))
+        } else {
+            Err(ScenarioError::field(file, field, "must be finite"))
+        }
+    };
+    match t.path.as_deref().unwrap_or("static") {
+        "static" => {
+            for (name, present) in [
+                ("amplitude", t.amplitude.is_some()),
+                ("peak_speed", t.peak_speed.is_some()),
+                ("phase", t.phase.is_some()),
+            ] {
+                if present {
+                    return Err(ScenarioError::field(
+                        file,
+                        format!("target.{name}"),
+                        "only for path = \"lemniscate\"",
+                    ));
+                }
+            }
+            Ok(TargetPath::Static {
+                position: point("target.position", t.position.unwrap_or([1.2, 0.0]))?,
+            })
+        }
+        "lemniscate" => {
+            if t.position.is_some() {
+                return Err(ScenarioError::field(
+                    file,
+                    "target.position",
+                    "only for path = \"static\" (use `centre` to move the lemniscate)",
+                ));
+            }
+            let amplitude = positive(file, "target.amplitude", t.amplitude.unwrap_or(1.2))?;
+            let peak_speed = finite(file, "target.peak_speed", t.peak_speed.unwrap_or(0.0))?;
+            if peak_speed < 0.0 {
+                return Err(ScenarioError::field(file, "target.peak_speed", "must be >= 0"));
+            }
+            Ok(TargetPath::Lemniscate {
+                centre: point("target.centre", t.centre.unwrap_or([0.0, 0.0]))?,
+                amplitude,
+                peak_speed,
+                phase: finite(file, "target.phase", t.phase.unwrap_or(0.0))?,
+            })
+        }
+        other => Err(ScenarioError::field(
+            file,
+            "target.path",
+            format!("unknown path `{other}`: expected static or lemniscate"),
+        )),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const IDEAL: &str = r#"
+        steps = 1500
+        dt = 0.033
+        [agents]
+        starts = [[-1.2, -0.6], [1.1, -0.7], [1.0, 0.7], [-1.0, 0.8]]
+        [controller]
+        name = "lloyd"
+        [target]
+        path = "lemniscate"
+        amplitude = 1.2
+        peak_speed = 0.1
+    "#;
+
+    fn parse(text: &str) -> Result<Scenario, ScenarioError> {
+        Scenario::parse(text, Path::new("test.toml"))
+    }
+
+    fn field_of(text: &str) -> String {
+        let e = parse(text).unwrap_err();
+        assert!(e.to_string().starts_with("test.toml"), "{e}");
+        e.field_name().unwrap().to_string()
+    }
+
+    #[test]
+    fn the_ideal_study_parses_with_the_papers_defaults() {
+        let s = parse(IDEAL).unwrap();
+        assert_eq!(s.name, "test");
+        assert_eq!(s.agents(), 4);
+        assert_eq!(s.controller, Controller::Lloyd);
+        assert_eq!(s.gain, 0.9);
+        assert_eq!(s.v_max, 0.2);
+        assert_eq!(s.density_floor, 1e-5);
+        let (sigma, _) = s.target.spread.sigma(0.0);
+        assert!((0.5 / (sigma * sigma) - 10.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn errors_name_the_field() {
+        assert_eq!(field_of(&IDEAL.replace("dt = 0.033", "dt = -1.0")), "dt");
+        assert_eq!(field_of(&IDEAL.replace("\"lloyd\"", "\"cortes\"")), "controller.name");
+        assert_eq!(field_of(&IDEAL.replace("[1.0, 0.7]", "[9.0, 0.7]")), "agents.starts[2]");
+        assert_eq!(field_of(&IDEAL.replace("peak_speed = 0.1", "peak_speed = -0.1")), "target.peak_speed");
+        assert_eq!(field_of(&IDEAL.replace("steps = 1500", "steps = \"many\"")), "steps");
+        assert_eq!(field_of(&format!("{IDEAL}\n[dynamics]\nv_maxx = 0.3\n")), "dynamics.v_maxx");
+        assert_eq!(field_of(&format!("{IDEAL}\n[dynamics]\nv_max = 0.0\n")), "dynamics.v_max");
+        assert_eq!(field_of("steps = 3"), "agents");
+        assert_eq!(field_of("[agents"), "(syntax)");
+        assert_eq!(
+            field_of(&format!("{IDEAL}\n[density.spread]\nschedule = \"linear\"\nsigma_start = 0.2\n")),
+            "density.spread.sigma_end"
+        );
+    }
+
+    #[test]
+    fn unknown_fields_are_refused() {
+        let e = parse(&format!("{IDEAL}\n[told]\nvelocty_scale = 0.5\n")).unwrap_err();
+        assert!(e.to_string().contains("velocty_scale"), "{e}");
+    }
+
+    #[test]
+    fn placements_are_seeded_and_spaced() {
+        let text = "seed = 7\n[agents]\ncount = 16\nplacement = \"random\"\n";
+        let a = parse(text).unwrap();
+        let b = parse(text).unwrap();
+        assert_eq!(a.starts, b.starts);
+        for (i, p) in a.starts.iter().enumerate() {
+            assert!(a.arena.contains(*p, 0.0));
+            for q in &a.starts[i + 1..] {
+                assert!((p - q).norm() > 0.1);
+            }
+        }
+        let g = parse("[agents]\ncount = 64\nplacement = \"grid\"\n").unwrap();
+        assert_eq!(g.agents(), 64);
+        assert!(g.starts.iter().all(|p| g.arena.contains(*p, 0.0)));
+        assert_eq!(field_of("[agents]\ncount = 64\nplacement = \"hex\"\n"), "agents.placement");
+        assert_eq!(field_of("[agents]\ncount = 500\nmin_spacing = 1.0\n"), "agents.min_spacing");
+    }
+
+    #[test]
+    fn linear_spread_and_told_velocity() {
+        let text = format!(
+            "{IDEAL}\n[density.spread]\nschedule = \"linear\"\nsigma_start = 0.2\nsigma_end = 0.7\n[told]\nvelocity_scale = 0.5\nvelocity_rotation_deg = 30\n"
+        );
+        let s = parse(&text).unwrap();
+        assert!(matches!(s.target.spread, SpreadSchedule::Linear { duration, .. } if (duration - 49.5).abs() < 1e-9));
+        assert!((s.told.velocity_rotation - 30f64.to_radians()).abs() < 1e-15);
+    }
+}
