@@ -11,7 +11,11 @@ use coverage::scenario::Scenario;
 use std::path::Path;
 
 /// Runs every controller and writes `compare.csv`, `compare.md`, `compare.svg`.
-pub fn compare(scenario: &Scenario, controllers: &[Controller], out: &Path) -> Result<Vec<Summary>> {
+pub fn compare(
+    scenario: &Scenario,
+    controllers: &[Controller],
+    out: &Path,
+) -> Result<Vec<Summary>> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let workers = std::thread::available_parallelism().map_or(1, |n| n.get());
     let multi = indicatif::MultiProgress::new();
@@ -26,7 +30,10 @@ pub fn compare(scenario: &Scenario, controllers: &[Controller], out: &Path) -> R
                     s.spawn(move || (k, simulate(scenario, c, &out.join(c.to_string()), &bar)))
                 })
                 .collect();
-            handles.into_iter().map(|h| h.join().expect("simulation thread")).collect()
+            handles
+                .into_iter()
+                .map(|h| h.join().expect("simulation thread"))
+                .collect()
         });
         for (k, r) in done {
             results[k] = Some(r);
@@ -37,10 +44,25 @@ pub fn compare(scenario: &Scenario, controllers: &[Controller], out: &Path) -> R
         .map(|r| r.expect("every controller ran"))
         .collect::<Result<_>>()?;
 
-    let mut csv = csv::Writer::from_path(out.join("compare.csv")).context("cannot write compare.csv")?;
-    csv.write_record(["controller", "H_tot", "H_final", "H_min", "steps", "wall_seconds"])?;
+    let mut csv =
+        csv::Writer::from_path(out.join("compare.csv")).context("cannot write compare.csv")?;
+    csv.write_record([
+        "controller",
+        "H_tot",
+        "H_final",
+        "H_min",
+        "steps",
+        "wall_seconds",
+    ])?;
     for s in &summaries {
-        csv.serialize((&s.controller, s.h_tot, s.h_final, s.h_min, s.steps, s.wall_seconds))?;
+        csv.serialize((
+            &s.controller,
+            s.h_tot,
+            s.h_final,
+            s.h_min,
+            s.steps,
+            s.wall_seconds,
+        ))?;
     }
     csv.flush().context("cannot write compare.csv")?;
     std::fs::write(out.join("compare.md"), markdown_table(scenario, &summaries))
@@ -48,19 +70,34 @@ pub fn compare(scenario: &Scenario, controllers: &[Controller], out: &Path) -> R
 
     let series: Vec<(String, Vec<(f64, f64)>)> = summaries
         .iter()
-        .map(|s| read_cost_series(&out.join(&s.controller).join("costs.csv")).map(|p| (s.controller.clone(), p)))
+        .map(|s| {
+            read_cost_series(&out.join(&s.controller).join("costs.csv"))
+                .map(|p| (s.controller.clone(), p))
+        })
         .collect::<Result<_>>()?;
     let lines: Vec<Series> = series
         .iter()
-        .map(|(l, p)| Series { label: l, points: p })
+        .map(|(l, p)| Series {
+            label: l,
+            points: p,
+        })
         .collect();
-    line_plot(&out.join("compare.svg"), &format!("{}: H(t)", scenario.name), "t [s]", "H", &lines)?;
+    line_plot(
+        &out.join("compare.svg"),
+        &format!("{}: H(t)", scenario.name),
+        "t [s]",
+        "H",
+        &lines,
+    )?;
     Ok(summaries)
 }
 
 /// The Markdown table of a comparison, best `H_tot` in bold.
 pub fn markdown_table(scenario: &Scenario, summaries: &[Summary]) -> String {
-    let best = summaries.iter().map(|s| s.h_tot).fold(f64::INFINITY, f64::min);
+    let best = summaries
+        .iter()
+        .map(|s| s.h_tot)
+        .fold(f64::INFINITY, f64::min);
     let mut t = format!(
         "### {}\n\n{} agents, {} steps of {} s.\n\n| controller | H_tot | H_final | H_min |\n|---|---:|---:|---:|\n",
         scenario.name,
@@ -69,15 +106,23 @@ pub fn markdown_table(scenario: &Scenario, summaries: &[Summary]) -> String {
         scenario.dt
     );
     for s in summaries {
-        let h = if s.h_tot == best { format!("**{:.5}**", s.h_tot) } else { format!("{:.5}", s.h_tot) };
-        t += &format!("| {} | {} | {:.6} | {:.6} |\n", s.controller, h, s.h_final, s.h_min);
+        let h = if s.h_tot == best {
+            format!("**{:.5}**", s.h_tot)
+        } else {
+            format!("{:.5}", s.h_tot)
+        };
+        t += &format!(
+            "| {} | {} | {:.6} | {:.6} |\n",
+            s.controller, h, s.h_final, s.h_min
+        );
     }
     t
 }
 
 /// `(t, cost)` from a run's `costs.csv`.
 pub fn read_cost_series(path: &Path) -> Result<Vec<(f64, f64)>> {
-    let mut r = csv::Reader::from_path(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut r =
+        csv::Reader::from_path(path).with_context(|| format!("cannot read {}", path.display()))?;
     let mut out = Vec::new();
     for row in r.deserialize::<(usize, f64, f64, f64, f64)>() {
         let (_, t, c, _, _) = row.with_context(|| format!("bad row in {}", path.display()))?;

@@ -105,11 +105,16 @@ pub fn inspect(input: &InspectInput) -> Result<InspectOutput> {
     let mut cells = Vec::with_capacity(known.len());
     let mut ints: Vec<CellIntegrals> = Vec::with_capacity(known.len());
     for &(i, p) in &known {
-        let cell = Cell::build(i, p, &known, &arena).with_context(|| format!("field `positions[{i}]`"))?;
+        let cell =
+            Cell::build(i, p, &known, &arena).with_context(|| format!("field `positions[{i}]`"))?;
         ints.push(integrate_cell(&cell, &density, tol));
         cells.push(cell);
     }
-    let w: Vec<Vec2> = known.iter().zip(&ints).map(|(&(_, p), c)| tvd_w(p, c, input.k)).collect();
+    let w: Vec<Vec2> = known
+        .iter()
+        .zip(&ints)
+        .map(|(&(_, p), c)| tvd_w(p, c, input.k))
+        .collect();
     let central = central::solve(&w, |i, j| ints[i].block(i, j)).ok();
     let agents = known
         .iter()
@@ -208,12 +213,18 @@ mod tests {
     fn bad_input_names_the_field() {
         let e = inspect_json(r#"{"positions": [[0,0]], "target": [0,0]}"#).unwrap_err();
         assert!(format!("{e:#}").contains("target_velocity"), "{e:#}");
-        let e = inspect_json(r#"{"positions": [[0,0]], "target": [0,0], "target_velocity": [0,0], "gamma": -1}"#)
-            .unwrap_err();
+        let e = inspect_json(
+            r#"{"positions": [[0,0]], "target": [0,0], "target_velocity": [0,0], "gamma": -1}"#,
+        )
+        .unwrap_err();
         assert!(format!("{e:#}").contains("gamma"), "{e:#}");
-        let e = inspect_json(r#"{"positions": [[5,0]], "target": [0,0], "target_velocity": [0,0]}"#).unwrap_err();
+        let e =
+            inspect_json(r#"{"positions": [[5,0]], "target": [0,0], "target_velocity": [0,0]}"#)
+                .unwrap_err();
         assert!(format!("{e:#}").contains("positions[0]"), "{e:#}");
-        let e = inspect_json(r#"{"positions": [["a",0]], "target": [0,0], "target_velocity": [0,0]}"#).unwrap_err();
+        let e =
+            inspect_json(r#"{"positions": [["a",0]], "target": [0,0], "target_velocity": [0,0]}"#)
+                .unwrap_err();
         assert!(format!("{e:#}").contains("positions[0]"), "{e:#}");
     }
 }

@@ -15,7 +15,11 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 
 #[derive(Parser)]
-#[command(name = "coordinator", version, about = "Distributed coverage control for target tracking")]
+#[command(
+    name = "coordinator",
+    version,
+    about = "Distributed coverage control for target tracking"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -72,14 +76,17 @@ fn run(cli: Cli) -> Result<()> {
             out,
         } => {
             let s = load(&scenario)?;
-            let out = out.unwrap_or_else(|| PathBuf::from("runs").join(format!("{}-compare", s.name)));
+            let out =
+                out.unwrap_or_else(|| PathBuf::from("runs").join(format!("{}-compare", s.name)));
             let summaries = compare::compare(&s, &controllers, &out)?;
             print!("{}", compare::markdown_table(&s, &summaries));
             println!("-> {}", out.display());
         }
         Command::Inspect => {
             let mut text = String::new();
-            std::io::stdin().read_to_string(&mut text).context("cannot read stdin")?;
+            std::io::stdin()
+                .read_to_string(&mut text)
+                .context("cannot read stdin")?;
             println!("{}", inspect::inspect_json(&text)?);
         }
     }

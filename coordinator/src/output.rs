@@ -36,7 +36,11 @@ impl RunWriter {
         std::fs::create_dir_all(dir)
             .with_context(|| format!("cannot create output folder {}", dir.display()))?;
         Ok(RunWriter {
-            costs: writer(dir, "costs.csv", &["step", "t", "cost", "target_x", "target_y"])?,
+            costs: writer(
+                dir,
+                "costs.csv",
+                &["step", "t", "cost", "target_x", "target_y"],
+            )?,
             trajectories: writer(dir, "trajectories.csv", &["step", "agent", "x", "y"])?,
             agents: writer(
                 dir,
@@ -108,13 +112,22 @@ impl RunWriter {
     }
 
     /// The final state's rows (costs and trajectories only: no control was computed).
-    pub fn write_final(&mut self, step: usize, t: f64, cost: f64, target: Vec2, positions: &[(usize, Vec2)]) -> Result<()> {
+    pub fn write_final(
+        &mut self,
+        step: usize,
+        t: f64,
+        cost: f64,
+        target: Vec2,
+        positions: &[(usize, Vec2)],
+    ) -> Result<()> {
         self.write_step(step, t, cost, target, positions, &[])
     }
 
     fn flush(&mut self) -> Result<()> {
         self.costs.flush().context("cannot write costs.csv")?;
-        self.trajectories.flush().context("cannot write trajectories.csv")?;
+        self.trajectories
+            .flush()
+            .context("cannot write trajectories.csv")?;
         self.agents.flush().context("cannot write agents.csv")?;
         Ok(())
     }
@@ -140,7 +153,14 @@ pub struct Summary {
 }
 
 impl Summary {
-    pub fn new(scenario: &str, controller: &str, agents: usize, dt: f64, totals: &RunTotals, wall: f64) -> Self {
+    pub fn new(
+        scenario: &str,
+        controller: &str,
+        agents: usize,
+        dt: f64,
+        totals: &RunTotals,
+        wall: f64,
+    ) -> Self {
         Summary {
             scenario: scenario.to_string(),
             controller: controller.to_string(),

@@ -27,7 +27,12 @@ pub fn progress(steps: usize, label: &str) -> ProgressBar {
 }
 
 /// Runs `scenario` with `controller`, writes into `out`, returns the summary.
-pub fn simulate(scenario: &Scenario, controller: Controller, out: &Path, bar: &ProgressBar) -> Result<Summary> {
+pub fn simulate(
+    scenario: &Scenario,
+    controller: Controller,
+    out: &Path,
+    bar: &ProgressBar,
+) -> Result<Summary> {
     let started = Instant::now();
     let mut writer = RunWriter::create(out)?;
     let mut engine = Engine::new(scenario, controller);

@@ -1,9 +1,9 @@
 //! Cost of the per-agent control step and of a whole reference run.
 //!
 //! - `step::one_agent`: one agent's step (cell, integrals, control law, normalisation)
-//!   for `N` = 4, 16, 64 agents, taking the agent whose cell holds the density peak,
-//!   the most expensive to integrate. For TVD-D1 the neighbours' `w_j` (the round-0
-//!   messages it hears) are computed beforehand.
+//!   for `N` = 4, 16, 64 agents, taking the agent whose cell needs the most density
+//!   evaluations. For TVD-D1 the neighbours' `w_j` (the round-0 messages it hears)
+//!   are computed beforehand.
 //! - `step::all_agents`: the same step for every agent of the swarm, TVD-D1's round
 //!   included.
 //! - `ideal_run`: the paper's ideal study (4 agents, lemniscate target, 1500 steps)
@@ -54,13 +54,6 @@ impl Swarm {
         }
     }
 
-    /// The agent nearest the density's mean, i.e. whose Voronoi cell holds the peak.
-    fn peak_owner(&self) -> usize {
-        let d = |p: Vec2| (p - self.density.mean()).norm();
-        let nearest = self.sites.iter().min_by(|a, b| d(a.1).total_cmp(&d(b.1)));
-        nearest.expect("at least one agent").0
-    }
-
     fn integrals(&self, i: usize) -> CellIntegrals {
         let (id, p) = self.sites[i];
         let cell = Cell::build(id, p, &self.sites, &self.arena).unwrap();
@@ -98,9 +91,11 @@ mod step {
     #[divan::bench(consts = [4, 16, 64], args = Controller::PAPER)]
     fn one_agent<const N: usize>(bencher: Bencher, controller: Controller) {
         let swarm = Swarm::new(N);
-        let i = swarm.peak_owner();
         let all: Vec<_> = (0..N).map(|j| swarm.integrals(j)).collect();
         let w = swarm.round_zero(&all);
+        // The costliest cell. At N = 16 and 64 this is not the cell holding the peak,
+        // which needs 2-3 times fewer evaluations.
+        let i = (0..N).max_by_key(|&j| all[j].evaluations).unwrap();
         bencher.bench(|| {
             let swarm = black_box(&swarm);
             swarm.command(controller, i, &swarm.integrals(i), &w)

@@ -55,7 +55,9 @@ mod tests {
         let mut term = w.to_vec();
         let mut sum = w.to_vec();
         for _ in 0..200 {
-            let next: Vec<Vec2> = (0..2).map(|i| (0..2).map(|k| j(i, k) * term[k]).sum()).collect();
+            let next: Vec<Vec2> = (0..2)
+                .map(|i| (0..2).map(|k| j(i, k) * term[k]).sum())
+                .collect();
             for i in 0..2 {
                 sum[i] += next[i];
             }
@@ -69,6 +71,9 @@ mod tests {
     #[test]
     fn singular_is_an_error() {
         let w = [Vec2::new(1.0, 0.0)];
-        assert_eq!(solve(&w, |_, _| Mat2::identity()), Err(CentralError::Singular));
+        assert_eq!(
+            solve(&w, |_, _| Mat2::identity()),
+            Err(CentralError::Singular)
+        );
     }
 }

@@ -67,7 +67,11 @@ pub struct RunTotals {
 
 impl RunTotals {
     pub fn add_step(&mut self, cost: f64, dt: f64) {
-        self.h_min = if self.steps == 0 { cost } else { self.h_min.min(cost) };
+        self.h_min = if self.steps == 0 {
+            cost
+        } else {
+            self.h_min.min(cost)
+        };
         self.h_tot += cost * dt;
         self.steps += 1;
     }
@@ -276,14 +280,25 @@ mod tests {
     fn lloyd_reduces_the_cost_of_a_static_target() {
         let s = ideal(0.0, 300);
         let (t, recs) = run(&s, Controller::Lloyd);
-        assert!(t.h_final < 0.5 * recs[0].cost, "{} vs {}", t.h_final, recs[0].cost);
+        assert!(
+            t.h_final < 0.5 * recs[0].cost,
+            "{} vs {}",
+            t.h_final,
+            recs[0].cost
+        );
         assert!((t.h_tot - recs.iter().map(|r| r.cost * s.dt).sum::<f64>()).abs() < 1e-15);
     }
 
     #[test]
     fn commands_respect_v_max_and_positions_stay_inside() {
         let s = ideal(0.18, 60);
-        for c in [Controller::Lloyd, Controller::TvdCortes, Controller::TvdD(1), Controller::TvdD(3), Controller::TvdCentral] {
+        for c in [
+            Controller::Lloyd,
+            Controller::TvdCortes,
+            Controller::TvdD(1),
+            Controller::TvdD(3),
+            Controller::TvdCentral,
+        ] {
             let (_, recs) = run(&s, c);
             for r in &recs {
                 for rep in &r.reports {
@@ -299,7 +314,13 @@ mod tests {
         // One step from the same positions: the gap to the central velocity shrinks
         // with k when the Neumann series converges.
         let s = ideal(0.1, 1);
-        let u_of = |c| run(&s, c).1[0].reports.iter().map(|r| r.u).collect::<Vec<_>>();
+        let u_of = |c| {
+            run(&s, c).1[0]
+                .reports
+                .iter()
+                .map(|r| r.u)
+                .collect::<Vec<_>>()
+        };
         let central = u_of(Controller::TvdCentral);
         let gap = |k| {
             u_of(Controller::TvdD(k))
@@ -310,7 +331,15 @@ mod tests {
         };
         let (g1, g4, g16) = (gap(1), gap(4), gap(16));
         assert!(g4 < g1 && g16 < g4, "{g1} {g4} {g16}");
-        assert!(g16 < 1e-3 * central.iter().map(|v| v.norm()).fold(0.0, f64::max).max(1e-12) || g16 < 1e-9);
+        assert!(
+            g16 < 1e-3
+                * central
+                    .iter()
+                    .map(|v| v.norm())
+                    .fold(0.0, f64::max)
+                    .max(1e-12)
+                || g16 < 1e-9
+        );
     }
 
     #[test]

@@ -15,7 +15,13 @@ mod tests {
     #[test]
     fn moves_and_stays_inside() {
         let a = Arena::ROBOTARIUM;
-        assert_eq!(single_integrator(Vec2::zeros(), Vec2::new(0.1, 0.0), 0.5, &a), Vec2::new(0.05, 0.0));
-        assert_eq!(single_integrator(Vec2::new(1.59, 0.0), Vec2::new(1.0, 0.0), 0.5, &a), Vec2::new(1.6, 0.0));
+        assert_eq!(
+            single_integrator(Vec2::zeros(), Vec2::new(0.1, 0.0), 0.5, &a),
+            Vec2::new(0.05, 0.0)
+        );
+        assert_eq!(
+            single_integrator(Vec2::new(1.59, 0.0), Vec2::new(1.0, 0.0), 0.5, &a),
+            Vec2::new(1.6, 0.0)
+        );
     }
 }

@@ -232,7 +232,11 @@ fn positive(file: &Path, field: &str, v: f64) -> Result<f64, ScenarioError> {
     if v.is_finite() && v > 0.0 {
         Ok(v)
     } else {
-        Err(ScenarioError::field(file, field, format!("must be a positive number, got {v}")))
+        Err(ScenarioError::field(
+            file,
+            field,
+            format!("must be a positive number, got {v}"),
+        ))
     }
 }
 
@@ -240,7 +244,11 @@ fn finite(file: &Path, field: &str, v: f64) -> Result<f64, ScenarioError> {
     if v.is_finite() {
         Ok(v)
     } else {
-        Err(ScenarioError::field(file, field, format!("must be finite, got {v}")))
+        Err(ScenarioError::field(
+            file,
+            field,
+            format!("must be finite, got {v}"),
+        ))
     }
 }
 
@@ -252,11 +260,19 @@ fn validate(raw: ScenarioFile, file: &Path) -> Result<Scenario, ScenarioError> {
     });
     let steps = raw.steps.unwrap_or(1500);
     if steps == 0 || steps > 10_000_000 {
-        return Err(ScenarioError::field(file, "steps", format!("must be in 1..=10000000, got {steps}")));
+        return Err(ScenarioError::field(
+            file,
+            "steps",
+            format!("must be in 1..=10000000, got {steps}"),
+        ));
     }
     let dt = positive(file, "dt", raw.dt.unwrap_or(0.033))?;
     if dt > 1.0 {
-        return Err(ScenarioError::field(file, "dt", format!("must be at most 1 s, got {dt}")));
+        return Err(ScenarioError::field(
+            file,
+            "dt",
+            format!("must be at most 1 s, got {dt}"),
+        ));
     }
     let seed = raw.seed.unwrap_or(0);
     let arena = match raw.arena {
@@ -270,7 +286,11 @@ fn validate(raw: ScenarioFile, file: &Path) -> Result<Scenario, ScenarioError> {
         model: None,
         v_max: None,
     });
-    let dynamics = match dynamics_section.model.as_deref().unwrap_or("single-integrator") {
+    let dynamics = match dynamics_section
+        .model
+        .as_deref()
+        .unwrap_or("single-integrator")
+    {
         "single-integrator" => Dynamics::SingleIntegrator,
         other => {
             return Err(ScenarioError::field(
@@ -280,7 +300,11 @@ fn validate(raw: ScenarioFile, file: &Path) -> Result<Scenario, ScenarioError> {
             ));
         }
     };
-    let v_max = positive(file, "dynamics.v_max", dynamics_section.v_max.unwrap_or(0.2))?;
+    let v_max = positive(
+        file,
+        "dynamics.v_max",
+        dynamics_section.v_max.unwrap_or(0.2),
+    )?;
 
     let (controller, gain) = match raw.controller {
         None => (Controller::TvdD(1), 0.9),
@@ -293,7 +317,10 @@ fn validate(raw: ScenarioFile, file: &Path) -> Result<Scenario, ScenarioError> {
                         ScenarioError::field(file, "controller.name", e.to_string())
                     })?,
             };
-            (controller, positive(file, "controller.k", c.k.unwrap_or(0.9))?)
+            (
+                controller,
+                positive(file, "controller.k", c.k.unwrap_or(0.9))?,
+            )
         }
     };
 
@@ -354,7 +381,11 @@ fn agent_starts(
             "agents",
             "give either `starts` or `count`, not both",
         )),
-        (None, None) => Err(ScenarioError::field(file, "agents", "give `starts` or `count`")),
+        (None, None) => Err(ScenarioError::field(
+            file,
+            "agents",
+            "give `starts` or `count`",
+        )),
         (Some(starts), None) => {
             if starts.is_empty() || starts.len() > MAX_AGENTS {
                 return Err(ScenarioError::field(
@@ -368,7 +399,8 @@ fn agent_starts(
                 .enumerate()
                 .map(|(i, &[x, y])| {
                     let p = Vec2::new(x, y);
-                    if !(x.is_finite() && y.is_finite()) || !arena.contains(p, 0.0) {
+                    let inside = x.is_finite() && y.is_finite() && arena.contains(p, 0.0);
+                    if !inside {
                         Err(ScenarioError::field(
                             file,
                             format!("agents.starts[{i}]"),
@@ -396,7 +428,11 @@ fn agent_starts(
                     let default_spacing = 0.5 * (area / count as f64).sqrt();
                     let spacing = agents.min_spacing.unwrap_or(default_spacing);
                     if !spacing.is_finite() || spacing < 0.0 {
-                        return Err(ScenarioError::field(file, "agents.min_spacing", "must be >= 0"));
+                        return Err(ScenarioError::field(
+                            file,
+                            "agents.min_spacing",
+                            "must be >= 0",
+                        ));
                     }
                     random_starts(count, arena, spacing, seed).ok_or_else(|| {
                         ScenarioError::field(
@@ -493,14 +529,20 @@ fn spread_schedule(
         "linear" => {
             let need = |name: &str, v: Option<f64>| {
                 let field = format!("density.spread.{name}");
-                v.ok_or_else(|| ScenarioError::field(file, &field, "required for schedule = \"linear\""))
-                    .and_then(|v| positive(file, &field, v))
+                v.ok_or_else(|| {
+                    ScenarioError::field(file, &field, "required for schedule = \"linear\"")
+                })
+                .and_then(|v| positive(file, &field, v))
             };
             let start = need("sigma_start", s.sigma_start)?;
             let end = need("sigma_end", s.sigma_end)?;
             let over = s.over_steps.unwrap_or(steps);
             if over == 0 {
-                return Err(ScenarioError::field(file, "density.spread.over_steps", "must be positive"));
+                return Err(ScenarioError::field(
+                    file,
+                    "density.spread.over_steps",
+                    "must be positive",
+                ));
             }
             Ok(SpreadSchedule::Linear {
                 start,
@@ -559,7 +601,11 @@ fn target_path(target: Option<TargetSection>, file: &Path) -> Result<TargetPath,
             let amplitude = positive(file, "target.amplitude", t.amplitude.unwrap_or(1.2))?;
             let peak_speed = finite(file, "target.peak_speed", t.peak_speed.unwrap_or(0.0))?;
             if peak_speed < 0.0 {
-                return Err(ScenarioError::field(file, "target.peak_speed", "must be >= 0"));
+                return Err(ScenarioError::field(
+                    file,
+                    "target.peak_speed",
+                    "must be >= 0",
+                ));
             }
             Ok(TargetPath::Lemniscate {
                 centre: point("target.centre", t.centre.unwrap_or([0.0, 0.0]))?,
@@ -619,16 +665,36 @@ mod tests {
     #[test]
     fn errors_name_the_field() {
         assert_eq!(field_of(&IDEAL.replace("dt = 0.033", "dt = -1.0")), "dt");
-        assert_eq!(field_of(&IDEAL.replace("\"lloyd\"", "\"cortes\"")), "controller.name");
-        assert_eq!(field_of(&IDEAL.replace("[1.0, 0.7]", "[9.0, 0.7]")), "agents.starts[2]");
-        assert_eq!(field_of(&IDEAL.replace("peak_speed = 0.1", "peak_speed = -0.1")), "target.peak_speed");
-        assert_eq!(field_of(&IDEAL.replace("steps = 1500", "steps = \"many\"")), "steps");
-        assert_eq!(field_of(&format!("{IDEAL}\n[dynamics]\nv_maxx = 0.3\n")), "dynamics.v_maxx");
-        assert_eq!(field_of(&format!("{IDEAL}\n[dynamics]\nv_max = 0.0\n")), "dynamics.v_max");
+        assert_eq!(
+            field_of(&IDEAL.replace("\"lloyd\"", "\"cortes\"")),
+            "controller.name"
+        );
+        assert_eq!(
+            field_of(&IDEAL.replace("[1.0, 0.7]", "[9.0, 0.7]")),
+            "agents.starts[2]"
+        );
+        assert_eq!(
+            field_of(&IDEAL.replace("peak_speed = 0.1", "peak_speed = -0.1")),
+            "target.peak_speed"
+        );
+        assert_eq!(
+            field_of(&IDEAL.replace("steps = 1500", "steps = \"many\"")),
+            "steps"
+        );
+        assert_eq!(
+            field_of(&format!("{IDEAL}\n[dynamics]\nv_maxx = 0.3\n")),
+            "dynamics.v_maxx"
+        );
+        assert_eq!(
+            field_of(&format!("{IDEAL}\n[dynamics]\nv_max = 0.0\n")),
+            "dynamics.v_max"
+        );
         assert_eq!(field_of("steps = 3"), "agents");
         assert_eq!(field_of("[agents"), "(syntax)");
         assert_eq!(
-            field_of(&format!("{IDEAL}\n[density.spread]\nschedule = \"linear\"\nsigma_start = 0.2\n")),
+            field_of(&format!(
+                "{IDEAL}\n[density.spread]\nschedule = \"linear\"\nsigma_start = 0.2\n"
+            )),
             "density.spread.sigma_end"
         );
     }
@@ -654,8 +720,14 @@ mod tests {
         let g = parse("[agents]\ncount = 64\nplacement = \"grid\"\n").unwrap();
         assert_eq!(g.agents(), 64);
         assert!(g.starts.iter().all(|p| g.arena.contains(*p, 0.0)));
-        assert_eq!(field_of("[agents]\ncount = 64\nplacement = \"hex\"\n"), "agents.placement");
-        assert_eq!(field_of("[agents]\ncount = 500\nmin_spacing = 1.0\n"), "agents.min_spacing");
+        assert_eq!(
+            field_of("[agents]\ncount = 64\nplacement = \"hex\"\n"),
+            "agents.placement"
+        );
+        assert_eq!(
+            field_of("[agents]\ncount = 500\nmin_spacing = 1.0\n"),
+            "agents.min_spacing"
+        );
     }
 
     #[test]
@@ -664,7 +736,9 @@ mod tests {
             "{IDEAL}\n[density.spread]\nschedule = \"linear\"\nsigma_start = 0.2\nsigma_end = 0.7\n[told]\nvelocity_scale = 0.5\nvelocity_rotation_deg = 30\n"
         );
         let s = parse(&text).unwrap();
-        assert!(matches!(s.target.spread, SpreadSchedule::Linear { duration, .. } if (duration - 49.5).abs() < 1e-9));
+        assert!(
+            matches!(s.target.spread, SpreadSchedule::Linear { duration, .. } if (duration - 49.5).abs() < 1e-9)
+        );
         assert!((s.told.velocity_rotation - 30f64.to_radians()).abs() < 1e-15);
     }
 }

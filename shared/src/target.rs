@@ -52,10 +52,16 @@ impl TargetPath {
 /// How the spread `sigma` of the density evolves (isotropic, `S = sigma^2 I`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum SpreadSchedule {
-    Constant { sigma: f64 },
+    Constant {
+        sigma: f64,
+    },
     /// `sigma` rises (or falls) linearly from `start` to `end` over `duration`
     /// seconds, then holds.
-    Linear { start: f64, end: f64, duration: f64 },
+    Linear {
+        start: f64,
+        end: f64,
+        duration: f64,
+    },
 }
 
 impl SpreadSchedule {

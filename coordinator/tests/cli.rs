@@ -1,0 +1,28 @@
+//! The coordinator's command line: help, version and argument errors. (Running
+//! scenarios end to end is tested under the workspace's `tests/`.)
+
+use std::process::Command;
+
+fn coordinator(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_coordinator"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn help_lists_the_commands() {
+    let o = coordinator(&["--help"]);
+    assert!(o.status.success());
+    let text = String::from_utf8_lossy(&o.stdout);
+    for cmd in ["simulate", "compare", "inspect"] {
+        assert!(text.contains(cmd), "{text}");
+    }
+}
+
+#[test]
+fn a_bad_controller_list_is_refused() {
+    let o = coordinator(&["compare", "x.toml", "--controllers", "lloyd,bogus"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("unknown controller `bogus`"));
+}
