@@ -181,12 +181,23 @@ impl Density {
         (0.5 * tr - disc).max(0.0).sqrt()
     }
 
-    /// A typical size of `phi_t / e(q)` where the bump lives: `|S^-1 mu_dot| sigma +
-    /// |0.5 S^-1 S_dot S^-1| sigma^2` with the largest sigma. Times the bump's mass it
-    /// bounds `int |phi_t|` up to a modest factor: the scale rate errors are measured in.
-    pub fn rate_factor(&self) -> f64 {
-        let s = self.max_sigma();
-        self.drift.norm() * s + self.spread_term.norm() * s * s
+    /// `L` with `L L^T = S` (lower-triangular Cholesky factor): `z = L^-1 (q - mu)`
+    /// turns the bump into the standard Gaussian `a exp(-|z|^2/2)`.
+    pub fn whitening(&self) -> Mat2 {
+        let l11 = self.cov[(0, 0)].sqrt();
+        let l21 = self.cov[(1, 0)] / l11;
+        let l22 = (self.cov[(1, 1)] - l21 * l21).max(0.0).sqrt();
+        Mat2::new(l11, 0.0, l21, l22)
+    }
+
+    /// `S^-1 mu_dot`: `phi_t = e(q) (d . drift + d^T spread_term d)`.
+    pub fn drift(&self) -> Vec2 {
+        self.drift
+    }
+
+    /// `0.5 S^-1 S_dot S^-1`.
+    pub fn spread_term(&self) -> Mat2 {
+        self.spread_term
     }
 
     /// The same density with the mean moved by `dt * mean_rate` and the spread by

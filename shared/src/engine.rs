@@ -84,7 +84,7 @@ impl RunTotals {
 
 /// Accuracy of the logged cost; the same for every run so runs compare.
 pub const COST_TOLERANCE: Tolerance = Tolerance {
-    rtol: 1e-9,
+    rtol: crate::quadrature::DEFAULT_RTOL,
     max_regions: crate::quadrature::DEFAULT_MAX_REGIONS,
 };
 

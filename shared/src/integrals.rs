@@ -15,8 +15,10 @@
 
 use crate::cell::{Cell, EdgeLabel};
 use crate::density::Density;
+use crate::gaussian::polygon_moments;
+use crate::geom::cross;
 use crate::geom::{Mat2, Vec2};
-use crate::quadrature::{Tolerance, integrate_segment, integrate_triangles};
+use crate::quadrature::{Tolerance, integrate_segment};
 
 /// Everything one agent integrates over its own cell.
 #[derive(Debug, Clone, PartialEq)]
@@ -64,13 +66,89 @@ fn cell_scale(cell: &Cell) -> f64 {
     cell.max_vertex_distance().max(f64::MIN_POSITIVE)
 }
 
-/// The fan of triangles from an interior point to each edge.
-///
-/// The apex is the vertex mean. Putting it at the density's peak when the peak is
-/// inside was tried and costs about 10% more evaluations for the same error.
-fn fan(cell: &Cell) -> Vec<[Vec2; 3]> {
-    let apex = cell.vertex_mean();
-    cell.edges().map(|e| [apex, e.a, e.b]).collect()
+/// The area integrals of one cell, moments taken about the site `p` (`x = q - p`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct AreaIntegrals {
+    /// `int phi`
+    mass: f64,
+    /// `int phi x`
+    first: Vec2,
+    /// `int phi |x|^2`
+    cost: f64,
+    /// `int phi_t`
+    rate: f64,
+    /// `int phi_t x`
+    rate_first: Vec2,
+    error: f64,
+    evaluations: usize,
+    converged: bool,
+}
+
+/// Exact moments of the constant 1 over the polygon, about `p`: area, `int x`,
+/// `int |x|^2` (Green's theorem).
+fn polygon_moments_about(cell: &Cell, p: Vec2) -> (f64, Vec2, f64) {
+    let (mut a, mut sx, mut sy, mut sxx, mut syy) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for e in cell.edges() {
+        let (u, v) = (e.a - p, e.b - p);
+        let c = cross(u, v);
+        a += c;
+        sx += (u.x + v.x) * c;
+        sy += (u.y + v.y) * c;
+        sxx += (u.x * u.x + u.x * v.x + v.x * v.x) * c;
+        syy += (u.y * u.y + u.y * v.y + v.y * v.y) * c;
+    }
+    (a / 2.0, Vec2::new(sx, sy) / 6.0, (sxx + syy) / 12.0)
+}
+
+/// Floor part exactly, bump part from the standard Gaussian's moments over the cell
+/// in the whitened frame `z = L^-1 (q - mu)`, where `q - p = m0 + L z`, `m0 = mu - p`
+/// and `phi_t = e (z . L^T drift + z^T L^T K L z)` (see [`Density`]).
+fn area_integrals(cell: &Cell, density: &Density, tol: Tolerance) -> AreaIntegrals {
+    let p = cell.site;
+    let (area, first_1, second_1) = polygon_moments_about(cell, p);
+    let b = density.floor();
+    let l = density.whitening();
+    let l_inv = l.try_inverse().unwrap_or_else(Mat2::zeros);
+    let mu = density.mean();
+    let z: Vec<Vec2> = cell.vertices.iter().map(|v| l_inv * (v - mu)).collect();
+    let g = polygon_moments(&z, tol);
+    let scale = density.height() * l.determinant();
+    let gv = g.value.map(|v| v * scale);
+    let e0 = gv[0];
+    let e1 = Vec2::new(gv[1], gv[2]);
+    let e2 = Mat2::new(gv[3], gv[4], gv[4], gv[5]);
+    // E3[a][b][c] = int z_a z_b z_c e: indexed by how many of a, b, c are x.
+    let e3 = |a: usize, b: usize, c: usize| gv[9 - [a, b, c].iter().filter(|&&i| i == 0).count()];
+    let m0 = mu - p;
+    let le1 = l * e1;
+    let mass = b * area + e0;
+    let first = b * first_1 + m0 * e0 + le1;
+    let cost = b * second_1
+        + m0.norm_squared() * e0
+        + 2.0 * m0.dot(&le1)
+        + (l * e2 * l.transpose()).trace();
+    let w1 = l.transpose() * density.drift();
+    let w2 = l.transpose() * density.spread_term() * l;
+    let rate = w1.dot(&e1) + w2.component_mul(&e2).sum();
+    let mut cubic = Vec2::zeros();
+    for c in 0..2 {
+        for a in 0..2 {
+            for bb in 0..2 {
+                cubic[c] += w2[(a, bb)] * e3(a, bb, c);
+            }
+        }
+    }
+    let rate_first = m0 * rate + l * (e2 * w1 + cubic);
+    AreaIntegrals {
+        mass,
+        first,
+        cost,
+        rate,
+        rate_first,
+        error: g.error,
+        evaluations: g.evaluations,
+        converged: g.converged,
+    }
 }
 
 /// Integrates everything the controllers need over `cell` for `density`.
@@ -92,41 +170,11 @@ pub fn integrate_cell(cell: &Cell, density: &Density, tol: Tolerance) -> CellInt
             evaluations: 0,
         };
     }
-    let moving = !density.is_static();
-    let area = cell.area();
-    let rate_factor = density.rate_factor();
-    let area = integrate_triangles(
-        &fan(cell),
-        tol,
-        |q| {
-            let (phi, phi_t) = if moving {
-                density.value_and_rate(q)
-            } else {
-                (density.value(q), 0.0)
-            };
-            let x = q - p;
-            [
-                phi,
-                phi * x.x,
-                phi * x.y,
-                phi * x.norm_squared(),
-                phi_t,
-                phi_t * x.x,
-                phi_t * x.y,
-                phi - density.floor(),
-            ]
-        },
-        |t| {
-            let (m, c) = (t[0].abs(), t[3].abs());
-            let r = rate_scale(t[7].abs(), rate_factor, density.height(), area);
-            [m, m * d, m * d, c, r, r * d, r * d, m]
-        },
-    );
-    let v = area.value;
-    let mass = v[0];
-    let xc = Vec2::new(v[1], v[2]) / mass;
-    let mass_rate = v[4];
-    let centroid_rate = (Vec2::new(v[5], v[6]) - mass_rate * xc) / mass;
+    let area = area_integrals(cell, density, tol);
+    let mass = area.mass;
+    let xc = area.first / mass;
+    let mass_rate = area.rate;
+    let centroid_rate = (area.rate_first - mass_rate * xc) / mass;
 
     let mut evaluations = area.evaluations;
     let mut converged = area.converged;
@@ -182,7 +230,7 @@ pub fn integrate_cell(cell: &Cell, density: &Density, tol: Tolerance) -> CellInt
     CellIntegrals {
         mass,
         centroid: p + xc,
-        cost: v[3],
+        cost: area.cost,
         mass_rate,
         centroid_rate,
         dcdp_self,
@@ -194,31 +242,12 @@ pub fn integrate_cell(cell: &Cell, density: &Density, tol: Tolerance) -> CellInt
     }
 }
 
-/// Absolute size, per unit area and unit bump height, below which errors in the rate
-/// integrals are not resolved: far from the bump `phi_t ~ e^-100` and resolving it to
-/// relative precision buys nothing.
-pub const RATE_ABSOLUTE_FLOOR: f64 = 1e-12;
-
-/// The scale the rate integrals' errors are measured against: a smooth bound on
-/// `int |phi_t|` (the bump's mass times [`Density::rate_factor`]; the integrand
-/// `|phi_t|` itself has a kink that Gauss rules resolve slowly), with an absolute floor.
-pub fn rate_scale(bump_mass: f64, rate_factor: f64, height: f64, area: f64) -> f64 {
-    (bump_mass + RATE_ABSOLUTE_FLOOR * height * area) * rate_factor
-}
-
 /// Only `H_i = int |q - p_i|^2 phi` over the cell, for the cost metric.
 pub fn cell_cost(cell: &Cell, density: &Density, tol: Tolerance) -> f64 {
     if cell.is_degenerate() {
         return 0.0;
     }
-    let p = cell.site;
-    integrate_triangles(
-        &fan(cell),
-        tol,
-        |q| [density.value(q) * (q - p).norm_squared()],
-        |t| [t[0].abs()],
-    )
-    .value[0]
+    area_integrals(cell, density, tol).cost
 }
 
 #[cfg(test)]

@@ -6,6 +6,7 @@ pub mod controller;
 pub mod cost;
 pub mod density;
 pub mod engine;
+pub mod gaussian;
 pub mod geom;
 pub mod integrals;
 pub mod physics;

@@ -17,10 +17,11 @@ use std::sync::OnceLock;
 
 /// Default relative tolerance of the error estimate.
 ///
-/// With the rule pair below, 1e-8 on the estimate gave a largest true error of 2e-11
-/// over the integral tests' cells and densities (gamma 10 and 40), and about 3800
-/// evaluations per cell; see `integrals::tests`.
-pub const DEFAULT_RTOL: f64 = 1e-8;
+/// Over the integral tests' cells and densities (gamma 10 and 40), 1e-9 on the
+/// estimate gave a largest true error of 8e-14 against the brute-force reference
+/// (1e-8 gave 1.3e-13, 1e-7 gave 1.8e-10) at about 540 integrand evaluations per cell
+/// for the Gaussian moments and edges together; see `integrals::tests`.
+pub const DEFAULT_RTOL: f64 = 1e-9;
 /// Default region budget for one integral.
 pub const DEFAULT_MAX_REGIONS: usize = 4096;
 
@@ -290,31 +291,40 @@ pub fn integrate_triangles<const K: usize>(
     )
 }
 
-/// Integrates `f(q)` with respect to arc length along the segment from `a` to `b`.
-pub fn integrate_segment<const K: usize>(
-    a: Vec2,
-    b: Vec2,
+/// Integrates `f(s)` over the interval from `a` to `b` (negative when `b < a`).
+pub fn integrate_interval<const K: usize>(
+    a: f64,
+    b: f64,
     tol: Tolerance,
-    mut f: impl FnMut(Vec2) -> [f64; K],
+    mut f: impl FnMut(f64) -> [f64; K],
+    scales: impl Fn(&[f64; K]) -> [f64; K],
+) -> Estimate<K> {
+    integrate_pieces(&[((), a, b)], tol, |_, s| f(s), scales)
+}
+
+/// Integrates `f(piece, s)` over every `(piece, a, b)` and sums: one refinement for
+/// all pieces, so the error budget goes where the sum needs it rather than being
+/// spent resolving a negligible piece to its own relative precision.
+pub fn integrate_pieces<P: Copy, const K: usize>(
+    pieces: &[(P, f64, f64)],
+    tol: Tolerance,
+    mut f: impl FnMut(&P, f64) -> [f64; K],
     scales: impl Fn(&[f64; K]) -> [f64; K],
 ) -> Estimate<K> {
     let rules = rules();
-    let mut eval_rule = |s: &(Vec2, Vec2), rule: &UnitRule| {
-        let len = (s.1 - s.0).norm();
+    let mut eval_rule = |s: &(P, f64, f64), rule: &UnitRule| {
+        let len = s.2 - s.1;
         let mut acc = [0.0; K];
         for (&(x, _), &w) in rule.points.iter().zip(&rule.weights) {
-            let v = f(s.0 + x * (s.1 - s.0));
-            for k in 0..K {
-                acc[k] += w * v[k];
+            let v = f(&s.0, s.1 + x * len);
+            for (a, v) in acc.iter_mut().zip(v) {
+                *a += w * v;
             }
         }
-        for a in &mut acc {
-            *a *= len;
-        }
-        acc
+        acc.map(|a| a * len)
     };
     adapt(
-        &[(a, b)],
+        pieces,
         tol,
         |s| {
             let hi = eval_rule(s, &rules.seg_hi);
@@ -326,9 +336,27 @@ pub fn integrate_segment<const K: usize>(
             )
         },
         |s| {
-            let m = 0.5 * (s.0 + s.1);
-            vec![(s.0, m), (m, s.1)]
+            let m = 0.5 * (s.1 + s.2);
+            vec![(s.0, s.1, m), (s.0, m, s.2)]
         },
+        scales,
+    )
+}
+
+/// Integrates `f(q)` with respect to arc length along the segment from `a` to `b`.
+pub fn integrate_segment<const K: usize>(
+    a: Vec2,
+    b: Vec2,
+    tol: Tolerance,
+    mut f: impl FnMut(Vec2) -> [f64; K],
+    scales: impl Fn(&[f64; K]) -> [f64; K],
+) -> Estimate<K> {
+    let len = (b - a).norm();
+    integrate_interval(
+        0.0,
+        len,
+        tol,
+        |s| f(a + (b - a) * (s / len.max(f64::MIN_POSITIVE))),
         scales,
     )
 }

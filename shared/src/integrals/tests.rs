@@ -166,7 +166,7 @@ fn area_integrals_match_brute_force_to_1e9_for_gamma_10_and_40() {
                     ("centroid", rel_v(got.centroid, want.centroid, size)),
                     ("cost", rel(got.cost, want.cost, 0.0)),
                     // Rates are measured against int |phi_t| (m_t itself can cancel to
-                    // near zero), floored as in the integrator.
+                    // near zero).
                     (
                         "mass_rate",
                         rel(got.mass_rate, want.mass_rate, abs_rate(&cell, &density)),
@@ -193,11 +193,9 @@ fn area_integrals_match_brute_force_to_1e9_for_gamma_10_and_40() {
     }
 }
 
-/// The scale rate errors are judged on: `int |phi_t|` by brute force, with the same
-/// absolute floor as the integrator (see [`RATE_ABSOLUTE_FLOOR`]).
+/// The scale rate errors are judged on: `int |phi_t|` by brute force.
 fn abs_rate(cell: &Cell, density: &Density) -> f64 {
     brute_force(cell, |q| [density.rate(q).abs()])[0]
-        + RATE_ABSOLUTE_FLOOR * density.height() * cell.area() * density.rate_factor()
 }
 
 #[test]
