@@ -2,11 +2,12 @@
 //! cost, their time derivatives, and the `dc_i/dp_j` Jacobian blocks.
 //!
 //! Contract: everything is computed from one cell and one density, i.e. from what a
-//! single agent knows. Area integrals use an adaptive triangle fan, edge integrals
-//! adaptive Gauss-Legendre (see [`crate::quadrature`]); the error estimate is measured
-//! against each quantity's natural scale (the mass for masses, mass times the cell
-//! size for first moments, and the same with `|phi_t|` for the rates), and the tests
-//! check the results against brute-force references and finite differences to 1e-9.
+//! single agent knows. Area integrals split the density into its floor, integrated
+//! exactly over the polygon, and its Gaussian bump, whose moments up to degree 3 come
+//! from [`crate::gaussian`] in the whitened frame; edge integrals use adaptive
+//! Gauss-Legendre (see [`crate::quadrature`]). The tests check every quantity against
+//! a brute-force iterated Gauss rule and against finite differences to 1e-9 relative
+//! (rates relative to `int |phi_t|`, centroids to the cell size).
 //!
 //! Sign conventions: `dcdp[j] = d c_i / d p_j` with rows the components of `c_i` and
 //! columns those of `p_j`; `dcdp_self = d c_i / d p_i`. Arena sides do not move and
@@ -16,8 +17,7 @@
 use crate::cell::{Cell, EdgeLabel};
 use crate::density::Density;
 use crate::gaussian::polygon_moments;
-use crate::geom::cross;
-use crate::geom::{Mat2, Vec2};
+use crate::geom::{Mat2, Vec2, cross};
 use crate::quadrature::{Tolerance, integrate_segment};
 
 /// Everything one agent integrates over its own cell.
