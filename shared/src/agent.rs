@@ -31,6 +31,8 @@ pub struct AgentConfig {
     pub density_height: f64,
     pub density_floor: f64,
     pub tolerance: Tolerance,
+    /// Only agents within this distance are heard (`None`: everyone, as in the paper).
+    pub comm_radius: Option<f64>,
 }
 
 /// "Here I am": the state round's message.
@@ -85,6 +87,12 @@ pub struct AgentReport {
     pub u: Vec2,
     /// `v_max g(u)`.
     pub command: Vec2,
+    /// Whether the cell is certainly the true Voronoi cell: every agent that could
+    /// cut it is within the communication radius (radius >= twice the farthest
+    /// vertex distance; Cortes, Martinez and Bullo 2005). Always true without a radius.
+    pub cell_certain: bool,
+    /// Agents whose state was used this step.
+    pub heard: usize,
 }
 
 /// Messages dropped this step, by reason.
@@ -93,6 +101,10 @@ pub struct Dropped {
     pub non_finite: usize,
     pub wrong_round: usize,
     pub unknown_sender: usize,
+    /// States from agents beyond the communication radius (ignored, as a radio would).
+    pub out_of_range: usize,
+    /// A second state from the same sender in one step.
+    pub duplicate: usize,
 }
 
 /// One agent's control logic.
@@ -107,6 +119,7 @@ pub struct AgentCore {
     integrals: Option<CellIntegrals>,
     w: Vec2,
     u: Vec2,
+    heard: usize,
     dropped: Dropped,
 }
 
@@ -122,6 +135,7 @@ impl AgentCore {
             integrals: None,
             w: Vec2::zeros(),
             u: Vec2::zeros(),
+            heard: 0,
             dropped: Dropped::default(),
         }
     }
@@ -169,11 +183,13 @@ impl AgentCore {
 
     /// Step 2: build the cell from the states heard (own message ignored) and
     /// integrate; returns the first round message if the controller has rounds.
+    /// The result does not depend on the order the states arrived in: they are used
+    /// in sender order, so a distributed run reproduces the reference bit for bit.
     pub fn receive_states(&mut self, states: &[StateMsg]) -> Result<Option<RoundMsg>, AgentError> {
         if self.phase != Phase::AwaitingStates {
             return Err(self.out_of_order("receive_states"));
         }
-        let mut known = Vec::with_capacity(states.len());
+        let mut known: Vec<(usize, Vec2)> = Vec::with_capacity(states.len());
         for s in states {
             if s.sender == self.id {
                 continue;
@@ -182,8 +198,19 @@ impl AgentCore {
                 self.dropped.non_finite += 1;
                 continue;
             }
+            if let Some(r) = self.config.comm_radius
+                && (s.position - self.position).norm() > r
+            {
+                self.dropped.out_of_range += 1;
+                continue;
+            }
             known.push((s.sender, s.position));
         }
+        known.sort_by_key(|&(id, _)| id);
+        let before = known.len();
+        known.dedup_by_key(|&mut (id, _)| id);
+        self.dropped.duplicate += before - known.len();
+        self.heard = known.len();
         let cell = Cell::build(self.id, self.position, &known, &self.config.arena)?;
         let density = self.density.as_ref().expect("set in begin_step");
         let ints = integrate_cell(&cell, density, self.config.tolerance);
@@ -282,7 +309,18 @@ impl AgentCore {
             w: self.w,
             u: self.u,
             command: controller::normalise(self.u, self.config.v_max),
+            cell_certain: self.cell_certain(),
+            heard: self.heard,
         })
+    }
+
+    /// See [`AgentReport::cell_certain`]; false before the cell is built.
+    pub fn cell_certain(&self) -> bool {
+        match (&self.cell, self.config.comm_radius) {
+            (None, _) => false,
+            (Some(_), None) => true,
+            (Some(c), Some(r)) => r >= 2.0 * c.max_vertex_distance(),
+        }
     }
 
     fn out_of_order(&self, call: &'static str) -> AgentError {

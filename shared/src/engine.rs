@@ -98,6 +98,7 @@ pub fn agent_config(scenario: &Scenario, controller: Controller) -> AgentConfig 
         density_height: scenario.density_height,
         density_floor: scenario.density_floor,
         tolerance: Tolerance::default(),
+        comm_radius: scenario.comm_radius,
     }
 }
 
@@ -349,6 +350,79 @@ mod tests {
         let (b, rb) = run(&s, Controller::TvdD(1));
         assert_eq!(a, b);
         assert_eq!(ra, rb);
+    }
+
+    #[test]
+    fn a_communication_radius_limits_who_is_heard_and_certainty() {
+        let text = "steps = 1\nseed = 3\n[agents]\ncount = 16\n[communication]\nradius = 0.9\n";
+        let s = Scenario::parse(text, Path::new("radius.toml")).unwrap();
+        let (_, recs) = run(&s, Controller::TvdD(1));
+        let r = &recs[0];
+        let mut some_uncertain = false;
+        for rep in &r.reports {
+            let within = r
+                .positions
+                .iter()
+                .enumerate()
+                .filter(|&(j, p)| j != rep.id && (p - rep.position).norm() <= 0.9)
+                .count();
+            assert_eq!(rep.heard, within);
+            assert_eq!(
+                rep.cell_certain,
+                0.9 >= 2.0 * rep.cell.max_vertex_distance()
+            );
+            some_uncertain |= !rep.cell_certain;
+            // A certain cell is the true Voronoi cell.
+            if rep.cell_certain {
+                let all: Vec<_> = r.positions.iter().copied().enumerate().collect();
+                let truth = crate::cell::Cell::build(rep.id, rep.position, &all, &s.arena).unwrap();
+                assert!((truth.area() - rep.cell.area()).abs() < 1e-12);
+            }
+        }
+        assert!(
+            some_uncertain,
+            "radius 0.9 leaves some cells uncertain with 16 agents"
+        );
+        // Without a radius everyone hears everyone.
+        let all = Scenario::parse(
+            "steps = 1\nseed = 3\n[agents]\ncount = 16\n",
+            Path::new("x.toml"),
+        )
+        .unwrap();
+        let (_, recs) = run(&all, Controller::Lloyd);
+        assert!(
+            recs[0]
+                .reports
+                .iter()
+                .all(|r| r.heard == 15 && r.cell_certain)
+        );
+    }
+
+    #[test]
+    fn state_order_does_not_matter() {
+        let s = ideal(0.1, 1);
+        let config = agent_config(&s, Controller::TvdD(1));
+        let belief = s.target.told(0.0, &s.told);
+        let states: Vec<StateMsg> = s
+            .starts
+            .iter()
+            .enumerate()
+            .map(|(i, &p)| StateMsg {
+                sender: i,
+                position: p,
+            })
+            .collect();
+        let mut reversed = states.clone();
+        reversed.reverse();
+        let mut a = AgentCore::new(1, config.clone());
+        let mut b = AgentCore::new(1, config);
+        a.begin_step(s.starts[1], &belief).unwrap();
+        b.begin_step(s.starts[1], &belief).unwrap();
+        assert_eq!(
+            a.receive_states(&states).unwrap(),
+            b.receive_states(&reversed).unwrap()
+        );
+        assert_eq!(a.report(), b.report());
     }
 
     #[test]

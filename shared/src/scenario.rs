@@ -68,6 +68,14 @@ pub struct ScenarioFile {
     pub density: Option<DensitySection>,
     pub target: Option<TargetSection>,
     pub told: Option<ToldSection>,
+    pub communication: Option<CommunicationSection>,
+}
+
+/// `radius`: agents hear only agents within it, in metres (default: unlimited).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CommunicationSection {
+    pub radius: Option<f64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -179,6 +187,8 @@ pub struct Scenario {
     pub density_floor: f64,
     pub target: Target,
     pub told: Told,
+    /// Agents hear only agents within this distance (`None`: everyone).
+    pub comm_radius: Option<f64>,
 }
 
 /// Largest number of agents a scenario may ask for.
@@ -350,7 +360,12 @@ fn validate(raw: ScenarioFile, file: &Path) -> Result<Scenario, ScenarioError> {
             spread_rate: t.spread_rate.unwrap_or(true),
         },
     };
+    let comm_radius = match raw.communication.and_then(|c| c.radius) {
+        None => None,
+        Some(r) => Some(positive(file, "communication.radius", r)?),
+    };
     Ok(Scenario {
+        comm_radius,
         name,
         description: raw.description.unwrap_or_default(),
         steps,
