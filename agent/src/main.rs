@@ -1,7 +1,8 @@
-//! The agent process: one robot. Today it loads a scenario and reports the
-//! configuration agent `--id` would run with; the transport that lets it take part in
-//! a distributed run is built on top of the same `coverage::agent::AgentCore` that the
-//! in-process reference engine steps.
+//! The agent process: one robot of a distributed run (`agent --run DIR --id I`), or a
+//! description of the configuration agent `I` of a scenario would run with
+//! (`agent --scenario FILE --id I`).
+
+mod process;
 
 use anyhow::{Result, bail};
 use clap::Parser;
@@ -16,30 +17,41 @@ use std::path::PathBuf;
     about = "One robot of a coverage-control swarm"
 )]
 struct Args {
-    /// Scenario file (TOML).
+    /// Join the run in this folder (written by `coordinator run`).
+    #[arg(
+        long,
+        conflicts_with = "scenario",
+        required_unless_present = "scenario"
+    )]
+    run: Option<PathBuf>,
+    /// Describe agent `--id` of this scenario file and exit.
     #[arg(long)]
-    scenario: PathBuf,
+    scenario: Option<PathBuf>,
     /// This agent's id (0-based).
     #[arg(long)]
     id: usize,
+    /// Incarnation number (raised each time the agent is restarted).
+    #[arg(long, default_value_t = 0)]
+    incarnation: u32,
+    /// Set by the coordinator when it starts the agent: exit when it is gone.
+    #[arg(long, hide = true)]
+    spawned: bool,
 }
 
-fn run(args: Args) -> Result<()> {
-    let s = Scenario::load(&args.scenario)?;
-    if args.id >= s.agents() {
+fn describe(path: &std::path::Path, id: usize) -> Result<()> {
+    let s = Scenario::load(path)?;
+    if id >= s.agents() {
         bail!(
-            "agent {}: {} has only {} agents (ids 0..{})",
-            args.id,
-            args.scenario.display(),
+            "agent {id}: {} has only {} agents (ids 0..{})",
+            path.display(),
             s.agents(),
             s.agents()
         );
     }
     let c = agent_config(&s, s.controller);
-    let p = s.starts[args.id];
+    let p = s.starts[id];
     println!(
-        "agent {} of {} in {}: controller {}, k = {}, v_max = {}, start ({}, {})",
-        args.id,
+        "agent {id} of {} in {}: controller {}, k = {}, v_max = {}, start ({}, {})",
         s.agents(),
         s.name,
         c.controller,
@@ -49,6 +61,20 @@ fn run(args: Args) -> Result<()> {
         p.y
     );
     Ok(())
+}
+
+fn run(args: Args) -> Result<()> {
+    match (&args.run, &args.scenario) {
+        (Some(dir), _) => match process::run(dir, args.id, args.incarnation, args.spawned)? {
+            process::Exit::Stopped | process::Exit::Terminated => Ok(()),
+            process::Exit::CoordinatorGone => {
+                eprintln!("agent {}: the coordinator is gone; exiting", args.id);
+                Ok(())
+            }
+        },
+        (None, Some(path)) => describe(path, args.id),
+        (None, None) => bail!("give --run DIR or --scenario FILE"),
+    }
 }
 
 fn main() -> std::process::ExitCode {

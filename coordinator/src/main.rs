@@ -2,9 +2,11 @@
 //! controllers, and inspects single configurations.
 
 mod compare;
+mod fleet;
 mod inspect;
 mod output;
 mod plot;
+mod run;
 mod simulate;
 
 use anyhow::{Context, Result};
@@ -50,6 +52,50 @@ enum Command {
     },
     /// Read one configuration as JSON on stdin; print per-agent quantities as JSON.
     Inspect,
+    /// Run a scenario with one OS process per agent over iceoryx2 shared memory.
+    Run {
+        /// Scenario file (TOML); without one, the embedded default tracking scenario.
+        scenario: Option<PathBuf>,
+        /// Number of agents (replaces the scenario's starts by seeded random ones).
+        #[arg(long)]
+        agents: Option<usize>,
+        #[arg(long)]
+        controller: Option<Controller>,
+        /// Output folder (default: runs/<scenario>-<controller>-<run>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Deadline for all commands of one step, in milliseconds.
+        #[arg(long, default_value_t = 5000)]
+        deadline_ms: u64,
+        /// How long an agent waits for its peers in one round, in milliseconds.
+        #[arg(long, default_value_t = 2000)]
+        round_timeout_ms: u64,
+    },
+}
+
+/// The scenario `coordinator run` uses when given none.
+const DEFAULT_SCENARIO: &str = include_str!("../../scenarios/default.toml");
+
+/// The scenario text with its `[agents]` table replaced by `count = n` (seeded
+/// random placement), keeping everything else.
+fn with_agent_count(text: &str, n: usize) -> String {
+    let mut out = String::new();
+    let mut skipping = false;
+    for line in text.lines() {
+        let t = line.trim();
+        if t.starts_with('[') {
+            skipping = t == "[agents]";
+            if skipping {
+                out += &format!("[agents]\ncount = {n}\nplacement = \"random\"\n");
+                continue;
+            }
+        }
+        if !skipping {
+            out += line;
+            out.push('\n');
+        }
+    }
+    out
 }
 
 fn load(path: &Path) -> Result<Scenario> {
@@ -81,6 +127,36 @@ fn run(cli: Cli) -> Result<()> {
             let summaries = compare::compare(&s, &controllers, &out)?;
             print!("{}", compare::markdown_table(&s, &summaries));
             println!("-> {}", out.display());
+        }
+        Command::Run {
+            scenario,
+            agents,
+            controller,
+            out,
+            deadline_ms,
+            round_timeout_ms,
+        } => {
+            let (text, name) = match &scenario {
+                Some(p) => (
+                    std::fs::read_to_string(p)
+                        .with_context(|| format!("{}: cannot read", p.display()))?,
+                    p.clone(),
+                ),
+                None => (DEFAULT_SCENARIO.to_string(), PathBuf::from("default.toml")),
+            };
+            let text = match agents {
+                Some(n) => with_agent_count(&text, n),
+                None => text,
+            };
+            let s = Scenario::parse(&text, &name)?;
+            let opts = run::RunOptions {
+                controller,
+                out,
+                deadline: std::time::Duration::from_millis(deadline_ms),
+                round_timeout: std::time::Duration::from_millis(round_timeout_ms),
+            };
+            let (summary, dir) = run::run(&s, &text, &opts)?;
+            println!("{}", simulate::one_line(&summary, &dir));
         }
         Command::Inspect => {
             let mut text = String::new();

@@ -12,6 +12,39 @@ use std::fs::File;
 use std::io::BufWriter;
 use std::path::Path;
 
+/// One agent's row of `agents.csv`, from the engine's report or an agent's command.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AgentRow {
+    pub id: usize,
+    pub mass: f64,
+    pub centroid: Vec2,
+    pub cost: f64,
+    pub mass_rate: f64,
+    pub centroid_rate: Vec2,
+    pub u: Vec2,
+    pub command: Vec2,
+    pub neighbours: usize,
+    pub quadrature_error: f64,
+}
+
+impl AgentRow {
+    pub fn from_report(r: &AgentReport) -> AgentRow {
+        let i = &r.integrals;
+        AgentRow {
+            id: r.id,
+            mass: i.mass,
+            centroid: i.centroid,
+            cost: i.cost,
+            mass_rate: i.mass_rate,
+            centroid_rate: i.centroid_rate,
+            u: r.u,
+            command: r.command,
+            neighbours: r.cell.neighbours().len(),
+            quadrature_error: i.area_error.max(i.edge_error),
+        }
+    }
+}
+
 /// The streaming CSV writers of one run.
 pub struct RunWriter {
     costs: csv::Writer<BufWriter<File>>,
@@ -75,7 +108,7 @@ impl RunWriter {
         cost: f64,
         target: Vec2,
         positions: &[(usize, Vec2)],
-        reports: &[AgentReport],
+        rows: &[AgentRow],
     ) -> Result<()> {
         self.costs
             .serialize((step, t, cost, target.x, target.y))
@@ -85,25 +118,24 @@ impl RunWriter {
                 .serialize((step, id, p.x, p.y))
                 .context("cannot write trajectories.csv")?;
         }
-        for r in reports {
-            let i = &r.integrals;
+        for r in rows {
             self.agents
                 .serialize((
                     step,
                     r.id,
-                    i.mass,
-                    i.centroid.x,
-                    i.centroid.y,
-                    i.cost,
-                    i.mass_rate,
-                    i.centroid_rate.x,
-                    i.centroid_rate.y,
+                    r.mass,
+                    r.centroid.x,
+                    r.centroid.y,
+                    r.cost,
+                    r.mass_rate,
+                    r.centroid_rate.x,
+                    r.centroid_rate.y,
                     r.u.x,
                     r.u.y,
                     r.command.x,
                     r.command.y,
-                    r.cell.neighbours().len(),
-                    i.area_error.max(i.edge_error),
+                    r.neighbours,
+                    r.quadrature_error,
                 ))
                 .context("cannot write agents.csv")?;
         }

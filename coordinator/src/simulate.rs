@@ -1,7 +1,7 @@
 //! `coordinator simulate`: the in-process reference engine on one scenario, writing
 //! the run's files as it goes.
 
-use crate::output::{RunWriter, Summary, write_json_atomically};
+use crate::output::{AgentRow, RunWriter, Summary, write_json_atomically};
 use crate::plot::{Series, line_plot};
 use anyhow::{Context, Result};
 use coverage::controller::Controller;
@@ -42,7 +42,8 @@ pub fn simulate(
             .step()
             .with_context(|| format!("{} with {controller}", scenario.name))?;
         let positions: Vec<_> = r.positions.iter().copied().enumerate().collect();
-        writer.write_step(r.step, r.t, r.cost, r.target, &positions, &r.reports)?;
+        let rows: Vec<AgentRow> = r.reports.iter().map(AgentRow::from_report).collect();
+        writer.write_step(r.step, r.t, r.cost, r.target, &positions, &rows)?;
         totals.add_step(r.cost, scenario.dt);
         bar.inc(1);
     }
@@ -60,17 +61,27 @@ pub fn simulate(
         started.elapsed().as_secs_f64(),
     );
     write_json_atomically(&out.join("summary.json"), &summary)?;
+    plot_cost(out, &scenario.name, &controller.to_string(), &writer.series)?;
+    Ok(summary)
+}
+
+/// `cost.svg`: H(t) of one run.
+pub fn plot_cost(
+    out: &Path,
+    scenario: &str,
+    controller: &str,
+    series: &[(f64, f64)],
+) -> Result<()> {
     line_plot(
         &out.join("cost.svg"),
-        &format!("{}: H(t), {controller}", scenario.name),
+        &format!("{scenario}: H(t), {controller}"),
         "t [s]",
         "H",
         &[Series {
-            label: &controller.to_string(),
-            points: &writer.series,
+            label: controller,
+            points: series,
         }],
-    )?;
-    Ok(summary)
+    )
 }
 
 /// The one-line summary printed after a run.

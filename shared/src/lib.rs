@@ -1,5 +1,6 @@
 //! The per-agent core of distributed coverage control for target tracking.
 pub mod agent;
+pub mod bus;
 pub mod cell;
 pub mod central;
 pub mod controller;
@@ -11,5 +12,6 @@ pub mod geom;
 pub mod integrals;
 pub mod physics;
 pub mod quadrature;
+pub mod runfile;
 pub mod scenario;
 pub mod target;

@@ -1,0 +1,209 @@
+//! One agent process in a distributed run: the transport loop around
+//! `coverage::agent::AgentCore`, the same per-agent code the reference engine steps.
+//!
+//! Per tick: wait for the coordinator's tick (own pose and reading), send the state,
+//! collect the states of the agents alive this tick, run the controller's rounds
+//! (each a send and a collect), send the command. Every wait has a deadline; the loop
+//! ends on a stop tick, on SIGINT/SIGTERM, or when the coordinator is gone.
+
+use anyhow::{Context, Result};
+use coverage::agent::{AgentCore, RoundMsg, StateMsg};
+use coverage::bus::{
+    AgentBus, BusError, CMD_COMMAND, CMD_READY, CommandMsg, FLAG_CELL_CERTAIN, FLAG_CONVERGED,
+    PEER_ROUND, PEER_STATE, PeerMsg, RunBus, TickEvent, clean_up_run,
+};
+use coverage::controller::Controller;
+use coverage::engine::agent_config;
+use coverage::geom::{Mat2, Vec2};
+use coverage::runfile::RunFile;
+use coverage::scenario::Scenario;
+use coverage::target::TargetBelief;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+/// How long without a tick before the agent checks the coordinator is alive.
+const TICK_PATIENCE: Duration = Duration::from_millis(250);
+
+/// How the loop ended.
+pub enum Exit {
+    Stopped,
+    Terminated,
+    CoordinatorGone,
+}
+
+pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exit> {
+    let file = RunFile::load(dir)?;
+    let scenario = Scenario::load(&dir.join(RunFile::SCENARIO))?;
+    if id >= file.agents {
+        anyhow::bail!(
+            "agent {id}: run `{}` has only {} agents",
+            file.name,
+            file.agents
+        );
+    }
+    let controller: Controller = file.controller.parse()?;
+    let mut core = AgentCore::new(id, agent_config(&scenario, controller));
+    let bus_id = RunBus {
+        name: file.name.clone(),
+        agents: file.agents,
+    };
+    let parent = spawned.then(std::os::unix::process::parent_id);
+    let bus = AgentBus::open(&bus_id, id, incarnation, file.coordinator_node(), parent)
+        .with_context(|| format!("agent {id}: cannot join run `{}`", file.name))?;
+    let round_timeout = Duration::from_millis(file.round_timeout_ms);
+    bus.send_command(CommandMsg {
+        header: bus.header(0),
+        kind: CMD_READY,
+        pid: std::process::id(),
+        ..Default::default()
+    })?;
+    let mut last = None;
+    let mut early = Vec::new();
+    let mut dropped = 0usize;
+    loop {
+        let tick = match bus.wait_tick(last, TICK_PATIENCE) {
+            Ok(TickEvent::Step(t)) => *t,
+            Ok(TickEvent::Stop) => return Ok(Exit::Stopped),
+            Err(BusError::Terminated) => return Ok(Exit::Terminated),
+            Err(BusError::CoordinatorGone(_)) => return Ok(gone(bus, &bus_id)),
+            Err(e) => return Err(e.into()),
+        };
+        let n = tick.header.tick;
+        last = Some(n);
+        match step(
+            &bus,
+            &mut core,
+            &tick,
+            round_timeout,
+            &mut early,
+            &mut dropped,
+        ) {
+            Ok(()) => {}
+            Err(BusError::Terminated) => return Ok(Exit::Terminated),
+            Err(BusError::CoordinatorGone(_)) => return Ok(gone(bus, &bus_id)),
+            Err(e) => return Err(e).with_context(|| format!("agent {id}: tick {n}")),
+        }
+    }
+}
+
+/// The coordinator died without cleaning up: leave the bus, and let the last agent
+/// out remove what is left of the run (the others are still in it and say so).
+fn gone(bus: AgentBus, run: &RunBus) -> Exit {
+    drop(bus);
+    for _ in 0..10 {
+        match clean_up_run(run) {
+            Ok(0) | Err(_) => break,
+            Ok(_) => std::thread::sleep(Duration::from_millis(50)),
+        }
+    }
+    Exit::CoordinatorGone
+}
+
+fn belief(t: &coverage::bus::TickMsg) -> TargetBelief {
+    let m = |a: [f64; 4]| Mat2::new(a[0], a[1], a[2], a[3]);
+    TargetBelief {
+        position: Vec2::new(t.target[0], t.target[1]),
+        velocity: Vec2::new(t.target_velocity[0], t.target_velocity[1]),
+        cov: m(t.cov),
+        cov_rate: m(t.cov_rate),
+    }
+}
+
+fn step(
+    bus: &AgentBus,
+    core: &mut AgentCore,
+    tick: &coverage::bus::TickMsg,
+    round_timeout: Duration,
+    early: &mut Vec<PeerMsg>,
+    dropped: &mut usize,
+) -> Result<(), BusError> {
+    let n = tick.header.tick;
+    let own = Vec2::new(tick.pose[0], tick.pose[1]);
+    let alive = |j: usize| tick.is_alive(j);
+    let state = core
+        .begin_step(own, &belief(tick))
+        .map_err(|e| BusError::Ipc(format!("agent step: {e}")))?;
+    bus.send_peer(PeerMsg {
+        header: bus.header(n),
+        kind: PEER_STATE,
+        round: 0,
+        value: [state.position.x, state.position.y],
+    })?;
+    let heard = bus.collect_peers(
+        n,
+        PEER_STATE,
+        0,
+        &alive,
+        Instant::now() + round_timeout,
+        early,
+        dropped,
+    )?;
+    let states: Vec<StateMsg> = heard
+        .iter()
+        .map(|m| StateMsg {
+            sender: m.header.sender as usize,
+            position: Vec2::new(m.value[0], m.value[1]),
+        })
+        .collect();
+    let mut next = core
+        .receive_states(&states)
+        .map_err(|e| BusError::Ipc(format!("agent step: {e}")))?;
+    while let Some(m) = next {
+        bus.send_peer(PeerMsg {
+            header: bus.header(n),
+            kind: PEER_ROUND,
+            round: m.round,
+            value: [m.value.x, m.value.y],
+        })?;
+        let heard = bus.collect_peers(
+            n,
+            PEER_ROUND,
+            m.round,
+            &alive,
+            Instant::now() + round_timeout,
+            early,
+            dropped,
+        )?;
+        let rounds: Vec<RoundMsg> = heard
+            .iter()
+            .map(|p| RoundMsg {
+                sender: p.header.sender as usize,
+                round: p.round,
+                value: Vec2::new(p.value[0], p.value[1]),
+            })
+            .collect();
+        next = core
+            .receive_round(&rounds)
+            .map_err(|e| BusError::Ipc(format!("agent step: {e}")))?;
+    }
+    let command = core
+        .command()
+        .map_err(|e| BusError::Ipc(format!("agent step: {e}")))?;
+    let report = core.report().expect("a complete step has a report");
+    let i = &report.integrals;
+    let d = core.dropped();
+    let mut flags = 0;
+    if report.cell_certain {
+        flags |= FLAG_CELL_CERTAIN;
+    }
+    if i.converged {
+        flags |= FLAG_CONVERGED;
+    }
+    bus.send_command(CommandMsg {
+        header: bus.header(n),
+        kind: CMD_COMMAND,
+        neighbours: report.cell.neighbours().len() as u32,
+        heard: report.heard as u32,
+        flags,
+        dropped: (*dropped + d.non_finite + d.wrong_round + d.unknown_sender + d.duplicate) as u32,
+        pid: std::process::id(),
+        command: [command.x, command.y],
+        u: [report.u.x, report.u.y],
+        mass: i.mass,
+        centroid: [i.centroid.x, i.centroid.y],
+        cost: i.cost,
+        mass_rate: i.mass_rate,
+        centroid_rate: [i.centroid_rate.x, i.centroid_rate.y],
+        quadrature_error: i.area_error.max(i.edge_error),
+    })
+}

@@ -1,0 +1,46 @@
+//! `run.json`: what a run's folder tells an agent process joining it — the run's bus
+//! name, its size, the controller, and who the coordinator is. The coordinator writes
+//! it before starting any agent; `agent --run DIR --id I` reads it (with the copy of
+//! the scenario beside it, `scenario.toml`).
+
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// The contents of `run.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunFile {
+    /// The run's bus name (its shared-memory prefix is derived from it).
+    pub name: String,
+    pub agents: usize,
+    pub controller: String,
+    pub coordinator_pid: u32,
+    /// The coordinator's iceoryx2 node id, as a decimal string.
+    pub coordinator_node: String,
+    /// How long an agent waits for its peers in one round, in milliseconds.
+    pub round_timeout_ms: u64,
+}
+
+/// Why a run folder cannot be read.
+#[derive(Debug, thiserror::Error)]
+pub enum RunFileError {
+    #[error("{0}: cannot read: {1}")]
+    Read(PathBuf, std::io::Error),
+    #[error("{0}: not a run file: {1}")]
+    Parse(PathBuf, serde_json::Error),
+}
+
+impl RunFile {
+    pub const NAME: &'static str = "run.json";
+    pub const SCENARIO: &'static str = "scenario.toml";
+
+    pub fn load(dir: &Path) -> Result<RunFile, RunFileError> {
+        let path = dir.join(Self::NAME);
+        let text =
+            std::fs::read_to_string(&path).map_err(|e| RunFileError::Read(path.clone(), e))?;
+        serde_json::from_str(&text).map_err(|e| RunFileError::Parse(path, e))
+    }
+
+    pub fn coordinator_node(&self) -> Option<u128> {
+        self.coordinator_node.parse().ok()
+    }
+}
