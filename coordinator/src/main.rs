@@ -52,6 +52,8 @@ enum Command {
     },
     /// Read one configuration as JSON on stdin; print per-agent quantities as JSON.
     Inspect,
+    /// Remove what a dead run left in shared memory (RUN: its folder or bus name).
+    Clean { run: String },
     /// Run a scenario with one OS process per agent over iceoryx2 shared memory.
     Run {
         /// Scenario file (TOML); without one, the embedded default tracking scenario.
@@ -157,6 +159,26 @@ fn run(cli: Cli) -> Result<()> {
             };
             let (summary, dir) = run::run(&s, &text, &opts)?;
             println!("{}", simulate::one_line(&summary, &dir));
+        }
+        Command::Clean { run } => {
+            let dir = Path::new(&run);
+            let name = if dir.join(coverage::runfile::RunFile::NAME).exists() {
+                coverage::runfile::RunFile::load(dir)?.name
+            } else {
+                run.clone()
+            };
+            let bus = coverage::bus::RunBus {
+                name: name.clone(),
+                agents: 0,
+            };
+            let alive =
+                coverage::bus::clean_up_run(&bus).with_context(|| format!("run `{name}`"))?;
+            if alive > 0 {
+                anyhow::bail!(
+                    "run `{name}` still has {alive} live process(es); stop it first (Ctrl-C or `kill`)"
+                );
+            }
+            println!("run `{name}`: nothing left in shared memory");
         }
         Command::Inspect => {
             let mut text = String::new();

@@ -25,6 +25,10 @@ pub struct AgentRow {
     pub command: Vec2,
     pub neighbours: usize,
     pub quadrature_error: f64,
+    /// Whether the agent's cell is certainly its true Voronoi cell.
+    pub cell_certain: bool,
+    /// Agents whose state the agent used.
+    pub heard: usize,
 }
 
 impl AgentRow {
@@ -41,8 +45,32 @@ impl AgentRow {
             command: r.command,
             neighbours: r.cell.neighbours().len(),
             quadrature_error: i.area_error.max(i.edge_error),
+            cell_certain: r.cell_certain,
+            heard: r.heard,
         }
     }
+}
+
+/// One row of `agents.csv`, in column order.
+#[derive(Serialize)]
+struct AgentCsv {
+    step: usize,
+    agent: usize,
+    mass: f64,
+    centroid_x: f64,
+    centroid_y: f64,
+    cost: f64,
+    mass_dot: f64,
+    centroid_dot_x: f64,
+    centroid_dot_y: f64,
+    u_x: f64,
+    u_y: f64,
+    command_x: f64,
+    command_y: f64,
+    neighbours: usize,
+    heard: usize,
+    cell_certain: bool,
+    quadrature_error: f64,
 }
 
 /// The streaming CSV writers of one run.
@@ -57,7 +85,10 @@ pub struct RunWriter {
 fn writer(dir: &Path, name: &str, header: &[&str]) -> Result<csv::Writer<BufWriter<File>>> {
     let path = dir.join(name);
     let file = File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
-    let mut w = csv::Writer::from_writer(BufWriter::new(file));
+    // Headers are written here; rows are tuples or structs without a header of their own.
+    let mut w = csv::WriterBuilder::new()
+        .has_headers(false)
+        .from_writer(BufWriter::new(file));
     w.write_record(header)
         .with_context(|| format!("cannot write {}", path.display()))?;
     Ok(w)
@@ -93,6 +124,8 @@ impl RunWriter {
                     "command_x",
                     "command_y",
                     "neighbours",
+                    "heard",
+                    "cell_certain",
                     "quadrature_error",
                 ],
             )?,
@@ -120,23 +153,25 @@ impl RunWriter {
         }
         for r in rows {
             self.agents
-                .serialize((
+                .serialize(AgentCsv {
                     step,
-                    r.id,
-                    r.mass,
-                    r.centroid.x,
-                    r.centroid.y,
-                    r.cost,
-                    r.mass_rate,
-                    r.centroid_rate.x,
-                    r.centroid_rate.y,
-                    r.u.x,
-                    r.u.y,
-                    r.command.x,
-                    r.command.y,
-                    r.neighbours,
-                    r.quadrature_error,
-                ))
+                    agent: r.id,
+                    mass: r.mass,
+                    centroid_x: r.centroid.x,
+                    centroid_y: r.centroid.y,
+                    cost: r.cost,
+                    mass_dot: r.mass_rate,
+                    centroid_dot_x: r.centroid_rate.x,
+                    centroid_dot_y: r.centroid_rate.y,
+                    u_x: r.u.x,
+                    u_y: r.u.y,
+                    command_x: r.command.x,
+                    command_y: r.command.y,
+                    neighbours: r.neighbours,
+                    heard: r.heard,
+                    cell_certain: r.cell_certain,
+                    quadrature_error: r.quadrature_error,
+                })
                 .context("cannot write agents.csv")?;
         }
         self.series.push((t, cost));
@@ -182,6 +217,8 @@ pub struct Summary {
     /// Step at which the run stopped (== steps when complete).
     pub completed_steps: usize,
     pub wall_seconds: f64,
+    /// Time spent stepping (the step loop only: no start-up, no final plot).
+    pub step_seconds: f64,
 }
 
 impl Summary {
@@ -204,6 +241,7 @@ impl Summary {
             h_min: totals.h_min,
             completed_steps: totals.steps,
             wall_seconds: wall,
+            step_seconds: wall,
         }
     }
 }

@@ -12,8 +12,8 @@ use crate::output::{AgentRow, RunWriter, Summary, write_json_atomically};
 use crate::simulate::{plot_cost, progress};
 use anyhow::{Context, Result, bail};
 use coverage::bus::{
-    BusError, CMD_COMMAND, CMD_READY, CommandMsg, CoordinatorBus, MAX_BUS_AGENTS, RunBus,
-    TICK_STEP, TICK_STOP, TickMsg, clean_up_run,
+    BusError, CMD_COMMAND, CMD_READY, CommandMsg, CoordinatorBus, FLAG_CELL_CERTAIN,
+    MAX_BUS_AGENTS, RunBus, TICK_STEP, TICK_STOP, TickMsg, clean_up_run,
 };
 use coverage::controller::Controller;
 use coverage::engine::{RunTotals, true_cost};
@@ -128,6 +128,7 @@ fn drive(
     let mut totals = RunTotals::default();
     let mut positions = scenario.starts.clone();
     let bar = progress(scenario.steps, &controller.to_string());
+    let stepping = Instant::now();
     let outcome = (|| -> Result<()> {
         for step in 0..scenario.steps {
             let t = scenario.time(step);
@@ -195,6 +196,7 @@ fn drive(
         }
         Ok(())
     })();
+    let step_seconds = stepping.elapsed().as_secs_f64();
     bar.finish_and_clear();
     // Stop the agents first, whatever happened.
     let stop = TickMsg {
@@ -248,6 +250,7 @@ fn drive(
         started.elapsed().as_secs_f64(),
     );
     summary.completed_steps = steps_done;
+    summary.step_seconds = step_seconds;
     summary.steps = scenario.steps;
     write_json_atomically(&out.join("summary.json"), &summary)?;
     plot_cost(out, &scenario.name, &controller.to_string(), &writer.series)?;
@@ -277,5 +280,7 @@ fn row(i: usize, c: &CommandMsg) -> AgentRow {
         command: v(c.command),
         neighbours: c.neighbours as usize,
         quadrature_error: c.quadrature_error,
+        cell_certain: c.flags & FLAG_CELL_CERTAIN != 0,
+        heard: c.heard as usize,
     }
 }

@@ -47,12 +47,13 @@ pub fn simulate(
         totals.add_step(r.cost, scenario.dt);
         bar.inc(1);
     }
+    let step_seconds = started.elapsed().as_secs_f64();
     let f = engine.final_state()?;
     let positions: Vec<_> = f.positions.iter().copied().enumerate().collect();
     writer.write_final(f.step, f.t, f.cost, f.target, &positions)?;
     totals.finish(f.cost);
     bar.finish_and_clear();
-    let summary = Summary::new(
+    let mut summary = Summary::new(
         &scenario.name,
         &controller.to_string(),
         scenario.agents(),
@@ -60,6 +61,7 @@ pub fn simulate(
         &totals,
         started.elapsed().as_secs_f64(),
     );
+    summary.step_seconds = step_seconds;
     write_json_atomically(&out.join("summary.json"), &summary)?;
     plot_cost(out, &scenario.name, &controller.to_string(), &writer.series)?;
     Ok(summary)

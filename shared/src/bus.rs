@@ -16,7 +16,7 @@
 //! The payload types are defined here, in one crate, so every process opens the same
 //! services with the same type names.
 
-use iceoryx2::port::listener::Listener;
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -216,12 +216,13 @@ impl<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> Inbox<T> {
         Ok(())
     }
 
-    /// Sleeps until notified or `slice` passes; consumes the notifications.
+    /// Sleeps until notified or `slice` passes; consumes the notifications. A signal
+    /// ends the sleep early; the caller's next termination check sees a SIGINT/SIGTERM.
     fn sleep(&self, slice: Duration) -> Result<(), BusError> {
-        self.listener
-            .timed_wait(|_| {}, slice)
-            .map_err(ipc("wait"))?;
-        Ok(())
+        match self.listener.timed_wait(|_| {}, slice) {
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
+            Err(e) => Err(ipc("wait")(e)),
+        }
     }
 }
 

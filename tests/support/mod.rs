@@ -83,3 +83,113 @@ pub fn read_csv(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
         .collect();
     (header, rows)
 }
+
+/// Starts `coordinator ARGS...` in its own process group (as a shell would for a
+/// foreground job), without waiting.
+pub fn spawn_coordinator(args: &[&str]) -> std::process::Child {
+    use std::os::unix::process::CommandExt;
+    Command::new(bin("coordinator"))
+        .args(args)
+        .current_dir(root())
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .process_group(0)
+        .spawn()
+        .expect("spawn coordinator")
+}
+
+/// Waits until `path` (a CSV with a header) has at least `rows` rows.
+pub fn wait_for_rows(path: &Path, rows: usize, deadline: Duration) {
+    let start = Instant::now();
+    loop {
+        let n = std::fs::read_to_string(path).map_or(0, |t| t.lines().count().saturating_sub(1));
+        if n >= rows {
+            return;
+        }
+        assert!(
+            start.elapsed() < deadline,
+            "{} reached only {n} rows in {deadline:?}",
+            path.display()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Sends `signal` (e.g. "INT", "KILL") to a process, or to a process group when
+/// `group` is set.
+pub fn signal(pid: u32, signal: &str, group: bool) {
+    let target = if group {
+        format!("-{pid}")
+    } else {
+        pid.to_string()
+    };
+    let ok = Command::new("kill")
+        .args([&format!("-{signal}"), "--", &target])
+        .status()
+        .expect("kill")
+        .success();
+    assert!(ok, "kill -{signal} {target} failed");
+}
+
+/// Whether a process exists and is not a zombie.
+pub fn pid_alive(pid: u32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Err(_) => false,
+        Ok(stat) => {
+            // The state follows the parenthesised command name.
+            let state = stat
+                .rsplit(')')
+                .next()
+                .and_then(|r| r.split_whitespace().next());
+            state != Some("Z")
+        }
+    }
+}
+
+/// Waits until none of `pids` is alive; returns how long it took.
+pub fn wait_gone(pids: &[u32], deadline: Duration) -> Duration {
+    let start = Instant::now();
+    while pids.iter().any(|&p| pid_alive(p)) {
+        assert!(
+            start.elapsed() < deadline,
+            "processes still alive after {deadline:?}: {:?}",
+            pids.iter().filter(|&&p| pid_alive(p)).collect::<Vec<_>>()
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    start.elapsed()
+}
+
+/// Files iceoryx2 left for the run named `name` in shared memory or its folder.
+pub fn leftovers(name: &str) -> Vec<String> {
+    let prefix = format!("cov_{name}_");
+    let mut found = Vec::new();
+    for dir in ["/dev/shm", "/tmp/iceoryx2/services", "/tmp/iceoryx2/nodes"] {
+        if let Ok(entries) = std::fs::read_dir(dir) {
+            for e in entries.flatten() {
+                let n = e.file_name().to_string_lossy().into_owned();
+                if n.starts_with(&prefix) {
+                    found.push(format!("{dir}/{n}"));
+                }
+            }
+        }
+    }
+    found
+}
+
+/// Reads a JSON file.
+pub fn read_json(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// The agent pids a run recorded in `agents.json`.
+pub fn agent_pids(run_dir: &Path) -> Vec<u32> {
+    read_json(&run_dir.join("agents.json"))
+        .as_array()
+        .expect("agents.json is an array")
+        .iter()
+        .map(|a| a["pid"].as_u64().expect("pid") as u32)
+        .collect()
+}

@@ -1,0 +1,301 @@
+//! End to end: `coordinator run` with one real OS process per agent. The same
+//! scenario through `simulate` and `run` gives the same trajectories bit for bit;
+//! concurrent runs do not see each other; Ctrl-C and a killed coordinator leave no
+//! process and nothing in shared memory; 64 agent processes run on 2 cores.
+
+use coverage_e2e::*;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+const DEADLINE: Duration = Duration::from_secs(300);
+
+/// A copy of a shipped scenario with fewer steps (and optionally other agents).
+fn scenario_copy(dir: &Path, name: &str, steps: usize, agents: Option<&str>) -> PathBuf {
+    let mut text = std::fs::read_to_string(scenario(name)).unwrap();
+    text = text.replace("steps = 1500", &format!("steps = {steps}"));
+    if let Some(a) = agents {
+        let start = text.find("[agents]").unwrap();
+        let end = text[start + 1..]
+            .find("\n[")
+            .map_or(text.len(), |e| start + 1 + e);
+        text.replace_range(start..end, &format!("[agents]\n{a}\n"));
+    }
+    let path = dir.join(format!("{steps}-{name}"));
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn ok(o: &std::process::Output) {
+    assert!(
+        o.status.success(),
+        "stdout: {}\nstderr: {}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+fn run_name(dir: &Path) -> String {
+    read_json(&dir.join("run.json"))["name"]
+        .as_str()
+        .unwrap()
+        .to_string()
+}
+
+/// The first step at which two trajectory files differ, if any.
+fn first_difference(a: &Path, b: &Path) -> Option<String> {
+    let (_, ra) = read_csv(&a.join("trajectories.csv"));
+    let (_, rb) = read_csv(&b.join("trajectories.csv"));
+    if ra.len() != rb.len() {
+        return Some(format!("{} rows against {}", ra.len(), rb.len()));
+    }
+    ra.iter()
+        .zip(&rb)
+        .find(|(x, y)| x != y)
+        .map(|(x, y)| format!("{x:?} vs {y:?}"))
+}
+
+#[test]
+fn run_reproduces_simulate_bit_for_bit_for_every_controller() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = scenario_copy(tmp.path(), "ideal-fast.toml", 120, None);
+    for controller in ["lloyd", "tvd-cortes", "tvd-d1", "tvd-d2"] {
+        let sim = tmp.path().join(format!("sim-{controller}"));
+        let dist = tmp.path().join(format!("run-{controller}"));
+        ok(&coordinator(
+            &[
+                "simulate",
+                s.to_str().unwrap(),
+                "--controller",
+                controller,
+                "--out",
+                sim.to_str().unwrap(),
+            ],
+            "",
+            DEADLINE,
+        ));
+        ok(&coordinator(
+            &[
+                "run",
+                s.to_str().unwrap(),
+                "--controller",
+                controller,
+                "--out",
+                dist.to_str().unwrap(),
+            ],
+            "",
+            DEADLINE,
+        ));
+        if let Some(d) = first_difference(&sim, &dist) {
+            panic!("{controller}: first difference {d}");
+        }
+        let (a, b) = (
+            read_json(&sim.join("summary.json")),
+            read_json(&dist.join("summary.json")),
+        );
+        assert_eq!(a["H_tot"], b["H_tot"], "{controller}");
+        assert_eq!(a["H_final"], b["H_final"], "{controller}");
+        // The per-agent quantities the agents reported match the engine's too.
+        assert_eq!(
+            read_csv(&sim.join("agents.csv")),
+            read_csv(&dist.join("agents.csv")),
+            "{controller}"
+        );
+        let agents = read_json(&dist.join("agents.json"));
+        assert_eq!(agents.as_array().unwrap().len(), 4);
+        for a in agents.as_array().unwrap() {
+            assert_eq!(a["incarnation"], 0);
+            assert!(a["pid"].as_u64().unwrap() > 0);
+        }
+        assert!(
+            leftovers(&run_name(&dist)).is_empty(),
+            "{:?}",
+            leftovers(&run_name(&dist))
+        );
+        assert!(agent_pids(&dist).iter().all(|&p| !pid_alive(p)));
+    }
+}
+
+#[test]
+fn the_central_law_is_refused_by_run() {
+    let o = coordinator(
+        &[
+            "run",
+            scenario("default.toml").to_str().unwrap(),
+            "--controller",
+            "tvd-central",
+        ],
+        "",
+        DEADLINE,
+    );
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("centralised reference"));
+}
+
+#[test]
+fn two_concurrent_runs_do_not_see_each_other() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = scenario_copy(tmp.path(), "default.toml", 200, None);
+    let t = scenario_copy(tmp.path(), "ideal-slow.toml", 200, None);
+    let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+    let ca = spawn_coordinator(&["run", s.to_str().unwrap(), "--out", a.to_str().unwrap()]);
+    let cb = spawn_coordinator(&[
+        "run",
+        t.to_str().unwrap(),
+        "--controller",
+        "lloyd",
+        "--out",
+        b.to_str().unwrap(),
+    ]);
+    let (oa, ob) = (
+        ca.wait_with_output().unwrap(),
+        cb.wait_with_output().unwrap(),
+    );
+    ok(&oa);
+    ok(&ob);
+    assert_ne!(run_name(&a), run_name(&b));
+    // Each equals its own reference run, so neither heard the other.
+    let (sa, sb) = (tmp.path().join("sa"), tmp.path().join("sb"));
+    ok(&coordinator(
+        &[
+            "simulate",
+            s.to_str().unwrap(),
+            "--out",
+            sa.to_str().unwrap(),
+        ],
+        "",
+        DEADLINE,
+    ));
+    ok(&coordinator(
+        &[
+            "simulate",
+            t.to_str().unwrap(),
+            "--controller",
+            "lloyd",
+            "--out",
+            sb.to_str().unwrap(),
+        ],
+        "",
+        DEADLINE,
+    ));
+    assert_eq!(first_difference(&a, &sa), None);
+    assert_eq!(first_difference(&b, &sb), None);
+    assert!(leftovers(&run_name(&a)).is_empty() && leftovers(&run_name(&b)).is_empty());
+}
+
+/// Starts a long run and waits until it is well under way.
+fn long_run(dir: &Path, agents: Option<&str>) -> (std::process::Child, PathBuf) {
+    let s = scenario_copy(dir, "default.toml", 1_000_000, agents);
+    let out = dir.join("long");
+    let child = spawn_coordinator(&["run", s.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    wait_for_rows(&out.join("costs.csv"), 30, Duration::from_secs(60));
+    (child, out)
+}
+
+#[test]
+fn ctrl_c_stops_every_agent_and_leaves_nothing_behind() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (child, out) = long_run(tmp.path(), None);
+    let pids = agent_pids(&out);
+    assert!(pids.iter().all(|&p| pid_alive(p)));
+    // What a terminal does on Ctrl-C: SIGINT to the whole foreground process group.
+    signal(child.id(), "INT", true);
+    let o = child.wait_with_output().unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("interrupted after"), "{err}");
+    wait_gone(&pids, Duration::from_secs(2));
+    assert!(
+        leftovers(&run_name(&out)).is_empty(),
+        "{:?}",
+        leftovers(&run_name(&out))
+    );
+    // The files hold every completed step, each row whole.
+    let (_, rows) = read_csv(&out.join("costs.csv"));
+    let summary = read_json(&out.join("summary.json"));
+    assert_eq!(
+        rows.len() as u64,
+        summary["completed_steps"].as_u64().unwrap()
+    );
+    for (k, r) in rows.iter().enumerate() {
+        assert_eq!(r[0], k.to_string());
+        assert!(r[2].parse::<f64>().unwrap() > 0.0);
+    }
+}
+
+#[test]
+fn a_killed_coordinator_takes_every_agent_with_it_within_a_second() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (mut child, out) = long_run(tmp.path(), None);
+    let pids = agent_pids(&out);
+    signal(child.id(), "KILL", false);
+    child.wait().unwrap();
+    let took = wait_gone(&pids, Duration::from_secs(3));
+    assert!(
+        took < Duration::from_millis(1500),
+        "agents took {took:?} to notice"
+    );
+    // The agents clean up what the coordinator left.
+    let start = std::time::Instant::now();
+    while !leftovers(&run_name(&out)).is_empty() && start.elapsed() < Duration::from_secs(3) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(
+        leftovers(&run_name(&out)).is_empty(),
+        "{:?}",
+        leftovers(&run_name(&out))
+    );
+    let (_, rows) = read_csv(&out.join("costs.csv"));
+    assert!(rows.len() >= 30);
+}
+
+#[test]
+fn sixty_four_agent_processes_on_two_cores() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = scenario_copy(
+        tmp.path(),
+        "default.toml",
+        15,
+        Some("count = 64\nplacement = \"random\""),
+    );
+    let out = tmp.path().join("swarm");
+    ok(&coordinator(
+        &["run", s.to_str().unwrap(), "--out", out.to_str().unwrap()],
+        "",
+        DEADLINE,
+    ));
+    let (_, rows) = read_csv(&out.join("agents.csv"));
+    assert_eq!(rows.len(), 64 * 15, "every agent answered every step");
+    assert_eq!(agent_pids(&out).len(), 64);
+    let sim = tmp.path().join("swarm-sim");
+    ok(&coordinator(
+        &[
+            "simulate",
+            s.to_str().unwrap(),
+            "--out",
+            sim.to_str().unwrap(),
+        ],
+        "",
+        DEADLINE,
+    ));
+    assert_eq!(first_difference(&sim, &out), None);
+    assert!(leftovers(&run_name(&out)).is_empty());
+}
+
+#[test]
+fn clean_removes_what_a_run_killed_whole_left_behind() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (mut child, out) = long_run(tmp.path(), None);
+    let pids = agent_pids(&out);
+    // Everything dies at once: nobody is left to clean up.
+    signal(child.id(), "KILL", true);
+    child.wait().unwrap();
+    wait_gone(&pids, Duration::from_secs(3));
+    let name = run_name(&out);
+    assert!(
+        !leftovers(&name).is_empty(),
+        "a SIGKILL of every process leaves shared memory behind"
+    );
+    let o = coordinator(&["clean", out.to_str().unwrap()], "", DEADLINE);
+    ok(&o);
+    assert!(leftovers(&name).is_empty(), "{:?}", leftovers(&name));
+}
