@@ -137,16 +137,13 @@ fn drive(
             let header = bus.header(step as u64);
             for (i, p) in positions.iter().enumerate() {
                 let mut msg = TickMsg {
-                    header,
-                    kind: TICK_STEP,
-                    agents: n as u32,
-                    alive: [0; MAX_BUS_AGENTS / 64],
                     t,
                     pose: [p.x, p.y, 0.0],
                     target: [told.position.x, told.position.y],
                     target_velocity: [told.velocity.x, told.velocity.y],
                     cov: matrix(told.cov),
                     cov_rate: matrix(told.cov_rate),
+                    ..TickMsg::new(header, TICK_STEP, n as u32)
                 };
                 for j in 0..n {
                     msg.set_alive(j);
@@ -199,18 +196,7 @@ fn drive(
     let step_seconds = stepping.elapsed().as_secs_f64();
     bar.finish_and_clear();
     // Stop the agents first, whatever happened.
-    let stop = TickMsg {
-        header: bus.header(u64::MAX),
-        kind: TICK_STOP,
-        agents: n as u32,
-        alive: [0; MAX_BUS_AGENTS / 64],
-        t: 0.0,
-        pose: [0.0; 3],
-        target: [0.0; 2],
-        target_velocity: [0.0; 2],
-        cov: [0.0; 4],
-        cov_rate: [0.0; 4],
-    };
+    let stop = TickMsg::new(bus.header(u64::MAX), TICK_STOP, n as u32);
     for i in 0..n {
         let _ = bus.send_tick(i, stop);
     }

@@ -67,6 +67,22 @@ pub struct TickMsg {
 }
 
 impl TickMsg {
+    /// A tick with no agent alive and every field zero.
+    pub fn new(header: Header, kind: u32, agents: u32) -> TickMsg {
+        TickMsg {
+            header,
+            kind,
+            agents,
+            alive: [0; MAX_BUS_AGENTS / 64],
+            t: 0.0,
+            pose: [0.0; 3],
+            target: [0.0; 2],
+            target_velocity: [0.0; 2],
+            cov: [0.0; 4],
+            cov_rate: [0.0; 4],
+        }
+    }
+
     pub fn is_alive(&self, agent: usize) -> bool {
         agent < MAX_BUS_AGENTS && self.alive[agent / 64] & (1 << (agent % 64)) != 0
     }
@@ -185,6 +201,9 @@ impl RunBus {
 }
 
 type Pub<T> = Publisher<ipc::Service, T, ()>;
+type PubSubFactory<T> =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>;
+type EventFactory = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
 type Sub<T> = Subscriber<ipc::Service, T, ()>;
 
 /// One direction of a channel: publisher plus notifier.
@@ -230,10 +249,7 @@ fn pubsub<T: std::fmt::Debug + ZeroCopySend + 'static>(
     node: &Node<ipc::Service>,
     name: &str,
     limits: Option<(usize, usize, usize)>,
-) -> Result<
-    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
-    BusError,
-> {
+) -> Result<PubSubFactory<T>, BusError> {
     let b = node
         .service_builder(&ServiceName::new(name).map_err(ipc("service name"))?)
         .publish_subscribe::<T>();
@@ -254,7 +270,7 @@ fn event(
     node: &Node<ipc::Service>,
     name: &str,
     limits: Option<(usize, usize, usize)>,
-) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, BusError> {
+) -> Result<EventFactory, BusError> {
     let b = node
         .service_builder(&ServiceName::new(name).map_err(ipc("service name"))?)
         .event();
@@ -269,17 +285,29 @@ fn event(
     }
 }
 
+/// Limits of a channel when creating it: `((publishers, subscribers), nodes)`, the
+/// same for its event service (notifiers, listeners); `None` opens an existing one.
+type Limits = Option<((usize, usize), usize)>;
+
+/// A channel's publish-subscribe service and its paired event service `<name>.ev`.
+fn channel<T: std::fmt::Debug + ZeroCopySend + 'static>(
+    node: &Node<ipc::Service>,
+    name: &str,
+    limits: Limits,
+) -> Result<(PubSubFactory<T>, EventFactory), BusError> {
+    let flat = limits.map(|((p, s), n)| (p, s, n));
+    Ok((
+        pubsub::<T>(node, name, flat)?,
+        event(node, &format!("{name}.ev"), flat)?,
+    ))
+}
+
 fn outbox<T: std::fmt::Debug + ZeroCopySend + 'static>(
     node: &Node<ipc::Service>,
     name: &str,
-    limits: Option<((usize, usize), usize)>,
+    limits: Limits,
 ) -> Result<Outbox<T>, BusError> {
-    let svc = pubsub::<T>(node, name, limits.map(|((p, s), n)| (p, s, n)))?;
-    let ev = event(
-        node,
-        &format!("{name}.ev"),
-        limits.map(|((p, s), n)| (p, s, n)),
-    )?;
+    let (svc, ev) = channel::<T>(node, name, limits)?;
     Ok(Outbox {
         publisher: svc.publisher_builder().create().map_err(ipc("publisher"))?,
         notifier: ev.notifier_builder().create().map_err(ipc("notifier"))?,
@@ -289,14 +317,9 @@ fn outbox<T: std::fmt::Debug + ZeroCopySend + 'static>(
 fn inbox<T: std::fmt::Debug + ZeroCopySend + 'static>(
     node: &Node<ipc::Service>,
     name: &str,
-    limits: Option<((usize, usize), usize)>,
+    limits: Limits,
 ) -> Result<Inbox<T>, BusError> {
-    let svc = pubsub::<T>(node, name, limits.map(|((p, s), n)| (p, s, n)))?;
-    let ev = event(
-        node,
-        &format!("{name}.ev"),
-        limits.map(|((p, s), n)| (p, s, n)),
-    )?;
+    let (svc, ev) = channel::<T>(node, name, limits)?;
     Ok(Inbox {
         subscriber: svc
             .subscriber_builder()
@@ -321,10 +344,7 @@ pub struct CoordinatorBus {
     ticks: Vec<Outbox<TickMsg>>,
     commands: Inbox<CommandMsg>,
     // Kept so the peer services exist for the agents' whole lifetime.
-    _peer: (
-        iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, PeerMsg, ()>,
-        iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
-    ),
+    _peer: (PubSubFactory<PeerMsg>, EventFactory),
     seq: std::cell::Cell<u64>,
 }
 
@@ -339,10 +359,7 @@ impl CoordinatorBus {
             .map(|i| outbox::<TickMsg>(&node, &format!("tick.{i}"), Some((per_agent, nodes))))
             .collect::<Result<Vec<_>, _>>()?;
         let many = 2 * n + 2;
-        let peer = (
-            pubsub::<PeerMsg>(&node, "peer", Some((many, many + 2, nodes)))?,
-            event(&node, "peer.ev", Some((many, many + 2, nodes)))?,
-        );
+        let peer = channel::<PeerMsg>(&node, "peer", Some(((many, many + 2), nodes)))?;
         // The command channel: created here with room for every agent's publisher.
         let commands = inbox::<CommandMsg>(&node, "cmd", Some(((many, 4), nodes)))?;
         Ok(CoordinatorBus {
