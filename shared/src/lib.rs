@@ -10,6 +10,7 @@ pub mod engine;
 pub mod gaussian;
 pub mod geom;
 pub mod integrals;
+pub mod kcf;
 pub mod physics;
 pub mod quadrature;
 pub mod runfile;
