@@ -1,5 +1,6 @@
 //! The per-agent core of distributed coverage control for target tracking.
 pub mod agent;
+pub mod barrier;
 pub mod bus;
 pub mod cell;
 pub mod central;
@@ -16,3 +17,4 @@ pub mod quadrature;
 pub mod runfile;
 pub mod scenario;
 pub mod target;
+pub mod unicycle;
