@@ -16,5 +16,6 @@ pub mod physics;
 pub mod quadrature;
 pub mod runfile;
 pub mod scenario;
+pub mod sensing;
 pub mod target;
 pub mod unicycle;
