@@ -7,7 +7,7 @@
 //! ends on a stop tick, on SIGINT/SIGTERM, or when the coordinator is gone.
 
 use anyhow::{Context, Result};
-use coverage::agent::{AgentCore, RoundMsg, StateMsg};
+use coverage::agent::{AgentCore, Reading, RoundMsg, StateMsg};
 use coverage::bus::{
     AgentBus, BusError, CMD_COMMAND, CMD_READY, CommandMsg, FLAG_CELL_CERTAIN, FLAG_CONVERGED,
     PEER_ROUND, PEER_STATE, PeerMsg, RunBus, TickEvent, clean_up_run,
@@ -121,7 +121,7 @@ fn step(
     let own = Vec2::new(tick.pose[0], tick.pose[1]);
     let alive = |j: usize| tick.is_alive(j);
     let state = core
-        .begin_step(own, &belief(tick))
+        .begin_step(own, &Reading::Told(belief(tick)))
         .map_err(|e| BusError::Ipc(format!("agent step: {e}")))?;
     bus.send_peer(PeerMsg {
         header: bus.header(n),
@@ -143,6 +143,7 @@ fn step(
         .map(|m| StateMsg {
             sender: m.header.sender as usize,
             position: Vec2::new(m.value[0], m.value[1]),
+            filter: None,
         })
         .collect();
     let mut next = core

@@ -78,6 +78,11 @@ pub struct RunWriter {
     costs: csv::Writer<BufWriter<File>>,
     trajectories: csv::Writer<BufWriter<File>>,
     agents: csv::Writer<BufWriter<File>>,
+    /// `estimation.csv`, opened at the first step that has estimates.
+    estimation: Option<csv::Writer<BufWriter<File>>>,
+    dir: std::path::PathBuf,
+    /// Sums of squared errors for the summary's RMSEs: (agents, central, count).
+    squared_errors: (f64, f64, usize),
     /// `(t, H)` kept for the plot.
     pub series: Vec<(f64, f64)>,
 }
@@ -130,7 +135,57 @@ impl RunWriter {
                 ],
             )?,
             series: Vec::new(),
+            estimation: None,
+            dir: dir.to_path_buf(),
+            squared_errors: (0.0, 0.0, 0),
         })
+    }
+
+    /// One step's estimation row: mean and largest agent error, disagreement, the
+    /// centralised filter's error.
+    pub fn write_estimation(
+        &mut self,
+        step: usize,
+        t: f64,
+        e: &coverage::engine::EstimationRecord,
+    ) -> Result<()> {
+        if self.estimation.is_none() {
+            self.estimation = Some(writer(
+                &self.dir,
+                "estimation.csv",
+                &[
+                    "step",
+                    "t",
+                    "mean_error",
+                    "max_error",
+                    "disagreement",
+                    "central_error",
+                ],
+            )?);
+        }
+        let w = self.estimation.as_mut().expect("opened above");
+        let max = e.errors.iter().copied().fold(0.0, f64::max);
+        w.serialize((
+            step,
+            t,
+            e.mean_error(),
+            max,
+            e.disagreement,
+            e.central_error,
+        ))
+        .context("cannot write estimation.csv")?;
+        w.flush().context("cannot write estimation.csv")?;
+        let (a, c, n) = &mut self.squared_errors;
+        *a += e.errors.iter().map(|x| x * x).sum::<f64>();
+        *n += e.errors.len();
+        *c += e.central_error * e.central_error * e.errors.len() as f64;
+        Ok(())
+    }
+
+    /// `(estimate_rmse, central_rmse)` over every agent and step so far.
+    pub fn rmse(&self) -> Option<(f64, f64)> {
+        let (a, c, n) = self.squared_errors;
+        (n > 0).then(|| ((a / n as f64).sqrt(), (c / n as f64).sqrt()))
     }
 
     /// One step's rows: the cost, the positions and (when given) each agent's report.
@@ -219,6 +274,12 @@ pub struct Summary {
     pub wall_seconds: f64,
     /// Time spent stepping (the step loop only: no start-up, no final plot).
     pub step_seconds: f64,
+    /// RMS of every agent's position-estimate error (consensus estimation only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub estimate_rmse: Option<f64>,
+    /// RMS of the centralised Kalman filter's error, for comparison.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub central_rmse: Option<f64>,
 }
 
 impl Summary {
@@ -242,6 +303,8 @@ impl Summary {
             completed_steps: totals.steps,
             wall_seconds: wall,
             step_seconds: wall,
+            estimate_rmse: None,
+            central_rmse: None,
         }
     }
 }

@@ -11,6 +11,7 @@ use crate::fleet::{Fleet, agent_binary};
 use crate::output::{AgentRow, RunWriter, Summary, write_json_atomically};
 use crate::simulate::{plot_cost, progress};
 use anyhow::{Context, Result, bail};
+use coverage::agent::Estimation;
 use coverage::bus::{
     BusError, CMD_COMMAND, CMD_READY, CommandMsg, CoordinatorBus, FLAG_CELL_CERTAIN,
     MAX_BUS_AGENTS, RunBus, TICK_STEP, TICK_STOP, TickMsg, clean_up_run,
@@ -54,6 +55,12 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
     if controller == Controller::TvdCentral {
         bail!(
             "tvd-central needs every agent's Jacobian at once; it is a centralised reference: use `coordinator simulate`"
+        );
+    }
+    if matches!(scenario.estimation, Estimation::Consensus(_)) {
+        bail!(
+            "{}: consensus estimation runs in `coordinator simulate` so far; the agent processes do not yet carry the filter's messages",
+            scenario.name
         );
     }
     let n = scenario.agents();

@@ -44,6 +44,9 @@ pub fn simulate(
         let positions: Vec<_> = r.positions.iter().copied().enumerate().collect();
         let rows: Vec<AgentRow> = r.reports.iter().map(AgentRow::from_report).collect();
         writer.write_step(r.step, r.t, r.cost, r.target, &positions, &rows)?;
+        if let Some(e) = &r.estimation {
+            writer.write_estimation(r.step, r.t, e)?;
+        }
         totals.add_step(r.cost, scenario.dt);
         bar.inc(1);
     }
@@ -62,6 +65,10 @@ pub fn simulate(
         started.elapsed().as_secs_f64(),
     );
     summary.step_seconds = step_seconds;
+    if let Some((e, c)) = writer.rmse() {
+        summary.estimate_rmse = Some(e);
+        summary.central_rmse = Some(c);
+    }
     write_json_atomically(&out.join("summary.json"), &summary)?;
     plot_cost(out, &scenario.name, &controller.to_string(), &writer.series)?;
     Ok(summary)

@@ -16,10 +16,41 @@
 use crate::cell::{Cell, CellError};
 use crate::controller::{self, Controller};
 use crate::density::{Density, DensityError};
-use crate::geom::{Arena, Vec2};
+use crate::geom::{Arena, Mat2, Vec2};
 use crate::integrals::{CellIntegrals, integrate_cell};
+use crate::kcf::{CvModel, FilterError, FilterInfo, KcfState, Mat4, Measurement, Posterior, Vec4};
 use crate::quadrature::Tolerance;
 use crate::target::TargetBelief;
+
+/// Where an agent's belief about the target comes from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Estimation {
+    /// The physics side tells it (the paper's setting).
+    Told,
+    /// Its own Kalman consensus filter, fed its sensor and its neighbours.
+    Consensus(ConsensusConfig),
+}
+
+/// The consensus filter's settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ConsensusConfig {
+    /// `eps` in the consensus gain `eps / (1 + |M|_F)`.
+    pub gain: f64,
+    pub model: CvModel,
+    /// The density's spread is `base_sigma^2 I` plus the estimate's position covariance.
+    pub base_sigma: f64,
+    pub prior_mean: Vec4,
+    pub prior_cov: Mat4,
+}
+
+/// What the physics side hands an agent each step besides its own position.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Reading {
+    /// What it is told about the target ([`Estimation::Told`]).
+    Told(TargetBelief),
+    /// Its own sensor's measurement, if the target was seen ([`Estimation::Consensus`]).
+    Sensor(Option<Measurement>),
+}
 
 /// What an agent is configured with; the same for every agent of a run.
 #[derive(Debug, Clone, PartialEq)]
@@ -33,13 +64,16 @@ pub struct AgentConfig {
     pub tolerance: Tolerance,
     /// Only agents within this distance are heard (`None`: everyone, as in the paper).
     pub comm_radius: Option<f64>,
+    pub estimation: Estimation,
 }
 
-/// "Here I am": the state round's message.
+/// "Here I am": the state round's message, with the filter's information when the
+/// agent runs the consensus filter.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StateMsg {
     pub sender: usize,
     pub position: Vec2,
+    pub filter: Option<FilterInfo>,
 }
 
 /// A TVD-D1/Dk round's message: `u_i^(round)` (round 0 carries `w_i`).
@@ -57,6 +91,14 @@ pub enum AgentError {
     Cell(#[from] CellError),
     #[error("agent {agent}: bad target belief: {source}")]
     Density { agent: usize, source: DensityError },
+    #[error("agent {agent}: got a {got} reading, but its estimation is {expected}")]
+    Reading {
+        agent: usize,
+        got: &'static str,
+        expected: &'static str,
+    },
+    #[error("agent {agent}: {source}")]
+    Filter { agent: usize, source: FilterError },
     #[error("agent {agent}: {call} called out of order (phase {phase:?})")]
     OutOfOrder {
         agent: usize,
@@ -93,6 +135,8 @@ pub struct AgentReport {
     pub cell_certain: bool,
     /// Agents whose state was used this step.
     pub heard: usize,
+    /// The filter's posterior this step (consensus estimation only).
+    pub estimate: Option<Posterior>,
 }
 
 /// Messages dropped this step, by reason.
@@ -121,11 +165,24 @@ pub struct AgentCore {
     u: Vec2,
     heard: usize,
     dropped: Dropped,
+    filter: Option<KcfState>,
+    own_info: Option<FilterInfo>,
+    estimate: Option<Posterior>,
+    /// The spread of the previous step, for its rate of change.
+    previous_spread: Option<Mat2>,
 }
 
 impl AgentCore {
     pub fn new(id: usize, config: AgentConfig) -> Self {
+        let filter = match &config.estimation {
+            Estimation::Told => None,
+            Estimation::Consensus(c) => Some(KcfState::new(c.prior_mean, c.prior_cov)),
+        };
         AgentCore {
+            filter,
+            own_info: None,
+            estimate: None,
+            previous_spread: None,
             id,
             config,
             phase: Phase::Idle,
@@ -157,20 +214,30 @@ impl AgentCore {
         self.dropped
     }
 
-    /// Step 1: take the own position and belief; returns the state message.
+    /// Step 1: take the own position and reading; returns the state message.
     pub fn begin_step(
         &mut self,
         position: Vec2,
-        belief: &TargetBelief,
+        reading: &Reading,
     ) -> Result<StateMsg, AgentError> {
-        let density = belief
-            .density(self.config.density_height, self.config.density_floor)
-            .map_err(|source| AgentError::Density {
-                agent: self.id,
-                source,
-            })?;
+        let (density, filter) = match (reading, &self.filter) {
+            (Reading::Told(belief), None) => {
+                let d = belief
+                    .density(self.config.density_height, self.config.density_floor)
+                    .map_err(|source| AgentError::Density {
+                        agent: self.id,
+                        source,
+                    })?;
+                (Some(d), None)
+            }
+            (Reading::Sensor(m), Some(kcf)) => (None, Some(kcf.info(m.as_ref()))),
+            (Reading::Told(_), Some(_)) => return Err(self.wrong_reading("told", "consensus")),
+            (Reading::Sensor(_), None) => return Err(self.wrong_reading("sensor", "told")),
+        };
         self.position = position;
-        self.density = Some(density);
+        self.density = density;
+        self.own_info = filter;
+        self.estimate = None;
         self.cell = None;
         self.integrals = None;
         self.dropped = Dropped::default();
@@ -178,6 +245,62 @@ impl AgentCore {
         Ok(StateMsg {
             sender: self.id,
             position,
+            filter,
+        })
+    }
+
+    fn wrong_reading(&self, got: &'static str, expected: &'static str) -> AgentError {
+        AgentError::Reading {
+            agent: self.id,
+            got,
+            expected,
+        }
+    }
+
+    /// The consensus update with the neighbours' information (sender order), and the
+    /// density it induces: mean and velocity from the estimate, spread `base^2 I` plus
+    /// the position covariance, the spread's rate from the previous step's.
+    fn fuse(&mut self, states: &[StateMsg], neighbours: &[usize]) -> Result<Density, AgentError> {
+        let Estimation::Consensus(cfg) = &self.config.estimation else {
+            unreachable!("fuse is called for consensus estimation only");
+        };
+        let mut infos: Vec<(usize, FilterInfo)> = states
+            .iter()
+            .filter(|s| neighbours.contains(&s.sender))
+            .filter_map(|s| s.filter.map(|f| (s.sender, f)))
+            .filter(|(_, f)| f.is_finite())
+            .collect();
+        infos.sort_by_key(|&(id, _)| id);
+        infos.dedup_by_key(|&mut (id, _)| id);
+        let infos: Vec<FilterInfo> = infos.into_iter().map(|(_, f)| f).collect();
+        let own = self.own_info.expect("set in begin_step");
+        let kcf = self
+            .filter
+            .as_mut()
+            .expect("consensus estimation has a filter");
+        let post = kcf
+            .update(&own, &infos, cfg.gain, &cfg.model)
+            .map_err(|source| AgentError::Filter {
+                agent: self.id,
+                source,
+            })?;
+        let spread = Mat2::identity() * cfg.base_sigma * cfg.base_sigma + post.position_cov();
+        let rate = self
+            .previous_spread
+            .map_or_else(Mat2::zeros, |p| (spread - p) / cfg.model.dt);
+        self.previous_spread = Some(spread);
+        self.estimate = Some(post);
+        Density::new(
+            self.config.density_height,
+            self.config.density_floor,
+            post.position(),
+            post.velocity(),
+            spread,
+            rate,
+        )
+        .map_err(|source| AgentError::Density {
+            agent: self.id,
+            source,
         })
     }
 
@@ -212,7 +335,16 @@ impl AgentCore {
         self.dropped.duplicate += before - known.len();
         self.heard = known.len();
         let cell = Cell::build(self.id, self.position, &known, &self.config.arena)?;
-        let density = self.density.as_ref().expect("set in begin_step");
+        if self.filter.is_some() {
+            let heard: Vec<StateMsg> = states
+                .iter()
+                .filter(|s| known.iter().any(|(id, _)| *id == s.sender))
+                .copied()
+                .collect();
+            let d = self.fuse(&heard, &cell.neighbours())?;
+            self.density = Some(d);
+        }
+        let density = self.density.as_ref().expect("set in begin_step or fused");
         let ints = integrate_cell(&cell, density, self.config.tolerance);
         let (p, k) = (self.position, self.config.gain);
         self.w = controller::tvd_w(p, &ints, k);
@@ -311,6 +443,7 @@ impl AgentCore {
             command: controller::normalise(self.u, self.config.v_max),
             cell_certain: self.cell_certain(),
             heard: self.heard,
+            estimate: self.estimate,
         })
     }
 

@@ -7,13 +7,16 @@
 //! `p_{n+1}`. The same per-agent code runs in the agent processes, so a distributed
 //! run can be compared with this one step by step.
 
-use crate::agent::{AgentConfig, AgentCore, AgentError, AgentReport, RoundMsg, StateMsg};
+use crate::agent::{
+    AgentConfig, AgentCore, AgentError, AgentReport, Estimation, Reading, RoundMsg, StateMsg,
+};
 use crate::cell::CellError;
 use crate::central::{self, CentralError};
 use crate::controller::Controller;
 use crate::cost::coverage_cost;
 use crate::density::DensityError;
 use crate::geom::Vec2;
+use crate::kcf::{CentralKf, FilterError};
 use crate::physics;
 use crate::quadrature::Tolerance;
 use crate::scenario::{Dynamics, Scenario};
@@ -29,6 +32,8 @@ pub enum EngineError {
     Density { step: usize, source: DensityError },
     #[error("step {step}: central law: {source}")]
     Central { step: usize, source: CentralError },
+    #[error("step {step}: centralised Kalman filter: {source}")]
+    CentralFilter { step: usize, source: FilterError },
     #[error("the run has already taken all {0} steps")]
     Finished(usize),
 }
@@ -44,6 +49,63 @@ pub struct StepRecord {
     /// `p_n`, by agent id.
     pub positions: Vec<Vec2>,
     pub reports: Vec<AgentReport>,
+    /// Estimation errors, when the agents run the consensus filter.
+    pub estimation: Option<EstimationRecord>,
+}
+
+/// How well the agents know where the target is, one step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EstimationRecord {
+    /// `|estimate_i - truth|` per agent.
+    pub errors: Vec<f64>,
+    /// The largest distance between two agents' estimates.
+    pub disagreement: f64,
+    /// The centralised filter's error.
+    pub central_error: f64,
+}
+
+impl EstimationRecord {
+    pub fn new(target: Vec2, reports: &[AgentReport], central: Vec2) -> Self {
+        let est: Vec<Vec2> = reports
+            .iter()
+            .filter_map(|r| r.estimate.map(|e| e.position()))
+            .collect();
+        let mut disagreement: f64 = 0.0;
+        for (k, a) in est.iter().enumerate() {
+            for b in &est[k + 1..] {
+                disagreement = disagreement.max((a - b).norm());
+            }
+        }
+        EstimationRecord {
+            errors: est.iter().map(|e| (e - target).norm()).collect(),
+            disagreement,
+            central_error: (central - target).norm(),
+        }
+    }
+
+    pub fn mean_error(&self) -> f64 {
+        self.errors.iter().sum::<f64>() / self.errors.len().max(1) as f64
+    }
+}
+
+/// What each agent is handed at step `n`: the told belief, or its own sensor's
+/// measurement of the true target from its position.
+pub fn readings(scenario: &Scenario, n: usize, positions: &[Vec2]) -> Vec<Reading> {
+    let t = scenario.time(n);
+    match (&scenario.estimation, &scenario.sensing) {
+        (Estimation::Consensus(_), Some(sensor)) => {
+            let target = scenario.target.truth(t).position;
+            positions
+                .iter()
+                .enumerate()
+                .map(|(i, &p)| Reading::Sensor(sensor.measure(n, i, p, target)))
+                .collect()
+        }
+        _ => {
+            let told = scenario.target.told(t, &scenario.told);
+            positions.iter().map(|_| Reading::Told(told)).collect()
+        }
+    }
 }
 
 /// The state after the last step.
@@ -99,6 +161,7 @@ pub fn agent_config(scenario: &Scenario, controller: Controller) -> AgentConfig 
         density_floor: scenario.density_floor,
         tolerance: Tolerance::default(),
         comm_radius: scenario.comm_radius,
+        estimation: scenario.estimation.clone(),
     }
 }
 
@@ -122,6 +185,8 @@ pub struct Engine {
     agents: Vec<AgentCore>,
     positions: Vec<Vec2>,
     step: usize,
+    /// The centralised Kalman filter run alongside consensus estimation.
+    central: Option<CentralKf>,
 }
 
 impl Engine {
@@ -136,6 +201,10 @@ impl Engine {
                 .collect(),
             positions: scenario.starts.clone(),
             step: 0,
+            central: match &scenario.estimation {
+                Estimation::Consensus(c) => Some(CentralKf::new(c.prior_mean, c.prior_cov)),
+                Estimation::Told => None,
+            },
         }
     }
 
@@ -164,14 +233,31 @@ impl Engine {
         }
         let t = self.scenario.time(n);
         let cost = true_cost(&self.scenario, n, &self.positions)?;
-        let belief = self.scenario.target.told(t, &self.scenario.told);
         let agent_err = |source| EngineError::Agent { step: n, source };
+        let readings = readings(&self.scenario, n, &self.positions);
+        let central = match (&mut self.central, &self.scenario.estimation) {
+            (Some(kf), Estimation::Consensus(cfg)) => {
+                let all: Vec<_> = readings
+                    .iter()
+                    .filter_map(|r| match r {
+                        Reading::Sensor(m) => *m,
+                        Reading::Told(_) => None,
+                    })
+                    .collect();
+                let post = kf
+                    .update(&all, &cfg.model)
+                    .map_err(|source| EngineError::CentralFilter { step: n, source })?;
+                Some(post.position())
+            }
+            _ => None,
+        };
 
         let states: Vec<StateMsg> = self
             .agents
             .iter_mut()
             .zip(&self.positions)
-            .map(|(a, &p)| a.begin_step(p, &belief))
+            .zip(&readings)
+            .map(|((a, &p), r)| a.begin_step(p, r))
             .collect::<Result<_, _>>()
             .map_err(agent_err)?;
         let mut round: Vec<RoundMsg> = Vec::new();
@@ -199,13 +285,16 @@ impl Engine {
             .map(AgentCore::command)
             .collect::<Result<_, _>>()
             .map_err(agent_err)?;
+        let target = self.scenario.target.truth(t).position;
+        let estimation = central.map(|c| EstimationRecord::new(target, &reports, c));
         let record = StepRecord {
             step: n,
             t,
             cost,
-            target: self.scenario.target.truth(t).position,
+            target,
             positions: self.positions.clone(),
             reports,
+            estimation,
         };
         let (dt, arena) = (self.scenario.dt, self.scenario.arena);
         for (p, u) in self.positions.iter_mut().zip(&commands) {
@@ -410,19 +499,87 @@ mod tests {
             .map(|(i, &p)| StateMsg {
                 sender: i,
                 position: p,
+                filter: None,
             })
             .collect();
         let mut reversed = states.clone();
         reversed.reverse();
         let mut a = AgentCore::new(1, config.clone());
         let mut b = AgentCore::new(1, config);
-        a.begin_step(s.starts[1], &belief).unwrap();
-        b.begin_step(s.starts[1], &belief).unwrap();
+        a.begin_step(s.starts[1], &Reading::Told(belief)).unwrap();
+        b.begin_step(s.starts[1], &Reading::Told(belief)).unwrap();
         assert_eq!(
             a.receive_states(&states).unwrap(),
             b.receive_states(&reversed).unwrap()
         );
         assert_eq!(a.report(), b.report());
+    }
+
+    fn consensus(steps: usize, blackout: &str) -> Scenario {
+        let text = format!(
+            "steps = {steps}\nseed = 1\n[agents]\nstarts = [[-1.2, -0.6], [1.1, -0.7], [1.0, 0.7], [-1.0, 0.8]]\n\
+             [target]\npath = \"lemniscate\"\namplitude = 1.2\npeak_speed = 0.1\n\
+             [sensing]\nsigma0 = 0.02\nkappa = 0.05\nrange = 1.5\n{blackout}\n\
+             [estimation]\nsource = \"consensus\"\n"
+        );
+        Scenario::parse(&text, Path::new("kcf.toml")).unwrap()
+    }
+
+    #[test]
+    fn the_consensus_filter_in_the_loop_tracks_close_to_the_central_filter() {
+        let s = consensus(400, "");
+        let (_, recs) = run(&s, Controller::TvdD(1));
+        let late = &recs[200..];
+        let mean = |f: &dyn Fn(&EstimationRecord) -> f64| {
+            late.iter()
+                .map(|r| f(r.estimation.as_ref().unwrap()))
+                .sum::<f64>()
+                / late.len() as f64
+        };
+        let (e, c, d) = (
+            mean(&|e| e.mean_error()),
+            mean(&|e| e.central_error),
+            mean(&|e| e.disagreement),
+        );
+        // Stated factor: within twice the centralised filter's mean error.
+        assert!(e < 2.0 * c, "consensus {e} vs central {c}");
+        assert!(e < 0.03 && d < 0.05, "error {e}, disagreement {d}");
+        // Every agent's density is its own estimate: nobody was told the truth.
+        assert!(
+            recs.iter()
+                .all(|r| r.reports.iter().all(|a| a.estimate.is_some()))
+        );
+    }
+
+    #[test]
+    fn a_blackout_grows_the_estimates_uncertainty_until_the_target_is_seen() {
+        let s = consensus(360, "blackouts = [[100, 300]]");
+        let (_, recs) = run(&s, Controller::TvdD(1));
+        let spread = |n: usize| {
+            recs[n]
+                .reports
+                .iter()
+                .map(|r| r.estimate.unwrap().position_cov().trace())
+                .fold(0.0, f64::max)
+        };
+        assert!(
+            spread(299) > 10.0 * spread(99),
+            "{} vs {}",
+            spread(299),
+            spread(99)
+        );
+        for n in 101..299 {
+            assert!(
+                spread(n + 1) >= spread(n),
+                "uncertainty shrank at step {n} in the dark"
+            );
+        }
+        assert!(
+            spread(330) < 0.2 * spread(299),
+            "seen again: {} vs {}",
+            spread(330),
+            spread(299)
+        );
     }
 
     #[test]

@@ -6,8 +6,11 @@
 //! never silently falls back to a default. `scenarios/` holds the shipped files; the
 //! format is documented field by field on [`ScenarioFile`].
 
+use crate::agent::{ConsensusConfig, Estimation};
 use crate::controller::Controller;
 use crate::geom::{Arena, Vec2};
+use crate::kcf::{CvModel, Mat4, Vec4};
+use crate::sensing::{Blackout, SensorModel};
 use crate::target::{SpreadSchedule, Target, TargetPath, Told};
 use rand::{Rng, SeedableRng, rngs::StdRng};
 use serde::Deserialize;
@@ -69,6 +72,36 @@ pub struct ScenarioFile {
     pub target: Option<TargetSection>,
     pub told: Option<ToldSection>,
     pub communication: Option<CommunicationSection>,
+    pub sensing: Option<SensingSection>,
+    pub estimation: Option<EstimationSection>,
+}
+
+/// Each robot's target sensor: noise `sigma0 + kappa * d`, `range` (m, default
+/// unlimited), `blackouts = [[start_step, end_step], ...]` (end exclusive).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensingSection {
+    pub sigma0: Option<f64>,
+    pub kappa: Option<f64>,
+    pub range: Option<f64>,
+    pub blackouts: Option<Vec<[usize; 2]>>,
+}
+
+/// `source = "told"` (default: the controllers are told, see `[told]`) or
+/// `source = "consensus"`: each agent runs a Kalman consensus filter with
+/// `consensus_gain` (eps), `accel_noise` (q), `base_sigma` (the density's spread
+/// without uncertainty, default from `[density.spread]`), and a prior at
+/// `prior_position` with `prior_position_sigma` and `prior_velocity_sigma`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EstimationSection {
+    pub source: Option<String>,
+    pub consensus_gain: Option<f64>,
+    pub accel_noise: Option<f64>,
+    pub base_sigma: Option<f64>,
+    pub prior_position: Option<[f64; 2]>,
+    pub prior_position_sigma: Option<f64>,
+    pub prior_velocity_sigma: Option<f64>,
 }
 
 /// `radius`: agents hear only agents within it, in metres (default: unlimited).
@@ -189,6 +222,9 @@ pub struct Scenario {
     pub told: Told,
     /// Agents hear only agents within this distance (`None`: everyone).
     pub comm_radius: Option<f64>,
+    /// Each robot's target sensor (required by consensus estimation).
+    pub sensing: Option<SensorModel>,
+    pub estimation: Estimation,
 }
 
 /// Largest number of agents a scenario may ask for.
@@ -360,11 +396,110 @@ fn validate(raw: ScenarioFile, file: &Path) -> Result<Scenario, ScenarioError> {
             spread_rate: t.spread_rate.unwrap_or(true),
         },
     };
+    let sensing = match raw.sensing {
+        None => None,
+        Some(sn) => {
+            let mut blackouts = Vec::new();
+            for (k, [a, b]) in sn.blackouts.unwrap_or_default().into_iter().enumerate() {
+                if a >= b {
+                    return Err(ScenarioError::field(
+                        file,
+                        format!("sensing.blackouts[{k}]"),
+                        format!("start {a} must be before end {b}"),
+                    ));
+                }
+                blackouts.push(Blackout { start: a, end: b });
+            }
+            let sigma0 = finite(file, "sensing.sigma0", sn.sigma0.unwrap_or(0.02))?;
+            let kappa = finite(file, "sensing.kappa", sn.kappa.unwrap_or(0.05))?;
+            if sigma0 <= 0.0 || kappa < 0.0 {
+                return Err(ScenarioError::field(
+                    file,
+                    "sensing",
+                    "need sigma0 > 0 and kappa >= 0",
+                ));
+            }
+            Some(SensorModel {
+                sigma0,
+                kappa,
+                range: sn
+                    .range
+                    .map(|r| positive(file, "sensing.range", r))
+                    .transpose()?,
+                blackouts,
+                seed,
+            })
+        }
+    };
+    let base_sigma_default = spread.sigma(0.0).0;
+    let estimation = match raw.estimation {
+        None => Estimation::Told,
+        Some(e) => match e.source.as_deref().unwrap_or("told") {
+            "told" => Estimation::Told,
+            "consensus" => {
+                if sensing.is_none() {
+                    return Err(ScenarioError::field(
+                        file,
+                        "estimation.source",
+                        "consensus estimation needs a [sensing] table",
+                    ));
+                }
+                let pos = e.prior_position.unwrap_or([0.0, 0.0]);
+                let ps = positive(
+                    file,
+                    "estimation.prior_position_sigma",
+                    e.prior_position_sigma.unwrap_or(1.0),
+                )?;
+                let vs = positive(
+                    file,
+                    "estimation.prior_velocity_sigma",
+                    e.prior_velocity_sigma.unwrap_or(0.2),
+                )?;
+                Estimation::Consensus(ConsensusConfig {
+                    gain: finite(
+                        file,
+                        "estimation.consensus_gain",
+                        e.consensus_gain.unwrap_or(0.5),
+                    )?
+                    .max(0.0),
+                    model: CvModel {
+                        dt,
+                        accel_noise: positive(
+                            file,
+                            "estimation.accel_noise",
+                            e.accel_noise.unwrap_or(0.01),
+                        )?,
+                    },
+                    base_sigma: positive(
+                        file,
+                        "estimation.base_sigma",
+                        e.base_sigma.unwrap_or(base_sigma_default),
+                    )?,
+                    prior_mean: Vec4::new(
+                        finite(file, "estimation.prior_position", pos[0])?,
+                        finite(file, "estimation.prior_position", pos[1])?,
+                        0.0,
+                        0.0,
+                    ),
+                    prior_cov: Mat4::from_diagonal(&Vec4::new(ps * ps, ps * ps, vs * vs, vs * vs)),
+                })
+            }
+            other => {
+                return Err(ScenarioError::field(
+                    file,
+                    "estimation.source",
+                    format!("unknown source `{other}`: expected told or consensus"),
+                ));
+            }
+        },
+    };
     let comm_radius = match raw.communication.and_then(|c| c.radius) {
         None => None,
         Some(r) => Some(positive(file, "communication.radius", r)?),
     };
     Ok(Scenario {
+        sensing,
+        estimation,
         comm_radius,
         name,
         description: raw.description.unwrap_or_default(),
