@@ -71,6 +71,24 @@ pub fn simulate(
     }
     write_json_atomically(&out.join("summary.json"), &summary)?;
     plot_cost(out, &scenario.name, &controller.to_string(), &writer.series)?;
+    if !writer.estimation_series.0.is_empty() {
+        line_plot(
+            &out.join("estimation.svg"),
+            &format!("{}: target position error, {controller}", scenario.name),
+            "t [s]",
+            "error [m]",
+            &[
+                Series {
+                    label: "consensus (mean over agents)",
+                    points: &writer.estimation_series.0,
+                },
+                Series {
+                    label: "centralised Kalman filter",
+                    points: &writer.estimation_series.1,
+                },
+            ],
+        )?;
+    }
     Ok(summary)
 }
 
