@@ -85,8 +85,10 @@ pub struct RunWriter {
     squared_errors: (f64, f64, usize),
     /// `(t, H)` kept for the plot.
     pub series: Vec<(f64, f64)>,
-    /// `(t, mean agent error)` and `(t, central error)` kept for the estimation plot.
-    pub estimation_series: (Vec<(f64, f64)>, Vec<(f64, f64)>),
+    /// `(t, mean agent error)` kept for the estimation plot.
+    pub estimate_errors: Vec<(f64, f64)>,
+    /// `(t, centralised filter error)` kept for the estimation plot.
+    pub central_errors: Vec<(f64, f64)>,
 }
 
 fn writer(dir: &Path, name: &str, header: &[&str]) -> Result<csv::Writer<BufWriter<File>>> {
@@ -137,7 +139,8 @@ impl RunWriter {
                 ],
             )?,
             series: Vec::new(),
-            estimation_series: (Vec::new(), Vec::new()),
+            estimate_errors: Vec::new(),
+            central_errors: Vec::new(),
             estimation: None,
             dir: dir.to_path_buf(),
             squared_errors: (0.0, 0.0, 0),
@@ -178,8 +181,8 @@ impl RunWriter {
         ))
         .context("cannot write estimation.csv")?;
         w.flush().context("cannot write estimation.csv")?;
-        self.estimation_series.0.push((t, e.mean_error()));
-        self.estimation_series.1.push((t, e.central_error));
+        self.estimate_errors.push((t, e.mean_error()));
+        self.central_errors.push((t, e.central_error));
         let (a, c, n) = &mut self.squared_errors;
         *a += e.errors.iter().map(|x| x * x).sum::<f64>();
         *n += e.errors.len();

@@ -71,7 +71,7 @@ pub fn simulate(
     }
     write_json_atomically(&out.join("summary.json"), &summary)?;
     plot_cost(out, &scenario.name, &controller.to_string(), &writer.series)?;
-    if !writer.estimation_series.0.is_empty() {
+    if !writer.estimate_errors.is_empty() {
         line_plot(
             &out.join("estimation.svg"),
             &format!("{}: target position error, {controller}", scenario.name),
@@ -80,11 +80,11 @@ pub fn simulate(
             &[
                 Series {
                     label: "consensus (mean over agents)",
-                    points: &writer.estimation_series.0,
+                    points: &writer.estimate_errors,
                 },
                 Series {
                     label: "centralised Kalman filter",
-                    points: &writer.estimation_series.1,
+                    points: &writer.central_errors,
                 },
             ],
         )?;
