@@ -185,3 +185,57 @@ fn inspect_reads_stdin_and_prints_the_schema() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("positions"));
 }
+
+#[test]
+fn consensus_estimation_writes_its_errors_and_run_refuses_it_for_now() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = short_copy(tmp.path(), "kcf-tracking.toml", 150);
+    let out = tmp.path().join("kcf");
+    let o = coordinator(
+        &[
+            "simulate",
+            s.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        "",
+        DEADLINE,
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (h, rows) = read_csv(&out.join("estimation.csv"));
+    assert_eq!(
+        h,
+        [
+            "step",
+            "t",
+            "mean_error",
+            "max_error",
+            "disagreement",
+            "central_error"
+        ]
+    );
+    assert_eq!(rows.len(), 150);
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let (e, c) = (
+        summary["estimate_rmse"].as_f64().unwrap(),
+        summary["central_rmse"].as_f64().unwrap(),
+    );
+    assert!(e > 0.0 && c > 0.0 && e < 3.0 * c, "{e} vs {c}");
+    assert!(out.join("estimation.svg").exists());
+    let o = coordinator(
+        &[
+            "run",
+            s.to_str().unwrap(),
+            "--out",
+            tmp.path().join("r").to_str().unwrap(),
+        ],
+        "",
+        DEADLINE,
+    );
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr)
+            .contains("consensus estimation runs in `coordinator simulate`")
+    );
+}
