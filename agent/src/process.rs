@@ -8,13 +8,16 @@
 
 use anyhow::{Context, Result};
 use coverage::agent::{AgentCore, Reading, RoundMsg, StateMsg};
+use coverage::barrier::Safety;
 use coverage::bus::{
-    AgentBus, BusError, CMD_COMMAND, CMD_READY, CommandMsg, FLAG_CELL_CERTAIN, FLAG_CONVERGED,
-    PEER_ROUND, PEER_STATE, PeerMsg, RunBus, TickEvent, clean_up_run,
+    AgentBus, BusError, CMD_COMMAND, CMD_READY, CommandMsg, FLAG_BARRIER_FALLBACK,
+    FLAG_BARRIER_FILTERED, FLAG_CELL_CERTAIN, FLAG_CONVERGED, FLAG_UNICYCLE, PEER_ROUND,
+    PEER_STATE, PeerMsg, RunBus, TickEvent, clean_up_run,
 };
 use coverage::controller::Controller;
 use coverage::engine::agent_config;
 use coverage::geom::{Mat2, Vec2};
+use coverage::physics::OwnPose;
 use coverage::runfile::RunFile;
 use coverage::scenario::Scenario;
 use coverage::target::TargetBelief;
@@ -118,7 +121,10 @@ fn step(
     dropped: &mut usize,
 ) -> Result<(), BusError> {
     let n = tick.header.tick;
-    let own = Vec2::new(tick.pose[0], tick.pose[1]);
+    let own = OwnPose {
+        point: Vec2::new(tick.pose[0], tick.pose[1]),
+        heading: tick.pose[2],
+    };
     let alive = |j: usize| tick.is_alive(j);
     let state = core
         .begin_step(own, &Reading::Told(belief(tick)))
@@ -190,6 +196,15 @@ fn step(
     if i.converged {
         flags |= FLAG_CONVERGED;
     }
+    if command.unicycle.is_some() {
+        flags |= FLAG_UNICYCLE;
+    }
+    match report.safety {
+        Some(Safety::Filtered(_)) => flags |= FLAG_BARRIER_FILTERED,
+        Some(Safety::Fallback) => flags |= FLAG_BARRIER_FALLBACK,
+        _ => {}
+    }
+    let wheels = command.unicycle.map_or([0.0; 2], |(v, w)| [v, w]);
     bus.send_command(CommandMsg {
         header: bus.header(n),
         kind: CMD_COMMAND,
@@ -198,7 +213,8 @@ fn step(
         flags,
         dropped: (*dropped + d.non_finite + d.wrong_round + d.unknown_sender + d.duplicate) as u32,
         pid: std::process::id(),
-        command: [command.x, command.y],
+        command: [command.velocity.x, command.velocity.y],
+        wheels,
         u: [report.u.x, report.u.y],
         mass: i.mass,
         centroid: [i.centroid.x, i.centroid.y],

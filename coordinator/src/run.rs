@@ -13,15 +13,15 @@ use crate::simulate::{plot_cost, progress};
 use anyhow::{Context, Result, bail};
 use coverage::agent::Estimation;
 use coverage::bus::{
-    BusError, CMD_COMMAND, CMD_READY, CommandMsg, CoordinatorBus, FLAG_CELL_CERTAIN,
+    BusError, CMD_COMMAND, CMD_READY, CommandMsg, CoordinatorBus, FLAG_CELL_CERTAIN, FLAG_UNICYCLE,
     MAX_BUS_AGENTS, RunBus, TICK_STEP, TICK_STOP, TickMsg, clean_up_run,
 };
 use coverage::controller::Controller;
 use coverage::engine::{RunTotals, true_cost};
 use coverage::geom::Vec2;
-use coverage::physics;
+use coverage::physics::{Command, World};
 use coverage::runfile::RunFile;
-use coverage::scenario::{Dynamics, Scenario};
+use coverage::scenario::Scenario;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -133,19 +133,28 @@ fn drive(
 
     let mut writer = RunWriter::create(out)?;
     let mut totals = RunTotals::default();
-    let mut positions = scenario.starts.clone();
+    let mut world = World::new(
+        scenario.dynamics,
+        scenario.arena,
+        scenario.dt,
+        scenario.seed,
+        &scenario.starts,
+        &scenario.start_headings,
+    );
     let bar = progress(scenario.steps, &controller.to_string());
     let stepping = Instant::now();
     let outcome = (|| -> Result<()> {
         for step in 0..scenario.steps {
             let t = scenario.time(step);
+            let positions = world.points();
             let cost = true_cost(scenario, step, &positions)?;
             let told = scenario.target.told(t, &scenario.told);
             let header = bus.header(step as u64);
-            for (i, p) in positions.iter().enumerate() {
+            for i in 0..n {
+                let own = world.own_pose(step, i);
                 let mut msg = TickMsg {
                     t,
-                    pose: [p.x, p.y, 0.0],
+                    pose: [own.point.x, own.point.y, own.heading],
                     target: [told.position.x, told.position.y],
                     target_velocity: [told.velocity.x, told.velocity.y],
                     cov: matrix(told.cov),
@@ -165,11 +174,15 @@ fn drive(
                 &mut dropped,
             )?;
             let mut rows = Vec::with_capacity(n);
-            let mut velocity = vec![Vec2::zeros(); n];
+            let mut applied: Vec<Option<Command>> = vec![None; n];
             for (i, c) in commands.iter().enumerate() {
                 match c {
                     Some(c) => {
-                        velocity[i] = Vec2::new(c.command[0], c.command[1]);
+                        applied[i] = Some(Command {
+                            velocity: Vec2::new(c.command[0], c.command[1]),
+                            unicycle: (c.flags & FLAG_UNICYCLE != 0)
+                                .then_some((c.wheels[0], c.wheels[1])),
+                        });
                         rows.push(row(i, c));
                     }
                     // A silent agent's robot stops where it is.
@@ -189,13 +202,7 @@ fn drive(
                 &rows,
             )?;
             totals.add_step(cost, scenario.dt);
-            for (p, u) in positions.iter_mut().zip(&velocity) {
-                *p = match scenario.dynamics {
-                    Dynamics::SingleIntegrator => {
-                        physics::single_integrator(*p, *u, scenario.dt, &scenario.arena)
-                    }
-                };
-            }
+            world.apply(step, &applied);
             bar.inc(1);
         }
         Ok(())
@@ -221,6 +228,7 @@ fn drive(
         Ok(()) => false,
     };
     let steps_done = totals.steps;
+    let positions = world.points();
     let final_cost = true_cost(scenario, steps_done, &positions)?;
     if !interrupted {
         let t = scenario.time(steps_done);

@@ -13,14 +13,17 @@
 //! A message from an unknown sender, with a non-finite value or from the wrong
 //! round is dropped and counted, never trusted.
 
+use crate::barrier::{self, BarrierParams, Safety};
 use crate::cell::{Cell, CellError};
 use crate::controller::{self, Controller};
 use crate::density::{Density, DensityError};
 use crate::geom::{Arena, Mat2, Vec2};
 use crate::integrals::{CellIntegrals, integrate_cell};
 use crate::kcf::{CvModel, FilterError, FilterInfo, KcfState, Mat4, Measurement, Posterior, Vec4};
+use crate::physics::{Command, OwnPose};
 use crate::quadrature::Tolerance;
 use crate::target::TargetBelief;
+use crate::unicycle;
 
 /// Where an agent's belief about the target comes from.
 #[derive(Debug, Clone, PartialEq)]
@@ -65,6 +68,11 @@ pub struct AgentConfig {
     /// Only agents within this distance are heard (`None`: everyone, as in the paper).
     pub comm_radius: Option<f64>,
     pub estimation: Estimation,
+    /// Barrier certificates on the command (`None`: off).
+    pub safety: Option<BarrierParams>,
+    /// The robot is a unicycle whose coverage point is this far ahead of its axle:
+    /// the command is also mapped to `(v, omega)`.
+    pub projection: Option<f64>,
 }
 
 /// "Here I am": the state round's message, with the filter's information when the
@@ -127,7 +135,8 @@ pub struct AgentReport {
     pub w: Vec2,
     /// The law's velocity before normalisation.
     pub u: Vec2,
-    /// `v_max g(u)`.
+    /// The command's velocity: `v_max g(u)`, made safe when barriers are on (before
+    /// [`AgentCore::command`] is called, the unfiltered `v_max g(u)`).
     pub command: Vec2,
     /// Whether the cell is certainly the true Voronoi cell: every agent that could
     /// cut it is within the communication radius (radius >= twice the farthest
@@ -137,6 +146,8 @@ pub struct AgentReport {
     pub heard: usize,
     /// The filter's posterior this step (consensus estimation only).
     pub estimate: Option<Posterior>,
+    /// What the safety filter did to the command (`None` without barriers).
+    pub safety: Option<Safety>,
 }
 
 /// Messages dropped this step, by reason.
@@ -170,6 +181,12 @@ pub struct AgentCore {
     estimate: Option<Posterior>,
     /// The spread of the previous step, for its rate of change.
     previous_spread: Option<Mat2>,
+    heading: f64,
+    /// The command sent this step.
+    sent: Option<Command>,
+    /// Positions heard this step, for the safety filter.
+    heard_positions: Vec<Vec2>,
+    safety: Option<Safety>,
 }
 
 impl AgentCore {
@@ -183,6 +200,10 @@ impl AgentCore {
             own_info: None,
             estimate: None,
             previous_spread: None,
+            heading: 0.0,
+            sent: None,
+            heard_positions: Vec::new(),
+            safety: None,
             id,
             config,
             phase: Phase::Idle,
@@ -201,6 +222,11 @@ impl AgentCore {
         self.id
     }
 
+    /// The own position it was given this step.
+    pub fn position(&self) -> Vec2 {
+        self.position
+    }
+
     pub fn config(&self) -> &AgentConfig {
         &self.config
     }
@@ -215,11 +241,11 @@ impl AgentCore {
     }
 
     /// Step 1: take the own position and reading; returns the state message.
-    pub fn begin_step(
-        &mut self,
-        position: Vec2,
-        reading: &Reading,
-    ) -> Result<StateMsg, AgentError> {
+    pub fn begin_step(&mut self, own: OwnPose, reading: &Reading) -> Result<StateMsg, AgentError> {
+        let position = own.point;
+        self.heading = own.heading;
+        self.safety = None;
+        self.sent = None;
         let (density, filter) = match (reading, &self.filter) {
             (Reading::Told(belief), None) => {
                 let d = belief
@@ -334,6 +360,7 @@ impl AgentCore {
         known.dedup_by_key(|&mut (id, _)| id);
         self.dropped.duplicate += before - known.len();
         self.heard = known.len();
+        self.heard_positions = known.iter().map(|&(_, p)| p).collect();
         let cell = Cell::build(self.id, self.position, &known, &self.config.arena)?;
         if self.filter.is_some() {
             let heard: Vec<StateMsg> = states
@@ -422,13 +449,35 @@ impl AgentCore {
         self.integrals.as_ref()
     }
 
-    /// Step 4: the normalised command, `v_max u / (1 + |u|)`.
-    pub fn command(&mut self) -> Result<Vec2, AgentError> {
+    /// Step 4: the normalised command `v_max u / (1 + |u|)`, made safe by the
+    /// barrier certificates when configured (with every agent heard this step and the
+    /// walls), and mapped to `(v, omega)` for a unicycle.
+    pub fn command(&mut self) -> Result<Command, AgentError> {
         if self.phase != Phase::Ready {
             return Err(self.out_of_order("command"));
         }
         self.phase = Phase::Idle;
-        Ok(controller::normalise(self.u, self.config.v_max))
+        let mut velocity = controller::normalise(self.u, self.config.v_max);
+        if let Some(params) = &self.config.safety {
+            let cons = barrier::constraints(
+                self.position,
+                &self.heard_positions,
+                &self.config.arena,
+                params,
+            );
+            let outcome = barrier::filter(velocity, &cons);
+            velocity = outcome.velocity();
+            self.safety = Some(outcome);
+        }
+        let cmd = Command {
+            velocity,
+            unicycle: self
+                .config
+                .projection
+                .map(|l| unicycle::si_to_uni(velocity, self.heading, l)),
+        };
+        self.sent = Some(cmd);
+        Ok(cmd)
     }
 
     /// What the agent computed this step.
@@ -440,10 +489,14 @@ impl AgentCore {
             integrals: self.integrals.clone()?,
             w: self.w,
             u: self.u,
-            command: controller::normalise(self.u, self.config.v_max),
+            command: self.sent.map_or_else(
+                || controller::normalise(self.u, self.config.v_max),
+                |c| c.velocity,
+            ),
             cell_certain: self.cell_certain(),
             heard: self.heard,
             estimate: self.estimate,
+            safety: self.safety,
         })
     }
 

@@ -116,6 +116,12 @@ pub const CMD_COMMAND: u32 = 1;
 /// Command flags.
 pub const FLAG_CELL_CERTAIN: u32 = 1;
 pub const FLAG_CONVERGED: u32 = 2;
+/// `wheels` holds the unicycle's `(v, omega)`.
+pub const FLAG_UNICYCLE: u32 = 4;
+/// The barrier certificates changed the command.
+pub const FLAG_BARRIER_FILTERED: u32 = 8;
+/// The barrier constraints conflicted and the robot stops.
+pub const FLAG_BARRIER_FALLBACK: u32 = 16;
 
 /// Agent to coordinator: the velocity command and what the agent computed, for logs.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
@@ -130,6 +136,8 @@ pub struct CommandMsg {
     pub dropped: u32,
     pub pid: u32,
     pub command: [f64; 2],
+    /// `(v, omega)` for a unicycle (see [`FLAG_UNICYCLE`]).
+    pub wheels: [f64; 2],
     pub u: [f64; 2],
     pub mass: f64,
     pub centroid: [f64; 2],
@@ -417,7 +425,11 @@ impl CoordinatorBus {
                     && m.header.tick == tick
                     && m.kind == kind
                     && i < wanted.len()
-                    && m.command.iter().chain(&m.u).all(|v| v.is_finite());
+                    && m.command
+                        .iter()
+                        .chain(&m.u)
+                        .chain(&m.wheels)
+                        .all(|v| v.is_finite());
                 if !fine {
                     *dropped += 1;
                     continue;

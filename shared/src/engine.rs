@@ -17,7 +17,7 @@ use crate::cost::coverage_cost;
 use crate::density::DensityError;
 use crate::geom::Vec2;
 use crate::kcf::{CentralKf, FilterError};
-use crate::physics;
+use crate::physics::{Command, World};
 use crate::quadrature::Tolerance;
 use crate::scenario::{Dynamics, Scenario};
 
@@ -46,8 +46,10 @@ pub struct StepRecord {
     /// `H(p_n, t_n)` with the true density.
     pub cost: f64,
     pub target: Vec2,
-    /// `p_n`, by agent id.
+    /// `p_n`, by agent id (true coverage points).
     pub positions: Vec<Vec2>,
+    /// The smallest distance between two robots at `p_n`.
+    pub min_separation: f64,
     pub reports: Vec<AgentReport>,
     /// Estimation errors, when the agents run the consensus filter.
     pub estimation: Option<EstimationRecord>,
@@ -162,6 +164,11 @@ pub fn agent_config(scenario: &Scenario, controller: Controller) -> AgentConfig 
         tolerance: Tolerance::default(),
         comm_radius: scenario.comm_radius,
         estimation: scenario.estimation.clone(),
+        safety: scenario.safety,
+        projection: match scenario.dynamics {
+            Dynamics::Unicycle { projection, .. } => Some(projection),
+            Dynamics::SingleIntegrator => None,
+        },
     }
 }
 
@@ -183,7 +190,7 @@ pub struct Engine {
     scenario: Scenario,
     controller: Controller,
     agents: Vec<AgentCore>,
-    positions: Vec<Vec2>,
+    world: World,
     step: usize,
     /// The centralised Kalman filter run alongside consensus estimation.
     central: Option<CentralKf>,
@@ -199,7 +206,14 @@ impl Engine {
             agents: (0..scenario.agents())
                 .map(|i| AgentCore::new(i, config.clone()))
                 .collect(),
-            positions: scenario.starts.clone(),
+            world: World::new(
+                scenario.dynamics,
+                scenario.arena,
+                scenario.dt,
+                scenario.seed,
+                &scenario.starts,
+                &scenario.start_headings,
+            ),
             step: 0,
             central: match &scenario.estimation {
                 Estimation::Consensus(c) => Some(CentralKf::new(c.prior_mean, c.prior_cov)),
@@ -232,9 +246,10 @@ impl Engine {
             return Err(EngineError::Finished(self.scenario.steps));
         }
         let t = self.scenario.time(n);
-        let cost = true_cost(&self.scenario, n, &self.positions)?;
+        let positions = self.world.points();
+        let cost = true_cost(&self.scenario, n, &positions)?;
         let agent_err = |source| EngineError::Agent { step: n, source };
-        let readings = readings(&self.scenario, n, &self.positions);
+        let readings = readings(&self.scenario, n, &positions);
         let central = match (&mut self.central, &self.scenario.estimation) {
             (Some(kf), Estimation::Consensus(cfg)) => {
                 let all: Vec<_> = readings
@@ -255,9 +270,9 @@ impl Engine {
         let states: Vec<StateMsg> = self
             .agents
             .iter_mut()
-            .zip(&self.positions)
+            .enumerate()
             .zip(&readings)
-            .map(|((a, &p), r)| a.begin_step(p, r))
+            .map(|((i, a), r)| a.begin_step(self.world.own_pose(n, i), r))
             .collect::<Result<_, _>>()
             .map_err(agent_err)?;
         let mut round: Vec<RoundMsg> = Vec::new();
@@ -278,13 +293,13 @@ impl Engine {
         if self.controller == Controller::TvdCentral {
             self.solve_central(n)?;
         }
-        let reports: Vec<AgentReport> = self.agents.iter().filter_map(AgentCore::report).collect();
-        let commands: Vec<Vec2> = self
+        let commands: Vec<Option<Command>> = self
             .agents
             .iter_mut()
-            .map(AgentCore::command)
+            .map(|a| a.command().map(Some))
             .collect::<Result<_, _>>()
             .map_err(agent_err)?;
+        let reports: Vec<AgentReport> = self.agents.iter().filter_map(AgentCore::report).collect();
         let target = self.scenario.target.truth(t).position;
         let estimation = central.map(|c| EstimationRecord::new(target, &reports, c));
         let record = StepRecord {
@@ -292,16 +307,12 @@ impl Engine {
             t,
             cost,
             target,
-            positions: self.positions.clone(),
+            min_separation: self.world.min_separation(),
+            positions,
             reports,
             estimation,
         };
-        let (dt, arena) = (self.scenario.dt, self.scenario.arena);
-        for (p, u) in self.positions.iter_mut().zip(&commands) {
-            *p = match self.scenario.dynamics {
-                Dynamics::SingleIntegrator => physics::single_integrator(*p, *u, dt, &arena),
-            };
-        }
+        self.world.apply(n, &commands);
         self.step += 1;
         Ok(record)
     }
@@ -315,9 +326,8 @@ impl Engine {
         let w: Vec<Vec2> = self
             .agents
             .iter()
-            .zip(&self.positions)
             .zip(&ints)
-            .map(|((_, &p), i)| crate::controller::tvd_w(p, i, self.scenario.gain))
+            .map(|(a, i)| crate::controller::tvd_w(a.position(), i, self.scenario.gain))
             .collect();
         let u = central::solve(&w, |i, j| ints[i].block(i, j))
             .map_err(|source| EngineError::Central { step, source })?;
@@ -330,12 +340,13 @@ impl Engine {
     /// The state after the last step (or now), with its true cost.
     pub fn final_state(&self) -> Result<FinalState, EngineError> {
         let t = self.scenario.time(self.step);
+        let positions = self.world.points();
         Ok(FinalState {
             step: self.step,
             t,
-            cost: true_cost(&self.scenario, self.step, &self.positions)?,
+            cost: true_cost(&self.scenario, self.step, &positions)?,
             target: self.scenario.target.truth(t).position,
-            positions: self.positions.clone(),
+            positions,
         })
     }
 }
@@ -506,8 +517,12 @@ mod tests {
         reversed.reverse();
         let mut a = AgentCore::new(1, config.clone());
         let mut b = AgentCore::new(1, config);
-        a.begin_step(s.starts[1], &Reading::Told(belief)).unwrap();
-        b.begin_step(s.starts[1], &Reading::Told(belief)).unwrap();
+        let own = crate::physics::OwnPose {
+            point: s.starts[1],
+            heading: 0.0,
+        };
+        a.begin_step(own, &Reading::Told(belief)).unwrap();
+        b.begin_step(own, &Reading::Told(belief)).unwrap();
         assert_eq!(
             a.receive_states(&states).unwrap(),
             b.receive_states(&reversed).unwrap()

@@ -7,6 +7,7 @@
 //! format is documented field by field on [`ScenarioFile`].
 
 use crate::agent::{ConsensusConfig, Estimation};
+use crate::barrier::BarrierParams;
 use crate::controller::Controller;
 use crate::geom::{Arena, Vec2};
 use crate::kcf::{CvModel, Mat4, Vec4};
@@ -74,6 +75,7 @@ pub struct ScenarioFile {
     pub communication: Option<CommunicationSection>,
     pub sensing: Option<SensingSection>,
     pub estimation: Option<EstimationSection>,
+    pub safety: Option<SafetySection>,
 }
 
 /// Each robot's target sensor: noise `sigma0 + kappa * d`, `range` (m, default
@@ -134,10 +136,26 @@ pub struct AgentsSection {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DynamicsSection {
-    /// `single-integrator`.
+    /// `single-integrator` or `unicycle`.
     pub model: Option<String>,
     /// Speed limit in m/s (default 0.2).
     pub v_max: Option<f64>,
+    /// Unicycle: initial headings in degrees, one per agent (default 0).
+    pub headings_deg: Option<Vec<f64>>,
+    /// Unicycle: projection distance of the coverage point (default 0.05 m).
+    pub projection_distance: Option<f64>,
+    /// Unicycle: relative standard deviation of the applied `(v, omega)`.
+    pub actuator_noise: Option<f64>,
+    /// Unicycle: standard deviation of the position each robot is told (m).
+    pub localisation_noise: Option<f64>,
+}
+
+/// Decentralised barrier certificates: `gamma` (default 100), `radius` (0.17 m).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SafetySection {
+    pub gamma: Option<f64>,
+    pub radius: Option<f64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -195,12 +213,7 @@ pub struct ToldSection {
     pub spread_rate: Option<bool>,
 }
 
-/// The robots' motion model.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Dynamics {
-    /// `p += dt * u_cmd`, then clipped to the arena.
-    SingleIntegrator,
-}
+pub use crate::physics::Dynamics;
 
 /// A validated scenario.
 #[derive(Debug, Clone, PartialEq)]
@@ -224,6 +237,10 @@ pub struct Scenario {
     pub comm_radius: Option<f64>,
     /// Each robot's target sensor (required by consensus estimation).
     pub sensing: Option<SensorModel>,
+    /// Initial headings (radians), one per agent.
+    pub start_headings: Vec<f64>,
+    /// Barrier certificates, when the scenario asks for them.
+    pub safety: Option<BarrierParams>,
     pub estimation: Estimation,
 }
 
@@ -331,20 +348,79 @@ fn validate(raw: ScenarioFile, file: &Path) -> Result<Scenario, ScenarioError> {
     let dynamics_section = raw.dynamics.unwrap_or(DynamicsSection {
         model: None,
         v_max: None,
+        headings_deg: None,
+        projection_distance: None,
+        actuator_noise: None,
+        localisation_noise: None,
     });
+    let d = &dynamics_section;
+    let nonneg = |field: &str, v: Option<f64>| -> Result<f64, ScenarioError> {
+        let v = finite(file, field, v.unwrap_or(0.0))?;
+        if v < 0.0 {
+            return Err(ScenarioError::field(file, field, "must be >= 0"));
+        }
+        Ok(v)
+    };
     let dynamics = match dynamics_section
         .model
         .as_deref()
         .unwrap_or("single-integrator")
     {
-        "single-integrator" => Dynamics::SingleIntegrator,
+        "single-integrator" => {
+            for (name, set) in [
+                ("headings_deg", d.headings_deg.is_some()),
+                ("projection_distance", d.projection_distance.is_some()),
+                ("actuator_noise", d.actuator_noise.is_some()),
+                ("localisation_noise", d.localisation_noise.is_some()),
+            ] {
+                if set {
+                    return Err(ScenarioError::field(
+                        file,
+                        format!("dynamics.{name}"),
+                        "only for model = \"unicycle\"",
+                    ));
+                }
+            }
+            Dynamics::SingleIntegrator
+        }
+        "unicycle" => Dynamics::Unicycle {
+            projection: positive(
+                file,
+                "dynamics.projection_distance",
+                d.projection_distance
+                    .unwrap_or(crate::unicycle::PROJECTION_DISTANCE),
+            )?,
+            actuator_noise: nonneg("dynamics.actuator_noise", d.actuator_noise)?,
+            localisation_noise: nonneg("dynamics.localisation_noise", d.localisation_noise)?,
+        },
         other => {
             return Err(ScenarioError::field(
                 file,
                 "dynamics.model",
-                format!("unknown model `{other}`: expected single-integrator"),
+                format!("unknown model `{other}`: expected single-integrator or unicycle"),
             ));
         }
+    };
+    let start_headings = match &d.headings_deg {
+        None => vec![0.0; starts.len()],
+        Some(h) if h.len() == starts.len() => h
+            .iter()
+            .map(|v| finite(file, "dynamics.headings_deg", *v).map(f64::to_radians))
+            .collect::<Result<_, _>>()?,
+        Some(h) => {
+            return Err(ScenarioError::field(
+                file,
+                "dynamics.headings_deg",
+                format!("has {} headings for {} agents", h.len(), starts.len()),
+            ));
+        }
+    };
+    let safety = match raw.safety {
+        None => None,
+        Some(sf) => Some(BarrierParams {
+            gamma: positive(file, "safety.gamma", sf.gamma.unwrap_or(100.0))?,
+            safety_radius: positive(file, "safety.radius", sf.radius.unwrap_or(0.17))?,
+        }),
     };
     let v_max = positive(
         file,
@@ -498,6 +574,8 @@ fn validate(raw: ScenarioFile, file: &Path) -> Result<Scenario, ScenarioError> {
         Some(r) => Some(positive(file, "communication.radius", r)?),
     };
     Ok(Scenario {
+        start_headings,
+        safety,
         sensing,
         estimation,
         comm_radius,
