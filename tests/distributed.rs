@@ -116,6 +116,35 @@ fn run_reproduces_simulate_bit_for_bit_for_every_controller() {
 }
 
 #[test]
+fn noisy_unicycles_with_barriers_run_the_same_distributed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = scenario_copy(tmp.path(), "paper-4.toml", 150, None);
+    let (sim, dist) = (tmp.path().join("sim"), tmp.path().join("run"));
+    ok(&coordinator(
+        &[
+            "simulate",
+            s.to_str().unwrap(),
+            "--out",
+            sim.to_str().unwrap(),
+        ],
+        "",
+        DEADLINE,
+    ));
+    ok(&coordinator(
+        &["run", s.to_str().unwrap(), "--out", dist.to_str().unwrap()],
+        "",
+        DEADLINE,
+    ));
+    assert_eq!(first_difference(&sim, &dist), None);
+    let (a, b) = (
+        read_json(&sim.join("summary.json")),
+        read_json(&dist.join("summary.json")),
+    );
+    assert_eq!(a["H_tot"], b["H_tot"]);
+    assert_eq!(a["min_separation"], b["min_separation"]);
+}
+
+#[test]
 fn the_central_law_is_refused_by_run() {
     let o = coordinator(
         &[

@@ -239,3 +239,40 @@ fn consensus_estimation_writes_its_errors_and_run_refuses_it_for_now() {
             .contains("consensus estimation runs in `coordinator simulate`")
     );
 }
+
+#[test]
+fn no_two_robots_come_closer_than_the_safety_radius_in_the_paper_scenarios() {
+    let tmp = tempfile::tempdir().unwrap();
+    for name in [
+        "paper-1a", "paper-1b", "paper-1c", "paper-1d", "paper-2a", "paper-2b", "paper-3",
+        "paper-4",
+    ] {
+        let s = short_copy(tmp.path(), &format!("{name}.toml"), 400);
+        let out = tmp.path().join(name);
+        let o = coordinator(
+            &[
+                "simulate",
+                s.to_str().unwrap(),
+                "--out",
+                out.to_str().unwrap(),
+            ],
+            "",
+            DEADLINE,
+        );
+        assert!(
+            o.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let summary: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap())
+                .unwrap();
+        let closest = summary["min_separation"].as_f64().unwrap();
+        // Stated tolerance: 5 mm below the 0.17 m safety radius.
+        assert!(
+            closest >= 0.17 - 0.005,
+            "{name}: robots came within {closest} m"
+        );
+        assert_eq!(summary["barrier_fallbacks"], 0, "{name}");
+    }
+}

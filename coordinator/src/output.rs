@@ -282,6 +282,12 @@ pub struct Summary {
     pub wall_seconds: f64,
     /// Time spent stepping (the step loop only: no start-up, no final plot).
     pub step_seconds: f64,
+    /// The smallest distance between two robots over the run (m).
+    pub min_separation: f64,
+    /// Commands the barrier certificates changed, over all agents and steps.
+    pub barrier_interventions: usize,
+    /// Commands replaced by a stop because the barrier constraints conflicted.
+    pub barrier_fallbacks: usize,
     /// RMS of every agent's position-estimate error (consensus estimation only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub estimate_rmse: Option<f64>,
@@ -311,6 +317,9 @@ impl Summary {
             completed_steps: totals.steps,
             wall_seconds: wall,
             step_seconds: wall,
+            min_separation: f64::INFINITY,
+            barrier_interventions: 0,
+            barrier_fallbacks: 0,
             estimate_rmse: None,
             central_rmse: None,
         }

@@ -13,8 +13,9 @@ use crate::simulate::{plot_cost, progress};
 use anyhow::{Context, Result, bail};
 use coverage::agent::Estimation;
 use coverage::bus::{
-    BusError, CMD_COMMAND, CMD_READY, CommandMsg, CoordinatorBus, FLAG_CELL_CERTAIN, FLAG_UNICYCLE,
-    MAX_BUS_AGENTS, RunBus, TICK_STEP, TICK_STOP, TickMsg, clean_up_run,
+    BusError, CMD_COMMAND, CMD_READY, CommandMsg, CoordinatorBus, FLAG_BARRIER_FALLBACK,
+    FLAG_BARRIER_FILTERED, FLAG_CELL_CERTAIN, FLAG_UNICYCLE, MAX_BUS_AGENTS, RunBus, TICK_STEP,
+    TICK_STOP, TickMsg, clean_up_run,
 };
 use coverage::controller::Controller;
 use coverage::engine::{RunTotals, true_cost};
@@ -141,6 +142,7 @@ fn drive(
         &scenario.starts,
         &scenario.start_headings,
     );
+    let (mut min_sep, mut filtered, mut fallbacks) = (f64::INFINITY, 0usize, 0usize);
     let bar = progress(scenario.steps, &controller.to_string());
     let stepping = Instant::now();
     let outcome = (|| -> Result<()> {
@@ -184,6 +186,8 @@ fn drive(
                                 .then_some((c.wheels[0], c.wheels[1])),
                         });
                         rows.push(row(i, c));
+                        filtered += usize::from(c.flags & FLAG_BARRIER_FILTERED != 0);
+                        fallbacks += usize::from(c.flags & FLAG_BARRIER_FALLBACK != 0);
                     }
                     // A silent agent's robot stops where it is.
                     None => eprintln!(
@@ -202,6 +206,7 @@ fn drive(
                 &rows,
             )?;
             totals.add_step(cost, scenario.dt);
+            min_sep = min_sep.min(world.min_separation());
             world.apply(step, &applied);
             bar.inc(1);
         }
@@ -252,6 +257,9 @@ fn drive(
     );
     summary.completed_steps = steps_done;
     summary.step_seconds = step_seconds;
+    summary.min_separation = min_sep.min(world.min_separation());
+    summary.barrier_interventions = filtered;
+    summary.barrier_fallbacks = fallbacks;
     summary.steps = scenario.steps;
     write_json_atomically(&out.join("summary.json"), &summary)?;
     plot_cost(out, &scenario.name, &controller.to_string(), &writer.series)?;

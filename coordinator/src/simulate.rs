@@ -4,6 +4,7 @@
 use crate::output::{AgentRow, RunWriter, Summary, write_json_atomically};
 use crate::plot::{Series, line_plot};
 use anyhow::{Context, Result};
+use coverage::barrier::Safety;
 use coverage::controller::Controller;
 use coverage::engine::{Engine, RunTotals};
 use coverage::scenario::Scenario;
@@ -37,6 +38,7 @@ pub fn simulate(
     let mut writer = RunWriter::create(out)?;
     let mut engine = Engine::new(scenario, controller);
     let mut totals = RunTotals::default();
+    let (mut min_sep, mut filtered, mut fallbacks) = (f64::INFINITY, 0, 0);
     while !engine.is_done() {
         let r = engine
             .step()
@@ -48,6 +50,14 @@ pub fn simulate(
             writer.write_estimation(r.step, r.t, e)?;
         }
         totals.add_step(r.cost, scenario.dt);
+        min_sep = min_sep.min(r.min_separation);
+        for rep in &r.reports {
+            match rep.safety {
+                Some(Safety::Filtered(_)) => filtered += 1,
+                Some(Safety::Fallback) => fallbacks += 1,
+                _ => {}
+            }
+        }
         bar.inc(1);
     }
     let step_seconds = started.elapsed().as_secs_f64();
@@ -65,6 +75,9 @@ pub fn simulate(
         started.elapsed().as_secs_f64(),
     );
     summary.step_seconds = step_seconds;
+    summary.min_separation = min_sep.min(coverage::physics::min_separation(&f.positions));
+    summary.barrier_interventions = filtered;
+    summary.barrier_fallbacks = fallbacks;
     if let Some((e, c)) = writer.rmse() {
         summary.estimate_rmse = Some(e);
         summary.central_rmse = Some(c);

@@ -18,6 +18,17 @@ pub fn single_integrator(p: Vec2, u: Vec2, dt: f64, arena: &Arena) -> Vec2 {
     arena.clamp(p + dt * u)
 }
 
+/// The smallest pairwise distance among `points` (infinite for fewer than two).
+pub fn min_separation(points: &[Vec2]) -> f64 {
+    let mut best = f64::INFINITY;
+    for (k, a) in points.iter().enumerate() {
+        for b in &points[k + 1..] {
+            best = best.min((a - b).norm());
+        }
+    }
+    best
+}
+
 /// The robots' motion model.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Dynamics {
@@ -186,14 +197,7 @@ impl World {
 
     /// The smallest distance between two robots' coverage points.
     pub fn min_separation(&self) -> f64 {
-        let p = self.points();
-        let mut best = f64::INFINITY;
-        for (k, a) in p.iter().enumerate() {
-            for b in &p[k + 1..] {
-                best = best.min((a - b).norm());
-            }
-        }
-        best
+        min_separation(&self.points())
     }
 }
 
@@ -249,6 +253,69 @@ mod tests {
             a.own_pose(5, 0).point,
             a.points()[0],
             "localisation noise applies"
+        );
+    }
+
+    /// Two unicycles driven straight at each other's start: the barrier certificates
+    /// keep them at least the safety radius apart (less a stated 5 mm tolerance for
+    /// the discrete step and the projection); without them they pass within 5 cm.
+    #[test]
+    fn barrier_certificates_keep_swapping_unicycles_apart() {
+        use crate::barrier::{BarrierParams, constraints, filter};
+        let dynamics = Dynamics::Unicycle {
+            projection: 0.05,
+            actuator_noise: 0.0,
+            localisation_noise: 0.0,
+        };
+        let starts = [Vec2::new(-0.6, 0.01), Vec2::new(0.6, -0.01)];
+        let closest = |safe: bool| {
+            let mut w = World::new(
+                dynamics,
+                Arena::ROBOTARIUM,
+                0.033,
+                0,
+                &starts,
+                &[0.0, std::f64::consts::PI],
+            );
+            let mut closest = f64::INFINITY;
+            for step in 0..600 {
+                let pts = w.points();
+                let cmds: Vec<Option<Command>> = (0..2)
+                    .map(|i| {
+                        let own = w.own_pose(step, i);
+                        let goal = starts[1 - i];
+                        let mut u = (goal - own.point) * 0.5;
+                        if u.norm() > 0.2 {
+                            u *= 0.2 / u.norm();
+                        }
+                        if safe {
+                            let cons = constraints(
+                                own.point,
+                                &[pts[1 - i]],
+                                &Arena::ROBOTARIUM,
+                                &BarrierParams::default(),
+                            );
+                            u = filter(u, &cons).velocity();
+                        }
+                        Some(Command {
+                            velocity: u,
+                            unicycle: Some(unicycle::si_to_uni(u, own.heading, 0.05)),
+                        })
+                    })
+                    .collect();
+                w.apply(step, &cmds);
+                closest = closest.min(w.min_separation());
+            }
+            closest
+        };
+        let (with, without) = (closest(true), closest(false));
+        assert!(
+            with >= 0.17 - 0.005,
+            "closest approach with barriers {with}"
+        );
+        assert!(
+            without < 0.05,
+            "closest approach without barriers {without}"
         );
     }
 
