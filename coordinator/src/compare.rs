@@ -124,8 +124,8 @@ pub fn read_cost_series(path: &Path) -> Result<Vec<(f64, f64)>> {
     let mut r =
         csv::Reader::from_path(path).with_context(|| format!("cannot read {}", path.display()))?;
     let mut out = Vec::new();
-    for row in r.deserialize::<(usize, f64, f64, f64, f64)>() {
-        let (_, t, c, _, _) = row.with_context(|| format!("bad row in {}", path.display()))?;
+    for row in r.deserialize::<(usize, f64, f64, f64, f64, Option<f64>)>() {
+        let (_, t, c, _, _, _) = row.with_context(|| format!("bad row in {}", path.display()))?;
         out.push((t, c));
     }
     Ok(out)

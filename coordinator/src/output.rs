@@ -5,6 +5,7 @@
 
 use anyhow::{Context, Result};
 use coverage::agent::AgentReport;
+use coverage::barrier::Safety;
 use coverage::engine::RunTotals;
 use coverage::geom::Vec2;
 use serde::Serialize;
@@ -29,10 +30,17 @@ pub struct AgentRow {
     pub cell_certain: bool,
     /// Agents whose state the agent used.
     pub heard: usize,
+    /// The barrier certificates changed the command.
+    pub barrier_filtered: bool,
+    /// The barrier constraints conflicted: the robot was stopped.
+    pub barrier_fallback: bool,
+    /// `|estimate - truth|` of the agent's consensus filter, if it runs one.
+    pub estimate_error: Option<f64>,
 }
 
 impl AgentRow {
-    pub fn from_report(r: &AgentReport) -> AgentRow {
+    /// The row of an engine report; `target` is the true target position.
+    pub fn from_report(r: &AgentReport, target: Vec2) -> AgentRow {
         let i = &r.integrals;
         AgentRow {
             id: r.id,
@@ -47,6 +55,9 @@ impl AgentRow {
             quadrature_error: i.area_error.max(i.edge_error),
             cell_certain: r.cell_certain,
             heard: r.heard,
+            barrier_filtered: matches!(r.safety, Some(Safety::Filtered(_))),
+            barrier_fallback: matches!(r.safety, Some(Safety::Fallback)),
+            estimate_error: r.estimate.map(|e| (e.position() - target).norm()),
         }
     }
 }
@@ -71,6 +82,9 @@ struct AgentCsv {
     heard: usize,
     cell_certain: bool,
     quadrature_error: f64,
+    barrier_filtered: bool,
+    barrier_fallback: bool,
+    estimate_error: Option<f64>,
 }
 
 /// The streaming CSV writers of one run.
@@ -112,7 +126,14 @@ impl RunWriter {
             costs: writer(
                 dir,
                 "costs.csv",
-                &["step", "t", "cost", "target_x", "target_y"],
+                &[
+                    "step",
+                    "t",
+                    "cost",
+                    "target_x",
+                    "target_y",
+                    "min_separation",
+                ],
             )?,
             trajectories: writer(dir, "trajectories.csv", &["step", "agent", "x", "y"])?,
             agents: writer(
@@ -136,6 +157,9 @@ impl RunWriter {
                     "heard",
                     "cell_certain",
                     "quadrature_error",
+                    "barrier_filtered",
+                    "barrier_fallback",
+                    "estimate_error",
                 ],
             )?,
             series: Vec::new(),
@@ -206,8 +230,17 @@ impl RunWriter {
         positions: &[(usize, Vec2)],
         rows: &[AgentRow],
     ) -> Result<()> {
+        let points: Vec<Vec2> = positions.iter().map(|&(_, p)| p).collect();
+        let closest = coverage::physics::min_separation(&points);
         self.costs
-            .serialize((step, t, cost, target.x, target.y))
+            .serialize((
+                step,
+                t,
+                cost,
+                target.x,
+                target.y,
+                closest.is_finite().then_some(closest),
+            ))
             .context("cannot write costs.csv")?;
         for &(id, p) in positions {
             self.trajectories
@@ -234,6 +267,9 @@ impl RunWriter {
                     heard: r.heard,
                     cell_certain: r.cell_certain,
                     quadrature_error: r.quadrature_error,
+                    barrier_filtered: r.barrier_filtered,
+                    barrier_fallback: r.barrier_fallback,
+                    estimate_error: r.estimate_error,
                 })
                 .context("cannot write agents.csv")?;
         }

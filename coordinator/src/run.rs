@@ -291,5 +291,8 @@ fn row(i: usize, c: &CommandMsg) -> AgentRow {
         quadrature_error: c.quadrature_error,
         cell_certain: c.flags & FLAG_CELL_CERTAIN != 0,
         heard: c.heard as usize,
+        barrier_filtered: c.flags & FLAG_BARRIER_FILTERED != 0,
+        barrier_fallback: c.flags & FLAG_BARRIER_FALLBACK != 0,
+        estimate_error: None,
     }
 }

@@ -44,7 +44,11 @@ pub fn simulate(
             .step()
             .with_context(|| format!("{} with {controller}", scenario.name))?;
         let positions: Vec<_> = r.positions.iter().copied().enumerate().collect();
-        let rows: Vec<AgentRow> = r.reports.iter().map(AgentRow::from_report).collect();
+        let rows: Vec<AgentRow> = r
+            .reports
+            .iter()
+            .map(|a| AgentRow::from_report(a, r.target))
+            .collect();
         writer.write_step(r.step, r.t, r.cost, r.target, &positions, &rows)?;
         if let Some(e) = &r.estimation {
             writer.write_estimation(r.step, r.t, e)?;

@@ -6,6 +6,8 @@
 //!   are computed beforehand.
 //! - `step::all_agents`: the same step for every agent of the swarm, TVD-D1's round
 //!   included.
+//! - `added::consensus_filter`, `added::barrier_qp`: what the Kalman consensus
+//!   update and the barrier-certificate QP add to one agent's step at N = 4 and 64.
 //! - `ideal_run`: the paper's ideal study (4 agents, lemniscate target, 1500 steps)
 //!   run in process by [`Engine`], true cost included.
 //!
@@ -112,6 +114,77 @@ mod step {
             (0..N)
                 .map(|i| swarm.command(controller, i, &ints[i], &w))
                 .collect::<Vec<_>>()
+        });
+    }
+}
+
+/// What the consensus filter and the barrier QP add to one agent's step, for the
+/// agent with the most Voronoi neighbours (the filter fuses their information; the
+/// barrier takes one constraint per agent heard, here every other agent).
+mod added {
+    use super::*;
+    use coverage::barrier::{BarrierParams, constraints, filter};
+    use coverage::geom::Mat2;
+    use coverage::kcf::{CvModel, KcfState, Mat4, Measurement, Vec4};
+
+    const MODEL: CvModel = CvModel {
+        dt: 0.033,
+        accel_noise: 0.01,
+    };
+
+    fn busiest(swarm: &Swarm, n: usize) -> (usize, Vec<usize>) {
+        (0..n)
+            .map(|i| {
+                let (id, p) = swarm.sites[i];
+                (
+                    i,
+                    Cell::build(id, p, &swarm.sites, &swarm.arena)
+                        .unwrap()
+                        .neighbours(),
+                )
+            })
+            .max_by_key(|(_, nb)| nb.len())
+            .unwrap()
+    }
+
+    #[divan::bench(consts = [4, 64])]
+    fn consensus_filter<const N: usize>(bencher: Bencher) {
+        let swarm = Swarm::new(N);
+        let (_, neighbours) = busiest(&swarm, N);
+        let prior = KcfState::new(Vec4::new(1.0, 0.1, 0.0, 0.0), Mat4::identity() * 0.1);
+        let z = Measurement {
+            z: Vec2::new(1.2, 0.0),
+            r: Mat2::identity() * 4e-4,
+        };
+        let infos: Vec<_> = neighbours.iter().map(|_| prior.info(Some(&z))).collect();
+        bencher.bench(|| {
+            let mut kcf = black_box(&prior).clone();
+            let own = kcf.info(Some(&z));
+            kcf.update(&own, black_box(&infos), 0.5, &MODEL).unwrap()
+        });
+    }
+
+    #[divan::bench(consts = [4, 64])]
+    fn barrier_qp<const N: usize>(bencher: Bencher) {
+        let swarm = Swarm::new(N);
+        let (i, _) = busiest(&swarm, N);
+        let p = swarm.sites[i].1;
+        let others: Vec<Vec2> = swarm
+            .sites
+            .iter()
+            .filter(|&&(j, _)| j != i)
+            .map(|&(_, q)| q)
+            .collect();
+        let params = BarrierParams::default();
+        // Heading straight at the nearest agent, so the filter has work to do.
+        let nearest = others
+            .iter()
+            .min_by(|a, b| (*a - p).norm().total_cmp(&(*b - p).norm()))
+            .unwrap();
+        let u_hat = (nearest - p).normalize() * 0.2;
+        bencher.bench(|| {
+            let cons = constraints(black_box(p), black_box(&others), &swarm.arena, &params);
+            filter(u_hat, &cons)
         });
     }
 }

@@ -94,7 +94,25 @@ pub fn constraints(
 }
 
 /// Solves `min |u - u_hat|^2 s.t. a_k . u <= b_k` exactly.
+///
+/// When `u = 0` is feasible (every `b_k >= 0`, i.e. nobody inside the safety radius)
+/// the optimum is within `|u_hat|` of `u_hat`, so `|u*| <= 2 |u_hat|`, and a constraint
+/// with `2 |a_k| |u_hat| < b_k` cannot be active there: it is dropped before the
+/// enumeration, which leaves the optimum unchanged (the problem is convex) and keeps
+/// the work to the few agents close enough to matter.
 pub fn filter(u_hat: Vec2, cons: &[Constraint]) -> Safety {
+    let reach = 2.0 * u_hat.norm();
+    let pruned: Vec<Constraint>;
+    let cons = if cons.iter().all(|c| c.b >= 0.0) {
+        pruned = cons
+            .iter()
+            .copied()
+            .filter(|c| c.a.norm() * reach >= c.b)
+            .collect();
+        &pruned[..]
+    } else {
+        cons
+    };
     let scale = 1.0 + u_hat.norm();
     let feasible = |u: Vec2| {
         cons.iter()
