@@ -61,30 +61,8 @@ fn run_reproduces_simulate_bit_for_bit_for_every_controller() {
     for controller in ["lloyd", "tvd-cortes", "tvd-d1", "tvd-d2"] {
         let sim = tmp.path().join(format!("sim-{controller}"));
         let dist = tmp.path().join(format!("run-{controller}"));
-        ok(&coordinator(
-            &[
-                "simulate",
-                s.to_str().unwrap(),
-                "--controller",
-                controller,
-                "--out",
-                sim.to_str().unwrap(),
-            ],
-            "",
-            DEADLINE,
-        ));
-        ok(&coordinator(
-            &[
-                "run",
-                s.to_str().unwrap(),
-                "--controller",
-                controller,
-                "--out",
-                dist.to_str().unwrap(),
-            ],
-            "",
-            DEADLINE,
-        ));
+        coordinator_ok("simulate", &s, Some(controller), &sim);
+        coordinator_ok("run", &s, Some(controller), &dist);
         if let Some(d) = first_difference(&sim, &dist) {
             panic!("{controller}: first difference {d}");
         }
@@ -120,21 +98,8 @@ fn noisy_unicycles_with_barriers_run_the_same_distributed() {
     let tmp = tempfile::tempdir().unwrap();
     let s = scenario_copy(tmp.path(), "paper-4.toml", 150, None);
     let (sim, dist) = (tmp.path().join("sim"), tmp.path().join("run"));
-    ok(&coordinator(
-        &[
-            "simulate",
-            s.to_str().unwrap(),
-            "--out",
-            sim.to_str().unwrap(),
-        ],
-        "",
-        DEADLINE,
-    ));
-    ok(&coordinator(
-        &["run", s.to_str().unwrap(), "--out", dist.to_str().unwrap()],
-        "",
-        DEADLINE,
-    ));
+    coordinator_ok("simulate", &s, None, &sim);
+    coordinator_ok("run", &s, None, &dist);
     assert_eq!(first_difference(&sim, &dist), None);
     let (a, b) = (
         read_json(&sim.join("summary.json")),
@@ -184,28 +149,8 @@ fn two_concurrent_runs_do_not_see_each_other() {
     assert_ne!(run_name(&a), run_name(&b));
     // Each equals its own reference run, so neither heard the other.
     let (sa, sb) = (tmp.path().join("sa"), tmp.path().join("sb"));
-    ok(&coordinator(
-        &[
-            "simulate",
-            s.to_str().unwrap(),
-            "--out",
-            sa.to_str().unwrap(),
-        ],
-        "",
-        DEADLINE,
-    ));
-    ok(&coordinator(
-        &[
-            "simulate",
-            t.to_str().unwrap(),
-            "--controller",
-            "lloyd",
-            "--out",
-            sb.to_str().unwrap(),
-        ],
-        "",
-        DEADLINE,
-    ));
+    coordinator_ok("simulate", &s, None, &sa);
+    coordinator_ok("simulate", &t, Some("lloyd"), &sb);
     assert_eq!(first_difference(&a, &sa), None);
     assert_eq!(first_difference(&b, &sb), None);
     assert!(leftovers(&run_name(&a)).is_empty() && leftovers(&run_name(&b)).is_empty());
@@ -287,25 +232,12 @@ fn sixty_four_agent_processes_on_two_cores() {
         Some("count = 64\nplacement = \"random\""),
     );
     let out = tmp.path().join("swarm");
-    ok(&coordinator(
-        &["run", s.to_str().unwrap(), "--out", out.to_str().unwrap()],
-        "",
-        DEADLINE,
-    ));
+    coordinator_ok("run", &s, None, &out);
     let (_, rows) = read_csv(&out.join("agents.csv"));
     assert_eq!(rows.len(), 64 * 15, "every agent answered every step");
     assert_eq!(agent_pids(&out).len(), 64);
     let sim = tmp.path().join("swarm-sim");
-    ok(&coordinator(
-        &[
-            "simulate",
-            s.to_str().unwrap(),
-            "--out",
-            sim.to_str().unwrap(),
-        ],
-        "",
-        DEADLINE,
-    ));
+    coordinator_ok("simulate", &s, None, &sim);
     assert_eq!(first_difference(&sim, &out), None);
     assert!(leftovers(&run_name(&out)).is_empty());
 }

@@ -20,7 +20,7 @@ use coverage::bus::{
 use coverage::controller::Controller;
 use coverage::engine::{RunTotals, true_cost};
 use coverage::geom::Vec2;
-use coverage::physics::{Command, World};
+use coverage::physics::Command;
 use coverage::runfile::RunFile;
 use coverage::scenario::Scenario;
 use std::path::{Path, PathBuf};
@@ -134,14 +134,7 @@ fn drive(
 
     let mut writer = RunWriter::create(out)?;
     let mut totals = RunTotals::default();
-    let mut world = World::new(
-        scenario.dynamics,
-        scenario.arena,
-        scenario.dt,
-        scenario.seed,
-        &scenario.starts,
-        &scenario.start_headings,
-    );
+    let mut world = scenario.world();
     let (mut min_sep, mut filtered, mut fallbacks) = (f64::INFINITY, 0usize, 0usize);
     let bar = progress(scenario.steps, &controller.to_string());
     let stepping = Instant::now();

@@ -68,11 +68,11 @@ impl Swarm {
         let u = match controller {
             Controller::Lloyd => controller::lloyd(p, ints, GAIN),
             Controller::TvdCortes => controller::tvd_cortes(p, ints, GAIN),
-            Controller::TvdD(1) => {
+            // The paper's TVD-D1: one neighbour round (the benches run Controller::PAPER).
+            Controller::TvdD(_) | Controller::TvdCentral => {
                 let w_i = controller::tvd_w(p, ints, GAIN);
                 controller::tvd_round(i, w_i, w_i, ints, |j| w.get(j).copied())
             }
-            other => unimplemented!("{other} is not benchmarked"),
         };
         controller::normalise(u, V_MAX)
     }

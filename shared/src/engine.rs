@@ -206,14 +206,7 @@ impl Engine {
             agents: (0..scenario.agents())
                 .map(|i| AgentCore::new(i, config.clone()))
                 .collect(),
-            world: World::new(
-                scenario.dynamics,
-                scenario.arena,
-                scenario.dt,
-                scenario.seed,
-                &scenario.starts,
-                &scenario.start_headings,
-            ),
+            world: scenario.world(),
             step: 0,
             central: match &scenario.estimation {
                 Estimation::Consensus(c) => Some(CentralKf::new(c.prior_mean, c.prior_cov)),

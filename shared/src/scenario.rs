@@ -280,6 +280,18 @@ impl Scenario {
         validate(raw, file)
     }
 
+    /// The physics side at the start of the run: every robot at its start.
+    pub fn world(&self) -> crate::physics::World {
+        crate::physics::World::new(
+            self.dynamics,
+            self.arena,
+            self.dt,
+            self.seed,
+            &self.starts,
+            &self.start_headings,
+        )
+    }
+
     /// Number of agents.
     pub fn agents(&self) -> usize {
         self.starts.len()

@@ -193,3 +193,19 @@ pub fn agent_pids(run_dir: &Path) -> Vec<u32> {
         .map(|a| a["pid"].as_u64().expect("pid") as u32)
         .collect()
 }
+
+/// `coordinator SUBCOMMAND SCENARIO [--controller C] --out OUT`, which must succeed.
+pub fn coordinator_ok(subcommand: &str, scenario: &Path, controller: Option<&str>, out: &Path) {
+    let mut args = vec![subcommand, scenario.to_str().expect("utf-8 path")];
+    if let Some(c) = controller {
+        args.extend(["--controller", c]);
+    }
+    args.extend(["--out", out.to_str().expect("utf-8 path")]);
+    let o = coordinator(&args, "", Duration::from_secs(300));
+    assert!(
+        o.status.success(),
+        "coordinator {args:?}\nstdout: {}\nstderr: {}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
