@@ -110,6 +110,34 @@ fn noisy_unicycles_with_barriers_run_the_same_distributed() {
 }
 
 #[test]
+fn the_consensus_filter_runs_the_same_distributed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(scenario("kcf-blackout.toml"))
+        .unwrap()
+        .replace("steps = 1500", "steps = 160")
+        .replace("blackouts = [[500, 900]]", "blackouts = [[60, 120]]");
+    let s = tmp.path().join("kcf.toml");
+    std::fs::write(&s, text).unwrap();
+    let (sim, dist) = (tmp.path().join("sim"), tmp.path().join("run"));
+    coordinator_ok("simulate", &s, None, &sim);
+    coordinator_ok("run", &s, None, &dist);
+    assert_eq!(first_difference(&sim, &dist), None);
+    for file in ["agents.csv", "estimation.csv", "costs.csv"] {
+        assert_eq!(
+            read_csv(&sim.join(file)),
+            read_csv(&dist.join(file)),
+            "{file}"
+        );
+    }
+    let (a, b) = (
+        read_json(&sim.join("summary.json")),
+        read_json(&dist.join("summary.json")),
+    );
+    assert_eq!(a["estimate_rmse"], b["estimate_rmse"]);
+    assert_eq!(a["central_rmse"], b["central_rmse"]);
+}
+
+#[test]
 fn the_central_law_is_refused_by_run() {
     let o = coordinator(
         &[

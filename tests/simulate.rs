@@ -187,7 +187,7 @@ fn inspect_reads_stdin_and_prints_the_schema() {
 }
 
 #[test]
-fn consensus_estimation_writes_its_errors_and_run_refuses_it_for_now() {
+fn consensus_estimation_writes_its_errors() {
     let tmp = tempfile::tempdir().unwrap();
     let s = short_copy(tmp.path(), "kcf-tracking.toml", 150);
     let out = tmp.path().join("kcf");
@@ -223,21 +223,6 @@ fn consensus_estimation_writes_its_errors_and_run_refuses_it_for_now() {
     );
     assert!(e > 0.0 && c > 0.0 && e < 3.0 * c, "{e} vs {c}");
     assert!(out.join("estimation.svg").exists());
-    let o = coordinator(
-        &[
-            "run",
-            s.to_str().unwrap(),
-            "--out",
-            tmp.path().join("r").to_str().unwrap(),
-        ],
-        "",
-        DEADLINE,
-    );
-    assert!(!o.status.success());
-    assert!(
-        String::from_utf8_lossy(&o.stderr)
-            .contains("consensus estimation runs in `coordinator simulate`")
-    );
 }
 
 #[test]

@@ -11,12 +11,13 @@ use coverage::agent::{AgentCore, Reading, RoundMsg, StateMsg};
 use coverage::barrier::Safety;
 use coverage::bus::{
     AgentBus, BusError, CMD_COMMAND, CMD_READY, CommandMsg, FLAG_BARRIER_FALLBACK,
-    FLAG_BARRIER_FILTERED, FLAG_CELL_CERTAIN, FLAG_CONVERGED, FLAG_UNICYCLE, PEER_ROUND,
-    PEER_STATE, PeerMsg, RunBus, TickEvent, clean_up_run,
+    FLAG_BARRIER_FILTERED, FLAG_CELL_CERTAIN, FLAG_CONVERGED, FLAG_ESTIMATE, FLAG_UNICYCLE,
+    PEER_ROUND, PEER_STATE, PeerMsg, READING_NONE, READING_SENSOR, RunBus, TickEvent, clean_up_run,
 };
 use coverage::controller::Controller;
 use coverage::engine::agent_config;
 use coverage::geom::{Mat2, Vec2};
+use coverage::kcf::{FilterInfo, Measurement};
 use coverage::physics::OwnPose;
 use coverage::runfile::RunFile;
 use coverage::scenario::Scenario;
@@ -126,14 +127,25 @@ fn step(
         heading: tick.pose[2],
     };
     let alive = |j: usize| tick.is_alive(j);
+    let reading = match tick.reading {
+        READING_SENSOR => Reading::Sensor(Some(Measurement {
+            z: Vec2::new(tick.z[0], tick.z[1]),
+            r: Mat2::new(tick.r[0], tick.r[1], tick.r[2], tick.r[3]),
+        })),
+        READING_NONE => Reading::Sensor(None),
+        _ => Reading::Told(belief(tick)),
+    };
     let state = core
-        .begin_step(own, &Reading::Told(belief(tick)))
+        .begin_step(own, &reading)
         .map_err(|e| BusError::Ipc(format!("agent step: {e}")))?;
     bus.send_peer(PeerMsg {
         header: bus.header(n),
         kind: PEER_STATE,
         round: 0,
         value: [state.position.x, state.position.y],
+        has_filter: u32::from(state.filter.is_some()),
+        filter: state.filter.map_or([0.0; 24], |f| f.to_array()),
+        ..Default::default()
     })?;
     let heard = bus.collect_peers(
         n,
@@ -149,7 +161,7 @@ fn step(
         .map(|m| StateMsg {
             sender: m.header.sender as usize,
             position: Vec2::new(m.value[0], m.value[1]),
-            filter: None,
+            filter: (m.has_filter != 0).then(|| FilterInfo::from_array(&m.filter)),
         })
         .collect();
     let mut next = core
@@ -161,6 +173,7 @@ fn step(
             kind: PEER_ROUND,
             round: m.round,
             value: [m.value.x, m.value.y],
+            ..Default::default()
         })?;
         let heard = bus.collect_peers(
             n,
@@ -205,6 +218,12 @@ fn step(
         _ => {}
     }
     let wheels = command.unicycle.map_or([0.0; 2], |(v, w)| [v, w]);
+    if report.estimate.is_some() {
+        flags |= FLAG_ESTIMATE;
+    }
+    let estimate = report
+        .estimate
+        .map_or([0.0; 2], |e| [e.position().x, e.position().y]);
     bus.send_command(CommandMsg {
         header: bus.header(n),
         kind: CMD_COMMAND,
@@ -222,5 +241,6 @@ fn step(
         mass_rate: i.mass_rate,
         centroid_rate: [i.centroid_rate.x, i.centroid_rate.y],
         quadrature_error: i.area_error.max(i.edge_error),
+        estimate,
     })
 }

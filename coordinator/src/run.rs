@@ -9,16 +9,17 @@
 
 use crate::fleet::{Fleet, agent_binary};
 use crate::output::{AgentRow, RunWriter, Summary, write_json_atomically};
-use crate::simulate::{plot_cost, progress};
+use crate::simulate::{finish_estimation, plot_cost, progress};
 use anyhow::{Context, Result, bail};
-use coverage::agent::Estimation;
+use coverage::agent::Reading;
 use coverage::bus::{
     BusError, CMD_COMMAND, CMD_READY, CommandMsg, CoordinatorBus, FLAG_BARRIER_FALLBACK,
-    FLAG_BARRIER_FILTERED, FLAG_CELL_CERTAIN, FLAG_UNICYCLE, MAX_BUS_AGENTS, RunBus, TICK_STEP,
-    TICK_STOP, TickMsg, clean_up_run,
+    FLAG_BARRIER_FILTERED, FLAG_CELL_CERTAIN, FLAG_ESTIMATE, FLAG_UNICYCLE, MAX_BUS_AGENTS,
+    READING_NONE, READING_SENSOR, READING_TOLD, RunBus, TICK_STEP, TICK_STOP, TickMsg,
+    clean_up_run,
 };
 use coverage::controller::Controller;
-use coverage::engine::{RunTotals, true_cost};
+use coverage::engine::{CentralReference, EstimationRecord, RunTotals, readings, true_cost};
 use coverage::geom::Vec2;
 use coverage::physics::Command;
 use coverage::runfile::RunFile;
@@ -56,12 +57,6 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
     if controller == Controller::TvdCentral {
         bail!(
             "tvd-central needs every agent's Jacobian at once; it is a centralised reference: use `coordinator simulate`"
-        );
-    }
-    if matches!(scenario.estimation, Estimation::Consensus(_)) {
-        bail!(
-            "{}: consensus estimation runs in `coordinator simulate` so far; the agent processes do not yet carry the filter's messages",
-            scenario.name
         );
     }
     let n = scenario.agents();
@@ -135,6 +130,7 @@ fn drive(
     let mut writer = RunWriter::create(out)?;
     let mut totals = RunTotals::default();
     let mut world = scenario.world();
+    let mut central = CentralReference::for_scenario(scenario);
     let (mut min_sep, mut filtered, mut fallbacks) = (f64::INFINITY, 0usize, 0usize);
     let bar = progress(scenario.steps, &controller.to_string());
     let stepping = Instant::now();
@@ -143,19 +139,35 @@ fn drive(
             let t = scenario.time(step);
             let positions = world.points();
             let cost = true_cost(scenario, step, &positions)?;
-            let told = scenario.target.told(t, &scenario.told);
+            let readings = readings(scenario, step, &positions);
+            let central_estimate = central
+                .as_mut()
+                .map(|c| c.update(&readings))
+                .transpose()
+                .with_context(|| format!("step {step}: centralised Kalman filter"))?;
             let header = bus.header(step as u64);
-            for i in 0..n {
+            for (i, reading) in readings.iter().enumerate() {
                 let own = world.own_pose(step, i);
                 let mut msg = TickMsg {
                     t,
                     pose: [own.point.x, own.point.y, own.heading],
-                    target: [told.position.x, told.position.y],
-                    target_velocity: [told.velocity.x, told.velocity.y],
-                    cov: matrix(told.cov),
-                    cov_rate: matrix(told.cov_rate),
                     ..TickMsg::new(header, TICK_STEP, n as u32)
                 };
+                match reading {
+                    Reading::Told(told) => {
+                        msg.reading = READING_TOLD;
+                        msg.target = [told.position.x, told.position.y];
+                        msg.target_velocity = [told.velocity.x, told.velocity.y];
+                        msg.cov = matrix(told.cov);
+                        msg.cov_rate = matrix(told.cov_rate);
+                    }
+                    Reading::Sensor(Some(m)) => {
+                        msg.reading = READING_SENSOR;
+                        msg.z = [m.z.x, m.z.y];
+                        msg.r = matrix(m.r);
+                    }
+                    Reading::Sensor(None) => msg.reading = READING_NONE,
+                }
                 for j in 0..n {
                     msg.set_alive(j);
                 }
@@ -178,7 +190,7 @@ fn drive(
                             unicycle: (c.flags & FLAG_UNICYCLE != 0)
                                 .then_some((c.wheels[0], c.wheels[1])),
                         });
-                        rows.push(row(i, c));
+                        rows.push(row(i, c, scenario.target.truth(t).position));
                         filtered += usize::from(c.flags & FLAG_BARRIER_FILTERED != 0);
                         fallbacks += usize::from(c.flags & FLAG_BARRIER_FALLBACK != 0);
                     }
@@ -188,6 +200,20 @@ fn drive(
                         opts.deadline
                     ),
                 }
+            }
+            if let Some(c) = central_estimate {
+                let estimates: Vec<Vec2> = commands
+                    .iter()
+                    .flatten()
+                    .filter(|m| m.flags & FLAG_ESTIMATE != 0)
+                    .map(|m| Vec2::new(m.estimate[0], m.estimate[1]))
+                    .collect();
+                let record = EstimationRecord::from_estimates(
+                    scenario.target.truth(t).position,
+                    &estimates,
+                    c,
+                );
+                writer.write_estimation(step, t, &record)?;
             }
             let indexed: Vec<_> = positions.iter().copied().enumerate().collect();
             writer.write_step(
@@ -253,6 +279,13 @@ fn drive(
     summary.min_separation = min_sep.min(world.min_separation());
     summary.barrier_interventions = filtered;
     summary.barrier_fallbacks = fallbacks;
+    finish_estimation(
+        out,
+        &scenario.name,
+        &controller.to_string(),
+        &writer,
+        &mut summary,
+    )?;
     summary.steps = scenario.steps;
     write_json_atomically(&out.join("summary.json"), &summary)?;
     plot_cost(out, &scenario.name, &controller.to_string(), &writer.series)?;
@@ -269,7 +302,7 @@ fn drive(
     Ok(summary)
 }
 
-fn row(i: usize, c: &CommandMsg) -> AgentRow {
+fn row(i: usize, c: &CommandMsg, target: Vec2) -> AgentRow {
     let v = |a: [f64; 2]| Vec2::new(a[0], a[1]);
     AgentRow {
         id: i,
@@ -286,6 +319,6 @@ fn row(i: usize, c: &CommandMsg) -> AgentRow {
         heard: c.heard as usize,
         barrier_filtered: c.flags & FLAG_BARRIER_FILTERED != 0,
         barrier_fallback: c.flags & FLAG_BARRIER_FALLBACK != 0,
-        estimate_error: None,
+        estimate_error: (c.flags & FLAG_ESTIMATE != 0).then(|| (v(c.estimate) - target).norm()),
     }
 }

@@ -82,31 +82,50 @@ pub fn simulate(
     summary.min_separation = min_sep.min(coverage::physics::min_separation(&f.positions));
     summary.barrier_interventions = filtered;
     summary.barrier_fallbacks = fallbacks;
+    finish_estimation(
+        out,
+        &scenario.name,
+        &controller.to_string(),
+        &writer,
+        &mut summary,
+    )?;
+    write_json_atomically(&out.join("summary.json"), &summary)?;
+    plot_cost(out, &scenario.name, &controller.to_string(), &writer.series)?;
+    Ok(summary)
+}
+
+/// `estimation.svg`: the consensus filter's mean error and the centralised filter's
+/// over time, when the run had estimates; and the summary's RMSEs.
+pub fn finish_estimation(
+    out: &Path,
+    scenario: &str,
+    controller: &str,
+    writer: &RunWriter,
+    summary: &mut Summary,
+) -> Result<()> {
     if let Some((e, c)) = writer.rmse() {
         summary.estimate_rmse = Some(e);
         summary.central_rmse = Some(c);
     }
-    write_json_atomically(&out.join("summary.json"), &summary)?;
-    plot_cost(out, &scenario.name, &controller.to_string(), &writer.series)?;
-    if !writer.estimate_errors.is_empty() {
-        line_plot(
-            &out.join("estimation.svg"),
-            &format!("{}: target position error, {controller}", scenario.name),
-            "t [s]",
-            "error [m]",
-            &[
-                Series {
-                    label: "consensus (mean over agents)",
-                    points: &writer.estimate_errors,
-                },
-                Series {
-                    label: "centralised Kalman filter",
-                    points: &writer.central_errors,
-                },
-            ],
-        )?;
+    if writer.estimate_errors.is_empty() {
+        return Ok(());
     }
-    Ok(summary)
+    line_plot(
+        &out.join("estimation.svg"),
+        &format!("{scenario}: target position error, {controller}"),
+        "t [s]",
+        "error [m]",
+        &[
+            Series {
+                label: "consensus (mean over agents)",
+                points: &writer.estimate_errors,
+            },
+            Series {
+                label: "centralised Kalman filter",
+                points: &writer.central_errors,
+            },
+        ],
+    )
 }
 
 /// `cost.svg`: H(t) of one run.

@@ -64,7 +64,19 @@ pub struct TickMsg {
     /// Row-major 2x2.
     pub cov: [f64; 4],
     pub cov_rate: [f64; 4],
+    /// What the agent is handed: [`READING_TOLD`] (the fields above),
+    /// [`READING_SENSOR`] (a measurement below) or [`READING_NONE`] (nothing seen).
+    pub reading: u32,
+    pub _pad: u32,
+    /// The measured target position and its noise covariance (row-major).
+    pub z: [f64; 2],
+    pub r: [f64; 4],
 }
+
+/// Tick reading kinds.
+pub const READING_TOLD: u32 = 0;
+pub const READING_SENSOR: u32 = 1;
+pub const READING_NONE: u32 = 2;
 
 impl TickMsg {
     /// A tick with no agent alive and every field zero.
@@ -80,6 +92,10 @@ impl TickMsg {
             target_velocity: [0.0; 2],
             cov: [0.0; 4],
             cov_rate: [0.0; 4],
+            reading: READING_TOLD,
+            _pad: 0,
+            z: [0.0; 2],
+            r: [0.0; 4],
         }
     }
 
@@ -99,7 +115,7 @@ pub const PEER_STATE: u32 = 0;
 pub const PEER_ROUND: u32 = 1;
 
 /// Agent to agents: its position (state round) or a TVD-Dk round value.
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
 #[type_name("coverage::bus::PeerMsg")]
 pub struct PeerMsg {
@@ -107,6 +123,25 @@ pub struct PeerMsg {
     pub kind: u32,
     pub round: u32,
     pub value: [f64; 2],
+    /// 1 when `filter` carries the sender's consensus-filter information.
+    pub has_filter: u32,
+    pub _pad: u32,
+    /// `u` (4), `U` (16, row-major) and `xbar` (4) of the state round.
+    pub filter: [f64; 24],
+}
+
+impl Default for PeerMsg {
+    fn default() -> Self {
+        PeerMsg {
+            header: Header::default(),
+            kind: 0,
+            round: 0,
+            value: [0.0; 2],
+            has_filter: 0,
+            _pad: 0,
+            filter: [0.0; 24],
+        }
+    }
 }
 
 /// Command message kinds.
@@ -122,6 +157,8 @@ pub const FLAG_UNICYCLE: u32 = 4;
 pub const FLAG_BARRIER_FILTERED: u32 = 8;
 /// The barrier constraints conflicted and the robot stops.
 pub const FLAG_BARRIER_FALLBACK: u32 = 16;
+/// `estimate` holds the agent's consensus-filter position estimate.
+pub const FLAG_ESTIMATE: u32 = 32;
 
 /// Agent to coordinator: the velocity command and what the agent computed, for logs.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
@@ -145,6 +182,8 @@ pub struct CommandMsg {
     pub mass_rate: f64,
     pub centroid_rate: [f64; 2],
     pub quadrature_error: f64,
+    /// The consensus filter's position estimate (see [`FLAG_ESTIMATE`]).
+    pub estimate: [f64; 2],
 }
 
 /// Why the bus failed.
@@ -606,7 +645,7 @@ impl AgentBus {
                     *dropped += 1;
                     continue;
                 }
-                if !m.value.iter().all(|v| v.is_finite()) {
+                if !m.value.iter().chain(&m.filter).all(|v| v.is_finite()) {
                     *dropped += 1;
                     continue;
                 }

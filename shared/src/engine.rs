@@ -72,6 +72,11 @@ impl EstimationRecord {
             .iter()
             .filter_map(|r| r.estimate.map(|e| e.position()))
             .collect();
+        Self::from_estimates(target, &est, central)
+    }
+
+    /// From the agents' position estimates and the centralised filter's.
+    pub fn from_estimates(target: Vec2, est: &[Vec2], central: Vec2) -> Self {
         let mut disagreement: f64 = 0.0;
         for (k, a) in est.iter().enumerate() {
             for b in &est[k + 1..] {
@@ -87,6 +92,40 @@ impl EstimationRecord {
 
     pub fn mean_error(&self) -> f64 {
         self.errors.iter().sum::<f64>() / self.errors.len().max(1) as f64
+    }
+}
+
+/// The centralised Kalman filter fed every agent's measurement, the reference the
+/// consensus filter is judged against; the physics side runs it (it sees every
+/// reading), never an agent.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CentralReference {
+    kf: CentralKf,
+    model: crate::kcf::CvModel,
+}
+
+impl CentralReference {
+    /// `Some` when the scenario's agents run the consensus filter.
+    pub fn for_scenario(scenario: &Scenario) -> Option<Self> {
+        match &scenario.estimation {
+            Estimation::Consensus(c) => Some(CentralReference {
+                kf: CentralKf::new(c.prior_mean, c.prior_cov),
+                model: c.model,
+            }),
+            Estimation::Told => None,
+        }
+    }
+
+    /// Fuses this step's measurements; returns the position estimate.
+    pub fn update(&mut self, readings: &[Reading]) -> Result<Vec2, FilterError> {
+        let all: Vec<_> = readings
+            .iter()
+            .filter_map(|r| match r {
+                Reading::Sensor(m) => *m,
+                Reading::Told(_) => None,
+            })
+            .collect();
+        Ok(self.kf.update(&all, &self.model)?.position())
     }
 }
 
@@ -193,7 +232,7 @@ pub struct Engine {
     world: World,
     step: usize,
     /// The centralised Kalman filter run alongside consensus estimation.
-    central: Option<CentralKf>,
+    central: Option<CentralReference>,
 }
 
 impl Engine {
@@ -208,10 +247,7 @@ impl Engine {
                 .collect(),
             world: scenario.world(),
             step: 0,
-            central: match &scenario.estimation {
-                Estimation::Consensus(c) => Some(CentralKf::new(c.prior_mean, c.prior_cov)),
-                Estimation::Told => None,
-            },
+            central: CentralReference::for_scenario(scenario),
         }
     }
 
@@ -243,22 +279,12 @@ impl Engine {
         let cost = true_cost(&self.scenario, n, &positions)?;
         let agent_err = |source| EngineError::Agent { step: n, source };
         let readings = readings(&self.scenario, n, &positions);
-        let central = match (&mut self.central, &self.scenario.estimation) {
-            (Some(kf), Estimation::Consensus(cfg)) => {
-                let all: Vec<_> = readings
-                    .iter()
-                    .filter_map(|r| match r {
-                        Reading::Sensor(m) => *m,
-                        Reading::Told(_) => None,
-                    })
-                    .collect();
-                let post = kf
-                    .update(&all, &cfg.model)
-                    .map_err(|source| EngineError::CentralFilter { step: n, source })?;
-                Some(post.position())
-            }
-            _ => None,
-        };
+        let central = self
+            .central
+            .as_mut()
+            .map(|c| c.update(&readings))
+            .transpose()
+            .map_err(|source| EngineError::CentralFilter { step: n, source })?;
 
         let states: Vec<StateMsg> = self
             .agents

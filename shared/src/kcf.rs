@@ -72,6 +72,28 @@ pub struct FilterInfo {
 }
 
 impl FilterInfo {
+    /// `u`, `U` (row-major), `xbar`, as carried on the bus.
+    pub fn to_array(&self) -> [f64; 24] {
+        let mut out = [0.0; 24];
+        out[..4].copy_from_slice(self.u.as_slice());
+        for r in 0..4 {
+            for c in 0..4 {
+                out[4 + 4 * r + c] = self.big_u[(r, c)];
+            }
+        }
+        out[20..].copy_from_slice(self.xbar.as_slice());
+        out
+    }
+
+    /// The inverse of [`FilterInfo::to_array`].
+    pub fn from_array(a: &[f64; 24]) -> FilterInfo {
+        FilterInfo {
+            u: Vec4::from_column_slice(&a[..4]),
+            big_u: Mat4::from_fn(|r, c| a[4 + 4 * r + c]),
+            xbar: Vec4::from_column_slice(&a[20..]),
+        }
+    }
+
     /// Whether every number is finite (messages that are not are dropped).
     pub fn is_finite(&self) -> bool {
         self.u
@@ -252,6 +274,16 @@ mod tests {
             x = a * xh;
             p = a * mh * a.transpose() + MODEL.process_noise();
         }
+    }
+
+    #[test]
+    fn filter_information_round_trips_through_its_wire_form() {
+        let info = FilterInfo {
+            u: Vec4::new(1.0, 2.0, 3.0, 4.0),
+            big_u: Mat4::from_fn(|r, c| (10 * r + c) as f64),
+            xbar: Vec4::new(-1.0, -2.0, -3.0, -4.0),
+        };
+        assert_eq!(FilterInfo::from_array(&info.to_array()), info);
     }
 
     #[test]
