@@ -9,7 +9,7 @@
 
 use crate::fleet::{Fleet, agent_binary};
 use crate::output::{AgentRow, RunWriter, Summary, write_json_atomically};
-use crate::simulate::{finish_estimation, plot_cost, progress};
+use crate::simulate::{finish_run, progress};
 use anyhow::{Context, Result, bail};
 use coverage::agent::Reading;
 use coverage::bus::{
@@ -279,16 +279,14 @@ fn drive(
     summary.min_separation = min_sep.min(world.min_separation());
     summary.barrier_interventions = filtered;
     summary.barrier_fallbacks = fallbacks;
-    finish_estimation(
+    summary.steps = scenario.steps;
+    finish_run(
         out,
         &scenario.name,
         &controller.to_string(),
         &writer,
         &mut summary,
     )?;
-    summary.steps = scenario.steps;
-    write_json_atomically(&out.join("summary.json"), &summary)?;
-    plot_cost(out, &scenario.name, &controller.to_string(), &writer.series)?;
     if interrupted {
         bail!(
             "interrupted after {steps_done} of {} steps; files in {} hold every completed step",

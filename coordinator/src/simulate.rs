@@ -82,21 +82,33 @@ pub fn simulate(
     summary.min_separation = min_sep.min(coverage::physics::min_separation(&f.positions));
     summary.barrier_interventions = filtered;
     summary.barrier_fallbacks = fallbacks;
-    finish_estimation(
+    finish_run(
         out,
         &scenario.name,
         &controller.to_string(),
         &writer,
         &mut summary,
     )?;
-    write_json_atomically(&out.join("summary.json"), &summary)?;
-    plot_cost(out, &scenario.name, &controller.to_string(), &writer.series)?;
     Ok(summary)
+}
+
+/// The end of every run, in process or distributed: the estimation plot and RMSEs
+/// (when there were estimates), `summary.json` (atomically), and `cost.svg`.
+pub fn finish_run(
+    out: &Path,
+    scenario: &str,
+    controller: &str,
+    writer: &RunWriter,
+    summary: &mut Summary,
+) -> Result<()> {
+    finish_estimation(out, scenario, controller, writer, summary)?;
+    write_json_atomically(&out.join("summary.json"), summary)?;
+    plot_cost(out, scenario, controller, &writer.series)
 }
 
 /// `estimation.svg`: the consensus filter's mean error and the centralised filter's
 /// over time, when the run had estimates; and the summary's RMSEs.
-pub fn finish_estimation(
+fn finish_estimation(
     out: &Path,
     scenario: &str,
     controller: &str,
