@@ -1,7 +1,7 @@
 //! End to end: the real `coordinator` binary runs scenarios, compares controllers,
 //! inspects a configuration and refuses bad input with errors that name the field.
 
-use coverage_e2e::{coordinator, read_csv, scenario};
+use coverage_e2e::{coordinator, coordinator_ok, read_csv, scenario};
 use std::time::Duration;
 
 const DEADLINE: Duration = Duration::from_secs(120);
@@ -191,17 +191,7 @@ fn consensus_estimation_writes_its_errors() {
     let tmp = tempfile::tempdir().unwrap();
     let s = short_copy(tmp.path(), "kcf-tracking.toml", 150);
     let out = tmp.path().join("kcf");
-    let o = coordinator(
-        &[
-            "simulate",
-            s.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ],
-        "",
-        DEADLINE,
-    );
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    coordinator_ok("simulate", &s, None, &out);
     let (h, rows) = read_csv(&out.join("estimation.csv"));
     assert_eq!(
         h,
@@ -234,21 +224,7 @@ fn no_two_robots_come_closer_than_the_safety_radius_in_the_paper_scenarios() {
     ] {
         let s = short_copy(tmp.path(), &format!("{name}.toml"), 400);
         let out = tmp.path().join(name);
-        let o = coordinator(
-            &[
-                "simulate",
-                s.to_str().unwrap(),
-                "--out",
-                out.to_str().unwrap(),
-            ],
-            "",
-            DEADLINE,
-        );
-        assert!(
-            o.status.success(),
-            "{name}: {}",
-            String::from_utf8_lossy(&o.stderr)
-        );
+        coordinator_ok("simulate", &s, None, &out);
         let summary: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap())
                 .unwrap();

@@ -97,6 +97,12 @@ pub struct RunWriter {
     dir: std::path::PathBuf,
     /// Sums of squared errors for the summary's RMSEs: (agents, central, count).
     squared_errors: (f64, f64, usize),
+    /// The smallest distance between two robots over every step written.
+    pub min_separation: f64,
+    /// Rows whose command the barrier certificates changed.
+    pub barrier_interventions: usize,
+    /// Rows whose robot the barrier certificates stopped.
+    pub barrier_fallbacks: usize,
     /// `(t, H)` kept for the plot.
     pub series: Vec<(f64, f64)>,
     /// `(t, mean agent error)` kept for the estimation plot.
@@ -168,6 +174,9 @@ impl RunWriter {
             estimation: None,
             dir: dir.to_path_buf(),
             squared_errors: (0.0, 0.0, 0),
+            min_separation: f64::INFINITY,
+            barrier_interventions: 0,
+            barrier_fallbacks: 0,
         })
     }
 
@@ -232,6 +241,7 @@ impl RunWriter {
     ) -> Result<()> {
         let points: Vec<Vec2> = positions.iter().map(|&(_, p)| p).collect();
         let closest = coverage::physics::min_separation(&points);
+        self.min_separation = self.min_separation.min(closest);
         self.costs
             .serialize((
                 step,
@@ -248,6 +258,8 @@ impl RunWriter {
                 .context("cannot write trajectories.csv")?;
         }
         for r in rows {
+            self.barrier_interventions += usize::from(r.barrier_filtered);
+            self.barrier_fallbacks += usize::from(r.barrier_fallback);
             self.agents
                 .serialize(AgentCsv {
                     step,

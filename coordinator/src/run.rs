@@ -131,7 +131,6 @@ fn drive(
     let mut totals = RunTotals::default();
     let mut world = scenario.world();
     let mut central = CentralReference::for_scenario(scenario);
-    let (mut min_sep, mut filtered, mut fallbacks) = (f64::INFINITY, 0usize, 0usize);
     let bar = progress(scenario.steps, &controller.to_string());
     let stepping = Instant::now();
     let outcome = (|| -> Result<()> {
@@ -191,8 +190,6 @@ fn drive(
                                 .then_some((c.wheels[0], c.wheels[1])),
                         });
                         rows.push(row(i, c, scenario.target.truth(t).position));
-                        filtered += usize::from(c.flags & FLAG_BARRIER_FILTERED != 0);
-                        fallbacks += usize::from(c.flags & FLAG_BARRIER_FALLBACK != 0);
                     }
                     // A silent agent's robot stops where it is.
                     None => eprintln!(
@@ -225,7 +222,6 @@ fn drive(
                 &rows,
             )?;
             totals.add_step(cost, scenario.dt);
-            min_sep = min_sep.min(world.min_separation());
             world.apply(step, &applied);
             bar.inc(1);
         }
@@ -276,9 +272,6 @@ fn drive(
     );
     summary.completed_steps = steps_done;
     summary.step_seconds = step_seconds;
-    summary.min_separation = min_sep.min(world.min_separation());
-    summary.barrier_interventions = filtered;
-    summary.barrier_fallbacks = fallbacks;
     summary.steps = scenario.steps;
     finish_run(
         out,

@@ -4,7 +4,6 @@
 use crate::output::{AgentRow, RunWriter, Summary, write_json_atomically};
 use crate::plot::{Series, line_plot};
 use anyhow::{Context, Result};
-use coverage::barrier::Safety;
 use coverage::controller::Controller;
 use coverage::engine::{Engine, RunTotals};
 use coverage::scenario::Scenario;
@@ -38,7 +37,6 @@ pub fn simulate(
     let mut writer = RunWriter::create(out)?;
     let mut engine = Engine::new(scenario, controller);
     let mut totals = RunTotals::default();
-    let (mut min_sep, mut filtered, mut fallbacks) = (f64::INFINITY, 0, 0);
     while !engine.is_done() {
         let r = engine
             .step()
@@ -54,14 +52,6 @@ pub fn simulate(
             writer.write_estimation(r.step, r.t, e)?;
         }
         totals.add_step(r.cost, scenario.dt);
-        min_sep = min_sep.min(r.min_separation);
-        for rep in &r.reports {
-            match rep.safety {
-                Some(Safety::Filtered(_)) => filtered += 1,
-                Some(Safety::Fallback) => fallbacks += 1,
-                _ => {}
-            }
-        }
         bar.inc(1);
     }
     let step_seconds = started.elapsed().as_secs_f64();
@@ -79,9 +69,6 @@ pub fn simulate(
         started.elapsed().as_secs_f64(),
     );
     summary.step_seconds = step_seconds;
-    summary.min_separation = min_sep.min(coverage::physics::min_separation(&f.positions));
-    summary.barrier_interventions = filtered;
-    summary.barrier_fallbacks = fallbacks;
     finish_run(
         out,
         &scenario.name,
@@ -92,8 +79,9 @@ pub fn simulate(
     Ok(summary)
 }
 
-/// The end of every run, in process or distributed: the estimation plot and RMSEs
-/// (when there were estimates), `summary.json` (atomically), and `cost.svg`.
+/// The end of every run, in process or distributed: the safety and estimation
+/// figures the writer tallied, the estimation plot (when there were estimates),
+/// `summary.json` (atomically), and `cost.svg`.
 pub fn finish_run(
     out: &Path,
     scenario: &str,
@@ -101,6 +89,9 @@ pub fn finish_run(
     writer: &RunWriter,
     summary: &mut Summary,
 ) -> Result<()> {
+    summary.min_separation = writer.min_separation;
+    summary.barrier_interventions = writer.barrier_interventions;
+    summary.barrier_fallbacks = writer.barrier_fallbacks;
     finish_estimation(out, scenario, controller, writer, summary)?;
     write_json_atomically(&out.join("summary.json"), summary)?;
     plot_cost(out, scenario, controller, &writer.series)

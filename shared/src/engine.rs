@@ -48,8 +48,6 @@ pub struct StepRecord {
     pub target: Vec2,
     /// `p_n`, by agent id (true coverage points).
     pub positions: Vec<Vec2>,
-    /// The smallest distance between two robots at `p_n`.
-    pub min_separation: f64,
     pub reports: Vec<AgentReport>,
     /// Estimation errors, when the agents run the consensus filter.
     pub estimation: Option<EstimationRecord>,
@@ -326,7 +324,6 @@ impl Engine {
             t,
             cost,
             target,
-            min_separation: self.world.min_separation(),
             positions,
             reports,
             estimation,
