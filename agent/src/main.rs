@@ -4,7 +4,7 @@
 
 mod process;
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use clap::Parser;
 use coverage::engine::agent_config;
 use coverage::scenario::Scenario;
@@ -30,9 +30,11 @@ struct Args {
     /// This agent's id (0-based).
     #[arg(long)]
     id: usize,
-    /// Incarnation number (raised each time the agent is restarted).
-    #[arg(long, default_value_t = 0)]
-    incarnation: u32,
+    /// Incarnation number (raised each time the agent is restarted). Default: one
+    /// more than any incarnation of this id in the run's `agents.json`, so an agent
+    /// started by hand replaces a dead one.
+    #[arg(long)]
+    incarnation: Option<u32>,
     /// Set by the coordinator when it starts the agent: exit when it is gone.
     #[arg(long, hide = true)]
     spawned: bool,
@@ -63,15 +65,41 @@ fn describe(path: &std::path::Path, id: usize) -> Result<()> {
     Ok(())
 }
 
+/// One more than the newest incarnation of agent `id` in the run's `agents.json`.
+fn next_incarnation(dir: &std::path::Path, id: usize) -> Result<u32> {
+    #[derive(serde::Deserialize)]
+    struct Row {
+        id: usize,
+        incarnation: u32,
+    }
+    let path = dir.join("agents.json");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("{}: cannot read (is this a run folder?)", path.display()))?;
+    let rows: Vec<Row> = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not an agents file", path.display()))?;
+    Ok(rows
+        .iter()
+        .filter(|r| r.id == id)
+        .map(|r| r.incarnation + 1)
+        .max()
+        .unwrap_or(0))
+}
+
 fn run(args: Args) -> Result<()> {
     match (&args.run, &args.scenario) {
-        (Some(dir), _) => match process::run(dir, args.id, args.incarnation, args.spawned)? {
-            process::Exit::Stopped | process::Exit::Terminated => Ok(()),
-            process::Exit::CoordinatorGone => {
-                eprintln!("agent {}: the coordinator is gone; exiting", args.id);
-                Ok(())
+        (Some(dir), _) => {
+            let incarnation = match args.incarnation {
+                Some(k) => k,
+                None => next_incarnation(dir, args.id)?,
+            };
+            match process::run(dir, args.id, incarnation, args.spawned)? {
+                process::Exit::Stopped | process::Exit::Terminated => Ok(()),
+                process::Exit::CoordinatorGone => {
+                    eprintln!("agent {}: the coordinator is gone; exiting", args.id);
+                    Ok(())
+                }
             }
-        },
+        }
         (None, Some(path)) => describe(path, args.id),
         (None, None) => bail!("give --run DIR or --scenario FILE"),
     }

@@ -1,10 +1,12 @@
 //! One agent process in a distributed run: the transport loop around
 //! `coverage::agent::AgentCore`, the same per-agent code the reference engine steps.
 //!
-//! Per tick: wait for the coordinator's tick (own pose and reading), send the state,
-//! collect the states of the agents alive this tick, run the controller's rounds
-//! (each a send and a collect), send the command. Every wait has a deadline; the loop
-//! ends on a stop tick, on SIGINT/SIGTERM, or when the coordinator is gone.
+//! Per tick: wait for the coordinator's tick (own pose, reading, and the agents it is
+//! linked to), send the state to each linked agent, collect theirs, run the
+//! controller's rounds (each a send and a collect, skipping peers already silent this
+//! tick), then send the step's traffic report and the command. Every wait has a
+//! deadline; the loop ends on a stop tick, on SIGINT/SIGTERM, when the coordinator is
+//! gone, or when the run has moved on to a newer incarnation of this agent.
 
 use anyhow::{Context, Result};
 use coverage::agent::{AgentCore, Reading, RoundMsg, StateMsg};
@@ -52,36 +54,40 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
         agents: file.agents,
     };
     let parent = spawned.then(std::os::unix::process::parent_id);
-    let bus = AgentBus::open(&bus_id, id, incarnation, file.coordinator_node(), parent)
-        .with_context(|| format!("agent {id}: cannot join run `{}`", file.name))?;
+    let bus = AgentBus::open(
+        &bus_id,
+        id,
+        incarnation,
+        file.coordinator_node(),
+        parent,
+        scenario.arena,
+        controller.rounds(),
+    )
+    .with_context(|| format!("agent {id}: cannot join run `{}`", file.name))?;
     let round_timeout = Duration::from_millis(file.round_timeout_ms);
-    bus.send_command(CommandMsg {
-        header: bus.header(0),
-        kind: CMD_READY,
-        pid: std::process::id(),
-        ..Default::default()
-    })?;
+    bus.send_command(
+        CommandMsg {
+            header: bus.header(0),
+            kind: CMD_READY,
+            pid: std::process::id(),
+            ..Default::default()
+        },
+        &[],
+        &[],
+    )?;
     let mut last = None;
     let mut early = Vec::new();
-    let mut dropped = 0usize;
     loop {
         let tick = match bus.wait_tick(last, TICK_PATIENCE) {
             Ok(TickEvent::Step(t)) => *t,
             Ok(TickEvent::Stop) => return Ok(Exit::Stopped),
             Err(BusError::Terminated) => return Ok(Exit::Terminated),
             Err(BusError::CoordinatorGone(_)) => return Ok(gone(bus, &bus_id)),
-            Err(e) => return Err(e.into()),
+            Err(e) => return Err(e).with_context(|| format!("agent {id}")),
         };
         let n = tick.header.tick;
         last = Some(n);
-        match step(
-            &bus,
-            &mut core,
-            &tick,
-            round_timeout,
-            &mut early,
-            &mut dropped,
-        ) {
+        match step(&bus, &mut core, &tick, round_timeout, &mut early) {
             Ok(()) => {}
             Err(BusError::Terminated) => return Ok(Exit::Terminated),
             Err(BusError::CoordinatorGone(_)) => return Ok(gone(bus, &bus_id)),
@@ -119,14 +125,17 @@ fn step(
     tick: &coverage::bus::TickMsg,
     round_timeout: Duration,
     early: &mut Vec<PeerMsg>,
-    dropped: &mut usize,
 ) -> Result<(), BusError> {
     let n = tick.header.tick;
+    let me = core.id();
     let own = OwnPose {
         point: Vec2::new(tick.pose[0], tick.pose[1]),
         heading: tick.pose[2],
     };
-    let alive = |j: usize| tick.is_alive(j);
+    let linked = |j: usize| j != me && tick.is_linked(j);
+    // Whom this agent talks to this tick; a peer silent in one phase is not waited for
+    // in the later ones.
+    let mut talk: Vec<usize> = tick.linked().into_iter().filter(|&j| j != me).collect();
     let reading = match tick.reading {
         READING_SENSOR => Reading::Sensor(Some(Measurement {
             z: Vec2::new(tick.z[0], tick.z[1]),
@@ -135,10 +144,9 @@ fn step(
         READING_NONE => Reading::Sensor(None),
         _ => Reading::Told(belief(tick)),
     };
-    let state = core
-        .begin_step(own, &reading)
-        .map_err(|e| BusError::Ipc(format!("agent step: {e}")))?;
-    bus.send_peer(PeerMsg {
+    let failed = |e: coverage::agent::AgentError| BusError::Ipc(format!("agent step: {e}"));
+    let state = core.begin_step(own, &reading).map_err(failed)?;
+    let msg = PeerMsg {
         header: bus.header(n),
         kind: PEER_STATE,
         round: 0,
@@ -146,16 +154,20 @@ fn step(
         has_filter: u32::from(state.filter.is_some()),
         filter: state.filter.map_or([0.0; 24], |f| f.to_array()),
         ..Default::default()
-    })?;
+    };
+    for &j in &talk {
+        bus.send_peer(j, msg)?;
+    }
     let heard = bus.collect_peers(
         n,
         PEER_STATE,
         0,
-        &alive,
+        &talk,
+        &linked,
         Instant::now() + round_timeout,
         early,
-        dropped,
     )?;
+    talk.retain(|&j| heard.iter().any(|m| m.header.sender as usize == j));
     let states: Vec<StateMsg> = heard
         .iter()
         .map(|m| StateMsg {
@@ -164,26 +176,28 @@ fn step(
             filter: (m.has_filter != 0).then(|| FilterInfo::from_array(&m.filter)),
         })
         .collect();
-    let mut next = core
-        .receive_states(&states)
-        .map_err(|e| BusError::Ipc(format!("agent step: {e}")))?;
+    let mut next = core.receive_states(&states).map_err(failed)?;
     while let Some(m) = next {
-        bus.send_peer(PeerMsg {
+        let msg = PeerMsg {
             header: bus.header(n),
             kind: PEER_ROUND,
             round: m.round,
             value: [m.value.x, m.value.y],
             ..Default::default()
-        })?;
+        };
+        for &j in &talk {
+            bus.send_peer(j, msg)?;
+        }
         let heard = bus.collect_peers(
             n,
             PEER_ROUND,
             m.round,
-            &alive,
+            &talk,
+            &linked,
             Instant::now() + round_timeout,
             early,
-            dropped,
         )?;
+        talk.retain(|&j| heard.iter().any(|p| p.header.sender as usize == j));
         let rounds: Vec<RoundMsg> = heard
             .iter()
             .map(|p| RoundMsg {
@@ -192,13 +206,9 @@ fn step(
                 value: Vec2::new(p.value[0], p.value[1]),
             })
             .collect();
-        next = core
-            .receive_round(&rounds)
-            .map_err(|e| BusError::Ipc(format!("agent step: {e}")))?;
+        next = core.receive_round(&rounds).map_err(failed)?;
     }
-    let command = core
-        .command()
-        .map_err(|e| BusError::Ipc(format!("agent step: {e}")))?;
+    let command = core.command().map_err(failed)?;
     let report = core.report().expect("a complete step has a report");
     let i = &report.integrals;
     let d = core.dropped();
@@ -224,23 +234,32 @@ fn step(
     let estimate = report
         .estimate
         .map_or([0.0; 2], |e| [e.position().x, e.position().y]);
-    bus.send_command(CommandMsg {
-        header: bus.header(n),
-        kind: CMD_COMMAND,
-        neighbours: report.cell.neighbours().len() as u32,
-        heard: report.heard as u32,
-        flags,
-        dropped: (*dropped + d.non_finite + d.wrong_round + d.unknown_sender + d.duplicate) as u32,
-        pid: std::process::id(),
-        command: [command.velocity.x, command.velocity.y],
-        wheels,
-        u: [report.u.x, report.u.y],
-        mass: i.mass,
-        centroid: [i.centroid.x, i.centroid.y],
-        cost: i.cost,
-        mass_rate: i.mass_rate,
-        centroid_rate: [i.centroid_rate.x, i.centroid_rate.y],
-        quadrature_error: i.area_error.max(i.edge_error),
-        estimate,
-    })
+    let dropped = bus.dropped_this_step() as usize
+        + d.non_finite
+        + d.wrong_round
+        + d.unknown_sender
+        + d.duplicate;
+    bus.send_command(
+        CommandMsg {
+            header: bus.header(n),
+            kind: CMD_COMMAND,
+            neighbours: report.cell.neighbours().len() as u32,
+            heard: report.heard as u32,
+            flags,
+            dropped: dropped as u32,
+            pid: std::process::id(),
+            command: [command.velocity.x, command.velocity.y],
+            wheels,
+            u: [report.u.x, report.u.y],
+            mass: i.mass,
+            centroid: [i.centroid.x, i.centroid.y],
+            cost: i.cost,
+            mass_rate: i.mass_rate,
+            centroid_rate: [i.centroid_rate.x, i.centroid_rate.y],
+            quadrature_error: i.area_error.max(i.edge_error),
+            estimate,
+        },
+        &report.lost,
+        &report.rejoined,
+    )
 }

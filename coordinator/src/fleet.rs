@@ -1,6 +1,11 @@
-//! The agent processes a run starts, and the promise to stop them: on every way out
-//! of a run (normal end, error, Ctrl-C) each child is asked to stop, given a grace
-//! period, then killed and reaped, so no orphan is left behind.
+//! The agent processes of a run, and the promise to stop them: on every way out of a
+//! run (normal end, error, Ctrl-C) each child is asked to stop, given a grace period,
+//! then killed and reaped, so no orphan is left behind. Agents started by hand that
+//! joined the run are not children: they are known by process id, and exit on the
+//! stop tick or when the coordinator is gone.
+//!
+//! Every incarnation of every agent is kept (`agents.json` lists them all, with the
+//! steps they joined and left), so a restarted agent's predecessor is always reaped.
 
 use anyhow::{Context, Result};
 use serde::Serialize;
@@ -8,11 +13,16 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-/// One started agent.
+/// One incarnation of one agent.
 pub struct Member {
     pub id: usize,
     pub incarnation: u32,
-    pub child: Child,
+    pub pid: u32,
+    /// `None` for an agent started by hand.
+    pub child: Option<Child>,
+    pub joined: usize,
+    /// The step it left the run (killed, died, or superseded), if it has.
+    pub left: Option<usize>,
 }
 
 /// `agents.json` rows.
@@ -21,6 +31,10 @@ pub struct MemberInfo {
     pub id: usize,
     pub pid: u32,
     pub incarnation: u32,
+    /// Started by the coordinator (`false`: by hand).
+    pub spawned: bool,
+    pub joined_step: usize,
+    pub left_step: Option<usize>,
 }
 
 pub struct Fleet {
@@ -44,6 +58,12 @@ pub fn agent_binary() -> Result<PathBuf> {
     Ok(path)
 }
 
+/// Whether process `pid` exists (and is not a zombie we could reap).
+fn process_exists(pid: u32) -> bool {
+    // Safety: signal 0 only checks that the process exists and may be signalled.
+    unsafe { libc::kill(pid as libc::pid_t, 0) == 0 }
+}
+
 impl Fleet {
     pub fn new(agent_bin: PathBuf, run_dir: &Path) -> Fleet {
         Fleet {
@@ -53,13 +73,26 @@ impl Fleet {
         }
     }
 
-    /// Starts agent `id`; its stderr goes to `logs/agent-<id>.log` in the run folder.
-    pub fn spawn(&mut self, id: usize, incarnation: u32) -> Result<()> {
+    /// The current (newest) incarnation of agent `id`.
+    pub fn current(&self, id: usize) -> Option<&Member> {
+        self.members.iter().rev().find(|m| m.id == id)
+    }
+
+    fn current_mut(&mut self, id: usize) -> Option<&mut Member> {
+        self.members.iter_mut().rev().find(|m| m.id == id)
+    }
+
+    /// Starts agent `id` as incarnation `incarnation` at step `step`; its stderr goes
+    /// to `logs/agent-<id>.log` (`agent-<id>.<incarnation>.log` after a restart).
+    pub fn spawn(&mut self, id: usize, incarnation: u32, step: usize) -> Result<u32> {
         let logs = self.run_dir.join("logs");
         std::fs::create_dir_all(&logs)
             .with_context(|| format!("cannot create {}", logs.display()))?;
-        let log = std::fs::File::create(logs.join(format!("agent-{id}.log")))
-            .context("cannot create agent log")?;
+        let name = match incarnation {
+            0 => format!("agent-{id}.log"),
+            k => format!("agent-{id}.{k}.log"),
+        };
+        let log = std::fs::File::create(logs.join(name)).context("cannot create agent log")?;
         let child = Command::new(&self.agent_bin)
             .arg("--run")
             .arg(&self.run_dir)
@@ -75,12 +108,71 @@ impl Fleet {
             .stderr(log)
             .spawn()
             .with_context(|| format!("cannot start {} for agent {id}", self.agent_bin.display()))?;
+        let pid = child.id();
         self.members.push(Member {
             id,
             incarnation,
-            child,
+            pid,
+            child: Some(child),
+            joined: step,
+            left: None,
         });
-        Ok(())
+        Ok(pid)
+    }
+
+    /// Records an agent started by hand that joined at `step`.
+    pub fn adopt(&mut self, id: usize, incarnation: u32, pid: u32, step: usize) {
+        self.members.push(Member {
+            id,
+            incarnation,
+            pid,
+            child: None,
+            joined: step,
+            left: None,
+        });
+    }
+
+    /// Kills (SIGKILL) and reaps the current incarnation of `id`, marking it left at
+    /// `step`. Returns false if it had already exited.
+    pub fn kill(&mut self, id: usize, step: usize) -> bool {
+        let Some(m) = self.current_mut(id) else {
+            return false;
+        };
+        m.left.get_or_insert(step);
+        match &mut m.child {
+            Some(c) => {
+                let was_running = matches!(c.try_wait(), Ok(None));
+                let _ = c.kill();
+                let _ = c.wait();
+                was_running
+            }
+            None => {
+                let running = process_exists(m.pid);
+                // Safety: SIGKILL to the pid the agent reported; it is not our child.
+                unsafe { libc::kill(m.pid as libc::pid_t, libc::SIGKILL) };
+                running
+            }
+        }
+    }
+
+    /// Whether the current incarnation of `id` has exited; if so, how (for the log).
+    pub fn exit_status(&mut self, id: usize) -> Option<String> {
+        let m = self.current_mut(id)?;
+        match &mut m.child {
+            Some(c) => match c.try_wait() {
+                Ok(Some(status)) => Some(status.to_string()),
+                Ok(None) => None,
+                Err(e) => Some(format!("unknown ({e})")),
+            },
+            None => (!process_exists(m.pid)).then(|| "exited".to_string()),
+        }
+    }
+
+    /// Marks the current incarnation of `id` as having left at `step`.
+    pub fn mark_left(&mut self, id: usize, step: usize) {
+        if let Some(m) = self.current_mut(id) {
+            m.left.get_or_insert(step);
+        }
     }
 
     pub fn info(&self) -> Vec<MemberInfo> {
@@ -88,37 +180,57 @@ impl Fleet {
             .iter()
             .map(|m| MemberInfo {
                 id: m.id,
-                pid: m.child.id(),
+                pid: m.pid,
                 incarnation: m.incarnation,
+                spawned: m.child.is_some(),
+                joined_step: m.joined,
+                left_step: m.left,
             })
             .collect()
     }
 
-    /// Ids whose process has exited.
+    /// Ids whose current process has exited.
     pub fn exited(&mut self) -> Vec<usize> {
-        self.members
-            .iter_mut()
-            .filter_map(|m| matches!(m.child.try_wait(), Ok(Some(_))).then_some(m.id))
-            .collect()
+        let ids: Vec<usize> = self.members.iter().map(|m| m.id).collect();
+        let mut out: Vec<usize> = Vec::new();
+        for id in ids {
+            if !out.contains(&id) && self.exit_status(id).is_some() {
+                out.push(id);
+            }
+        }
+        out
     }
 
-    /// Waits up to `grace` for every agent to exit, then kills and reaps the rest.
-    /// Returns how many had to be killed.
+    /// Waits up to `grace` for every child to exit, then kills and reaps the rest;
+    /// hand-started agents still running are killed. Returns how many had to be killed.
+    /// The fleet is empty afterwards (write `agents.json` before).
     pub fn shut_down(&mut self, grace: Duration) -> usize {
         let end = Instant::now() + grace;
         let mut killed = 0;
         for m in &mut self.members {
-            loop {
-                match m.child.try_wait() {
-                    Ok(Some(_)) | Err(_) => break,
-                    Ok(None) if Instant::now() < end => {
-                        std::thread::sleep(Duration::from_millis(5))
+            match &mut m.child {
+                Some(c) => loop {
+                    match c.try_wait() {
+                        Ok(Some(_)) | Err(_) => break,
+                        Ok(None) if Instant::now() < end => {
+                            std::thread::sleep(Duration::from_millis(5))
+                        }
+                        Ok(None) => {
+                            let _ = c.kill();
+                            let _ = c.wait();
+                            killed += 1;
+                            break;
+                        }
                     }
-                    Ok(None) => {
-                        let _ = m.child.kill();
-                        let _ = m.child.wait();
+                },
+                None => {
+                    while process_exists(m.pid) && Instant::now() < end {
+                        std::thread::sleep(Duration::from_millis(5));
+                    }
+                    if process_exists(m.pid) && m.left.is_none() {
+                        // Safety: SIGKILL to a hand-started agent of this run.
+                        unsafe { libc::kill(m.pid as libc::pid_t, libc::SIGKILL) };
                         killed += 1;
-                        break;
                     }
                 }
             }

@@ -1,13 +1,17 @@
-//! The coordinator: runs scenarios (in-process reference engine for now), compares
-//! controllers, and inspects single configurations.
+//! The coordinator: runs scenarios in process (`simulate`, `compare`) or with one
+//! process per agent (`run`), acts on live runs (`kill`, `top`), reads finished ones
+//! (`traffic`, `clean`), and inspects single configurations (`inspect`).
 
 mod compare;
+mod events;
 mod fleet;
 mod inspect;
 mod output;
 mod plot;
 mod run;
 mod simulate;
+mod tools;
+mod traffic_log;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
@@ -39,6 +43,8 @@ enum Command {
         /// Output folder (default: runs/<scenario>-<controller>).
         #[arg(long)]
         out: Option<PathBuf>,
+        #[command(flatten)]
+        chaos: ChaosArgs,
     },
     /// Run every controller on one scenario and tabulate and plot H(t).
     Compare {
@@ -72,7 +78,85 @@ enum Command {
         /// How long an agent waits for its peers in one round, in milliseconds.
         #[arg(long, default_value_t = 2000)]
         round_timeout_ms: u64,
+        #[command(flatten)]
+        chaos: ChaosArgs,
     },
+    /// Ask a live run's coordinator to kill an agent (RUN: its folder or name).
+    Kill {
+        run: String,
+        #[arg(long)]
+        agent: usize,
+        /// Restart it this many steps later, with a new incarnation.
+        #[arg(long)]
+        restart_after: Option<u32>,
+    },
+    /// Per-agent message traffic of a run, from traffic.csv (RUN: its folder or name).
+    Traffic {
+        run: String,
+        /// Also print per-peer totals from traffic.json.
+        #[arg(long)]
+        peers: bool,
+    },
+    /// Live per-agent message rates of a running run (RUN: its folder or name).
+    Top {
+        run: String,
+        /// Refresh interval in milliseconds.
+        #[arg(long, default_value_t = 1000)]
+        interval_ms: u64,
+        /// Print one table after one interval and exit.
+        #[arg(long)]
+        once: bool,
+    },
+}
+
+/// Random kills on top of the scenario's faults (replacing its `[faults.chaos]`).
+#[derive(clap::Args)]
+struct ChaosArgs {
+    /// Probability that a live agent is killed at a given step.
+    #[arg(long)]
+    chaos_kill_rate: Option<f64>,
+    /// Restart a chaos-killed agent this many steps later.
+    #[arg(long, requires = "chaos_kill_rate")]
+    chaos_restart_after: Option<usize>,
+    /// Chaos never kills below this many live agents (default 1).
+    #[arg(long, requires = "chaos_kill_rate")]
+    chaos_min_alive: Option<usize>,
+    /// Seed of the chaos draws (default: the scenario's seed).
+    #[arg(long, requires = "chaos_kill_rate")]
+    chaos_seed: Option<u64>,
+}
+
+impl ChaosArgs {
+    /// The scenario text with its `[faults.chaos]` replaced as asked, re-validated so
+    /// a bad value is reported like a bad file.
+    fn apply(&self, text: &str) -> String {
+        let Some(rate) = self.chaos_kill_rate else {
+            return text.to_string();
+        };
+        let mut out = String::new();
+        let mut skipping = false;
+        for line in text.lines() {
+            let t = line.trim();
+            if t.starts_with('[') {
+                skipping = t == "[faults.chaos]";
+            }
+            if !skipping {
+                out += line;
+                out.push('\n');
+            }
+        }
+        out += &format!("\n[faults.chaos]\nkill_rate = {rate:?}\n");
+        if let Some(r) = self.chaos_restart_after {
+            out += &format!("restart_after = {r}\n");
+        }
+        if let Some(m) = self.chaos_min_alive {
+            out += &format!("min_alive = {m}\n");
+        }
+        if let Some(s) = self.chaos_seed {
+            out += &format!("seed = {s}\n");
+        }
+        out
+    }
 }
 
 /// The scenario `coordinator run` uses when given none.
@@ -110,8 +194,11 @@ fn run(cli: Cli) -> Result<()> {
             scenario,
             controller,
             out,
+            chaos,
         } => {
-            let s = load(&scenario)?;
+            let text = std::fs::read_to_string(&scenario)
+                .with_context(|| format!("{}: cannot read", scenario.display()))?;
+            let s = Scenario::parse(&chaos.apply(&text), &scenario)?;
             let c = controller.unwrap_or(s.controller);
             let out = out.unwrap_or_else(|| PathBuf::from("runs").join(format!("{}-{c}", s.name)));
             let bar = simulate::progress(s.steps, &c.to_string());
@@ -137,6 +224,7 @@ fn run(cli: Cli) -> Result<()> {
             out,
             deadline_ms,
             round_timeout_ms,
+            chaos,
         } => {
             let (text, name) = match &scenario {
                 Some(p) => (
@@ -150,6 +238,7 @@ fn run(cli: Cli) -> Result<()> {
                 Some(n) => with_agent_count(&text, n),
                 None => text,
             };
+            let text = chaos.apply(&text);
             let s = Scenario::parse(&text, &name)?;
             let opts = run::RunOptions {
                 controller,
@@ -160,6 +249,21 @@ fn run(cli: Cli) -> Result<()> {
             let (summary, dir) = run::run(&s, &text, &opts)?;
             println!("{}", simulate::one_line(&summary, &dir));
         }
+        Command::Kill {
+            run,
+            agent,
+            restart_after,
+        } => tools::kill(&run, agent, restart_after)?,
+        Command::Traffic { run, peers } => print!("{}", tools::traffic(&run, peers)?),
+        Command::Top {
+            run,
+            interval_ms,
+            once,
+        } => tools::top(
+            &run,
+            std::time::Duration::from_millis(interval_ms.max(50)),
+            once,
+        )?,
         Command::Clean { run } => {
             let dir = Path::new(&run);
             let name = if dir.join(coverage::runfile::RunFile::NAME).exists() {

@@ -342,6 +342,62 @@ pub struct Summary {
     /// RMS of the centralised Kalman filter's error, for comparison.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub central_rmse: Option<f64>,
+    /// Per kill or death: detection and settling (see `events.csv`).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub faults: Vec<crate::events::FaultSummary>,
+    /// Rows of `events.csv`.
+    pub events: usize,
+    /// Message totals of a distributed run (`traffic.json` has the detail).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub traffic: Option<TrafficSummary>,
+    /// Command messages dropped by the coordinator: another run, a finished step, an
+    /// old incarnation, not finite.
+    pub stale_commands: usize,
+    /// Step traffic reports that could not be decoded.
+    pub malformed_reports: usize,
+}
+
+/// Totals over every agent of a distributed run.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrafficSummary {
+    /// Peer messages (state and round) sent, and received.
+    pub peer_messages_sent: u64,
+    pub peer_messages_received: u64,
+    pub peer_bytes_sent: u64,
+    /// Received messages that were dropped (malformed, stale, unlinked, ...).
+    pub dropped: u64,
+    /// Sent but never taken off the recipient's inbox (it died first, or its queue
+    /// overflowed): sent minus received, over every pair of agents.
+    pub undelivered: i64,
+}
+
+impl TrafficSummary {
+    pub fn of(t: &coverage::traffic::TrafficTotals) -> Self {
+        use coverage::traffic::Kind;
+        let peer = |m: &std::collections::BTreeMap<&'static str, coverage::traffic::Count>| {
+            [Kind::State, Kind::Round]
+                .iter()
+                .filter_map(|k| m.get(k.name()))
+                .fold((0, 0), |(a, b), c| (a + c.messages, b + c.bytes))
+        };
+        let (sent, sent_bytes) = t
+            .agents
+            .values()
+            .map(|a| peer(&a.sent))
+            .fold((0, 0), |x, y| (x.0 + y.0, x.1 + y.1));
+        let received: u64 = t.agents.values().map(|a| peer(&a.received).0).sum();
+        TrafficSummary {
+            peer_messages_sent: sent,
+            peer_messages_received: received,
+            peer_bytes_sent: sent_bytes,
+            dropped: t
+                .agents
+                .values()
+                .map(|a| a.dropped.values().sum::<u64>())
+                .sum(),
+            undelivered: sent as i64 - received as i64,
+        }
+    }
 }
 
 impl Summary {
@@ -370,6 +426,11 @@ impl Summary {
             barrier_fallbacks: 0,
             estimate_rmse: None,
             central_rmse: None,
+            faults: Vec::new(),
+            events: 0,
+            traffic: None,
+            stale_commands: 0,
+            malformed_reports: 0,
         }
     }
 }

@@ -21,6 +21,12 @@ const PALETTE: [RGBColor; 8] = [
     RGBColor(127, 127, 127),
 ];
 
+/// A vertical line across the plot at `x` (a kill, a restart), labelled.
+pub struct Mark<'a> {
+    pub x: f64,
+    pub label: &'a str,
+}
+
 /// Draws `series` into an SVG file at `path`.
 pub fn line_plot(
     path: &Path,
@@ -28,6 +34,18 @@ pub fn line_plot(
     x_label: &str,
     y_label: &str,
     series: &[Series],
+) -> Result<()> {
+    marked_plot(path, title, x_label, y_label, series, &[])
+}
+
+/// [`line_plot`] with vertical marks.
+pub fn marked_plot(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[Series],
+    marks: &[Mark],
 ) -> Result<()> {
     let err = |e: &dyn std::fmt::Display| anyhow!("cannot draw {}: {e}", path.display());
     let all = series
@@ -76,6 +94,22 @@ pub fn line_plot(
             .legend(move |(x, y)| {
                 PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
             });
+    }
+    for m in marks {
+        let color = RGBColor(200, 0, 0);
+        chart
+            .draw_series(std::iter::once(PathElement::new(
+                vec![(m.x, y0), (m.x, y1)],
+                color.stroke_width(1),
+            )))
+            .map_err(|e| err(&e))?;
+        chart
+            .draw_series(std::iter::once(Text::new(
+                m.label.to_string(),
+                (m.x, y1 - (y1 - y0) * 0.04),
+                ("sans-serif", 13).into_font().color(&color),
+            )))
+            .map_err(|e| err(&e))?;
     }
     chart
         .configure_series_labels()

@@ -5,21 +5,35 @@
 //! with the true density, for the log only.
 //!
 //! Lockstep: tick, state round, the controller's extra rounds (agent to agent),
-//! command, so a run repeats exactly and reproduces `simulate` bit for bit.
+//! command, so a run repeats exactly and reproduces `simulate` bit for bit, including
+//! the scenario's scheduled and chaos faults (they are played at the start of a step,
+//! the same way in both).
+//!
+//! Faults: at the start of each step the coordinator applies the fault plan (kills and
+//! restarts), the requests of `coordinator kill`, agents started by hand that asked to
+//! join, and the deaths it notices (a process that exited). An agent that misses its
+//! command deadline is killed, so it cannot come back as a zombie; its robot stops
+//! where it is and the cost is over the live agents. Each tick tells an agent whom it
+//! is linked to (alive, and within the communication radius by the positions the
+//! agents are handed), so nobody waits for the dead. Every fault and every survivor's
+//! detection goes to `events.csv`.
 
+use crate::events::{EventLog, EventRow};
 use crate::fleet::{Fleet, agent_binary};
 use crate::output::{AgentRow, RunWriter, Summary, write_json_atomically};
 use crate::simulate::{finish_run, progress};
+use crate::traffic_log::TrafficLog;
 use anyhow::{Context, Result, bail};
 use coverage::agent::Reading;
 use coverage::bus::{
-    BusError, CMD_COMMAND, CMD_READY, CommandMsg, CoordinatorBus, FLAG_BARRIER_FALLBACK,
+    BusError, CMD_COMMAND, CMD_READY, CTL_KILL, CommandMsg, CoordinatorBus, FLAG_BARRIER_FALLBACK,
     FLAG_BARRIER_FILTERED, FLAG_CELL_CERTAIN, FLAG_ESTIMATE, FLAG_UNICYCLE, MAX_BUS_AGENTS,
-    READING_NONE, READING_SENSOR, READING_TOLD, RunBus, TICK_STEP, TICK_STOP, TickMsg,
+    NO_RESTART, READING_NONE, READING_SENSOR, READING_TOLD, RunBus, TICK_STEP, TICK_STOP, TickMsg,
     clean_up_run,
 };
 use coverage::controller::Controller;
-use coverage::engine::{CentralReference, EstimationRecord, RunTotals, readings, true_cost};
+use coverage::engine::{CentralReference, EstimationRecord, RunTotals, live, readings, true_cost};
+use coverage::faults::{Action, Cause, FaultPlan};
 use coverage::geom::Vec2;
 use coverage::physics::Command;
 use coverage::runfile::RunFile;
@@ -36,6 +50,9 @@ pub struct RunOptions {
     /// How long agents wait for their peers in one round.
     pub round_timeout: Duration,
 }
+
+/// How long a started or restarted agent has to announce itself.
+const READY_TIMEOUT: Duration = Duration::from_secs(30);
 
 /// A short name unique to this run on this machine (pid and clock), used for the
 /// shared-memory prefix; short because iceoryx2 object names are long already.
@@ -80,6 +97,302 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
     result.map(|s| (s, out))
 }
 
+/// The run's membership as the coordinator sees it, and its logs of it.
+struct Members<'a> {
+    bus: &'a CoordinatorBus,
+    fleet: Fleet,
+    plan: FaultPlan,
+    events: EventLog,
+    out: PathBuf,
+    dt: f64,
+    /// READY messages of agents started by hand, seen while waiting for others.
+    joins: Vec<CommandMsg>,
+    /// Commands of a finished step, or of an old incarnation.
+    stale: usize,
+    changed: bool,
+}
+
+impl Members<'_> {
+    fn event(
+        &mut self,
+        step: usize,
+        event: &'static str,
+        agent: usize,
+        peer: Option<usize>,
+        cause: Option<Cause>,
+        detail: String,
+    ) -> Result<()> {
+        let incarnation = self.fleet.current(agent).map(|m| m.incarnation);
+        if matches!(event, "kill" | "dead" | "restart" | "join" | "refused") {
+            eprintln!(
+                "step {step}: agent {agent} {event}{}",
+                if detail.is_empty() {
+                    String::new()
+                } else {
+                    format!(" ({detail})")
+                }
+            );
+        }
+        self.events.record(EventRow {
+            step,
+            t: step as f64 * self.dt,
+            event,
+            agent,
+            peer,
+            incarnation,
+            cause,
+            detail,
+        })
+    }
+
+    fn incarnation(&self, agent: usize) -> u32 {
+        self.fleet.current(agent).map_or(0, |m| m.incarnation)
+    }
+
+    /// Waits until each `(agent, incarnation)` in `wanted` has announced itself, or
+    /// `deadline`; returns those that did not (stopping early for one that exited).
+    fn wait_ready(&mut self, wanted: &[(usize, u32)], deadline: Instant) -> Result<Vec<usize>> {
+        let mut missing: Vec<(usize, u32)> = wanted.to_vec();
+        loop {
+            for m in self.bus.receive_commands()? {
+                let j = m.header.sender as usize;
+                if m.kind == CMD_READY {
+                    if let Some(k) = missing
+                        .iter()
+                        .position(|&(a, inc)| a == j && inc == m.header.incarnation)
+                    {
+                        missing.swap_remove(k);
+                    } else {
+                        self.joins.push(m);
+                    }
+                } else {
+                    self.stale += 1;
+                }
+            }
+            let fleet = &mut self.fleet;
+            missing.retain(|&(a, _)| fleet.exit_status(a).is_none());
+            let exited: Vec<usize> = wanted
+                .iter()
+                .map(|&(a, _)| a)
+                .filter(|&a| self.fleet.exit_status(a).is_some())
+                .collect();
+            if missing.is_empty() {
+                return Ok(exited);
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                let mut late: Vec<usize> = missing.iter().map(|&(a, _)| a).collect();
+                late.extend(exited);
+                return Ok(late);
+            }
+            self.bus.wait_commands(deadline - now)?;
+        }
+    }
+
+    /// Kills agent `agent` (by the coordinator's hand) and logs it.
+    fn kill(
+        &mut self,
+        step: usize,
+        agent: usize,
+        cause: Cause,
+        restart: Option<usize>,
+    ) -> Result<()> {
+        let was_running = self.fleet.kill(agent, step);
+        if !matches!(cause, Cause::Schedule | Cause::Chaos) {
+            self.plan.note_dead(agent, restart.map(|s| (s, cause)));
+        }
+        self.changed = true;
+        let detail = match (was_running, restart) {
+            (true, Some(r)) => format!("restart at step {r}"),
+            (true, None) => String::new(),
+            (false, _) => "had already exited".to_string(),
+        };
+        self.event(step, "kill", agent, None, Some(cause), detail)
+    }
+
+    /// Starts agent `agent` again with a new incarnation and waits for it.
+    fn restart(&mut self, step: usize, agent: usize, cause: Cause) -> Result<()> {
+        let incarnation = self
+            .fleet
+            .members
+            .iter()
+            .filter(|m| m.id == agent)
+            .map(|m| m.incarnation + 1)
+            .max()
+            .unwrap_or(0);
+        let pid = self.fleet.spawn(agent, incarnation, step)?;
+        self.changed = true;
+        let late = self.wait_ready(&[(agent, incarnation)], Instant::now() + READY_TIMEOUT)?;
+        if late.is_empty() {
+            self.event(
+                step,
+                "restart",
+                agent,
+                None,
+                Some(cause),
+                format!("pid {pid}"),
+            )
+        } else {
+            self.fleet.kill(agent, step);
+            self.plan.note_dead(agent, None);
+            self.event(
+                step,
+                "dead",
+                agent,
+                None,
+                Some(Cause::External),
+                format!(
+                    "restart failed: did not start within {READY_TIMEOUT:?}; see {}",
+                    self.out.join("logs").display()
+                ),
+            )
+        }
+    }
+
+    /// Everything that changes who is alive at the start of `step`.
+    fn start_step(&mut self, step: usize) -> Result<()> {
+        for e in self.plan.due(step) {
+            match e.action {
+                Action::Kill => {
+                    let restart = None; // the plan schedules it
+                    self.kill(step, e.agent, e.cause, restart)?
+                }
+                Action::Restart => self.restart(step, e.agent, e.cause)?,
+            }
+        }
+        for c in self.bus.receive_control()? {
+            let j = c.agent as usize;
+            if c.kind != CTL_KILL || j >= self.plan.alive().len() {
+                self.event(
+                    step,
+                    "refused",
+                    j.min(self.plan.alive().len()),
+                    None,
+                    Some(Cause::Command),
+                    format!("unknown request {} for agent {}", c.kind, c.agent),
+                )?;
+            } else if !self.plan.is_alive(j) {
+                self.event(
+                    step,
+                    "refused",
+                    j,
+                    None,
+                    Some(Cause::Command),
+                    "kill: the agent is not alive".into(),
+                )?;
+            } else {
+                let restart =
+                    (c.restart_after != NO_RESTART).then(|| step + c.restart_after.max(1) as usize);
+                self.kill(step, j, Cause::Command, restart)?;
+            }
+        }
+        for m in std::mem::take(&mut self.joins) {
+            let j = m.header.sender as usize;
+            let inc = m.header.incarnation;
+            let newer = self.fleet.current(j).is_none_or(|c| inc > c.incarnation);
+            if !self.plan.is_alive(j) && newer {
+                self.fleet.adopt(j, inc, m.pid, step);
+                self.plan.note_alive(j);
+                self.changed = true;
+                self.event(
+                    step,
+                    "join",
+                    j,
+                    None,
+                    Some(Cause::Hand),
+                    format!("pid {}", m.pid),
+                )?;
+            } else {
+                let why = if self.plan.is_alive(j) {
+                    format!("agent {j} is alive (incarnation {})", self.incarnation(j))
+                } else {
+                    format!(
+                        "incarnation {inc} is not newer than {}",
+                        self.incarnation(j)
+                    )
+                };
+                self.event(
+                    step,
+                    "refused",
+                    j,
+                    None,
+                    Some(Cause::Hand),
+                    format!("pid {}: {why}", m.pid),
+                )?;
+            }
+        }
+        for j in 0..self.plan.alive().len() {
+            if self.plan.is_alive(j)
+                && let Some(status) = self.fleet.exit_status(j)
+            {
+                self.fleet.mark_left(j, step);
+                self.plan.note_dead(j, None);
+                self.changed = true;
+                self.event(
+                    step,
+                    "dead",
+                    j,
+                    None,
+                    Some(Cause::External),
+                    format!("process exited: {status}"),
+                )?;
+            }
+        }
+        self.write_agents()
+    }
+
+    fn write_agents(&mut self) -> Result<()> {
+        if self.changed {
+            write_json_atomically(&self.out.join("agents.json"), &self.fleet.info())?;
+            self.changed = false;
+        }
+        Ok(())
+    }
+
+    /// Collects the commands of `step` from the live agents until all have answered,
+    /// the deadline passes, or the missing ones' processes have exited.
+    fn collect(
+        &mut self,
+        step: usize,
+        deadline: Instant,
+        traffic: &mut TrafficLog,
+    ) -> Result<Vec<Option<CommandMsg>>> {
+        let n = self.plan.alive().len();
+        let mut got: Vec<Option<CommandMsg>> = vec![None; n];
+        let incarnations: Vec<u32> = (0..n).map(|j| self.incarnation(j)).collect();
+        loop {
+            for m in self.bus.receive_commands()? {
+                let j = m.header.sender as usize;
+                if m.kind == CMD_READY {
+                    self.joins.push(m);
+                } else if m.kind == CMD_COMMAND
+                    && m.header.tick == step as u64
+                    && self.plan.is_alive(j)
+                    && m.header.incarnation == incarnations[j]
+                    && got[j].is_none()
+                {
+                    traffic.command_received(j, std::mem::size_of::<CommandMsg>());
+                    got[j] = Some(m);
+                } else {
+                    self.stale += 1;
+                }
+            }
+            let waiting: Vec<usize> = (0..n)
+                .filter(|&j| self.plan.is_alive(j) && got[j].is_none())
+                .collect();
+            if waiting.is_empty() {
+                return Ok(got);
+            }
+            let now = Instant::now();
+            let all_exited = waiting.iter().all(|&j| self.fleet.exit_status(j).is_some());
+            if now >= deadline || all_exited {
+                return Ok(got);
+            }
+            self.bus.wait_commands(deadline - now)?;
+        }
+    }
+}
+
 fn drive(
     scenario: &Scenario,
     controller: Controller,
@@ -101,23 +414,31 @@ fn drive(
             round_timeout_ms: opts.round_timeout.as_millis() as u64,
         },
     )?;
-    let mut fleet = Fleet::new(agent_binary()?, out);
+    let mut m = Members {
+        bus: &bus,
+        fleet: Fleet::new(agent_binary()?, out),
+        plan: FaultPlan::new(&scenario.faults, n),
+        events: EventLog::create(out)?,
+        out: out.to_path_buf(),
+        dt: scenario.dt,
+        joins: Vec::new(),
+        stale: 0,
+        changed: true,
+    };
     for i in 0..n {
-        fleet.spawn(i, 0)?;
+        m.fleet.spawn(i, 0, 0)?;
     }
-    write_json_atomically(&out.join("agents.json"), &fleet.info())?;
+    m.write_agents()?;
 
-    let everyone = vec![true; n];
-    let mut dropped = 0usize;
     // Agents announce themselves once their ports exist.
-    let ready_deadline =
-        Instant::now() + Duration::from_secs(30).max(Duration::from_millis(200) * n as u32);
-    let ready = bus.collect_commands(0, CMD_READY, &everyone, ready_deadline, &mut dropped)?;
-    if let Some(i) = ready.iter().position(Option::is_none) {
-        let exited = fleet.exited();
+    let wanted: Vec<(usize, u32)> = (0..n).map(|i| (i, 0)).collect();
+    let ready_timeout = READY_TIMEOUT.max(Duration::from_millis(200) * n as u32);
+    let late = m.wait_ready(&wanted, Instant::now() + ready_timeout)?;
+    if let Some(&i) = late.first() {
+        let exited = m.fleet.exited();
         bail!(
             "agent {i} did not start within {:?}{}; see {}",
-            ready_deadline.saturating_duration_since(started),
+            ready_timeout,
             if exited.is_empty() {
                 String::new()
             } else {
@@ -128,28 +449,36 @@ fn drive(
     }
 
     let mut writer = RunWriter::create(out)?;
+    let mut traffic = TrafficLog::create(out)?;
     let mut totals = RunTotals::default();
     let mut world = scenario.world();
     let mut central = CentralReference::for_scenario(scenario);
     let bar = progress(scenario.steps, &controller.to_string());
     let stepping = Instant::now();
+    let mut malformed_reports = 0usize;
     let outcome = (|| -> Result<()> {
         for step in 0..scenario.steps {
+            m.start_step(step)?;
+            let alive = m.plan.alive().to_vec();
             let t = scenario.time(step);
             let positions = world.points();
-            let cost = true_cost(scenario, step, &positions)?;
+            let cost = true_cost(scenario, step, &live(&positions, &alive))?;
             let readings = readings(scenario, step, &positions);
             let central_estimate = central
                 .as_mut()
-                .map(|c| c.update(&readings))
+                .map(|c| c.update(&readings, &alive))
                 .transpose()
                 .with_context(|| format!("step {step}: centralised Kalman filter"))?;
+            let own: Vec<_> = (0..n).map(|i| world.own_pose(step, i)).collect();
             let header = bus.header(step as u64);
             for (i, reading) in readings.iter().enumerate() {
-                let own = world.own_pose(step, i);
+                if !alive[i] {
+                    continue;
+                }
                 let mut msg = TickMsg {
                     t,
-                    pose: [own.point.x, own.point.y, own.heading],
+                    pose: [own[i].point.x, own[i].point.y, own[i].heading],
+                    incarnation: m.incarnation(i),
                     ..TickMsg::new(header, TICK_STEP, n as u32)
                 };
                 match reading {
@@ -160,25 +489,59 @@ fn drive(
                         msg.cov = matrix(told.cov);
                         msg.cov_rate = matrix(told.cov_rate);
                     }
-                    Reading::Sensor(Some(m)) => {
+                    Reading::Sensor(Some(r)) => {
                         msg.reading = READING_SENSOR;
-                        msg.z = [m.z.x, m.z.y];
-                        msg.r = matrix(m.r);
+                        msg.z = [r.z.x, r.z.y];
+                        msg.r = matrix(r.r);
                     }
                     Reading::Sensor(None) => msg.reading = READING_NONE,
                 }
-                for j in 0..n {
-                    msg.set_alive(j);
+                // The radio: alive agents within the radius, by the positions the
+                // agents are handed (the agents apply the same test to what they hear).
+                for j in (0..n).filter(|&j| j != i && alive[j]) {
+                    let near = scenario
+                        .comm_radius
+                        .is_none_or(|r| (own[j].point - own[i].point).norm() <= r);
+                    if near {
+                        msg.set_linked(j);
+                    }
                 }
                 bus.send_tick(i, msg)?;
+                traffic.tick_sent(i, std::mem::size_of::<TickMsg>());
             }
-            let commands = bus.collect_commands(
-                step as u64,
-                CMD_COMMAND,
-                &everyone,
-                Instant::now() + opts.deadline,
-                &mut dropped,
-            )?;
+            let commands = m.collect(step, Instant::now() + opts.deadline, &mut traffic)?;
+            for r in bus.receive_reports()? {
+                match r {
+                    Ok(report) => {
+                        for &p in &report.lost {
+                            m.event(
+                                step,
+                                "lost",
+                                report.agent as usize,
+                                Some(p as usize),
+                                None,
+                                String::new(),
+                            )?;
+                        }
+                        for &p in &report.rejoined {
+                            m.event(
+                                step,
+                                "rejoined",
+                                report.agent as usize,
+                                Some(p as usize),
+                                None,
+                                String::new(),
+                            )?;
+                        }
+                        traffic.report(&report)?;
+                    }
+                    Err(_) => {
+                        malformed_reports += 1;
+                        traffic.malformed();
+                    }
+                }
+            }
+            traffic.end_step(step)?;
             let mut rows = Vec::with_capacity(n);
             let mut applied: Vec<Option<Command>> = vec![None; n];
             for (i, c) in commands.iter().enumerate() {
@@ -191,19 +554,29 @@ fn drive(
                         });
                         rows.push(row(i, c, scenario.target.truth(t).position));
                     }
-                    // A silent agent's robot stops where it is.
-                    None => eprintln!(
-                        "step {step}: agent {i} missed the {:?} deadline; its robot stops",
-                        opts.deadline
-                    ),
+                    None if alive[i] => {
+                        // Silent: its robot stops where it is, and it is out of the run.
+                        let why = match m.fleet.exit_status(i) {
+                            Some(status) => format!("process exited: {status}"),
+                            None => {
+                                format!("missed the {:?} command deadline; killed", opts.deadline)
+                            }
+                        };
+                        m.fleet.kill(i, step);
+                        m.plan.note_dead(i, None);
+                        m.changed = true;
+                        m.event(step, "dead", i, None, Some(Cause::External), why)?;
+                    }
+                    None => {}
                 }
             }
+            m.write_agents()?;
             if let Some(c) = central_estimate {
                 let estimates: Vec<Vec2> = commands
                     .iter()
                     .flatten()
-                    .filter(|m| m.flags & FLAG_ESTIMATE != 0)
-                    .map(|m| Vec2::new(m.estimate[0], m.estimate[1]))
+                    .filter(|c| c.flags & FLAG_ESTIMATE != 0)
+                    .map(|c| Vec2::new(c.estimate[0], c.estimate[1]))
                     .collect();
                 let record = EstimationRecord::from_estimates(
                     scenario.target.truth(t).position,
@@ -234,11 +607,12 @@ fn drive(
     for i in 0..n {
         let _ = bus.send_tick(i, stop);
     }
-    let killed = fleet.shut_down(Duration::from_secs(2));
+    let _ = write_json_atomically(&out.join("agents.json"), &m.fleet.info());
+    let killed = m.fleet.shut_down(Duration::from_secs(2));
     if killed > 0 {
         eprintln!("{killed} agent(s) did not stop within 2 s and were killed");
     }
-    drop(bus);
+    traffic.write_json()?;
 
     let interrupted = match &outcome {
         Err(e) => match e.downcast_ref::<BusError>() {
@@ -249,7 +623,7 @@ fn drive(
     };
     let steps_done = totals.steps;
     let positions = world.points();
-    let final_cost = true_cost(scenario, steps_done, &positions)?;
+    let final_cost = true_cost(scenario, steps_done, &live(&positions, m.plan.alive()))?;
     if !interrupted {
         let t = scenario.time(steps_done);
         let indexed: Vec<_> = positions.iter().copied().enumerate().collect();
@@ -273,11 +647,15 @@ fn drive(
     summary.completed_steps = steps_done;
     summary.step_seconds = step_seconds;
     summary.steps = scenario.steps;
+    summary.traffic = Some(crate::output::TrafficSummary::of(&traffic.totals));
+    summary.stale_commands = m.stale + bus.dropped_commands.get();
+    summary.malformed_reports = malformed_reports;
     finish_run(
         out,
         &scenario.name,
         &controller.to_string(),
         &writer,
+        Some(&m.events),
         &mut summary,
     )?;
     if interrupted {
@@ -286,9 +664,6 @@ fn drive(
             scenario.steps,
             out.display()
         );
-    }
-    if dropped > 0 {
-        eprintln!("{dropped} malformed or stale command message(s) dropped");
     }
     Ok(summary)
 }

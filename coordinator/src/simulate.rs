@@ -1,8 +1,9 @@
 //! `coordinator simulate`: the in-process reference engine on one scenario, writing
 //! the run's files as it goes.
 
+use crate::events::{EventLog, EventRow};
 use crate::output::{AgentRow, RunWriter, Summary, write_json_atomically};
-use crate::plot::{Series, line_plot};
+use crate::plot::{Mark, Series, line_plot, marked_plot};
 use anyhow::{Context, Result};
 use coverage::controller::Controller;
 use coverage::engine::{Engine, RunTotals};
@@ -35,12 +36,14 @@ pub fn simulate(
 ) -> Result<Summary> {
     let started = Instant::now();
     let mut writer = RunWriter::create(out)?;
+    let mut events = EventLog::create(out)?;
     let mut engine = Engine::new(scenario, controller);
     let mut totals = RunTotals::default();
     while !engine.is_done() {
         let r = engine
             .step()
             .with_context(|| format!("{} with {controller}", scenario.name))?;
+        record_events(&mut events, &r, scenario.dt)?;
         let positions: Vec<_> = r.positions.iter().copied().enumerate().collect();
         let rows: Vec<AgentRow> = r
             .reports
@@ -74,9 +77,41 @@ pub fn simulate(
         &scenario.name,
         &controller.to_string(),
         &writer,
+        Some(&events),
         &mut summary,
     )?;
     Ok(summary)
+}
+
+/// The engine's fault events and the agents' detections, as `coordinator run` logs
+/// them.
+fn record_events(log: &mut EventLog, r: &coverage::engine::StepRecord, dt: f64) -> Result<()> {
+    let row = |event, agent, peer, cause| EventRow {
+        step: r.step,
+        t: r.step as f64 * dt,
+        event,
+        agent,
+        peer,
+        incarnation: None,
+        cause,
+        detail: String::new(),
+    };
+    for e in &r.events {
+        let event = match e.action {
+            coverage::faults::Action::Kill => "kill",
+            coverage::faults::Action::Restart => "restart",
+        };
+        log.record(row(event, e.agent, None, Some(e.cause)))?;
+    }
+    for a in &r.reports {
+        for &p in &a.lost {
+            log.record(row("lost", a.id, Some(p), None))?;
+        }
+        for &p in &a.rejoined {
+            log.record(row("rejoined", a.id, Some(p), None))?;
+        }
+    }
+    Ok(())
 }
 
 /// The end of every run, in process or distributed: the safety and estimation
@@ -87,14 +122,34 @@ pub fn finish_run(
     scenario: &str,
     controller: &str,
     writer: &RunWriter,
+    events: Option<&EventLog>,
     summary: &mut Summary,
 ) -> Result<()> {
     summary.min_separation = writer.min_separation;
     summary.barrier_interventions = writer.barrier_interventions;
     summary.barrier_fallbacks = writer.barrier_fallbacks;
+    let mut marks: Vec<(f64, String)> = Vec::new();
+    if let Some(log) = events {
+        let costs: Vec<f64> = writer.series.iter().map(|&(_, h)| h).collect();
+        // The series holds the final state's cost too: settle over the steps only.
+        let steps = summary.completed_steps.min(costs.len());
+        summary.faults = log.fault_summary(&costs[..steps]);
+        summary.events = log.rows.len();
+        for r in log
+            .rows
+            .iter()
+            .filter(|r| matches!(r.event, "kill" | "dead" | "restart" | "join"))
+        {
+            marks.push((r.t, format!("{} {}", r.event, r.agent)));
+        }
+    }
     finish_estimation(out, scenario, controller, writer, summary)?;
     write_json_atomically(&out.join("summary.json"), summary)?;
-    plot_cost(out, scenario, controller, &writer.series)
+    let marks: Vec<Mark> = marks
+        .iter()
+        .map(|(x, l)| Mark { x: *x, label: l })
+        .collect();
+    plot_cost(out, scenario, controller, &writer.series, &marks)
 }
 
 /// `estimation.svg`: the consensus filter's mean error and the centralised filter's
@@ -137,8 +192,9 @@ pub fn plot_cost(
     scenario: &str,
     controller: &str,
     series: &[(f64, f64)],
+    marks: &[Mark],
 ) -> Result<()> {
-    line_plot(
+    marked_plot(
         &out.join("cost.svg"),
         &format!("{scenario}: H(t), {controller}"),
         "t [s]",
@@ -147,6 +203,7 @@ pub fn plot_cost(
             label: controller,
             points: series,
         }],
+        marks,
     )
 }
 

@@ -12,6 +12,12 @@
 //!
 //! A message from an unknown sender, with a non-finite value or from the wrong
 //! round is dropped and counted, never trusted.
+//!
+//! Membership: an agent heard last step and silent now, whose last position was well
+//! inside the communication radius (it cannot have moved out of range), is presumed
+//! dead. It drops out of the cell and the filter by not being heard; its last position
+//! stays an obstacle for the safety filter (a dead robot stops where it is) until it
+//! is heard again (restarted, with a new incarnation), which is reported as a rejoin.
 
 use crate::barrier::{self, BarrierParams, Safety};
 use crate::cell::{Cell, CellError};
@@ -73,6 +79,8 @@ pub struct AgentConfig {
     /// The robot is a unicycle whose coverage point is this far ahead of its axle:
     /// the command is also mapped to `(v, omega)`.
     pub projection: Option<f64>,
+    /// The step length (s): how far a neighbour can move between two steps.
+    pub dt: f64,
 }
 
 /// "Here I am": the state round's message, with the filter's information when the
@@ -148,6 +156,12 @@ pub struct AgentReport {
     pub estimate: Option<Posterior>,
     /// What the safety filter did to the command (`None` without barriers).
     pub safety: Option<Safety>,
+    /// Agents presumed dead this step (heard last step, silent now, in range).
+    pub lost: Vec<usize>,
+    /// Presumed-dead agents heard again this step.
+    pub rejoined: Vec<usize>,
+    /// Last positions of presumed-dead agents, kept as safety-filter obstacles.
+    pub obstacles: Vec<(usize, Vec2)>,
 }
 
 /// Messages dropped this step, by reason.
@@ -187,6 +201,12 @@ pub struct AgentCore {
     /// Positions heard this step, for the safety filter.
     heard_positions: Vec<Vec2>,
     safety: Option<Safety>,
+    /// Who was heard at the previous step, and where.
+    last_heard: Vec<(usize, Vec2)>,
+    /// Agents presumed dead and their last positions (obstacles), by id.
+    presumed_dead: Vec<(usize, Vec2)>,
+    lost: Vec<usize>,
+    rejoined: Vec<usize>,
 }
 
 impl AgentCore {
@@ -204,6 +224,10 @@ impl AgentCore {
             sent: None,
             heard_positions: Vec::new(),
             safety: None,
+            last_heard: Vec::new(),
+            presumed_dead: Vec::new(),
+            lost: Vec::new(),
+            rejoined: Vec::new(),
             id,
             config,
             phase: Phase::Idle,
@@ -361,6 +385,7 @@ impl AgentCore {
         self.dropped.duplicate += before - known.len();
         self.heard = known.len();
         self.heard_positions = known.iter().map(|&(_, p)| p).collect();
+        self.update_membership(&known);
         let cell = Cell::build(self.id, self.position, &known, &self.config.arena)?;
         if self.filter.is_some() {
             let heard: Vec<StateMsg> = states
@@ -397,6 +422,34 @@ impl AgentCore {
                 }))
             }
         }
+    }
+
+    /// Compares who is heard now with who was heard last step (see the module doc).
+    fn update_membership(&mut self, known: &[(usize, Vec2)]) {
+        self.lost.clear();
+        self.rejoined.clear();
+        // A live neighbour moves at most v_max dt per step, and so does this agent.
+        let reach = self
+            .config
+            .comm_radius
+            .map(|r| r - 2.0 * self.config.v_max * self.config.dt);
+        for &(j, p) in &self.last_heard {
+            let heard = known.iter().any(|&(k, _)| k == j);
+            let in_range = reach.is_none_or(|r| (p - self.position).norm() <= r);
+            if !heard && in_range {
+                self.lost.push(j);
+                self.presumed_dead.push((j, p));
+            }
+        }
+        self.presumed_dead.retain(|&(j, _)| {
+            let back = known.iter().any(|&(k, _)| k == j);
+            if back {
+                self.rejoined.push(j);
+            }
+            !back
+        });
+        self.presumed_dead.sort_by_key(|&(j, _)| j);
+        self.last_heard = known.to_vec();
     }
 
     /// Step 3: one TVD-Dk round, `u^(r+1) = w + sum_j (dc_i/dp_j) u_j^(r)`; returns
@@ -459,12 +512,10 @@ impl AgentCore {
         self.phase = Phase::Idle;
         let mut velocity = controller::normalise(self.u, self.config.v_max);
         if let Some(params) = &self.config.safety {
-            let cons = barrier::constraints(
-                self.position,
-                &self.heard_positions,
-                &self.config.arena,
-                params,
-            );
+            // Neighbours heard, and the robots of presumed-dead ones where they stopped.
+            let mut others = self.heard_positions.clone();
+            others.extend(self.presumed_dead.iter().map(|&(_, p)| p));
+            let cons = barrier::constraints(self.position, &others, &self.config.arena, params);
             let outcome = barrier::filter(velocity, &cons);
             velocity = outcome.velocity();
             self.safety = Some(outcome);
@@ -497,6 +548,9 @@ impl AgentCore {
             heard: self.heard,
             estimate: self.estimate,
             safety: self.safety,
+            lost: self.lost.clone(),
+            rejoined: self.rejoined.clone(),
+            obstacles: self.presumed_dead.clone(),
         })
     }
 

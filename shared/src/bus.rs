@@ -5,17 +5,25 @@
 //!
 //! Contract:
 //! - Every message starts with a [`Header`]: run id, tick, sequence number, sender and
-//!   the sender's incarnation. Receivers drop (and count) what is from another run,
-//!   another tick or phase, or not finite; they never trust it.
+//!   the sender's incarnation. Receivers drop and count (see [`crate::traffic`]) what is
+//!   from another run, a stale tick or incarnation, an unknown or unlinked sender, not
+//!   finite, or outside the arena; they never trust it.
 //! - Services of a run live under a run-specific prefix, so two runs never see each
 //!   other. Their limits are sized from the number of agents, with room for the
 //!   coordinator, tools and restarted agents before dead ones are cleaned.
-//! - The coordinator talks to agent `i` only on `tick.i` (its own pose and reading);
-//!   agents talk to each other on `peer`; commands go back on `cmd`.
+//! - The coordinator talks to agent `i` only on `tick.i` (its own pose, its reading,
+//!   and the agents it is linked to this tick: alive and, with a communication radius,
+//!   within it). Agent `i`'s inbox is `peer.i`: peer messages are unicast to each linked
+//!   agent, so what an agent receives grows with its neighbours, not with N, and each
+//!   message has one known recipient for the traffic counts. Commands go back on `cmd`,
+//!   step traffic reports (bincode bytes) on `report`, and tools ask the coordinator
+//!   for kills on `ctl`.
 //!
 //! The payload types are defined here, in one crate, so every process opens the same
 //! services with the same type names.
 
+use crate::geom::Vec2;
+use crate::traffic::{DropReason, Kind, TrafficCounter};
 use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -47,7 +55,8 @@ pub const TICK_STEP: u32 = 0;
 pub const TICK_STOP: u32 = 1;
 
 /// Coordinator to one agent: its own pose and what it is told about the target, and
-/// which agents are alive this tick (so a round knows whom to wait for).
+/// which agents it is linked to this tick (alive, and within the communication radius
+/// when there is one): whom it sends to and waits for.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
 #[type_name("coverage::bus::TickMsg")]
@@ -55,7 +64,7 @@ pub struct TickMsg {
     pub header: Header,
     pub kind: u32,
     pub agents: u32,
-    pub alive: [u64; MAX_BUS_AGENTS / 64],
+    pub links: [u64; MAX_BUS_AGENTS / 64],
     pub t: f64,
     /// `(x, y, theta)` of the agent's coverage point.
     pub pose: [f64; 3],
@@ -67,7 +76,9 @@ pub struct TickMsg {
     /// What the agent is handed: [`READING_TOLD`] (the fields above),
     /// [`READING_SENSOR`] (a measurement below) or [`READING_NONE`] (nothing seen).
     pub reading: u32,
-    pub _pad: u32,
+    /// The incarnation the coordinator expects of the recipient: any other process
+    /// subscribed as this agent is not part of the run.
+    pub incarnation: u32,
     /// The measured target position and its noise covariance (row-major).
     pub z: [f64; 2],
     pub r: [f64; 4],
@@ -79,13 +90,13 @@ pub const READING_SENSOR: u32 = 1;
 pub const READING_NONE: u32 = 2;
 
 impl TickMsg {
-    /// A tick with no agent alive and every field zero.
+    /// A tick with no agent linked and every field zero.
     pub fn new(header: Header, kind: u32, agents: u32) -> TickMsg {
         TickMsg {
             header,
             kind,
             agents,
-            alive: [0; MAX_BUS_AGENTS / 64],
+            links: [0; MAX_BUS_AGENTS / 64],
             t: 0.0,
             pose: [0.0; 3],
             target: [0.0; 2],
@@ -93,20 +104,27 @@ impl TickMsg {
             cov: [0.0; 4],
             cov_rate: [0.0; 4],
             reading: READING_TOLD,
-            _pad: 0,
+            incarnation: 0,
             z: [0.0; 2],
             r: [0.0; 4],
         }
     }
 
-    pub fn is_alive(&self, agent: usize) -> bool {
-        agent < MAX_BUS_AGENTS && self.alive[agent / 64] & (1 << (agent % 64)) != 0
+    pub fn is_linked(&self, agent: usize) -> bool {
+        agent < MAX_BUS_AGENTS && self.links[agent / 64] & (1 << (agent % 64)) != 0
     }
 
-    pub fn set_alive(&mut self, agent: usize) {
+    pub fn set_linked(&mut self, agent: usize) {
         if agent < MAX_BUS_AGENTS {
-            self.alive[agent / 64] |= 1 << (agent % 64);
+            self.links[agent / 64] |= 1 << (agent % 64);
         }
+    }
+
+    /// The linked agents, ascending.
+    pub fn linked(&self) -> Vec<usize> {
+        (0..(self.agents as usize).min(MAX_BUS_AGENTS))
+            .filter(|&j| self.is_linked(j))
+            .collect()
     }
 }
 
@@ -186,6 +204,24 @@ pub struct CommandMsg {
     pub estimate: [f64; 2],
 }
 
+/// Control request kinds.
+pub const CTL_KILL: u32 = 1;
+/// `restart_after` when the killed agent is not to be restarted.
+pub const NO_RESTART: u32 = u32::MAX;
+
+/// Tool to coordinator: a request against the live run.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("coverage::bus::ControlMsg")]
+pub struct ControlMsg {
+    pub header: Header,
+    pub kind: u32,
+    pub agent: u32,
+    /// Steps after the kill at which to restart the agent ([`NO_RESTART`]: never).
+    pub restart_after: u32,
+    pub _pad: u32,
+}
+
 /// Why the bus failed.
 #[derive(Debug, thiserror::Error)]
 pub enum BusError {
@@ -195,6 +231,15 @@ pub enum BusError {
     Terminated,
     #[error("the coordinator of run `{0}` is gone")]
     CoordinatorGone(String),
+    #[error(
+        "agent {agent}: run `{run}` runs incarnation {current} of it; this is incarnation {mine}"
+    )]
+    Superseded {
+        run: String,
+        agent: u32,
+        current: u32,
+        mine: u32,
+    },
 }
 
 fn ipc<E: std::fmt::Debug>(what: &'static str) -> impl Fn(E) -> BusError {
@@ -225,9 +270,15 @@ impl RunBus {
 
     /// The iceoryx2 configuration every process of the run uses. Built from defaults,
     /// never from a config file on the machine.
+    ///
+    /// Dead nodes are cleaned when a node is created (a restarted agent cleans up after
+    /// its predecessor) and by the coordinator, not each time a service is opened: an
+    /// agent opens one service per peer it talks to, and a scan per open costs
+    /// milliseconds with many nodes.
     pub fn config(&self) -> Result<Config, BusError> {
         let mut cfg = Config::default();
         cfg.global.prefix = FileName::new(self.prefix().as_bytes()).map_err(ipc("run prefix"))?;
+        cfg.global.service.cleanup_dead_nodes_on_open = false;
         Ok(cfg)
     }
 
@@ -250,6 +301,8 @@ impl RunBus {
 type Pub<T> = Publisher<ipc::Service, T, ()>;
 type PubSubFactory<T> =
     iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>;
+type SliceFactory =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], ()>;
 type EventFactory = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
 type Sub<T> = Subscriber<ipc::Service, T, ()>;
 
@@ -305,7 +358,7 @@ fn pubsub<T: std::fmt::Debug + ZeroCopySend + 'static>(
             .max_publishers(publishers)
             .max_subscribers(subscribers)
             .max_nodes(nodes)
-            .subscriber_max_buffer_size(4)
+            .subscriber_max_buffer_size(8)
             .history_size(0)
             .create()
             .map_err(ipc("create service")),
@@ -384,15 +437,50 @@ fn check_termination(node: &Node<ipc::Service>) -> Result<(), BusError> {
     }
 }
 
+type SlicePub = Publisher<ipc::Service, [u8], ()>;
+type SliceSub = Subscriber<ipc::Service, [u8], ()>;
+
+/// The step-report service: variable-size bincode bytes, agents to coordinator. (The
+/// slice payload needs its own builder: [`pubsub`] is for fixed-size types.)
+fn report_service(
+    node: &Node<ipc::Service>,
+    limits: Option<(usize, usize, usize)>,
+) -> Result<SliceFactory, BusError> {
+    let b = node
+        .service_builder(&ServiceName::new("report").map_err(ipc("service name"))?)
+        .publish_subscribe::<[u8]>();
+    match limits {
+        Some((publishers, subscribers, nodes)) => b
+            .max_publishers(publishers)
+            .max_subscribers(subscribers)
+            .max_nodes(nodes)
+            .subscriber_max_buffer_size(8)
+            .history_size(0)
+            .create()
+            .map_err(ipc("create report service")),
+        None => b.open().map_err(ipc("open report service")),
+    }
+}
+
+/// The largest step report an agent of an `agents`-agent run can send: per peer and
+/// the coordinator, two directions, four kinds, a dozen bytes each, plus drops.
+fn max_report_len(agents: usize) -> usize {
+    256 + 160 * (agents + 1)
+}
+
 /// The coordinator's end: creates every service of the run.
 pub struct CoordinatorBus {
     run: RunBus,
     node: Node<ipc::Service>,
     ticks: Vec<Outbox<TickMsg>>,
     commands: Inbox<CommandMsg>,
-    // Kept so the peer services exist for the agents' whole lifetime.
-    _peer: (PubSubFactory<PeerMsg>, EventFactory),
+    reports: SliceSub,
+    control: Sub<ControlMsg>,
+    // Kept so the agents' inboxes exist for the whole run.
+    _peers: Vec<(PubSubFactory<PeerMsg>, EventFactory)>,
     seq: std::cell::Cell<u64>,
+    /// Command messages dropped: other run, unknown sender, not finite.
+    pub dropped_commands: std::cell::Cell<usize>,
 }
 
 impl CoordinatorBus {
@@ -405,17 +493,30 @@ impl CoordinatorBus {
         let ticks = (0..n)
             .map(|i| outbox::<TickMsg>(&node, &format!("tick.{i}"), Some((per_agent, nodes))))
             .collect::<Result<Vec<_>, _>>()?;
-        let many = 2 * n + 2;
-        let peer = channel::<PeerMsg>(&node, "peer", Some(((many, many + 2), nodes)))?;
-        // The command channel: created here with room for every agent's publisher.
+        // Every agent twice, plus tools, may publish into any inbox or to the coordinator.
+        let many = 2 * n + 4;
+        let peers = (0..n)
+            .map(|i| channel::<PeerMsg>(&node, &format!("peer.{i}"), Some(((many, 4), nodes))))
+            .collect::<Result<Vec<_>, _>>()?;
         let commands = inbox::<CommandMsg>(&node, "cmd", Some(((many, 4), nodes)))?;
+        let reports = report_service(&node, Some((many, 4, nodes)))?
+            .subscriber_builder()
+            .create()
+            .map_err(ipc("report subscriber"))?;
+        let control = pubsub::<ControlMsg>(&node, "ctl", Some((4, 2, nodes)))?
+            .subscriber_builder()
+            .create()
+            .map_err(ipc("control subscriber"))?;
         Ok(CoordinatorBus {
             run: run.clone(),
             node,
             ticks,
             commands,
-            _peer: peer,
+            reports,
+            control,
+            _peers: peers,
             seq: std::cell::Cell::new(0),
+            dropped_commands: std::cell::Cell::new(0),
         })
     }
 
@@ -441,53 +542,154 @@ impl CoordinatorBus {
         self.ticks[agent].send(msg)
     }
 
-    /// Receives command messages of `kind` for `tick` until every agent in `wanted`
-    /// has answered or `deadline` passes; returns what arrived, and counts what was
-    /// dropped (other run, other tick, unknown sender, not finite).
-    pub fn collect_commands(
-        &self,
-        tick: u64,
-        kind: u32,
-        wanted: &[bool],
-        deadline: Instant,
-        dropped: &mut usize,
-    ) -> Result<Vec<Option<CommandMsg>>, BusError> {
-        let mut got: Vec<Option<CommandMsg>> = vec![None; wanted.len()];
-        let mut missing = wanted.iter().filter(|w| **w).count();
+    /// Every command message waiting that is of this run, from an agent of it, and
+    /// finite; the rest is dropped and counted in `dropped_commands`.
+    pub fn receive_commands(&self) -> Result<Vec<CommandMsg>, BusError> {
         let mut buf = Vec::new();
-        loop {
-            buf.clear();
-            self.commands.drain(&mut buf)?;
-            for m in &buf {
-                let i = m.header.sender as usize;
-                let fine = m.header.run == self.run.id()
-                    && m.header.tick == tick
-                    && m.kind == kind
-                    && i < wanted.len()
-                    && m.command
-                        .iter()
-                        .chain(&m.u)
-                        .chain(&m.wheels)
-                        .all(|v| v.is_finite());
-                if !fine {
-                    *dropped += 1;
-                    continue;
-                }
-                if wanted[i] && got[i].is_none() {
-                    missing -= 1;
-                }
-                got[i] = Some(*m);
-            }
-            if missing == 0 {
-                return Ok(got);
-            }
-            check_termination(&self.node)?;
-            let now = Instant::now();
-            if now >= deadline {
-                return Ok(got);
-            }
-            self.commands.sleep((deadline - now).min(WAIT_SLICE))?;
+        self.commands.drain(&mut buf)?;
+        let before = buf.len();
+        buf.retain(|m| {
+            m.header.run == self.run.id()
+                && (m.header.sender as usize) < self.run.agents
+                && m.command
+                    .iter()
+                    .chain(&m.u)
+                    .chain(&m.wheels)
+                    .chain(&m.estimate)
+                    .all(|v| v.is_finite())
+        });
+        self.dropped_commands
+            .set(self.dropped_commands.get() + before - buf.len());
+        Ok(buf)
+    }
+
+    /// Sleeps until a command arrives or `slice` passes; fails on SIGINT/SIGTERM.
+    pub fn wait_commands(&self, slice: Duration) -> Result<(), BusError> {
+        check_termination(&self.node)?;
+        self.commands.sleep(slice.min(WAIT_SLICE))
+    }
+
+    /// Fails on SIGINT/SIGTERM.
+    pub fn check_termination(&self) -> Result<(), BusError> {
+        check_termination(&self.node)
+    }
+
+    /// Every step report waiting, decoded (or why not).
+    pub fn receive_reports(
+        &self,
+    ) -> Result<Vec<Result<crate::traffic::StepTraffic, crate::traffic::DecodeError>>, BusError>
+    {
+        let mut out = Vec::new();
+        while let Some(s) = self.reports.receive().map_err(ipc("receive report"))? {
+            out.push(crate::traffic::decode(s.payload()));
         }
+        Ok(out)
+    }
+
+    /// Every control request of this run waiting.
+    pub fn receive_control(&self) -> Result<Vec<ControlMsg>, BusError> {
+        let mut out = Vec::new();
+        while let Some(s) = self.control.receive().map_err(ipc("receive control"))? {
+            if s.header.run == self.run.id() {
+                out.push(*s);
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// Sends one request to the coordinator of a live run, as a tool would.
+pub fn send_control(run: &RunBus, msg: ControlMsg) -> Result<(), BusError> {
+    let node = run.node("tool")?;
+    let publisher = pubsub::<ControlMsg>(&node, "ctl", None)?
+        .publisher_builder()
+        .create()
+        .map_err(ipc("control publisher"))?;
+    publisher.send_copy(msg).map_err(ipc("send control"))?;
+    // The coordinator drains requests once per step: keep the sample alive until then.
+    std::thread::sleep(Duration::from_millis(200));
+    Ok(())
+}
+
+/// What to do with a peer message (see [`PeerFilter::classify`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Verdict {
+    /// It is for the phase being collected.
+    Use,
+    /// It is for a later phase or tick: keep it.
+    Later,
+    Drop(DropReason),
+}
+
+/// The phase being collected, and what an agent knows to judge a peer message.
+#[derive(Debug, Clone, Copy)]
+pub struct PeerFilter<'a> {
+    pub run: u64,
+    pub me: usize,
+    pub agents: usize,
+    pub tick: u64,
+    pub kind: u32,
+    pub round: u32,
+    /// The controller's number of extra rounds.
+    pub rounds: u32,
+    pub arena: &'a crate::geom::Arena,
+}
+
+fn phase(kind: u32, round: u32) -> u64 {
+    if kind == PEER_STATE {
+        0
+    } else {
+        1 + round as u64
+    }
+}
+
+impl PeerFilter<'_> {
+    /// Judges `m`. `incarnations` holds the newest incarnation heard from each
+    /// sender (raised by a newer one); `linked` is who the agent is linked to this
+    /// tick; `got` what it already took in this phase.
+    pub fn classify(
+        &self,
+        m: &PeerMsg,
+        incarnations: &mut [u32],
+        linked: &dyn Fn(usize) -> bool,
+        got: &[PeerMsg],
+    ) -> Verdict {
+        let h = m.header;
+        let j = h.sender as usize;
+        if h.run != self.run {
+            return Verdict::Drop(DropReason::OtherRun);
+        }
+        if j >= self.agents || j == self.me {
+            return Verdict::Drop(DropReason::UnknownSender);
+        }
+        if h.incarnation < incarnations[j] {
+            return Verdict::Drop(DropReason::StaleIncarnation);
+        }
+        let known_kind = m.kind == PEER_STATE || (m.kind == PEER_ROUND && m.round < self.rounds);
+        if !known_kind || (m.kind == PEER_STATE && m.round != 0) {
+            return Verdict::Drop(DropReason::Malformed);
+        }
+        if !m.value.iter().chain(&m.filter).all(|v| v.is_finite()) {
+            return Verdict::Drop(DropReason::NonFinite);
+        }
+        if m.kind == PEER_STATE && !self.arena.contains(Vec2::new(m.value[0], m.value[1]), 1e-9) {
+            return Verdict::Drop(DropReason::OutsideArena);
+        }
+        let (mine, theirs) = (phase(self.kind, self.round), phase(m.kind, m.round));
+        if h.tick < self.tick || (h.tick == self.tick && theirs < mine) {
+            return Verdict::Drop(DropReason::StaleTick);
+        }
+        if h.tick > self.tick || theirs > mine {
+            return Verdict::Later;
+        }
+        if !linked(j) {
+            return Verdict::Drop(DropReason::Unlinked);
+        }
+        if got.iter().any(|g| g.header.sender == h.sender) {
+            return Verdict::Drop(DropReason::Duplicate);
+        }
+        incarnations[j] = h.incarnation;
+        Verdict::Use
     }
 }
 
@@ -498,13 +700,21 @@ pub struct AgentBus {
     incarnation: u32,
     node: Node<ipc::Service>,
     tick: Inbox<TickMsg>,
-    peer_in: Inbox<PeerMsg>,
-    peer_out: Outbox<PeerMsg>,
+    inbox: Inbox<PeerMsg>,
+    /// Outboxes into other agents' inboxes, opened the first time they are needed.
+    outboxes: std::cell::RefCell<std::collections::BTreeMap<usize, Outbox<PeerMsg>>>,
     cmd: Outbox<CommandMsg>,
+    report: SlicePub,
     coordinator_node: Option<u128>,
     /// The parent process at start, when the coordinator started this agent.
     parent: Option<u32>,
     seq: std::cell::Cell<u64>,
+    /// This step's traffic so far.
+    traffic: std::cell::RefCell<TrafficCounter>,
+    /// The newest incarnation heard from each agent.
+    incarnations: std::cell::RefCell<Vec<u32>>,
+    arena: crate::geom::Arena,
+    rounds: u32,
 }
 
 /// What waiting for a tick produced.
@@ -513,23 +723,37 @@ pub enum TickEvent {
     Stop,
 }
 
+const PEER_BYTES: usize = std::mem::size_of::<PeerMsg>();
+const TICK_BYTES: usize = std::mem::size_of::<TickMsg>();
+const COMMAND_BYTES: usize = std::mem::size_of::<CommandMsg>();
+
 impl AgentBus {
     /// Opens the run's services as agent `id`. `coordinator_node` (from the run file)
     /// lets the agent notice its coordinator is gone; so does `parent`, the process id
     /// of the coordinator when it started this agent (checked every wait slice).
+    /// `arena` and `rounds` (the controller's extra rounds) judge peer messages.
     pub fn open(
         run: &RunBus,
         id: usize,
         incarnation: u32,
         coordinator_node: Option<u128>,
         parent: Option<u32>,
+        arena: crate::geom::Arena,
+        rounds: u32,
     ) -> Result<Self, BusError> {
         let node = run.node(&format!("agent-{id}"))?;
+        let report = report_service(&node, None)?
+            .publisher_builder()
+            .initial_max_slice_len(max_report_len(run.agents))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(ipc("report publisher"))?;
         Ok(AgentBus {
             tick: inbox::<TickMsg>(&node, &format!("tick.{id}"), None)?,
-            peer_in: inbox::<PeerMsg>(&node, "peer", None)?,
-            peer_out: outbox::<PeerMsg>(&node, "peer", None)?,
+            inbox: inbox::<PeerMsg>(&node, &format!("peer.{id}"), None)?,
+            outboxes: Default::default(),
             cmd: outbox::<CommandMsg>(&node, "cmd", None)?,
+            report,
             run: run.clone(),
             id: id as u32,
             incarnation,
@@ -537,6 +761,10 @@ impl AgentBus {
             coordinator_node,
             parent,
             seq: std::cell::Cell::new(0),
+            traffic: Default::default(),
+            incarnations: std::cell::RefCell::new(vec![0; run.agents]),
+            arena,
+            rounds,
         })
     }
 
@@ -583,23 +811,50 @@ impl AgentBus {
     }
 
     /// Waits for the next tick after `last`. Gives up with `CoordinatorGone` when no
-    /// tick came for `patience` and the coordinator's node is not alive.
+    /// tick came for `patience` and the coordinator's node is not alive, and with
+    /// `Superseded` when the tick is addressed to another incarnation of this agent.
     pub fn wait_tick(&self, last: Option<u64>, patience: Duration) -> Result<TickEvent, BusError> {
         let mut buf = Vec::new();
         let mut quiet_since = Instant::now();
         loop {
             buf.clear();
             self.tick.drain(&mut buf)?;
-            for m in buf.iter().rev() {
-                if m.header.run != self.run.id() || m.header.sender != COORDINATOR {
-                    continue;
+            let mut next: Option<TickMsg> = None;
+            {
+                let mut traffic = self.traffic.borrow_mut();
+                for m in &buf {
+                    traffic.received(crate::traffic::COORDINATOR_PEER, Kind::Tick, TICK_BYTES);
+                    if m.header.run != self.run.id() {
+                        traffic.dropped(crate::traffic::COORDINATOR_PEER, DropReason::OtherRun);
+                    } else if m.header.sender != COORDINATOR {
+                        traffic.dropped(m.header.sender, DropReason::UnknownSender);
+                    } else if m.kind == TICK_STOP {
+                        return Ok(TickEvent::Stop);
+                    } else if m.kind != TICK_STEP {
+                        traffic.dropped(crate::traffic::COORDINATOR_PEER, DropReason::Malformed);
+                    } else if m.incarnation != self.incarnation {
+                        return Err(BusError::Superseded {
+                            run: self.run.name.clone(),
+                            agent: self.id,
+                            current: m.incarnation,
+                            mine: self.incarnation,
+                        });
+                    } else if last.is_some_and(|l| m.header.tick <= l)
+                        || next.is_some_and(|n| n.header.tick >= m.header.tick)
+                    {
+                        traffic.dropped(crate::traffic::COORDINATOR_PEER, DropReason::StaleTick);
+                    } else {
+                        if next.is_some() {
+                            // A newer tick supersedes one not yet acted on.
+                            traffic
+                                .dropped(crate::traffic::COORDINATOR_PEER, DropReason::StaleTick);
+                        }
+                        next = Some(*m);
+                    }
                 }
-                if m.kind == TICK_STOP {
-                    return Ok(TickEvent::Stop);
-                }
-                if last.is_none_or(|l| m.header.tick > l) {
-                    return Ok(TickEvent::Step(Box::new(*m)));
-                }
+            }
+            if let Some(t) = next {
+                return Ok(TickEvent::Step(Box::new(t)));
             }
             self.check()?;
             if quiet_since.elapsed() >= patience {
@@ -612,56 +867,115 @@ impl AgentBus {
         }
     }
 
-    pub fn send_peer(&self, msg: PeerMsg) -> Result<(), BusError> {
-        self.peer_out.send(msg)
+    /// Sends `msg` to agent `to`'s inbox (opening it the first time).
+    pub fn send_peer(&self, to: usize, msg: PeerMsg) -> Result<(), BusError> {
+        let mut outboxes = self.outboxes.borrow_mut();
+        if let std::collections::btree_map::Entry::Vacant(v) = outboxes.entry(to) {
+            v.insert(outbox::<PeerMsg>(&self.node, &format!("peer.{to}"), None)?);
+        }
+        outboxes[&to].send(msg)?;
+        let kind = if msg.kind == PEER_STATE {
+            Kind::State
+        } else {
+            Kind::Round
+        };
+        self.traffic.borrow_mut().sent(to as u32, kind, PEER_BYTES);
+        Ok(())
     }
 
-    pub fn send_command(&self, msg: CommandMsg) -> Result<(), BusError> {
+    /// Sends the command, counted, after the step's traffic report (so the
+    /// coordinator has the report once it has the command).
+    pub fn send_command(
+        &self,
+        msg: CommandMsg,
+        lost: &[usize],
+        rejoined: &[usize],
+    ) -> Result<(), BusError> {
+        if msg.kind == CMD_COMMAND {
+            let mut report = {
+                let mut t = self.traffic.borrow_mut();
+                t.sent(
+                    crate::traffic::COORDINATOR_PEER,
+                    Kind::Command,
+                    COMMAND_BYTES,
+                );
+                t.take(msg.header.tick, self.id, self.incarnation)
+            };
+            report.lost = lost.iter().map(|&j| j as u32).collect();
+            report.rejoined = rejoined.iter().map(|&j| j as u32).collect();
+            let bytes = crate::traffic::encode(&report);
+            let sample = self
+                .report
+                .loan_slice_uninit(bytes.len())
+                .map_err(ipc("loan report"))?;
+            sample
+                .write_from_slice(&bytes)
+                .send()
+                .map_err(ipc("send report"))?;
+        }
         self.cmd.send(msg)
     }
 
-    /// Receives peer messages of `kind`/`round` for `tick` from the agents in
-    /// `expected` until all have arrived or `deadline` passes. Messages of this tick
-    /// but a later phase are kept in `early` for the next call; everything else
-    /// (other run, stale tick, own echo, not finite) is dropped and counted.
+    /// Messages dropped so far this step.
+    pub fn dropped_this_step(&self) -> u64 {
+        self.traffic.borrow().dropped_so_far()
+    }
+
+    /// Receives the peer messages of `kind`/`round` for `tick` from the agents in
+    /// `expected` (ascending) until all have arrived or `deadline` passes. Messages for
+    /// a later phase are kept in `early` for the next call; everything else is judged
+    /// by [`PeerFilter::classify`], and what is dropped is counted.
     #[allow(clippy::too_many_arguments)]
     pub fn collect_peers(
         &self,
         tick: u64,
         kind: u32,
         round: u32,
-        expected: &dyn Fn(usize) -> bool,
+        expected: &[usize],
+        linked: &dyn Fn(usize) -> bool,
         deadline: Instant,
         early: &mut Vec<PeerMsg>,
-        dropped: &mut usize,
     ) -> Result<Vec<PeerMsg>, BusError> {
+        let filter = PeerFilter {
+            run: self.run.id(),
+            me: self.id as usize,
+            agents: self.run.agents,
+            tick,
+            kind,
+            round,
+            rounds: self.rounds,
+            arena: &self.arena,
+        };
         let mut got: Vec<PeerMsg> = Vec::new();
+        // Messages carried over from an earlier call were counted when they arrived.
         let mut pending = std::mem::take(early);
+        let mut fresh = Vec::new();
         loop {
-            self.peer_in.drain(&mut pending)?;
-            for m in pending.drain(..) {
-                let h = m.header;
-                if h.run != self.run.id() || h.sender == self.id || h.tick < tick {
-                    *dropped += 1;
-                    continue;
+            fresh.clear();
+            self.inbox.drain(&mut fresh)?;
+            {
+                let mut traffic = self.traffic.borrow_mut();
+                for m in &fresh {
+                    let kind = if m.kind == PEER_ROUND {
+                        Kind::Round
+                    } else {
+                        Kind::State
+                    };
+                    traffic.received(m.header.sender, kind, PEER_BYTES);
                 }
-                if !m.value.iter().chain(&m.filter).all(|v| v.is_finite()) {
-                    *dropped += 1;
-                    continue;
+                pending.append(&mut fresh);
+                let mut incarnations = self.incarnations.borrow_mut();
+                for m in pending.drain(..) {
+                    match filter.classify(&m, &mut incarnations, linked, &got) {
+                        Verdict::Use => got.push(m),
+                        Verdict::Later => early.push(m),
+                        Verdict::Drop(reason) => traffic.dropped(m.header.sender, reason),
+                    }
                 }
-                if h.tick > tick || (m.kind, m.round) != (kind, round) {
-                    early.push(m);
-                    continue;
-                }
-                if got.iter().any(|g| g.header.sender == h.sender) {
-                    *dropped += 1;
-                    continue;
-                }
-                got.push(m);
             }
-            let complete = (0..self.run.agents)
-                .filter(|&j| j != self.id as usize && expected(j))
-                .all(|j| got.iter().any(|g| g.header.sender as usize == j));
+            let complete = expected
+                .iter()
+                .all(|&j| got.iter().any(|g| g.header.sender as usize == j));
             if complete {
                 return Ok(got);
             }
@@ -670,7 +984,7 @@ impl AgentBus {
             if now >= deadline {
                 return Ok(got);
             }
-            self.peer_in.sleep((deadline - now).min(WAIT_SLICE))?;
+            self.inbox.sleep((deadline - now).min(WAIT_SLICE))?;
         }
     }
 }
@@ -697,4 +1011,91 @@ pub fn clean_up_run(run: &RunBus) -> Result<usize, BusError> {
             .map_err(ipc("remove node counter"))?;
     }
     Ok(alive)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geom::Arena;
+
+    fn msg(sender: u32, incarnation: u32, tick: u64, kind: u32, round: u32) -> PeerMsg {
+        PeerMsg {
+            header: Header {
+                run: 42,
+                tick,
+                seq: 1,
+                sender,
+                incarnation,
+            },
+            kind,
+            round,
+            value: [0.1, 0.2],
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn peer_messages_are_judged_and_bad_ones_named() {
+        let arena = Arena::ROBOTARIUM;
+        let f = PeerFilter {
+            run: 42,
+            me: 0,
+            agents: 4,
+            tick: 10,
+            kind: PEER_ROUND,
+            round: 0,
+            rounds: 2,
+            arena: &arena,
+        };
+        let mut inc = vec![0, 1, 0, 0];
+        let linked = |j: usize| j != 3;
+        let mut judge = |m: PeerMsg| f.classify(&m, &mut inc, &linked, &[]);
+        use DropReason::*;
+        assert_eq!(judge(msg(1, 1, 10, PEER_ROUND, 0)), Verdict::Use);
+        let mut other = msg(1, 1, 10, PEER_ROUND, 0);
+        other.header.run = 7;
+        assert_eq!(judge(other), Verdict::Drop(OtherRun));
+        assert_eq!(
+            judge(msg(9, 0, 10, PEER_ROUND, 0)),
+            Verdict::Drop(UnknownSender)
+        );
+        assert_eq!(
+            judge(msg(0, 0, 10, PEER_ROUND, 0)),
+            Verdict::Drop(UnknownSender)
+        );
+        assert_eq!(
+            judge(msg(1, 0, 10, PEER_ROUND, 0)),
+            Verdict::Drop(StaleIncarnation)
+        );
+        assert_eq!(judge(msg(2, 0, 9, PEER_ROUND, 0)), Verdict::Drop(StaleTick));
+        assert_eq!(
+            judge(msg(2, 0, 10, PEER_STATE, 0)),
+            Verdict::Drop(StaleTick)
+        );
+        assert_eq!(judge(msg(2, 0, 10, PEER_ROUND, 1)), Verdict::Later);
+        assert_eq!(judge(msg(2, 0, 11, PEER_STATE, 0)), Verdict::Later);
+        assert_eq!(
+            judge(msg(2, 0, 10, PEER_ROUND, 2)),
+            Verdict::Drop(Malformed)
+        );
+        assert_eq!(judge(msg(2, 0, 10, 7, 0)), Verdict::Drop(Malformed));
+        assert_eq!(judge(msg(3, 0, 10, PEER_ROUND, 0)), Verdict::Drop(Unlinked));
+        let mut nan = msg(2, 0, 10, PEER_ROUND, 0);
+        nan.filter[5] = f64::NAN;
+        assert_eq!(judge(nan), Verdict::Drop(NonFinite));
+        let mut far = msg(2, 0, 11, PEER_STATE, 0);
+        far.value = [5.0, 0.0];
+        assert_eq!(judge(far), Verdict::Drop(OutsideArena));
+        // A newer incarnation is accepted and makes the older one stale.
+        assert_eq!(judge(msg(2, 3, 10, PEER_ROUND, 0)), Verdict::Use);
+        assert_eq!(
+            judge(msg(2, 2, 10, PEER_ROUND, 0)),
+            Verdict::Drop(StaleIncarnation)
+        );
+        let got = [msg(1, 1, 10, PEER_ROUND, 0)];
+        assert_eq!(
+            f.classify(&msg(1, 1, 10, PEER_ROUND, 0), &mut inc, &linked, &got),
+            Verdict::Drop(Duplicate)
+        );
+    }
 }

@@ -6,6 +6,11 @@
 //! state round, (4) the controller's extra rounds, (5) commands, (6) physics to
 //! `p_{n+1}`. The same per-agent code runs in the agent processes, so a distributed
 //! run can be compared with this one step by step.
+//!
+//! Faults: the scenario's fault plan is played at the start of each step. A killed
+//! agent takes no part (its robot stops where it is, the cost is over the live agents,
+//! the centralised filter fuses only live agents' readings); a restarted one starts
+//! afresh, as a new process would.
 
 use crate::agent::{
     AgentConfig, AgentCore, AgentError, AgentReport, Estimation, Reading, RoundMsg, StateMsg,
@@ -15,6 +20,7 @@ use crate::central::{self, CentralError};
 use crate::controller::Controller;
 use crate::cost::coverage_cost;
 use crate::density::DensityError;
+use crate::faults::{Action, FaultEvent, FaultPlan};
 use crate::geom::Vec2;
 use crate::kcf::{CentralKf, FilterError};
 use crate::physics::{Command, World};
@@ -51,6 +57,20 @@ pub struct StepRecord {
     pub reports: Vec<AgentReport>,
     /// Estimation errors, when the agents run the consensus filter.
     pub estimation: Option<EstimationRecord>,
+    /// Kills and restarts at the start of this step.
+    pub events: Vec<FaultEvent>,
+    /// Who took part in this step.
+    pub alive: Vec<bool>,
+}
+
+/// The positions of the live agents, in id order.
+pub fn live(positions: &[Vec2], alive: &[bool]) -> Vec<Vec2> {
+    positions
+        .iter()
+        .zip(alive)
+        .filter(|(_, a)| **a)
+        .map(|(p, _)| *p)
+        .collect()
 }
 
 /// How well the agents know where the target is, one step.
@@ -114,11 +134,14 @@ impl CentralReference {
         }
     }
 
-    /// Fuses this step's measurements; returns the position estimate.
-    pub fn update(&mut self, readings: &[Reading]) -> Result<Vec2, FilterError> {
+    /// Fuses this step's measurements of the live agents; returns the position
+    /// estimate.
+    pub fn update(&mut self, readings: &[Reading], alive: &[bool]) -> Result<Vec2, FilterError> {
         let all: Vec<_> = readings
             .iter()
-            .filter_map(|r| match r {
+            .zip(alive)
+            .filter(|(_, a)| **a)
+            .filter_map(|(r, _)| match r {
                 Reading::Sensor(m) => *m,
                 Reading::Told(_) => None,
             })
@@ -206,6 +229,7 @@ pub fn agent_config(scenario: &Scenario, controller: Controller) -> AgentConfig 
             Dynamics::Unicycle { projection, .. } => Some(projection),
             Dynamics::SingleIntegrator => None,
         },
+        dt: scenario.dt,
     }
 }
 
@@ -227,7 +251,9 @@ pub struct Engine {
     scenario: Scenario,
     controller: Controller,
     agents: Vec<AgentCore>,
+    config: AgentConfig,
     world: World,
+    faults: FaultPlan,
     step: usize,
     /// The centralised Kalman filter run alongside consensus estimation.
     central: Option<CentralReference>,
@@ -243,6 +269,8 @@ impl Engine {
             agents: (0..scenario.agents())
                 .map(|i| AgentCore::new(i, config.clone()))
                 .collect(),
+            config,
+            faults: FaultPlan::new(&scenario.faults, scenario.agents()),
             world: scenario.world(),
             step: 0,
             central: CentralReference::for_scenario(scenario),
@@ -272,51 +300,69 @@ impl Engine {
         if self.is_done() {
             return Err(EngineError::Finished(self.scenario.steps));
         }
+        let events = self.faults.due(n);
+        for e in &events {
+            if e.action == Action::Restart {
+                self.agents[e.agent] = AgentCore::new(e.agent, self.config.clone());
+            }
+        }
+        let alive = self.faults.alive().to_vec();
         let t = self.scenario.time(n);
         let positions = self.world.points();
-        let cost = true_cost(&self.scenario, n, &positions)?;
+        let cost = true_cost(&self.scenario, n, &live(&positions, &alive))?;
         let agent_err = |source| EngineError::Agent { step: n, source };
         let readings = readings(&self.scenario, n, &positions);
         let central = self
             .central
             .as_mut()
-            .map(|c| c.update(&readings))
+            .map(|c| c.update(&readings, &alive))
             .transpose()
             .map_err(|source| EngineError::CentralFilter { step: n, source })?;
 
-        let states: Vec<StateMsg> = self
-            .agents
-            .iter_mut()
-            .enumerate()
-            .zip(&readings)
-            .map(|((i, a), r)| a.begin_step(self.world.own_pose(n, i), r))
-            .collect::<Result<_, _>>()
-            .map_err(agent_err)?;
+        let mut states: Vec<StateMsg> = Vec::with_capacity(self.agents.len());
+        for (i, a) in self.agents.iter_mut().enumerate() {
+            if alive[i] {
+                states.push(
+                    a.begin_step(self.world.own_pose(n, i), &readings[i])
+                        .map_err(agent_err)?,
+                );
+            }
+        }
         let mut round: Vec<RoundMsg> = Vec::new();
-        for a in &mut self.agents {
-            if let Some(m) = a.receive_states(&states).map_err(agent_err)? {
+        for (i, a) in self.agents.iter_mut().enumerate() {
+            if alive[i]
+                && let Some(m) = a.receive_states(&states).map_err(agent_err)?
+            {
                 round.push(m);
             }
         }
         while !round.is_empty() {
             let mut next = Vec::with_capacity(round.len());
-            for a in &mut self.agents {
-                if let Some(m) = a.receive_round(&round).map_err(agent_err)? {
+            for (i, a) in self.agents.iter_mut().enumerate() {
+                if alive[i]
+                    && let Some(m) = a.receive_round(&round).map_err(agent_err)?
+                {
                     next.push(m);
                 }
             }
             round = next;
         }
         if self.controller == Controller::TvdCentral {
-            self.solve_central(n)?;
+            self.solve_central(n, &alive)?;
         }
-        let commands: Vec<Option<Command>> = self
+        let mut commands: Vec<Option<Command>> = vec![None; self.agents.len()];
+        for (i, a) in self.agents.iter_mut().enumerate() {
+            if alive[i] {
+                commands[i] = Some(a.command().map_err(agent_err)?);
+            }
+        }
+        let reports: Vec<AgentReport> = self
             .agents
-            .iter_mut()
-            .map(|a| a.command().map(Some))
-            .collect::<Result<_, _>>()
-            .map_err(agent_err)?;
-        let reports: Vec<AgentReport> = self.agents.iter().filter_map(AgentCore::report).collect();
+            .iter()
+            .zip(&alive)
+            .filter(|(_, a)| **a)
+            .filter_map(|(a, _)| a.report())
+            .collect();
         let target = self.scenario.target.truth(t).position;
         let estimation = central.map(|c| EstimationRecord::new(target, &reports, c));
         let record = StepRecord {
@@ -327,28 +373,37 @@ impl Engine {
             positions,
             reports,
             estimation,
+            events,
+            alive,
         };
         self.world.apply(n, &commands);
         self.step += 1;
         Ok(record)
     }
 
-    fn solve_central(&mut self, step: usize) -> Result<(), EngineError> {
-        let ints: Vec<_> = self
-            .agents
+    fn solve_central(&mut self, step: usize, alive: &[bool]) -> Result<(), EngineError> {
+        // The live agents, renumbered 0..m for the solve.
+        let ids: Vec<usize> = (0..self.agents.len()).filter(|&i| alive[i]).collect();
+        let ints: Vec<_> = ids
             .iter()
-            .map(|a| a.integrals().cloned().expect("integrated this step"))
+            .map(|&i| {
+                self.agents[i]
+                    .integrals()
+                    .cloned()
+                    .expect("integrated this step")
+            })
             .collect();
-        let w: Vec<Vec2> = self
-            .agents
+        let w: Vec<Vec2> = ids
             .iter()
             .zip(&ints)
-            .map(|(a, i)| crate::controller::tvd_w(a.position(), i, self.scenario.gain))
+            .map(|(&i, g)| {
+                crate::controller::tvd_w(self.agents[i].position(), g, self.scenario.gain)
+            })
             .collect();
-        let u = central::solve(&w, |i, j| ints[i].block(i, j))
+        let u = central::solve(&w, |a, b| ints[a].block(ids[a], ids[b]))
             .map_err(|source| EngineError::Central { step, source })?;
-        for (a, u) in self.agents.iter_mut().zip(u) {
-            a.set_central_velocity(u);
+        for (&i, u) in ids.iter().zip(u) {
+            self.agents[i].set_central_velocity(u);
         }
         Ok(())
     }
@@ -360,7 +415,11 @@ impl Engine {
         Ok(FinalState {
             step: self.step,
             t,
-            cost: true_cost(&self.scenario, self.step, &positions)?,
+            cost: true_cost(
+                &self.scenario,
+                self.step,
+                &live(&positions, self.faults.alive()),
+            )?,
             target: self.scenario.target.truth(t).position,
             positions,
         })

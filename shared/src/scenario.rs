@@ -9,6 +9,7 @@
 use crate::agent::{ConsensusConfig, Estimation};
 use crate::barrier::BarrierParams;
 use crate::controller::Controller;
+use crate::faults::{Chaos, FaultSchedule, ScheduledKill};
 use crate::geom::{Arena, Vec2};
 use crate::kcf::{CvModel, Mat4, Vec4};
 use crate::sensing::{Blackout, SensorModel};
@@ -76,6 +77,34 @@ pub struct ScenarioFile {
     pub sensing: Option<SensingSection>,
     pub estimation: Option<EstimationSection>,
     pub safety: Option<SafetySection>,
+    pub faults: Option<FaultsSection>,
+}
+
+/// `[[faults.kill]]` entries (`agent`, `step`, optional `restart` step) and an
+/// optional `[faults.chaos]` table (`kill_rate` per live agent and step,
+/// `restart_after` steps, `min_alive` default 1, `seed` default the scenario's).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FaultsSection {
+    pub kill: Option<Vec<KillEntry>>,
+    pub chaos: Option<ChaosSection>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct KillEntry {
+    pub agent: usize,
+    pub step: usize,
+    pub restart: Option<usize>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ChaosSection {
+    pub kill_rate: f64,
+    pub restart_after: Option<usize>,
+    pub min_alive: Option<usize>,
+    pub seed: Option<u64>,
 }
 
 /// Each robot's target sensor: noise `sigma0 + kappa * d`, `range` (m, default
@@ -242,6 +271,8 @@ pub struct Scenario {
     /// Barrier certificates, when the scenario asks for them.
     pub safety: Option<BarrierParams>,
     pub estimation: Estimation,
+    /// Kills and restarts (empty: none).
+    pub faults: FaultSchedule,
 }
 
 /// Largest number of agents a scenario may ask for.
@@ -585,7 +616,12 @@ fn validate(raw: ScenarioFile, file: &Path) -> Result<Scenario, ScenarioError> {
         None => None,
         Some(r) => Some(positive(file, "communication.radius", r)?),
     };
+    let faults = match raw.faults {
+        None => FaultSchedule::default(),
+        Some(f) => fault_schedule(f, starts.len(), steps, seed, file)?,
+    };
     Ok(Scenario {
+        faults,
         start_headings,
         safety,
         sensing,
@@ -607,6 +643,115 @@ fn validate(raw: ScenarioFile, file: &Path) -> Result<Scenario, ScenarioError> {
         target: Target { path, spread },
         told,
     })
+}
+
+fn fault_schedule(
+    raw: FaultsSection,
+    agents: usize,
+    steps: usize,
+    seed: u64,
+    file: &Path,
+) -> Result<FaultSchedule, ScenarioError> {
+    let mut kills = Vec::new();
+    for (i, k) in raw.kill.unwrap_or_default().into_iter().enumerate() {
+        let field = |f: &str| format!("faults.kill[{i}].{f}");
+        if k.agent >= agents {
+            return Err(ScenarioError::field(
+                file,
+                field("agent"),
+                format!(
+                    "agent {} does not exist: the scenario has {agents} (ids 0..{agents})",
+                    k.agent
+                ),
+            ));
+        }
+        if k.step >= steps {
+            return Err(ScenarioError::field(
+                file,
+                field("step"),
+                format!("step {} is past the run's {steps} steps", k.step),
+            ));
+        }
+        if let Some(r) = k.restart
+            && r <= k.step
+        {
+            return Err(ScenarioError::field(
+                file,
+                field("restart"),
+                format!("must come after the kill at step {}, got {r}", k.step),
+            ));
+        }
+        // Kills of one agent must not overlap: the agent is alive at each kill.
+        if let Some((j, _)) = kills
+            .iter()
+            .enumerate()
+            .find(|(_, o): &(usize, &ScheduledKill)| {
+                o.agent == k.agent && k.step >= o.step && o.restart.is_none_or(|r| k.step < r)
+            })
+        {
+            return Err(ScenarioError::field(
+                file,
+                field("step"),
+                format!(
+                    "agent {} is already dead at step {} (killed by faults.kill[{j}])",
+                    k.agent, k.step
+                ),
+            ));
+        }
+        kills.push(ScheduledKill {
+            agent: k.agent,
+            step: k.step,
+            restart: k.restart,
+        });
+    }
+    // Somebody must be alive at every step for the cost to be defined.
+    for k in &kills {
+        let dead = kills
+            .iter()
+            .filter(|o| o.step <= k.step && o.restart.is_none_or(|r| r > k.step))
+            .count();
+        if dead >= agents {
+            return Err(ScenarioError::field(
+                file,
+                "faults.kill",
+                format!("every agent is dead at step {}", k.step),
+            ));
+        }
+    }
+    let chaos = match raw.chaos {
+        None => None,
+        Some(c) => {
+            if !(0.0..=1.0).contains(&c.kill_rate) {
+                return Err(ScenarioError::field(
+                    file,
+                    "faults.chaos.kill_rate",
+                    format!("must be a probability in [0, 1], got {}", c.kill_rate),
+                ));
+            }
+            let min_alive = c.min_alive.unwrap_or(1);
+            if min_alive == 0 || min_alive > agents {
+                return Err(ScenarioError::field(
+                    file,
+                    "faults.chaos.min_alive",
+                    format!("must be in 1..={agents}, got {min_alive}"),
+                ));
+            }
+            if c.restart_after == Some(0) {
+                return Err(ScenarioError::field(
+                    file,
+                    "faults.chaos.restart_after",
+                    "must be at least 1 step",
+                ));
+            }
+            Some(Chaos {
+                kill_rate: c.kill_rate,
+                restart_after: c.restart_after,
+                min_alive,
+                seed: c.seed.unwrap_or(seed),
+            })
+        }
+    };
+    Ok(FaultSchedule { kills, chaos })
 }
 
 fn agent_starts(
@@ -937,6 +1082,39 @@ mod tests {
             )),
             "density.spread.sigma_end"
         );
+    }
+
+    #[test]
+    fn fault_schedules_are_checked() {
+        let ok = parse(&format!(
+            "{IDEAL}\n[[faults.kill]]\nagent = 1\nstep = 10\nrestart = 20\n[faults.chaos]\nkill_rate = 0.01\n"
+        ))
+        .unwrap();
+        assert_eq!(ok.faults.kills.len(), 1);
+        assert_eq!(ok.faults.chaos.unwrap().min_alive, 1);
+        let kill = |body: &str| field_of(&format!("{IDEAL}\n[[faults.kill]]\n{body}\n"));
+        assert_eq!(kill("agent = 4\nstep = 1"), "faults.kill[0].agent");
+        assert_eq!(kill("agent = 0\nstep = 1500"), "faults.kill[0].step");
+        assert_eq!(
+            kill("agent = 0\nstep = 9\nrestart = 9"),
+            "faults.kill[0].restart"
+        );
+        assert_eq!(kill("agent = 0\nstep = 9\nwhen = 3"), "faults.kill[0].when");
+        assert_eq!(
+            kill("agent = 0\nstep = 9\n[[faults.kill]]\nagent = 0\nstep = 12"),
+            "faults.kill[1].step"
+        );
+        let all: String = (0..4)
+            .map(|i| format!("[[faults.kill]]\nagent = {i}\nstep = 5\n"))
+            .collect();
+        assert_eq!(field_of(&format!("{IDEAL}\n{all}")), "faults.kill");
+        let chaos = |body: &str| field_of(&format!("{IDEAL}\n[faults.chaos]\n{body}\n"));
+        assert_eq!(chaos("kill_rate = 1.5"), "faults.chaos.kill_rate");
+        assert_eq!(
+            chaos("kill_rate = 0.1\nmin_alive = 5"),
+            "faults.chaos.min_alive"
+        );
+        assert_eq!(chaos("min_alive = 2"), "faults.chaos.kill_rate");
     }
 
     #[test]

@@ -1,0 +1,331 @@
+//! Tools against a run, live or finished: `kill` (ask a live run's coordinator to kill
+//! an agent), `traffic` (per-agent table from `traffic.csv`, per-peer from
+//! `traffic.json`) and `top` (live per-agent message rates, from the rows a running
+//! run appends to `traffic.csv`).
+//!
+//! A run is named by its folder or by its name (the folder under `runs/`, or the bus
+//! name in its `run.json`).
+
+use anyhow::{Context, Result, bail};
+use coverage::bus::{CTL_KILL, ControlMsg, Header, NO_RESTART, RunBus, send_control};
+use coverage::runfile::RunFile;
+use std::collections::BTreeMap;
+use std::io::{Read, Seek, SeekFrom};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// The folder of run `run`: a folder holding `run.json`, or a run under `runs/` whose
+/// folder name or bus name is `run`.
+pub fn resolve_run(run: &str) -> Result<PathBuf> {
+    let direct = Path::new(run);
+    if direct.join(RunFile::NAME).exists() {
+        return Ok(direct.to_path_buf());
+    }
+    let runs = Path::new("runs");
+    if let Ok(entries) = std::fs::read_dir(runs) {
+        for e in entries.flatten() {
+            let dir = e.path();
+            let Ok(file) = RunFile::load(&dir) else {
+                continue;
+            };
+            if e.file_name().to_string_lossy() == run || file.name == run {
+                return Ok(dir);
+            }
+        }
+    }
+    bail!(
+        "no run `{run}`: not a folder with {}, and no folder or run name `{run}` under {}",
+        RunFile::NAME,
+        runs.display()
+    )
+}
+
+/// `coordinator kill RUN --agent I [--restart-after S]`.
+pub fn kill(run: &str, agent: usize, restart_after: Option<u32>) -> Result<()> {
+    let dir = resolve_run(run)?;
+    let file = RunFile::load(&dir)?;
+    if agent >= file.agents {
+        bail!(
+            "agent {agent}: run `{}` has {} agents (ids 0..{})",
+            file.name,
+            file.agents,
+            file.agents
+        );
+    }
+    let bus = RunBus {
+        name: file.name.clone(),
+        agents: file.agents,
+    };
+    let before = count_kills(&dir, agent);
+    send_control(
+        &bus,
+        ControlMsg {
+            header: Header {
+                run: bus.id(),
+                tick: 0,
+                seq: 1,
+                sender: coverage::bus::COORDINATOR - 1,
+                incarnation: 0,
+            },
+            kind: CTL_KILL,
+            agent: agent as u32,
+            restart_after: restart_after.unwrap_or(NO_RESTART),
+            _pad: 0,
+        },
+    )
+    .with_context(|| format!("run `{}` is not live (its coordinator is gone)", file.name))?;
+    // The coordinator acts at the start of its next step: wait to see it logged.
+    let end = Instant::now() + Duration::from_secs(10);
+    while Instant::now() < end {
+        if count_kills(&dir, agent) > before {
+            println!("run `{}`: agent {agent} killed", file.name);
+            return Ok(());
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    bail!(
+        "run `{}`: the kill of agent {agent} was sent but is not in events.csv after 10 s",
+        file.name
+    )
+}
+
+fn count_kills(dir: &Path, agent: usize) -> usize {
+    let Ok(mut r) = csv::Reader::from_path(dir.join("events.csv")) else {
+        return 0;
+    };
+    r.records()
+        .flatten()
+        .filter(|row| &row[2] == "kill" && row[3].parse() == Ok(agent))
+        .count()
+}
+
+use crate::traffic_log::TrafficCsv as Row;
+
+#[derive(Default)]
+struct AgentTally {
+    steps: u64,
+    incarnations: Vec<u32>,
+    sent: u64,
+    sent_bytes: u64,
+    received: u64,
+    received_bytes: u64,
+    peers: u64,
+    dropped: u64,
+}
+
+impl AgentTally {
+    fn add(&mut self, r: &Row) {
+        self.steps += 1;
+        if !self.incarnations.contains(&r.incarnation) {
+            self.incarnations.push(r.incarnation);
+        }
+        self.sent += r.sent_messages;
+        self.sent_bytes += r.sent_bytes;
+        self.received += r.received_messages;
+        self.received_bytes += r.received_bytes;
+        self.peers += r.peers as u64;
+        self.dropped += r.dropped;
+    }
+}
+
+/// `coordinator traffic RUN [--peers]`.
+pub fn traffic(run: &str, peers: bool) -> Result<String> {
+    let dir = resolve_run(run)?;
+    let path = dir.join("traffic.csv");
+    let mut reader =
+        csv::Reader::from_path(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut tally: BTreeMap<u32, AgentTally> = BTreeMap::new();
+    for (k, row) in reader.deserialize::<Row>().enumerate() {
+        let row = row.with_context(|| format!("{}: row {}", path.display(), k + 2))?;
+        tally.entry(row.agent).or_default().add(&row);
+    }
+    let mut out = format!(
+        "{:>5} {:>6} {:>5} {:>10} {:>10} {:>10} {:>10} {:>8} {:>9} {:>7}\n",
+        "agent",
+        "steps",
+        "incs",
+        "sent",
+        "sent KiB",
+        "received",
+        "recv KiB",
+        "msgs/st",
+        "peers/st",
+        "dropped"
+    );
+    for (a, t) in &tally {
+        let per = |x: u64| x as f64 / t.steps.max(1) as f64;
+        out += &format!(
+            "{:>5} {:>6} {:>5} {:>10} {:>10.1} {:>10} {:>10.1} {:>8.1} {:>9.1} {:>7}\n",
+            a,
+            t.steps,
+            t.incarnations.len(),
+            t.sent,
+            t.sent_bytes as f64 / 1024.0,
+            t.received,
+            t.received_bytes as f64 / 1024.0,
+            per(t.sent),
+            per(t.peers),
+            t.dropped
+        );
+    }
+    if peers {
+        let json_path = dir.join("traffic.json");
+        let text = std::fs::read_to_string(&json_path)
+            .with_context(|| format!("cannot read {}", json_path.display()))?;
+        let v: serde_json::Value = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not JSON", json_path.display()))?;
+        out += "\nper peer (messages sent / received, all kinds):\n";
+        if let Some(agents) = v["agents"].as_object() {
+            for (a, t) in agents {
+                let sum = |m: &serde_json::Value| -> BTreeMap<String, u64> {
+                    m.as_object()
+                        .map(|o| {
+                            o.iter()
+                                .map(|(peer, kinds)| {
+                                    let n = kinds
+                                        .as_object()
+                                        .map(|k| {
+                                            k.values().filter_map(|c| c["messages"].as_u64()).sum()
+                                        })
+                                        .unwrap_or(0);
+                                    (peer.clone(), n)
+                                })
+                                .collect()
+                        })
+                        .unwrap_or_default()
+                };
+                let sent = sum(&t["sent_to"]);
+                let recv = sum(&t["received_from"]);
+                let mut names: Vec<&String> = sent.keys().chain(recv.keys()).collect();
+                names.sort_by_key(|n| n.parse::<u64>().unwrap_or(u64::MAX));
+                names.dedup();
+                let cells: Vec<String> = names
+                    .iter()
+                    .map(|p| {
+                        format!(
+                            "{p}: {}/{}",
+                            sent.get(*p).copied().unwrap_or(0),
+                            recv.get(*p).copied().unwrap_or(0)
+                        )
+                    })
+                    .collect();
+                out += &format!("  {a:>3} | {}\n", cells.join("  "));
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// New complete lines appended to a file since `offset` (kept between calls).
+fn read_new_lines(path: &Path, offset: &mut u64, partial: &mut String) -> Vec<String> {
+    let Ok(mut f) = std::fs::File::open(path) else {
+        return Vec::new();
+    };
+    if f.seek(SeekFrom::Start(*offset)).is_err() {
+        return Vec::new();
+    }
+    let mut text = String::new();
+    let Ok(n) = f.read_to_string(&mut text) else {
+        return Vec::new();
+    };
+    *offset += n as u64;
+    partial.push_str(&text);
+    let mut lines: Vec<String> = partial.split('\n').map(str::to_string).collect();
+    *partial = lines.pop().unwrap_or_default();
+    lines
+}
+
+/// `coordinator top RUN`: every `interval`, per-agent messages and bytes per second
+/// over the last interval, from the rows the run appended to `traffic.csv`. Ends when
+/// the run writes its summary, on Ctrl-C, or after one table with `once`.
+pub fn top(run: &str, interval: Duration, once: bool) -> Result<()> {
+    let dir = resolve_run(run)?;
+    let name = RunFile::load(&dir)?.name;
+    let path = dir.join("traffic.csv");
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the timer runtime")?;
+    runtime.block_on(async {
+        let mut ticker = tokio::time::interval(interval);
+        ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let mut offset = 0u64;
+        let mut partial = String::new();
+        // Skip what is already there: rates are over the intervals from now on.
+        let backlog = read_new_lines(&path, &mut offset, &mut partial);
+        let mut header_seen = !backlog.is_empty();
+        let mut last_step: Option<u64> = backlog
+            .iter()
+            .skip(1)
+            .filter_map(|l| l.split(',').next()?.parse().ok())
+            .max();
+        ticker.tick().await;
+        let mut last = Instant::now();
+        let ctrl_c = tokio::signal::ctrl_c();
+        tokio::pin!(ctrl_c);
+        loop {
+            tokio::select! {
+                _ = &mut ctrl_c => return Ok(()),
+                _ = ticker.tick() => {}
+            }
+            let elapsed = last.elapsed().as_secs_f64().max(1e-3);
+            last = Instant::now();
+            let mut tally: BTreeMap<u32, AgentTally> = BTreeMap::new();
+            let mut newest = last_step;
+            for line in read_new_lines(&path, &mut offset, &mut partial) {
+                if !header_seen {
+                    header_seen = true;
+                    continue;
+                }
+                let mut r = csv::ReaderBuilder::new()
+                    .has_headers(false)
+                    .from_reader(line.as_bytes());
+                let Some(Ok(rec)) = r.records().next() else {
+                    continue;
+                };
+                let Ok(row) = rec.deserialize::<Row>(Some(&csv::StringRecord::from(
+                    crate::traffic_log::COLUMNS.to_vec(),
+                ))) else {
+                    continue;
+                };
+                newest = Some(newest.map_or(row.step, |s: u64| s.max(row.step)));
+                tally.entry(row.agent).or_default().add(&row);
+            }
+            let steps = match (newest, last_step) {
+                (Some(a), Some(b)) => a.saturating_sub(b),
+                (Some(a), None) => a + 1,
+                _ => 0,
+            };
+            last_step = newest;
+            let done = dir.join("summary.json").exists();
+            if !once {
+                print!("\x1b[2J\x1b[H");
+            }
+            println!(
+                "run `{name}`: step {}, {:.1} steps/s{}",
+                newest.map_or("-".to_string(), |s| s.to_string()),
+                steps as f64 / elapsed,
+                if done { " (finished)" } else { "" }
+            );
+            println!(
+                "{:>5} {:>5} {:>10} {:>10} {:>10} {:>10} {:>7}",
+                "agent", "inc", "sent/s", "KiB/s out", "recv/s", "KiB/s in", "dropped"
+            );
+            for (a, t) in &tally {
+                println!(
+                    "{:>5} {:>5} {:>10.0} {:>10.1} {:>10.0} {:>10.1} {:>7}",
+                    a,
+                    t.incarnations.iter().max().copied().unwrap_or(0),
+                    t.sent as f64 / elapsed,
+                    t.sent_bytes as f64 / 1024.0 / elapsed,
+                    t.received as f64 / elapsed,
+                    t.received_bytes as f64 / 1024.0 / elapsed,
+                    t.dropped
+                );
+            }
+            if once || done {
+                return Ok(());
+            }
+        }
+    })
+}

@@ -1,0 +1,162 @@
+//! `traffic.csv` (one flushed row per step and agent, from the agents' step reports)
+//! and `traffic.json` (totals per agent, per peer and per kind, with the coordinator's
+//! own counts), rewritten atomically every [`JSON_EVERY`] steps and at the end, so a
+//! crash keeps a recent copy.
+
+use crate::output::write_json_atomically;
+use anyhow::{Context, Result};
+use coverage::traffic::{Count, Kind, StepTraffic, TrafficTotals};
+use serde::{Deserialize, Serialize};
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+/// How often `traffic.json` is rewritten during a run.
+pub const JSON_EVERY: usize = 100;
+
+/// One row of `traffic.csv`.
+#[derive(Debug, Serialize, Deserialize)]
+pub struct TrafficCsv {
+    pub step: u64,
+    pub agent: u32,
+    pub incarnation: u32,
+    pub sent_messages: u64,
+    pub sent_bytes: u64,
+    pub received_messages: u64,
+    pub received_bytes: u64,
+    pub state_sent: u64,
+    pub round_sent: u64,
+    pub state_received: u64,
+    pub round_received: u64,
+    pub peers: usize,
+    pub dropped: u64,
+}
+
+/// The columns of `traffic.csv`.
+pub const COLUMNS: [&str; 13] = [
+    "step",
+    "agent",
+    "incarnation",
+    "sent_messages",
+    "sent_bytes",
+    "received_messages",
+    "received_bytes",
+    "state_sent",
+    "round_sent",
+    "state_received",
+    "round_received",
+    "peers",
+    "dropped",
+];
+
+pub struct TrafficLog {
+    csv: csv::Writer<BufWriter<File>>,
+    json: PathBuf,
+    pub totals: TrafficTotals,
+}
+
+impl TrafficLog {
+    pub fn create(dir: &Path) -> Result<TrafficLog> {
+        let path = dir.join("traffic.csv");
+        let file =
+            File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
+        let mut csv = csv::WriterBuilder::new()
+            .has_headers(false)
+            .from_writer(BufWriter::new(file));
+        csv.write_record(COLUMNS)
+            .context("cannot write traffic.csv")?;
+        Ok(TrafficLog {
+            csv,
+            json: dir.join("traffic.json"),
+            totals: TrafficTotals::default(),
+        })
+    }
+
+    /// The coordinator sent agent `agent` a tick of `bytes`.
+    pub fn tick_sent(&mut self, agent: usize, bytes: usize) {
+        add(
+            &mut self.totals.coordinator.sent_to,
+            &mut self.totals.coordinator.sent,
+            agent,
+            Kind::Tick,
+            bytes,
+        );
+    }
+
+    /// The coordinator took agent `agent`'s command of `bytes`.
+    pub fn command_received(&mut self, agent: usize, bytes: usize) {
+        add(
+            &mut self.totals.coordinator.received_from,
+            &mut self.totals.coordinator.received,
+            agent,
+            Kind::Command,
+            bytes,
+        );
+    }
+
+    /// A report that could not be decoded.
+    pub fn malformed(&mut self) {
+        self.totals.malformed_reports += 1;
+    }
+
+    /// One agent's step report: a row, and into the totals.
+    pub fn report(&mut self, t: &StepTraffic) -> Result<()> {
+        let sent = t.sent_total(None);
+        let received = t.received_total(None);
+        self.csv
+            .serialize(TrafficCsv {
+                step: t.step,
+                agent: t.agent,
+                incarnation: t.incarnation,
+                sent_messages: sent.messages,
+                sent_bytes: sent.bytes,
+                received_messages: received.messages,
+                received_bytes: received.bytes,
+                state_sent: t.sent_total(Some(Kind::State)).messages,
+                round_sent: t.sent_total(Some(Kind::Round)).messages,
+                state_received: t.received_total(Some(Kind::State)).messages,
+                round_received: t.received_total(Some(Kind::Round)).messages,
+                peers: t.peers_sent(),
+                dropped: t.dropped_total(),
+            })
+            .context("cannot write traffic.csv")?;
+        self.totals.add(t);
+        Ok(())
+    }
+
+    /// Flushes the step's rows; rewrites `traffic.json` every [`JSON_EVERY`] steps.
+    pub fn end_step(&mut self, step: usize) -> Result<()> {
+        self.csv.flush().context("cannot write traffic.csv")?;
+        if step % JSON_EVERY == JSON_EVERY - 1 {
+            self.write_json()?;
+        }
+        Ok(())
+    }
+
+    pub fn write_json(&self) -> Result<()> {
+        write_json_atomically(&self.json, &self.totals)
+    }
+}
+
+fn add(
+    by_peer: &mut std::collections::BTreeMap<
+        String,
+        std::collections::BTreeMap<&'static str, Count>,
+    >,
+    by_kind: &mut std::collections::BTreeMap<&'static str, Count>,
+    agent: usize,
+    kind: Kind,
+    bytes: usize,
+) {
+    let c = Count {
+        messages: 1,
+        bytes: bytes as u64,
+    };
+    by_kind.entry(kind.name()).or_default().add(c);
+    by_peer
+        .entry(agent.to_string())
+        .or_default()
+        .entry(kind.name())
+        .or_default()
+        .add(c);
+}

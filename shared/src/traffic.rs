@@ -1,0 +1,401 @@
+//! Message traffic: what each agent sends and receives, per peer and per message
+//! kind, each step, and what it drops and why.
+//!
+//! Contract:
+//! - An agent counts every message it sends (to each recipient: peer messages are
+//!   unicast) and every message it takes off its inboxes, with the payload's size in
+//!   bytes. Dropped messages are counted as received and, in addition, as dropped with
+//!   a [`DropReason`]; so "what i sent to j" equals "what j received from i", and the
+//!   difference is only what never arrived (j died, or its queue overflowed).
+//! - Each step the agent sends its [`StepTraffic`] to the coordinator (bincode, see
+//!   [`encode`]), which writes `traffic.csv` and accumulates [`TrafficTotals`] into
+//!   `traffic.json`.
+//! - The coordinator is peer [`COORDINATOR_PEER`].
+
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+/// The peer id that stands for the coordinator.
+pub const COORDINATOR_PEER: u32 = u32::MAX;
+
+/// Message kinds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Kind {
+    /// Coordinator to agent: own pose and reading.
+    Tick,
+    /// Agent to agent: position (and filter information).
+    State,
+    /// Agent to agent: a TVD-Dk round value.
+    Round,
+    /// Agent to coordinator: the command.
+    Command,
+}
+
+impl Kind {
+    pub const ALL: [Kind; 4] = [Kind::Tick, Kind::State, Kind::Round, Kind::Command];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Kind::Tick => "tick",
+            Kind::State => "state",
+            Kind::Round => "round",
+            Kind::Command => "command",
+        }
+    }
+}
+
+/// Why a received message was not used.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DropReason {
+    /// Its run id is not this run's.
+    OtherRun,
+    /// From a tick already over.
+    StaleTick,
+    /// From an incarnation older than one already heard from that sender.
+    StaleIncarnation,
+    /// A value is NaN or infinite.
+    NonFinite,
+    /// A position outside the arena.
+    OutsideArena,
+    /// The sender id is not an agent of the run (or is the receiver itself).
+    UnknownSender,
+    /// The sender is not linked to the receiver this tick (dead or out of range).
+    Unlinked,
+    /// A second message of the same kind and round from one sender in one tick.
+    Duplicate,
+    /// An unknown kind, or a round the controller does not have.
+    Malformed,
+}
+
+impl DropReason {
+    pub fn name(self) -> &'static str {
+        match self {
+            DropReason::OtherRun => "other_run",
+            DropReason::StaleTick => "stale_tick",
+            DropReason::StaleIncarnation => "stale_incarnation",
+            DropReason::NonFinite => "non_finite",
+            DropReason::OutsideArena => "outside_arena",
+            DropReason::UnknownSender => "unknown_sender",
+            DropReason::Unlinked => "unlinked",
+            DropReason::Duplicate => "duplicate",
+            DropReason::Malformed => "malformed",
+        }
+    }
+}
+
+/// Messages and bytes.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Count {
+    pub messages: u64,
+    pub bytes: u64,
+}
+
+impl Count {
+    pub fn add(&mut self, other: Count) {
+        self.messages += other.messages;
+        self.bytes += other.bytes;
+    }
+}
+
+/// One (peer, kind) line of a step's traffic.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Flow {
+    pub peer: u32,
+    pub kind: Kind,
+    pub count: Count,
+}
+
+/// One (peer, reason) line of a step's drops.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Dropped {
+    pub peer: u32,
+    pub reason: DropReason,
+    pub messages: u64,
+}
+
+/// What one agent sent, received and dropped during one step, and whom it presumed
+/// dead or saw come back.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct StepTraffic {
+    pub step: u64,
+    pub agent: u32,
+    pub incarnation: u32,
+    pub sent: Vec<Flow>,
+    pub received: Vec<Flow>,
+    pub dropped: Vec<Dropped>,
+    /// Peers presumed dead this step.
+    pub lost: Vec<u32>,
+    /// Presumed-dead peers heard again this step.
+    pub rejoined: Vec<u32>,
+}
+
+impl StepTraffic {
+    fn total(flows: &[Flow], kind: Option<Kind>) -> Count {
+        let mut c = Count::default();
+        for f in flows.iter().filter(|f| kind.is_none_or(|k| f.kind == k)) {
+            c.add(f.count);
+        }
+        c
+    }
+
+    pub fn sent_total(&self, kind: Option<Kind>) -> Count {
+        Self::total(&self.sent, kind)
+    }
+
+    pub fn received_total(&self, kind: Option<Kind>) -> Count {
+        Self::total(&self.received, kind)
+    }
+
+    pub fn dropped_total(&self) -> u64 {
+        self.dropped.iter().map(|d| d.messages).sum()
+    }
+
+    /// Distinct agent peers (not the coordinator) sent to.
+    pub fn peers_sent(&self) -> usize {
+        let mut p: Vec<u32> = self
+            .sent
+            .iter()
+            .filter(|f| f.peer != COORDINATOR_PEER)
+            .map(|f| f.peer)
+            .collect();
+        p.sort_unstable();
+        p.dedup();
+        p.len()
+    }
+}
+
+/// The running count of one agent's current step.
+#[derive(Debug, Clone, Default)]
+pub struct TrafficCounter {
+    sent: BTreeMap<(u32, Kind), Count>,
+    received: BTreeMap<(u32, Kind), Count>,
+    dropped: BTreeMap<(u32, DropReason), u64>,
+}
+
+impl TrafficCounter {
+    pub fn sent(&mut self, peer: u32, kind: Kind, bytes: usize) {
+        let c = self.sent.entry((peer, kind)).or_default();
+        c.messages += 1;
+        c.bytes += bytes as u64;
+    }
+
+    pub fn received(&mut self, peer: u32, kind: Kind, bytes: usize) {
+        let c = self.received.entry((peer, kind)).or_default();
+        c.messages += 1;
+        c.bytes += bytes as u64;
+    }
+
+    pub fn dropped(&mut self, peer: u32, reason: DropReason) {
+        *self.dropped.entry((peer, reason)).or_default() += 1;
+    }
+
+    /// Messages dropped so far this step.
+    pub fn dropped_so_far(&self) -> u64 {
+        self.dropped.values().sum()
+    }
+
+    /// The step's counts, leaving the counter empty for the next step.
+    pub fn take(&mut self, step: u64, agent: u32, incarnation: u32) -> StepTraffic {
+        let flows = |m: &mut BTreeMap<(u32, Kind), Count>| {
+            std::mem::take(m)
+                .into_iter()
+                .map(|((peer, kind), count)| Flow { peer, kind, count })
+                .collect()
+        };
+        StepTraffic {
+            step,
+            agent,
+            incarnation,
+            sent: flows(&mut self.sent),
+            received: flows(&mut self.received),
+            dropped: std::mem::take(&mut self.dropped)
+                .into_iter()
+                .map(|((peer, reason), messages)| Dropped {
+                    peer,
+                    reason,
+                    messages,
+                })
+                .collect(),
+            lost: Vec::new(),
+            rejoined: Vec::new(),
+        }
+    }
+}
+
+/// Why a step report could not be decoded.
+#[derive(Debug, thiserror::Error)]
+#[error("malformed traffic report: {0}")]
+pub struct DecodeError(String);
+
+/// bincode 2 (pinned: 3.0.0 on the registry is an empty release that does not build)
+/// with its standard configuration: variable-length integers, so a step report of a
+/// few peers is a few dozen bytes.
+pub fn encode(t: &StepTraffic) -> Vec<u8> {
+    bincode::serde::encode_to_vec(t, bincode::config::standard())
+        .expect("a StepTraffic always encodes")
+}
+
+/// Decodes a report; trailing bytes or a truncated report are an error.
+pub fn decode(bytes: &[u8]) -> Result<StepTraffic, DecodeError> {
+    let (t, used): (StepTraffic, usize) =
+        bincode::serde::decode_from_slice(bytes, bincode::config::standard())
+            .map_err(|e| DecodeError(e.to_string()))?;
+    if used != bytes.len() {
+        return Err(DecodeError(format!(
+            "{} trailing bytes after the report",
+            bytes.len() - used
+        )));
+    }
+    Ok(t)
+}
+
+/// Totals over a run, per agent: by kind, by peer and kind, drops by reason.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct AgentTotals {
+    pub steps: u64,
+    /// Incarnations seen.
+    pub incarnations: Vec<u32>,
+    pub sent: BTreeMap<&'static str, Count>,
+    pub received: BTreeMap<&'static str, Count>,
+    /// `peer -> kind -> count` ("coordinator" for the coordinator).
+    pub sent_to: BTreeMap<String, BTreeMap<&'static str, Count>>,
+    pub received_from: BTreeMap<String, BTreeMap<&'static str, Count>>,
+    pub dropped: BTreeMap<&'static str, u64>,
+    pub dropped_from: BTreeMap<String, u64>,
+}
+
+/// `traffic.json`: per-agent totals, and the coordinator's own counts.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct TrafficTotals {
+    pub agents: BTreeMap<u32, AgentTotals>,
+    /// What the coordinator sent to (ticks) and received from (commands) each agent.
+    pub coordinator: AgentTotals,
+    /// Step reports that could not be decoded.
+    pub malformed_reports: u64,
+}
+
+/// How a peer is named in `traffic.json`.
+pub fn peer_name(peer: u32) -> String {
+    if peer == COORDINATOR_PEER {
+        "coordinator".to_string()
+    } else {
+        peer.to_string()
+    }
+}
+
+impl AgentTotals {
+    fn add_flows(
+        by_kind: &mut BTreeMap<&'static str, Count>,
+        by_peer: &mut BTreeMap<String, BTreeMap<&'static str, Count>>,
+        flows: &[Flow],
+    ) {
+        for f in flows {
+            by_kind.entry(f.kind.name()).or_default().add(f.count);
+            by_peer
+                .entry(peer_name(f.peer))
+                .or_default()
+                .entry(f.kind.name())
+                .or_default()
+                .add(f.count);
+        }
+    }
+
+    pub fn add(&mut self, t: &StepTraffic) {
+        self.steps += 1;
+        if !self.incarnations.contains(&t.incarnation) {
+            self.incarnations.push(t.incarnation);
+        }
+        Self::add_flows(&mut self.sent, &mut self.sent_to, &t.sent);
+        Self::add_flows(&mut self.received, &mut self.received_from, &t.received);
+        for d in &t.dropped {
+            *self.dropped.entry(d.reason.name()).or_default() += d.messages;
+            *self.dropped_from.entry(peer_name(d.peer)).or_default() += d.messages;
+        }
+    }
+
+    /// Messages of `kind` sent to `peer` (all kinds when `None`).
+    pub fn sent_to(&self, peer: u32, kind: Option<Kind>) -> u64 {
+        Self::count(&self.sent_to, peer, kind)
+    }
+
+    pub fn received_from(&self, peer: u32, kind: Option<Kind>) -> u64 {
+        Self::count(&self.received_from, peer, kind)
+    }
+
+    fn count(
+        m: &BTreeMap<String, BTreeMap<&'static str, Count>>,
+        peer: u32,
+        kind: Option<Kind>,
+    ) -> u64 {
+        m.get(&peer_name(peer)).map_or(0, |k| {
+            k.iter()
+                .filter(|(name, _)| kind.is_none_or(|kk| kk.name() == **name))
+                .map(|(_, c)| c.messages)
+                .sum()
+        })
+    }
+}
+
+impl TrafficTotals {
+    pub fn add(&mut self, t: &StepTraffic) {
+        self.agents.entry(t.agent).or_default().add(t);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample() -> StepTraffic {
+        let mut c = TrafficCounter::default();
+        c.received(COORDINATOR_PEER, Kind::Tick, 400);
+        for peer in [1, 2, 2] {
+            c.sent(peer, Kind::State, 256);
+            c.received(peer, Kind::State, 256);
+        }
+        c.dropped(2, DropReason::Duplicate);
+        c.sent(COORDINATOR_PEER, Kind::Command, 200);
+        let mut t = c.take(7, 0, 3);
+        t.lost = vec![5];
+        t
+    }
+
+    #[test]
+    fn a_step_is_counted_per_peer_and_kind() {
+        let t = sample();
+        assert_eq!(t.sent_total(Some(Kind::State)).messages, 3);
+        assert_eq!(t.sent_total(None).bytes, 3 * 256 + 200);
+        assert_eq!(t.received_total(None).messages, 4);
+        assert_eq!(t.dropped_total(), 1);
+        assert_eq!(t.peers_sent(), 2);
+        let two = t.sent.iter().find(|f| f.peer == 2).unwrap();
+        assert_eq!(two.count.messages, 2);
+    }
+
+    #[test]
+    fn reports_round_trip_and_malformed_bytes_are_refused() {
+        let t = sample();
+        let bytes = encode(&t);
+        assert_eq!(decode(&bytes).unwrap(), t);
+        assert!(decode(&bytes[..bytes.len() - 1]).is_err());
+        let mut longer = bytes.clone();
+        longer.push(0);
+        assert!(decode(&longer).is_err());
+        assert!(decode(&[0xff; 5]).is_err());
+    }
+
+    #[test]
+    fn totals_accumulate_by_peer_and_kind() {
+        let mut totals = TrafficTotals::default();
+        totals.add(&sample());
+        totals.add(&sample());
+        let a = &totals.agents[&0];
+        assert_eq!(a.steps, 2);
+        assert_eq!(a.sent_to(2, Some(Kind::State)), 4);
+        assert_eq!(a.received_from(COORDINATOR_PEER, None), 2);
+        assert_eq!(a.dropped["duplicate"], 2);
+        assert_eq!(a.incarnations, vec![3]);
+    }
+}
