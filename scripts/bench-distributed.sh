@@ -30,6 +30,14 @@ for spec in "4 600" "16 300" "64 60"; do
 done
 
 echo
+echo "N = 64 with a 0.6 m communication radius (scenarios/swarm-64.toml, 100 steps):"
+sed -e 's/^steps = 300/steps = 100/' scenarios/swarm-64.toml > "$work/swarm.toml"
+"$bin" simulate "$work/swarm.toml" --out "$work/swsim" > /dev/null
+"$bin" run "$work/swarm.toml" --out "$work/swrun" > /dev/null
+python3 -c "import sys; st,a,b=100,float(sys.argv[1]),float(sys.argv[2]); print(f'  {st/a:12.1f} {st/b:12.1f} {b/a:8.2f}  (simulate/s, run/s, ratio)')" \
+  "$(step_seconds "$work/swsim")" "$(step_seconds "$work/swrun")"
+
+echo
 echo "one message round (per step, (TVD-D3 - TVD-D1) / 2, run minus simulate):"
 for spec in "4 600" "16 300" "64 60"; do
   set -- $spec

@@ -64,7 +64,9 @@ impl EventLog {
         let path = dir.join("events.csv");
         let file =
             File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
-        let mut writer = csv::Writer::from_writer(BufWriter::new(file));
+        let mut writer = csv::WriterBuilder::new()
+            .has_headers(false)
+            .from_writer(BufWriter::new(file));
         writer
             .write_record([
                 "step",

@@ -510,7 +510,10 @@ fn drive(
                 traffic.tick_sent(i, std::mem::size_of::<TickMsg>());
             }
             let commands = m.collect(step, Instant::now() + opts.deadline, &mut traffic)?;
-            for r in bus.receive_reports()? {
+            let mut reports = bus.receive_reports()?;
+            // In agent order, so the log does not depend on arrival order.
+            reports.sort_by_key(|r| r.as_ref().map_or(u32::MAX, |t| t.agent));
+            for r in reports {
                 match r {
                     Ok(report) => {
                         for &p in &report.lost {

@@ -611,6 +611,52 @@ pub fn send_control(run: &RunBus, msg: ControlMsg) -> Result<(), BusError> {
     Ok(())
 }
 
+/// A raw sender into a live run's agent inboxes and report channel, for tools and for
+/// tests that feed a run bad input: whatever it sends, the agents and the coordinator
+/// must drop and count, never trust.
+pub struct Injector {
+    node: Node<ipc::Service>,
+    report: SlicePub,
+    peers: std::collections::BTreeMap<usize, Outbox<PeerMsg>>,
+}
+
+impl Injector {
+    pub fn open(run: &RunBus) -> Result<Self, BusError> {
+        let node = run.node("injector")?;
+        let report = report_service(&node, None)?
+            .publisher_builder()
+            .initial_max_slice_len(4096)
+            .create()
+            .map_err(ipc("report publisher"))?;
+        Ok(Injector {
+            node,
+            report,
+            peers: Default::default(),
+        })
+    }
+
+    /// Sends `msg` into agent `to`'s inbox as is.
+    pub fn send_peer(&mut self, to: usize, msg: PeerMsg) -> Result<(), BusError> {
+        if let std::collections::btree_map::Entry::Vacant(v) = self.peers.entry(to) {
+            v.insert(outbox::<PeerMsg>(&self.node, &format!("peer.{to}"), None)?);
+        }
+        self.peers[&to].send(msg)
+    }
+
+    /// Sends `bytes` as a step report.
+    pub fn send_report(&self, bytes: &[u8]) -> Result<(), BusError> {
+        let sample = self
+            .report
+            .loan_slice_uninit(bytes.len())
+            .map_err(ipc("loan report"))?;
+        sample
+            .write_from_slice(bytes)
+            .send()
+            .map_err(ipc("send report"))?;
+        Ok(())
+    }
+}
+
 /// What to do with a peer message (see [`PeerFilter::classify`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Verdict {

@@ -1,0 +1,493 @@
+//! End to end: faults and traffic with real agent processes. Scheduled and chaos kills
+//! and restarts reproduce the reference engine bit for bit; an external `kill -9`, a
+//! `coordinator kill` and an agent started by hand are survived and logged; junk
+//! injected into a live run's inboxes is dropped, counted, and changes nothing; what
+//! every agent sent to every other equals what that one received.
+
+use coverage::bus::{Header, Injector, PEER_ROUND, PEER_STATE, PeerMsg, RunBus};
+use coverage_e2e::*;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// A copy of a shipped scenario with its text edited by `edit`.
+fn edited(dir: &Path, name: &str, edit: impl Fn(String) -> String) -> PathBuf {
+    let text = edit(std::fs::read_to_string(scenario(name)).unwrap());
+    let path = dir.join(format!("edited-{name}"));
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn run_name(dir: &Path) -> String {
+    read_json(&dir.join("run.json"))["name"]
+        .as_str()
+        .unwrap()
+        .to_string()
+}
+
+/// `events.csv` without the columns only a distributed run knows (incarnation, detail).
+fn events(dir: &Path) -> Vec<Vec<String>> {
+    let (_, rows) = read_csv(&dir.join("events.csv"));
+    rows.into_iter()
+        .map(|r| [0, 2, 3, 4, 6].iter().map(|&k| r[k].clone()).collect())
+        .collect()
+}
+
+fn same_files(a: &Path, b: &Path, files: &[&str]) {
+    for f in files {
+        assert!(
+            read_csv(&a.join(f)) == read_csv(&b.join(f)),
+            "{f} differs between {} and {}",
+            a.display(),
+            b.display()
+        );
+    }
+}
+
+/// Checks `traffic.json`: for every pair of agents and every kind, what one sent the
+/// other received (the runs here lose nothing in transit), and the coordinator's
+/// ticks and commands match the agents' counts. Returns messages checked.
+fn traffic_is_consistent(dir: &Path) -> u64 {
+    let t = read_json(&dir.join("traffic.json"));
+    let agents = t["agents"].as_object().unwrap();
+    let count = |v: &serde_json::Value| v["messages"].as_u64().unwrap_or(0);
+    let mut checked = 0;
+    for (i, a) in agents {
+        for (j, kinds) in a["sent_to"].as_object().unwrap() {
+            for (kind, c) in kinds.as_object().unwrap() {
+                let got = if j == "coordinator" {
+                    &t["coordinator"]["received_from"][i.as_str()][kind.as_str()]
+                } else {
+                    &agents[j.as_str()]["received_from"][i.as_str()][kind.as_str()]
+                };
+                assert_eq!(count(c), count(got), "{kind} messages {i} -> {j}");
+                checked += count(c);
+            }
+        }
+        let ticks = count(&a["received_from"]["coordinator"]["tick"]);
+        let sent = count(&t["coordinator"]["sent_to"][i.as_str()]["tick"]);
+        // Every tick sent was received; an agent also takes the final stop tick after
+        // its last report, so it is not in its counts.
+        assert_eq!(ticks, sent, "ticks to agent {i}");
+    }
+    checked
+}
+
+#[test]
+fn a_scheduled_kill_and_restart_match_the_reference_and_are_logged() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = edited(tmp.path(), "faults-kill-restart.toml", |t| {
+        t.replace("steps = 1200", "steps = 420")
+            .replace("step = 400", "step = 150")
+            .replace("restart = 700", "restart = 300")
+    });
+    let (sim, dist) = (tmp.path().join("sim"), tmp.path().join("run"));
+    coordinator_ok("simulate", &s, None, &sim);
+    coordinator_ok("run", &s, None, &dist);
+    same_files(
+        &sim,
+        &dist,
+        &[
+            "trajectories.csv",
+            "costs.csv",
+            "agents.csv",
+            "estimation.csv",
+        ],
+    );
+    assert_eq!(events(&sim), events(&dist));
+
+    let ev = events(&dist);
+    let at = |step: &str, event: &str| ev.iter().filter(|r| r[0] == step && r[1] == event).count();
+    assert_eq!(at("150", "kill"), 1);
+    // Every survivor noticed at the kill's step, and saw it come back at the restart.
+    assert_eq!(at("150", "lost"), 5);
+    assert_eq!(at("300", "restart"), 1);
+    assert_eq!(at("300", "rejoined"), 5);
+    assert!(ev.iter().filter(|r| r[1] == "lost").all(|r| r[3] == "2"));
+    // While dead, agent 2 has no rows and its robot does not move.
+    let (_, rows) = read_csv(&dist.join("agents.csv"));
+    let steps_of_2: Vec<usize> = rows
+        .iter()
+        .filter(|r| r[1] == "2")
+        .map(|r| r[0].parse().unwrap())
+        .collect();
+    assert!(steps_of_2.iter().all(|&s| !(150..300).contains(&s)));
+    assert!(steps_of_2.contains(&149) && steps_of_2.contains(&300));
+    let (_, traj) = read_csv(&dist.join("trajectories.csv"));
+    let pos = |step: &str| {
+        traj.iter()
+            .find(|r| r[0] == step && r[1] == "2")
+            .map(|r| (r[2].clone(), r[3].clone()))
+            .unwrap()
+    };
+    assert_eq!(pos("151"), pos("299"));
+    assert_ne!(pos("301"), pos("360"));
+
+    let summary = read_json(&dist.join("summary.json"));
+    let f = &summary["faults"][0];
+    assert_eq!(f["agent"], 2);
+    assert_eq!(f["detected_by"], 5);
+    assert_eq!(f["first_detection"], 150);
+    let settle = f["settle"]["steps"].as_u64().unwrap();
+    assert!(settle < 150, "{settle}");
+    // Two incarnations of agent 2, the first gone.
+    let agents = read_json(&dist.join("agents.json"));
+    let two: Vec<&serde_json::Value> = agents
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|a| a["id"] == 2)
+        .collect();
+    assert_eq!(two.len(), 2);
+    assert_eq!(two[1]["incarnation"], 1);
+    assert_eq!(two[0]["left_step"], 150);
+    assert!(traffic_is_consistent(&dist) > 0);
+    assert_eq!(summary["traffic"]["undelivered"], 0);
+    assert!(agent_pids(&dist).iter().all(|&p| !pid_alive(p)));
+    assert!(leftovers(&run_name(&dist)).is_empty());
+}
+
+#[test]
+fn a_chaos_soak_of_thousands_of_steps_matches_the_reference_and_leaves_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    // Harsher than the shipped file: more kills, so dozens of restarts.
+    let s = edited(tmp.path(), "chaos.toml", |t| {
+        t.replace("kill_rate = 0.002", "kill_rate = 0.004")
+            .replace("restart_after = 60", "restart_after = 25")
+    });
+    let (sim, dist) = (tmp.path().join("sim"), tmp.path().join("run"));
+    coordinator_ok("simulate", &s, None, &sim);
+    coordinator_ok("run", &s, None, &dist);
+    same_files(
+        &sim,
+        &dist,
+        &[
+            "trajectories.csv",
+            "costs.csv",
+            "agents.csv",
+            "estimation.csv",
+        ],
+    );
+    assert_eq!(events(&sim), events(&dist));
+    let ev = events(&dist);
+    let kills = ev.iter().filter(|r| r[1] == "kill").count();
+    let restarts = ev.iter().filter(|r| r[1] == "restart").count();
+    assert!(
+        kills >= 30 && restarts >= 30,
+        "{kills} kills, {restarts} restarts"
+    );
+    // Complete files: every step and the final state.
+    let (_, costs) = read_csv(&dist.join("costs.csv"));
+    assert_eq!(costs.len(), 3001);
+    let summary = read_json(&dist.join("summary.json"));
+    assert_eq!(summary["completed_steps"], 3000);
+    assert_eq!(summary["faults"].as_array().unwrap().len(), kills);
+    traffic_is_consistent(&dist);
+    let pids = agent_pids(&dist);
+    assert_eq!(pids.len(), 6 + restarts);
+    assert!(
+        pids.iter().all(|&p| !pid_alive(p)),
+        "an agent outlived its run"
+    );
+    assert!(leftovers(&run_name(&dist)).is_empty());
+}
+
+/// Starts a long fault-free run of six agents with short timeouts.
+fn long_run(dir: &Path) -> (std::process::Child, PathBuf) {
+    let s = edited(dir, "faults-kill-one.toml", |t| {
+        let t = t.replace("steps = 1200", "steps = 1000000");
+        t[..t.find("[[faults.kill]]").unwrap()].to_string()
+    });
+    // Under `runs/` so that tools can name the run by its name from `dir`.
+    let out = dir.join("runs").join("long");
+    let child = spawn_coordinator(&[
+        "run",
+        s.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--round-timeout-ms",
+        "400",
+        "--deadline-ms",
+        "1500",
+    ]);
+    wait_for_rows(&out.join("costs.csv"), 30, Duration::from_secs(60));
+    (child, out)
+}
+
+fn rows_now(dir: &Path) -> usize {
+    read_csv(&dir.join("costs.csv")).1.len()
+}
+
+/// Waits until `events.csv` has a row matching `want`.
+fn wait_event(dir: &Path, want: impl Fn(&[String]) -> bool) -> Vec<String> {
+    let start = Instant::now();
+    loop {
+        if let Some(r) = read_csv(&dir.join("events.csv"))
+            .1
+            .into_iter()
+            .find(|r| want(r))
+        {
+            return r;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "no such event in {:?}",
+            read_csv(&dir.join("events.csv")).1
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn current_pid(dir: &Path, id: u64) -> u32 {
+    let agents = read_json(&dir.join("agents.json"));
+    agents
+        .as_array()
+        .unwrap()
+        .iter()
+        .rev()
+        .find(|a| a["id"] == id)
+        .unwrap()["pid"]
+        .as_u64()
+        .unwrap() as u32
+}
+
+#[test]
+fn external_kill_9_coordinator_kill_and_a_hand_started_agent_are_survived() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (child, out) = long_run(tmp.path());
+
+    // kill -9 from outside, by the pid in agents.json.
+    signal(current_pid(&out, 3), "KILL", false);
+    let dead = wait_event(&out, |r| r[2] == "dead" && r[3] == "3");
+    assert_eq!(dead[6], "external");
+    let step: usize = dead[0].parse().unwrap();
+    // Every survivor notices within a step.
+    let start = Instant::now();
+    loop {
+        let lost: Vec<usize> = read_csv(&out.join("events.csv"))
+            .1
+            .iter()
+            .filter(|r| r[2] == "lost" && r[4] == "3")
+            .map(|r| r[0].parse().unwrap())
+            .collect();
+        if lost.len() == 5 {
+            assert!(lost.iter().all(|&s| s <= step + 1), "{lost:?} after {step}");
+            break;
+        }
+        assert!(start.elapsed() < Duration::from_secs(30), "{lost:?}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+
+    // `coordinator kill`, by the run's name (looked up under runs/), with a restart.
+    let mut cmd = std::process::Command::new(bin("coordinator"));
+    cmd.current_dir(tmp.path()).args([
+        "kill",
+        &run_name(&out),
+        "--agent",
+        "1",
+        "--restart-after",
+        "20",
+    ]);
+    let o = run_with_deadline(cmd, "", Duration::from_secs(60));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let kill = wait_event(&out, |r| r[2] == "kill" && r[3] == "1");
+    assert_eq!(kill[6], "command");
+    let restart = wait_event(&out, |r| r[2] == "restart" && r[3] == "1");
+    assert_eq!(
+        restart[0].parse::<usize>().unwrap(),
+        kill[0].parse::<usize>().unwrap() + 20
+    );
+    assert_eq!(restart[5], "1", "a new incarnation");
+
+    // Agent 3 started again by hand: it takes the next incarnation from agents.json.
+    let mut hand = std::process::Command::new(bin("agent"))
+        .args(["--run", out.to_str().unwrap(), "--id", "3"])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let join = wait_event(&out, |r| r[2] == "join" && r[3] == "3");
+    assert_eq!(join[5], "1");
+    assert_eq!(join[6], "hand");
+    wait_event(&out, |r| r[2] == "rejoined" && r[4] == "3");
+    // A second hand-started agent 3 is refused while the first is alive, and exits.
+    let dup = std::process::Command::new(bin("agent"))
+        .args(["--run", out.to_str().unwrap(), "--id", "3"])
+        .output()
+        .unwrap();
+    assert!(!dup.status.success());
+    assert!(
+        String::from_utf8_lossy(&dup.stderr).contains("incarnation"),
+        "{}",
+        String::from_utf8_lossy(&dup.stderr)
+    );
+    wait_event(&out, |r| r[2] == "refused" && r[3] == "3");
+
+    let before = rows_now(&out);
+    wait_for_rows(&out.join("costs.csv"), before + 50, Duration::from_secs(60));
+    let pids = agent_pids(&out);
+    signal(child.id(), "INT", true);
+    child.wait_with_output().unwrap();
+    assert!(
+        hand.wait().unwrap().success(),
+        "the hand-started agent stops with the run"
+    );
+    wait_gone(&pids, Duration::from_secs(3));
+    assert!(leftovers(&run_name(&out)).is_empty());
+    // While agent 3 was dead, the others went on without it.
+    let (_, agents) = read_csv(&out.join("agents.csv"));
+    let after_death = agents
+        .iter()
+        .filter(|r| r[0].parse::<usize>().unwrap() == step + 2)
+        .count();
+    assert_eq!(after_death, 5);
+}
+
+fn peer(run: u64, sender: u32, tick: u64, kind: u32, value: [f64; 2]) -> PeerMsg {
+    PeerMsg {
+        header: Header {
+            run,
+            tick,
+            seq: 1,
+            sender,
+            incarnation: 0,
+        },
+        kind,
+        round: 0,
+        value,
+        ..Default::default()
+    }
+}
+
+#[test]
+fn junk_injected_into_a_live_run_is_dropped_counted_and_changes_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (child, out) = long_run(tmp.path());
+    let file = coverage::runfile::RunFile::load(&out).unwrap();
+    let bus = RunBus {
+        name: file.name.clone(),
+        agents: file.agents,
+    };
+    let id = bus.id();
+    let mut inject = Injector::open(&bus).unwrap();
+    let now = rows_now(&out) as u64;
+    let junk = [
+        peer(id ^ 1, 1, now + 5, PEER_STATE, [0.0, 0.0]),
+        peer(id, 1, now + 5, PEER_STATE, [f64::NAN, 0.0]),
+        peer(id, 1, now + 5, PEER_STATE, [9.0, 0.0]),
+        peer(id, 1, 0, PEER_STATE, [0.1, 0.1]),
+        peer(id, 77, now + 5, PEER_STATE, [0.1, 0.1]),
+        peer(id, 1, now + 5, 9, [0.1, 0.1]),
+        PeerMsg {
+            round: 5,
+            ..peer(id, 1, now + 5, PEER_ROUND, [0.1, 0.1])
+        },
+    ];
+    for m in junk {
+        inject.send_peer(0, m).unwrap();
+    }
+    inject.send_report(&[0xff, 0x01, 0x02]).unwrap();
+    let o = coordinator(
+        &["kill", out.to_str().unwrap(), "--agent", "17"],
+        "",
+        Duration::from_secs(60),
+    );
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("agent 17"));
+    wait_for_rows(
+        &out.join("costs.csv"),
+        now as usize + 150,
+        Duration::from_secs(60),
+    );
+    drop(inject);
+    signal(child.id(), "INT", true);
+    child.wait_with_output().unwrap();
+
+    let t = read_json(&out.join("traffic.json"));
+    let dropped = &t["agents"]["0"]["dropped"];
+    for reason in [
+        "other_run",
+        "non_finite",
+        "outside_arena",
+        "stale_tick",
+        "unknown_sender",
+        "malformed",
+    ] {
+        assert!(
+            dropped[reason].as_u64().unwrap_or(0) >= 1,
+            "{reason} not counted: {dropped}"
+        );
+    }
+    let total: u64 = dropped
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_u64().unwrap())
+        .sum();
+    assert_eq!(total, 7);
+    assert_eq!(t["malformed_reports"], 1);
+    let summary = read_json(&out.join("summary.json"));
+    assert_eq!(summary["malformed_reports"], 1);
+    // Nothing of it reached the control: the run equals the reference step for step.
+    let steps = summary["completed_steps"].as_u64().unwrap() as usize;
+    let s = edited(tmp.path(), "faults-kill-one.toml", |t| {
+        let t = t.replace("steps = 1200", &format!("steps = {steps}"));
+        t[..t.find("[[faults.kill]]").unwrap()].to_string()
+    });
+    let sim = tmp.path().join("sim");
+    coordinator_ok("simulate", &s, None, &sim);
+    let (_, a) = read_csv(&out.join("trajectories.csv"));
+    let (_, b) = read_csv(&sim.join("trajectories.csv"));
+    assert_eq!(a[..], b[..a.len()]);
+}
+
+#[test]
+fn per_agent_traffic_follows_neighbour_count_with_a_radius() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = edited(tmp.path(), "swarm-64.toml", |t| {
+        t.replace("steps = 300", "steps = 12")
+    });
+    let out = tmp.path().join("swarm");
+    coordinator_ok("run", &s, None, &out);
+    traffic_is_consistent(&out);
+    let (header, rows) = read_csv(&out.join("traffic.csv"));
+    let col = |name: &str| header.iter().position(|h| h == name).unwrap();
+    let (sent, peers, state_recv) = (col("sent_messages"), col("peers"), col("state_received"));
+    let mut by_peers: BTreeMap<u64, u64> = BTreeMap::new();
+    for r in &rows {
+        let p: u64 = r[peers].parse().unwrap();
+        // TVD-D1: one state and one round message per linked peer, plus the command.
+        assert_eq!(r[sent].parse::<u64>().unwrap(), 2 * p + 1, "{r:?}");
+        assert_eq!(r[state_recv].parse::<u64>().unwrap(), p, "{r:?}");
+        *by_peers.entry(p).or_default() += 1;
+    }
+    // A grid: corners, edges and the interior have different numbers of neighbours,
+    // all far fewer than 63.
+    assert!(by_peers.len() >= 3, "{by_peers:?}");
+    assert!(*by_peers.keys().max().unwrap() <= 12, "{by_peers:?}");
+    // The table.
+    let o = coordinator(
+        &["traffic", out.to_str().unwrap(), "--peers"],
+        "",
+        Duration::from_secs(60),
+    );
+    assert!(o.status.success());
+    let table = String::from_utf8_lossy(&o.stdout);
+    assert_eq!(
+        table.lines().take_while(|l| !l.is_empty()).skip(1).count(),
+        64
+    );
+    assert!(table.contains("per peer"));
+    let o = coordinator(
+        &[
+            "top",
+            out.to_str().unwrap(),
+            "--once",
+            "--interval-ms",
+            "100",
+        ],
+        "",
+        Duration::from_secs(60),
+    );
+    assert!(o.status.success());
+    assert!(String::from_utf8_lossy(&o.stdout).contains("finished"));
+}
