@@ -153,6 +153,47 @@ fn a_malformed_scenario_is_refused_naming_file_and_field() {
 }
 
 #[test]
+fn a_malformed_fault_schedule_or_chaos_flag_is_refused_naming_the_field() {
+    let tmp = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(scenario("faults-kill-one.toml"))
+        .unwrap()
+        .replace("agent = 2", "agent = 6");
+    let path = tmp.path().join("faults.toml");
+    std::fs::write(&path, text).unwrap();
+    let out = tmp.path().join("never");
+    for cmd in ["simulate", "run"] {
+        let o = coordinator(
+            &[cmd, path.to_str().unwrap(), "--out", out.to_str().unwrap()],
+            "",
+            DEADLINE,
+        );
+        assert!(!o.status.success());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            err.contains("faults.toml") && err.contains("faults.kill[0].agent"),
+            "{err}"
+        );
+        assert!(!out.exists(), "nothing written for a refused scenario");
+    }
+    let o = coordinator(
+        &[
+            "run",
+            scenario("chaos.toml").to_str().unwrap(),
+            "--chaos-kill-rate",
+            "2.5",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        "",
+        DEADLINE,
+    );
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("faults.chaos.kill_rate"), "{err}");
+    assert!(!out.exists());
+}
+
+#[test]
 fn inspect_reads_stdin_and_prints_the_schema() {
     let input = r#"{"positions": [[-1.2,-0.6],[1.1,-0.7],[1.0,0.7],[-1.0,0.8]],
                     "target": [1.2, 0.0], "target_velocity": [0.0, 0.1], "gamma": 10}"#;

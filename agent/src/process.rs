@@ -14,7 +14,8 @@ use coverage::barrier::Safety;
 use coverage::bus::{
     AgentBus, BusError, CMD_COMMAND, CMD_READY, CommandMsg, FLAG_BARRIER_FALLBACK,
     FLAG_BARRIER_FILTERED, FLAG_CELL_CERTAIN, FLAG_CONVERGED, FLAG_ESTIMATE, FLAG_UNICYCLE,
-    PEER_ROUND, PEER_STATE, PeerMsg, READING_NONE, READING_SENSOR, RunBus, TickEvent, clean_up_run,
+    PEER_ROUND, PEER_STATE, PeerMsg, PeerRoute, READING_NONE, READING_SENSOR, RunBus, TickEvent,
+    clean_up_run,
 };
 use coverage::controller::Controller;
 use coverage::engine::agent_config;
@@ -54,6 +55,13 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
         agents: file.agents,
     };
     let parent = spawned.then(std::os::unix::process::parent_id);
+    // Without a radius every agent talks to every other: multicast, and connect to all
+    // of them before the first step. With one, unicast to the linked agents, connecting
+    // as neighbours appear.
+    let route = match scenario.comm_radius {
+        None => PeerRoute::Multicast,
+        Some(_) => PeerRoute::Unicast,
+    };
     let bus = AgentBus::open(
         &bus_id,
         id,
@@ -62,9 +70,13 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
         parent,
         scenario.arena,
         controller.rounds(),
+        route,
     )
     .with_context(|| format!("agent {id}: cannot join run `{}`", file.name))?;
     let round_timeout = Duration::from_millis(file.round_timeout_ms);
+    if route == PeerRoute::Multicast {
+        bus.open_outboxes(0..file.agents)?;
+    }
     bus.send_command(
         CommandMsg {
             header: bus.header(0),
@@ -155,9 +167,7 @@ fn step(
         filter: state.filter.map_or([0.0; 24], |f| f.to_array()),
         ..Default::default()
     };
-    for &j in &talk {
-        bus.send_peer(j, msg)?;
-    }
+    bus.send_peers(&talk, msg)?;
     let heard = bus.collect_peers(
         n,
         PEER_STATE,
@@ -185,9 +195,7 @@ fn step(
             value: [m.value.x, m.value.y],
             ..Default::default()
         };
-        for &j in &talk {
-            bus.send_peer(j, msg)?;
-        }
+        bus.send_peers(&talk, msg)?;
         let heard = bus.collect_peers(
             n,
             PEER_ROUND,

@@ -15,8 +15,24 @@ fn help_lists_the_commands() {
     let o = coordinator(&["--help"]);
     assert!(o.status.success());
     let text = String::from_utf8_lossy(&o.stdout);
-    for cmd in ["simulate", "compare", "inspect"] {
+    for cmd in [
+        "simulate", "compare", "inspect", "run", "kill", "traffic", "top", "clean",
+    ] {
         assert!(text.contains(cmd), "{text}");
+    }
+}
+
+#[test]
+fn tools_name_a_run_that_does_not_exist() {
+    for args in [
+        &["kill", "no-such-run", "--agent", "0"][..],
+        &["traffic", "no-such-run"],
+        &["top", "no-such-run", "--once"],
+    ] {
+        let o = coordinator(args);
+        assert!(!o.status.success());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains("no run `no-such-run`"), "{err}");
     }
 }
 

@@ -571,3 +571,101 @@ impl AgentCore {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scenario::Scenario;
+
+    fn core(radius: f64) -> (AgentCore, Reading) {
+        let s = Scenario::parse(
+            &format!(
+                "[agents]\nstarts = [[-0.5, 0.0], [0.5, 0.0], [0.0, 0.5], [1.5, 0.0]]\n\
+                 [communication]\nradius = {radius}\n[safety]\ngamma = 100.0\nradius = 0.17\n"
+            ),
+            std::path::Path::new("t.toml"),
+        )
+        .unwrap();
+        let config = crate::engine::agent_config(&s, Controller::Lloyd);
+        let told = s.target.told(0.0, &s.told);
+        (AgentCore::new(0, config), Reading::Told(told))
+    }
+
+    fn step(a: &mut AgentCore, r: &Reading, heard: &[(usize, [f64; 2])]) -> AgentReport {
+        let own = OwnPose {
+            point: Vec2::new(-0.5, 0.0),
+            heading: 0.0,
+        };
+        a.begin_step(own, r).unwrap();
+        let states: Vec<StateMsg> = heard
+            .iter()
+            .map(|&(sender, [x, y])| StateMsg {
+                sender,
+                position: Vec2::new(x, y),
+                filter: None,
+            })
+            .collect();
+        a.receive_states(&states).unwrap();
+        a.command().unwrap();
+        a.report().unwrap()
+    }
+
+    #[test]
+    fn a_silent_neighbour_in_range_is_presumed_dead_and_kept_as_an_obstacle() {
+        let (mut a, r) = core(2.5);
+        let all = [(1, [0.5, 0.0]), (2, [0.0, 0.5]), (3, [1.5, 0.0])];
+        let rep = step(&mut a, &r, &all);
+        assert!(rep.lost.is_empty() && rep.obstacles.is_empty());
+        assert_eq!(rep.heard, 3);
+        // Agent 2 falls silent: presumed dead, its last position an obstacle.
+        let rep = step(&mut a, &r, &[all[0], all[2]]);
+        assert_eq!(rep.lost, vec![2]);
+        assert_eq!(rep.obstacles, vec![(2, Vec2::new(0.0, 0.5))]);
+        assert!(!rep.cell.neighbours().contains(&2));
+        // Reported once, kept until heard again.
+        let rep = step(&mut a, &r, &[all[0], all[2]]);
+        assert!(rep.lost.is_empty());
+        assert_eq!(rep.obstacles.len(), 1);
+        let rep = step(&mut a, &r, &all);
+        assert_eq!(rep.rejoined, vec![2]);
+        assert!(rep.obstacles.is_empty());
+    }
+
+    #[test]
+    fn a_neighbour_at_the_edge_of_the_radius_may_have_left_it() {
+        // Agent 3 is 2.0 m away, inside a 2.005 m radius but within 2 v_max dt of its
+        // edge: when it falls silent it may simply have moved out of range.
+        let (mut a, r) = core(2.005);
+        step(&mut a, &r, &[(1, [0.5, 0.0]), (3, [1.5, 0.0])]);
+        let rep = step(&mut a, &r, &[(1, [0.5, 0.0])]);
+        assert!(rep.lost.is_empty(), "{:?}", rep.lost);
+        assert!(rep.obstacles.is_empty());
+    }
+
+    #[test]
+    fn the_barrier_avoids_a_presumed_dead_robot() {
+        let (mut a, r) = core(2.5);
+        // Agent 1 sits just ahead; the cell pulls agent 0 towards it.
+        let near = [(1, [-0.33, 0.0])];
+        step(&mut a, &r, &near);
+        let silent = step(&mut a, &r, &[]);
+        assert_eq!(silent.obstacles.len(), 1);
+        assert!(
+            matches!(
+                silent.safety,
+                Some(Safety::Filtered(_)) | Some(Safety::Fallback)
+            ),
+            "{:?}",
+            silent.safety
+        );
+        // The same step for an agent that never heard of that robot is not filtered.
+        let (mut fresh, r) = core(2.5);
+        let alone = step(&mut fresh, &r, &[]);
+        assert!(
+            matches!(alone.safety, Some(Safety::Unchanged(_))),
+            "{:?}",
+            alone.safety
+        );
+        assert_ne!(alone.command, silent.command);
+    }
+}

@@ -476,8 +476,9 @@ pub struct CoordinatorBus {
     commands: Inbox<CommandMsg>,
     reports: SliceSub,
     control: Sub<ControlMsg>,
-    // Kept so the agents' inboxes exist for the whole run.
+    // Kept so the agents' inboxes and the multicast service exist for the whole run.
     _peers: Vec<(PubSubFactory<PeerMsg>, EventFactory)>,
+    _multicast: PubSubFactory<PeerMsg>,
     seq: std::cell::Cell<u64>,
     /// Command messages dropped: other run, unknown sender, not finite.
     pub dropped_commands: std::cell::Cell<usize>,
@@ -498,6 +499,7 @@ impl CoordinatorBus {
         let peers = (0..n)
             .map(|i| channel::<PeerMsg>(&node, &format!("peer.{i}"), Some(((many, 4), nodes))))
             .collect::<Result<Vec<_>, _>>()?;
+        let multicast = pubsub::<PeerMsg>(&node, "peer", Some((many, many, nodes)))?;
         let commands = inbox::<CommandMsg>(&node, "cmd", Some(((many, 4), nodes)))?;
         let reports = report_service(&node, Some((many, 4, nodes)))?
             .subscriber_builder()
@@ -515,6 +517,7 @@ impl CoordinatorBus {
             reports,
             control,
             _peers: peers,
+            _multicast: multicast,
             seq: std::cell::Cell::new(0),
             dropped_commands: std::cell::Cell::new(0),
         })
@@ -747,8 +750,12 @@ pub struct AgentBus {
     node: Node<ipc::Service>,
     tick: Inbox<TickMsg>,
     inbox: Inbox<PeerMsg>,
-    /// Outboxes into other agents' inboxes, opened the first time they are needed.
+    /// Outboxes into other agents' inboxes, opened the first time they are needed
+    /// (unicast).
     outboxes: std::cell::RefCell<std::collections::BTreeMap<usize, Outbox<PeerMsg>>>,
+    /// Multicast: one publish reaches every agent; each recipient is woken on its own
+    /// inbox's event.
+    multicast: Option<Multicast>,
     cmd: Outbox<CommandMsg>,
     report: SlicePub,
     coordinator_node: Option<u128>,
@@ -761,6 +768,24 @@ pub struct AgentBus {
     incarnations: std::cell::RefCell<Vec<u32>>,
     arena: crate::geom::Arena,
     rounds: u32,
+}
+
+/// How peer messages travel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PeerRoute {
+    /// Into each recipient's inbox `peer.j`: what an agent receives grows with the
+    /// agents it is linked to. For runs with a communication radius.
+    Unicast,
+    /// One publish on `peer` reaches every agent, and each linked recipient is
+    /// notified: N - 1 times cheaper to send when everyone is linked anyway (no radius).
+    Multicast,
+}
+
+struct Multicast {
+    publisher: Pub<PeerMsg>,
+    subscriber: Sub<PeerMsg>,
+    /// Notifiers of other agents' inbox events, opened as needed.
+    notifiers: std::cell::RefCell<std::collections::BTreeMap<usize, Notifier<ipc::Service>>>,
 }
 
 /// What waiting for a tick produced.
@@ -778,6 +803,7 @@ impl AgentBus {
     /// lets the agent notice its coordinator is gone; so does `parent`, the process id
     /// of the coordinator when it started this agent (checked every wait slice).
     /// `arena` and `rounds` (the controller's extra rounds) judge peer messages.
+    #[allow(clippy::too_many_arguments)]
     pub fn open(
         run: &RunBus,
         id: usize,
@@ -786,8 +812,23 @@ impl AgentBus {
         parent: Option<u32>,
         arena: crate::geom::Arena,
         rounds: u32,
+        route: PeerRoute,
     ) -> Result<Self, BusError> {
         let node = run.node(&format!("agent-{id}"))?;
+        let multicast = match route {
+            PeerRoute::Unicast => None,
+            PeerRoute::Multicast => {
+                let svc = pubsub::<PeerMsg>(&node, "peer", None)?;
+                Some(Multicast {
+                    publisher: svc.publisher_builder().create().map_err(ipc("publisher"))?,
+                    subscriber: svc
+                        .subscriber_builder()
+                        .create()
+                        .map_err(ipc("subscriber"))?,
+                    notifiers: Default::default(),
+                })
+            }
+        };
         let report = report_service(&node, None)?
             .publisher_builder()
             .initial_max_slice_len(max_report_len(run.agents))
@@ -798,6 +839,7 @@ impl AgentBus {
             tick: inbox::<TickMsg>(&node, &format!("tick.{id}"), None)?,
             inbox: inbox::<PeerMsg>(&node, &format!("peer.{id}"), None)?,
             outboxes: Default::default(),
+            multicast,
             cmd: outbox::<CommandMsg>(&node, "cmd", None)?,
             report,
             run: run.clone(),
@@ -913,19 +955,58 @@ impl AgentBus {
         }
     }
 
-    /// Sends `msg` to agent `to`'s inbox (opening it the first time).
-    pub fn send_peer(&self, to: usize, msg: PeerMsg) -> Result<(), BusError> {
-        let mut outboxes = self.outboxes.borrow_mut();
-        if let std::collections::btree_map::Entry::Vacant(v) = outboxes.entry(to) {
-            v.insert(outbox::<PeerMsg>(&self.node, &format!("peer.{to}"), None)?);
+    /// Opens the ways to `peers` now rather than at their first message: opening one
+    /// creates shared-memory connections, milliseconds that would otherwise land in the
+    /// first step.
+    pub fn open_outboxes(&self, peers: impl IntoIterator<Item = usize>) -> Result<(), BusError> {
+        use std::collections::btree_map::Entry;
+        for to in peers.into_iter().filter(|&to| to != self.id as usize) {
+            match &self.multicast {
+                Some(m) => {
+                    if let Entry::Vacant(v) = m.notifiers.borrow_mut().entry(to) {
+                        let ev = event(&self.node, &format!("peer.{to}.ev"), None)?;
+                        v.insert(ev.notifier_builder().create().map_err(ipc("notifier"))?);
+                    }
+                }
+                None => {
+                    if let Entry::Vacant(v) = self.outboxes.borrow_mut().entry(to) {
+                        v.insert(outbox::<PeerMsg>(&self.node, &format!("peer.{to}"), None)?);
+                    }
+                }
+            }
         }
-        outboxes[&to].send(msg)?;
+        Ok(())
+    }
+
+    /// Sends `msg` to each agent of `to` (see [`PeerRoute`]), counted per recipient.
+    pub fn send_peers(&self, to: &[usize], msg: PeerMsg) -> Result<(), BusError> {
+        self.open_outboxes(to.iter().copied())?;
+        match &self.multicast {
+            Some(m) => {
+                if !to.is_empty() {
+                    m.publisher.send_copy(msg).map_err(ipc("send"))?;
+                }
+                let notifiers = m.notifiers.borrow();
+                for j in to {
+                    notifiers[j].notify().map_err(ipc("notify"))?;
+                }
+            }
+            None => {
+                let outboxes = self.outboxes.borrow();
+                for j in to {
+                    outboxes[j].send(msg)?;
+                }
+            }
+        }
         let kind = if msg.kind == PEER_STATE {
             Kind::State
         } else {
             Kind::Round
         };
-        self.traffic.borrow_mut().sent(to as u32, kind, PEER_BYTES);
+        let mut traffic = self.traffic.borrow_mut();
+        for &j in to {
+            traffic.sent(j as u32, kind, PEER_BYTES);
+        }
         Ok(())
     }
 
@@ -999,6 +1080,14 @@ impl AgentBus {
         loop {
             fresh.clear();
             self.inbox.drain(&mut fresh)?;
+            if let Some(m) = &self.multicast {
+                while let Some(sample) = m.subscriber.receive().map_err(ipc("receive"))? {
+                    // Multicast echoes the agent's own messages back: not traffic.
+                    if sample.header.sender != self.id {
+                        fresh.push(*sample);
+                    }
+                }
+            }
             {
                 let mut traffic = self.traffic.borrow_mut();
                 for m in &fresh {
