@@ -96,9 +96,9 @@ impl EventLog {
         Ok(())
     }
 
-    /// Per kill or death: who noticed, and how the cost settled. `costs[n]` is the
-    /// cost of step `n`.
-    pub fn fault_summary(&self, costs: &[f64]) -> Vec<FaultSummary> {
+    /// Per kill or death: who noticed, and how the cost settled within at most
+    /// `window` steps. `costs[n]` is the cost of step `n`.
+    pub fn fault_summary(&self, costs: &[f64], window: usize) -> Vec<FaultSummary> {
         let changes: Vec<usize> = self
             .rows
             .iter()
@@ -114,7 +114,8 @@ impl EventLog {
                     .copied()
                     .filter(|&s| s > k.step)
                     .min()
-                    .unwrap_or(costs.len());
+                    .unwrap_or(costs.len())
+                    .min(k.step + window);
                 let detections: Vec<&EventRow> = self
                     .rows
                     .iter()

@@ -655,10 +655,10 @@ fn drive(
     summary.malformed_reports = malformed_reports;
     finish_run(
         out,
-        &scenario.name,
+        scenario,
         &controller.to_string(),
         &writer,
-        Some(&m.events),
+        &m.events,
         &mut summary,
     )?;
     if interrupted {

@@ -74,10 +74,10 @@ pub fn simulate(
     summary.step_seconds = step_seconds;
     finish_run(
         out,
-        &scenario.name,
+        scenario,
         &controller.to_string(),
         &writer,
-        Some(&events),
+        &events,
         &mut summary,
     )?;
     Ok(summary)
@@ -119,29 +119,29 @@ fn record_events(log: &mut EventLog, r: &coverage::engine::StepRecord, dt: f64) 
 /// `summary.json` (atomically), and `cost.svg`.
 pub fn finish_run(
     out: &Path,
-    scenario: &str,
+    scenario: &Scenario,
     controller: &str,
     writer: &RunWriter,
-    events: Option<&EventLog>,
+    events: &EventLog,
     summary: &mut Summary,
 ) -> Result<()> {
+    let window = scenario.faults.settle_window;
+    let scenario = scenario.name.as_str();
     summary.min_separation = writer.min_separation;
     summary.barrier_interventions = writer.barrier_interventions;
     summary.barrier_fallbacks = writer.barrier_fallbacks;
     let mut marks: Vec<(f64, String)> = Vec::new();
-    if let Some(log) = events {
-        let costs: Vec<f64> = writer.series.iter().map(|&(_, h)| h).collect();
-        // The series holds the final state's cost too: settle over the steps only.
-        let steps = summary.completed_steps.min(costs.len());
-        summary.faults = log.fault_summary(&costs[..steps]);
-        summary.events = log.rows.len();
-        for r in log
-            .rows
-            .iter()
-            .filter(|r| matches!(r.event, "kill" | "dead" | "restart" | "join"))
-        {
-            marks.push((r.t, format!("{} {}", r.event, r.agent)));
-        }
+    let costs: Vec<f64> = writer.series.iter().map(|&(_, h)| h).collect();
+    // The series holds the final state's cost too: settle over the steps only.
+    let steps = summary.completed_steps.min(costs.len());
+    summary.faults = events.fault_summary(&costs[..steps], window);
+    summary.events = events.rows.len();
+    for r in events
+        .rows
+        .iter()
+        .filter(|r| matches!(r.event, "kill" | "dead" | "restart" | "join"))
+    {
+        marks.push((r.t, format!("{} {}", r.event, r.agent)));
     }
     finish_estimation(out, scenario, controller, writer, summary)?;
     write_json_atomically(&out.join("summary.json"), summary)?;

@@ -40,10 +40,27 @@ pub struct Chaos {
 }
 
 /// The faults of a scenario.
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct FaultSchedule {
     pub kills: Vec<ScheduledKill>,
     pub chaos: Option<Chaos>,
+    /// At most this many steps after a kill are used to measure how the cost settles
+    /// (fewer when another fault comes first): with a moving target the cost keeps
+    /// changing long after the swarm has recovered.
+    pub settle_window: usize,
+}
+
+/// The default [`FaultSchedule::settle_window`]: 300 steps (about 10 s at dt = 0.033).
+pub const SETTLE_WINDOW: usize = 300;
+
+impl Default for FaultSchedule {
+    fn default() -> Self {
+        FaultSchedule {
+            kills: Vec::new(),
+            chaos: None,
+            settle_window: SETTLE_WINDOW,
+        }
+    }
 }
 
 impl FaultSchedule {
@@ -236,6 +253,7 @@ pub fn settle_steps(costs: &[f64], kill: usize, end: usize, tolerance: f64) -> O
         steps: settled_from,
         level,
         window: window.len(),
+        settled: settled_from < window.len() - tail,
     })
 }
 
@@ -248,6 +266,8 @@ pub struct SettleTime {
     pub level: f64,
     /// Steps in the window the level was measured over.
     pub window: usize,
+    /// Whether it settled before the tail the level is measured over.
+    pub settled: bool,
 }
 
 #[cfg(test)]
@@ -266,7 +286,7 @@ mod tests {
     fn scheduled_kills_and_restarts_fire_at_their_steps() {
         let s = FaultSchedule {
             kills: vec![kill(1, 3, Some(5)), kill(2, 4, None)],
-            chaos: None,
+            ..Default::default()
         };
         let mut p = FaultPlan::new(&s, 3);
         let mut seen = Vec::new();
@@ -290,6 +310,7 @@ mod tests {
     fn chaos_is_seeded_and_respects_the_floor() {
         let s = FaultSchedule {
             kills: vec![],
+            settle_window: SETTLE_WINDOW,
             chaos: Some(Chaos {
                 kill_rate: 0.05,
                 restart_after: Some(10),
@@ -349,8 +370,12 @@ mod tests {
         assert_eq!(s.steps, 12);
         assert!((s.level - 2.0).abs() < 1e-3);
         assert_eq!(s.window, 90);
+        assert!(s.settled);
         // Already settled: zero steps.
         assert_eq!(settle_steps(&[1.0; 20], 5, 20, 0.05).unwrap().steps, 0);
+        // Still climbing at the end of the window: not settled.
+        let ramp: Vec<f64> = (0..100).map(|k| 1.0 + k as f64 * 0.05).collect();
+        assert!(!settle_steps(&ramp, 0, 100, 0.05).unwrap().settled);
         assert!(settle_steps(&costs, 100, 100, 0.05).is_none());
     }
 }

@@ -82,12 +82,14 @@ pub struct ScenarioFile {
 
 /// `[[faults.kill]]` entries (`agent`, `step`, optional `restart` step) and an
 /// optional `[faults.chaos]` table (`kill_rate` per live agent and step,
-/// `restart_after` steps, `min_alive` default 1, `seed` default the scenario's).
+/// `restart_after` steps, `min_alive` default 1, `seed` default the scenario's), and
+/// `settle_window` (steps after a kill used to measure settling, default 300).
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FaultsSection {
     pub kill: Option<Vec<KillEntry>>,
     pub chaos: Option<ChaosSection>,
+    pub settle_window: Option<usize>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -751,7 +753,19 @@ fn fault_schedule(
             })
         }
     };
-    Ok(FaultSchedule { kills, chaos })
+    let settle_window = raw.settle_window.unwrap_or(crate::faults::SETTLE_WINDOW);
+    if settle_window < 10 {
+        return Err(ScenarioError::field(
+            file,
+            "faults.settle_window",
+            format!("must be at least 10 steps, got {settle_window}"),
+        ));
+    }
+    Ok(FaultSchedule {
+        kills,
+        chaos,
+        settle_window,
+    })
 }
 
 fn agent_starts(
