@@ -103,20 +103,20 @@ fn a_scheduled_kill_and_restart_match_the_reference_and_are_logged() {
     assert_eq!(at("150", "lost"), 5);
     assert_eq!(at("300", "restart"), 1);
     assert_eq!(at("300", "rejoined"), 5);
-    assert!(ev.iter().filter(|r| r[1] == "lost").all(|r| r[3] == "2"));
-    // While dead, agent 2 has no rows and its robot does not move.
+    assert!(ev.iter().filter(|r| r[1] == "lost").all(|r| r[3] == "4"));
+    // While dead, agent 4 has no rows and its robot does not move.
     let (_, rows) = read_csv(&dist.join("agents.csv"));
-    let steps_of_2: Vec<usize> = rows
+    let steps_of_4: Vec<usize> = rows
         .iter()
-        .filter(|r| r[1] == "2")
+        .filter(|r| r[1] == "4")
         .map(|r| r[0].parse().unwrap())
         .collect();
-    assert!(steps_of_2.iter().all(|&s| !(150..300).contains(&s)));
-    assert!(steps_of_2.contains(&149) && steps_of_2.contains(&300));
+    assert!(steps_of_4.iter().all(|&s| !(150..300).contains(&s)));
+    assert!(steps_of_4.contains(&149) && steps_of_4.contains(&300));
     let (_, traj) = read_csv(&dist.join("trajectories.csv"));
     let pos = |step: &str| {
         traj.iter()
-            .find(|r| r[0] == step && r[1] == "2")
+            .find(|r| r[0] == step && r[1] == "4")
             .map(|r| (r[2].clone(), r[3].clone()))
             .unwrap()
     };
@@ -125,22 +125,22 @@ fn a_scheduled_kill_and_restart_match_the_reference_and_are_logged() {
 
     let summary = read_json(&dist.join("summary.json"));
     let f = &summary["faults"][0];
-    assert_eq!(f["agent"], 2);
+    assert_eq!(f["agent"], 4);
     assert_eq!(f["detected_by"], 5);
     assert_eq!(f["first_detection"], 150);
     let settle = f["settle"]["steps"].as_u64().unwrap();
     assert!(settle < 150, "{settle}");
-    // Two incarnations of agent 2, the first gone.
+    // Two incarnations of agent 4, the first gone.
     let agents = read_json(&dist.join("agents.json"));
-    let two: Vec<&serde_json::Value> = agents
+    let four: Vec<&serde_json::Value> = agents
         .as_array()
         .unwrap()
         .iter()
-        .filter(|a| a["id"] == 2)
+        .filter(|a| a["id"] == 4)
         .collect();
-    assert_eq!(two.len(), 2);
-    assert_eq!(two[1]["incarnation"], 1);
-    assert_eq!(two[0]["left_step"], 150);
+    assert_eq!(four.len(), 2);
+    assert_eq!(four[1]["incarnation"], 1);
+    assert_eq!(four[0]["left_step"], 150);
     assert!(traffic_is_consistent(&dist) > 0);
     assert_eq!(summary["traffic"]["undelivered"], 0);
     assert!(agent_pids(&dist).iter().all(|&p| !pid_alive(p)));

@@ -157,7 +157,7 @@ fn a_malformed_fault_schedule_or_chaos_flag_is_refused_naming_the_field() {
     let tmp = tempfile::tempdir().unwrap();
     let text = std::fs::read_to_string(scenario("faults-kill-one.toml"))
         .unwrap()
-        .replace("agent = 2", "agent = 6");
+        .replace("agent = 4", "agent = 6");
     let path = tmp.path().join("faults.toml");
     std::fs::write(&path, text).unwrap();
     let out = tmp.path().join("never");

@@ -233,8 +233,8 @@ impl FaultPlan {
 
 /// Steps from `kill` until the cost stays within `tolerance` (relative) of its new
 /// level, where the level is the mean cost over the last tenth (at least one step)
-/// of the window `kill..end` (`end`: the next fault or the end of the run). `None`
-/// when the window is empty.
+/// of the window `kill..end` (`end`: the next fault, the end of the run, or the
+/// settle window). `None` when the window is empty.
 pub fn settle_steps(costs: &[f64], kill: usize, end: usize, tolerance: f64) -> Option<SettleTime> {
     let end = end.min(costs.len());
     if kill >= end {
@@ -253,7 +253,9 @@ pub fn settle_steps(costs: &[f64], kill: usize, end: usize, tolerance: f64) -> O
         steps: settled_from,
         level,
         window: window.len(),
-        settled: settled_from < window.len() - tail,
+        // Within the band for the last fifth of the window at least: the level's own
+        // tail and as long again before it.
+        settled: settled_from + 2 * tail <= window.len(),
     })
 }
 
@@ -266,7 +268,8 @@ pub struct SettleTime {
     pub level: f64,
     /// Steps in the window the level was measured over.
     pub window: usize,
-    /// Whether it settled before the tail the level is measured over.
+    /// Whether it stayed within the band for at least the last fifth of the window
+    /// (a cost still drifting is not settled, however wide the band).
     pub settled: bool,
 }
 
