@@ -192,12 +192,17 @@ fn a_chaos_soak_of_thousands_of_steps_matches_the_reference_and_leaves_nothing()
     assert!(leftovers(&run_name(&dist)).is_empty());
 }
 
-/// Starts a long fault-free run of six agents with short timeouts.
-fn long_run(dir: &Path) -> (std::process::Child, PathBuf) {
-    let s = edited(dir, "faults-kill-one.toml", |t| {
-        let t = t.replace("steps = 1200", "steps = 1000000");
-        t[..t.find("[[faults.kill]]").unwrap()].to_string()
-    });
+/// `faults-kill-one` with `steps` and `schedule` in place of its kill.
+fn with_schedule(dir: &Path, steps: usize, schedule: &str) -> PathBuf {
+    edited(dir, "faults-kill-one.toml", |t| {
+        let t = t.replace("steps = 1200", &format!("steps = {steps}"));
+        format!("{}{schedule}", &t[..t.find("[[faults.kill]]").unwrap()])
+    })
+}
+
+/// Starts a long run of six agents with short timeouts and `schedule` for faults.
+fn long_run(dir: &Path, schedule: &str) -> (std::process::Child, PathBuf) {
+    let s = with_schedule(dir, 1_000_000, schedule);
     // Under `runs/` so that tools can name the run by its name from `dir`.
     let out = dir.join("runs").join("long");
     let child = spawn_coordinator(&[
@@ -254,7 +259,7 @@ fn current_pid(dir: &Path, id: u64) -> u32 {
 #[test]
 fn external_kill_9_coordinator_kill_and_a_hand_started_agent_are_survived() {
     let tmp = tempfile::tempdir().unwrap();
-    let (child, out) = long_run(tmp.path());
+    let (child, out) = long_run(tmp.path(), "");
 
     // kill -9 from outside, by the pid in agents.json.
     signal(current_pid(&out, 3), "KILL", false);
@@ -322,6 +327,29 @@ fn external_kill_9_coordinator_kill_and_a_hand_started_agent_are_survived() {
     );
     wait_event(&out, |r| r[2] == "refused" && r[3] == "3");
 
+    // `coordinator top` on the live run: a rate for every live agent.
+    let o = coordinator(
+        &[
+            "top",
+            out.to_str().unwrap(),
+            "--once",
+            "--interval-ms",
+            "300",
+        ],
+        "",
+        Duration::from_secs(60),
+    );
+    assert!(o.status.success());
+    let table = String::from_utf8_lossy(&o.stdout);
+    let rates: Vec<f64> = table
+        .lines()
+        .skip(2)
+        .map(|l| l.split_whitespace().nth(2).unwrap().parse().unwrap())
+        .collect();
+    assert_eq!(rates.len(), 6, "{table}");
+    assert!(rates.iter().all(|&r| r > 0.0), "{table}");
+    assert!(!table.contains("finished"), "{table}");
+
     let before = rows_now(&out);
     wait_for_rows(&out.join("costs.csv"), before + 50, Duration::from_secs(60));
     let pids = agent_pids(&out);
@@ -361,7 +389,9 @@ fn peer(run: u64, sender: u32, tick: u64, kind: u32, value: [f64; 2]) -> PeerMsg
 #[test]
 fn junk_injected_into_a_live_run_is_dropped_counted_and_changes_nothing() {
     let tmp = tempfile::tempdir().unwrap();
-    let (child, out) = long_run(tmp.path());
+    // Agent 1 is restarted early, so its incarnation 0 is stale by the time of the junk.
+    let schedule = "[[faults.kill]]\nagent = 1\nstep = 5\nrestart = 10\n";
+    let (child, out) = long_run(tmp.path(), schedule);
     let file = coverage::runfile::RunFile::load(&out).unwrap();
     let bus = RunBus {
         name: file.name.clone(),
@@ -371,16 +401,18 @@ fn junk_injected_into_a_live_run_is_dropped_counted_and_changes_nothing() {
     let mut inject = Injector::open(&bus).unwrap();
     let now = rows_now(&out) as u64;
     let junk = [
-        peer(id ^ 1, 1, now + 5, PEER_STATE, [0.0, 0.0]),
-        peer(id, 1, now + 5, PEER_STATE, [f64::NAN, 0.0]),
-        peer(id, 1, now + 5, PEER_STATE, [9.0, 0.0]),
-        peer(id, 1, 0, PEER_STATE, [0.1, 0.1]),
+        peer(id ^ 1, 2, now + 5, PEER_STATE, [0.0, 0.0]),
+        peer(id, 2, now + 5, PEER_STATE, [f64::NAN, 0.0]),
+        peer(id, 2, now + 5, PEER_STATE, [9.0, 0.0]),
+        peer(id, 2, 0, PEER_STATE, [0.1, 0.1]),
         peer(id, 77, now + 5, PEER_STATE, [0.1, 0.1]),
-        peer(id, 1, now + 5, 9, [0.1, 0.1]),
+        peer(id, 2, now + 5, 9, [0.1, 0.1]),
         PeerMsg {
             round: 5,
-            ..peer(id, 1, now + 5, PEER_ROUND, [0.1, 0.1])
+            ..peer(id, 2, now + 5, PEER_ROUND, [0.1, 0.1])
         },
+        // From agent 1's first incarnation, killed at step 5.
+        peer(id, 1, now + 5, PEER_STATE, [0.1, 0.1]),
     ];
     for m in junk {
         inject.send_peer(0, m).unwrap();
@@ -411,6 +443,7 @@ fn junk_injected_into_a_live_run_is_dropped_counted_and_changes_nothing() {
         "stale_tick",
         "unknown_sender",
         "malformed",
+        "stale_incarnation",
     ] {
         assert!(
             dropped[reason].as_u64().unwrap_or(0) >= 1,
@@ -423,16 +456,13 @@ fn junk_injected_into_a_live_run_is_dropped_counted_and_changes_nothing() {
         .values()
         .map(|v| v.as_u64().unwrap())
         .sum();
-    assert_eq!(total, 7);
+    assert_eq!(total, 8);
     assert_eq!(t["malformed_reports"], 1);
     let summary = read_json(&out.join("summary.json"));
     assert_eq!(summary["malformed_reports"], 1);
     // Nothing of it reached the control: the run equals the reference step for step.
     let steps = summary["completed_steps"].as_u64().unwrap() as usize;
-    let s = edited(tmp.path(), "faults-kill-one.toml", |t| {
-        let t = t.replace("steps = 1200", &format!("steps = {steps}"));
-        t[..t.find("[[faults.kill]]").unwrap()].to_string()
-    });
+    let s = with_schedule(tmp.path(), steps, schedule);
     let sim = tmp.path().join("sim");
     coordinator_ok("simulate", &s, None, &sim);
     let (_, a) = read_csv(&out.join("trajectories.csv"));
