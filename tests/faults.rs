@@ -418,6 +418,16 @@ fn junk_injected_into_a_live_run_is_dropped_counted_and_changes_nothing() {
         inject.send_peer(0, m).unwrap();
     }
     inject.send_report(&[0xff, 0x01, 0x02]).unwrap();
+    // A well-formed report for a step long past, claiming agent 0 lost agent 3.
+    let forged = coverage::traffic::StepTraffic {
+        step: 0,
+        agent: 0,
+        lost: vec![3],
+        ..Default::default()
+    };
+    inject
+        .send_report(&coverage::traffic::encode(&forged))
+        .unwrap();
     let o = coordinator(
         &["kill", out.to_str().unwrap(), "--agent", "17"],
         "",
@@ -460,6 +470,12 @@ fn junk_injected_into_a_live_run_is_dropped_counted_and_changes_nothing() {
     assert_eq!(t["malformed_reports"], 1);
     let summary = read_json(&out.join("summary.json"));
     assert_eq!(summary["malformed_reports"], 1);
+    assert_eq!(summary["stale_reports"], 1);
+    let (_, ev) = read_csv(&out.join("events.csv"));
+    assert!(
+        !ev.iter().any(|r| r[2] == "lost" && r[4] == "3"),
+        "a forged report made an event"
+    );
     // Nothing of it reached the control: the run equals the reference step for step.
     let steps = summary["completed_steps"].as_u64().unwrap() as usize;
     let s = with_schedule(tmp.path(), steps, schedule);

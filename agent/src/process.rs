@@ -62,11 +62,18 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
         None => PeerRoute::Multicast,
         Some(_) => PeerRoute::Unicast,
     };
+    let Some(coordinator_node) = file.coordinator_node() else {
+        anyhow::bail!(
+            "agent {id}: {}: `coordinator_node` is not a node id: {:?}",
+            dir.join(RunFile::NAME).display(),
+            file.coordinator_node
+        );
+    };
     let bus = AgentBus::open(
         &bus_id,
         id,
         incarnation,
-        file.coordinator_node(),
+        Some(coordinator_node),
         parent,
         scenario.arena,
         controller.rounds(),
@@ -144,10 +151,17 @@ fn step(
         point: Vec2::new(tick.pose[0], tick.pose[1]),
         heading: tick.pose[2],
     };
-    let linked = |j: usize| j != me && tick.is_linked(j);
-    // Whom this agent talks to this tick; a peer silent in one phase is not waited for
-    // in the later ones.
-    let mut talk: Vec<usize> = tick.linked().into_iter().filter(|&j| j != me).collect();
+    let agents = bus.agents();
+    let linked = |j: usize| j != me && j < agents && tick.is_linked(j);
+    // Whom this agent sends to this tick (every linked agent, so what it sent to j is
+    // what j could receive), and whom it waits for: a peer silent in one phase is not
+    // waited for in the later ones.
+    let peers: Vec<usize> = tick
+        .linked(agents)
+        .into_iter()
+        .filter(|&j| j != me)
+        .collect();
+    let mut talk = peers.clone();
     let reading = match tick.reading {
         READING_SENSOR => Reading::Sensor(Some(Measurement {
             z: Vec2::new(tick.z[0], tick.z[1]),
@@ -167,7 +181,7 @@ fn step(
         filter: state.filter.map_or([0.0; 24], |f| f.to_array()),
         ..Default::default()
     };
-    bus.send_peers(&talk, msg)?;
+    bus.send_peers(&peers, msg)?;
     let heard = bus.collect_peers(
         n,
         PEER_STATE,
@@ -195,7 +209,7 @@ fn step(
             value: [m.value.x, m.value.y],
             ..Default::default()
         };
-        bus.send_peers(&talk, msg)?;
+        bus.send_peers(&peers, msg)?;
         let heard = bus.collect_peers(
             n,
             PEER_ROUND,

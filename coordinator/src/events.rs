@@ -122,12 +122,15 @@ impl EventLog {
                     .filter(|r| r.event == "lost" && r.peer == Some(k.agent) && r.step >= k.step)
                     .filter(|r| r.step < end.max(k.step + 1))
                     .collect();
+                let mut by: Vec<usize> = detections.iter().map(|r| r.agent).collect();
+                by.sort_unstable();
+                by.dedup();
                 FaultSummary {
                     step: k.step,
                     agent: k.agent,
                     event: k.event,
                     cause: k.cause,
-                    detected_by: detections.len(),
+                    detected_by: by.len(),
                     first_detection: detections.iter().map(|r| r.step).min(),
                     cost_before: k.step.checked_sub(1).and_then(|s| costs.get(s)).copied(),
                     settle: settle_steps(costs, k.step, end, SETTLE_TOLERANCE),

@@ -58,10 +58,41 @@ pub fn agent_binary() -> Result<PathBuf> {
     Ok(path)
 }
 
-/// Whether process `pid` exists (and is not a zombie we could reap).
+/// Whether process `pid` exists. Pids 0 and 1 and negative ones (process groups, or
+/// every process) are never ours.
 fn process_exists(pid: u32) -> bool {
+    let Ok(p) = libc::pid_t::try_from(pid) else {
+        return false;
+    };
     // Safety: signal 0 only checks that the process exists and may be signalled.
-    unsafe { libc::kill(pid as libc::pid_t, 0) == 0 }
+    p > 1 && unsafe { libc::kill(p, 0) == 0 }
+}
+
+/// Whether `pid` is an agent process for agent `id` (its command line has `--run` and
+/// `--id <id>`), and not this process: the only pids a hand-started agent may report
+/// and the coordinator will ever signal.
+pub fn is_agent_process(pid: u32, id: usize) -> bool {
+    if pid <= 1 || pid == std::process::id() || !process_exists(pid) {
+        return false;
+    }
+    let Ok(cmdline) = std::fs::read(format!("/proc/{pid}/cmdline")) else {
+        return false;
+    };
+    let args: Vec<&[u8]> = cmdline.split(|&b| b == 0).collect();
+    let id = id.to_string();
+    args.contains(&b"--run".as_slice())
+        && args
+            .windows(2)
+            .any(|w| w[0] == b"--id" && w[1] == id.as_bytes())
+}
+
+/// SIGKILL to a hand-started agent, if `pid` is still that agent's process.
+fn kill_hand_started(pid: u32, id: usize) -> bool {
+    if !is_agent_process(pid, id) {
+        return false;
+    }
+    // Safety: SIGKILL to a process checked above to be agent `id` of a run.
+    unsafe { libc::kill(pid as libc::pid_t, libc::SIGKILL) == 0 }
 }
 
 impl Fleet {
@@ -146,12 +177,7 @@ impl Fleet {
                 let _ = c.wait();
                 was_running
             }
-            None => {
-                let running = process_exists(m.pid);
-                // Safety: SIGKILL to the pid the agent reported; it is not our child.
-                unsafe { libc::kill(m.pid as libc::pid_t, libc::SIGKILL) };
-                running
-            }
+            None => kill_hand_started(m.pid, id),
         }
     }
 
@@ -164,7 +190,7 @@ impl Fleet {
                 Ok(None) => None,
                 Err(e) => Some(format!("unknown ({e})")),
             },
-            None => (!process_exists(m.pid)).then(|| "exited".to_string()),
+            None => (!is_agent_process(m.pid, id)).then(|| "exited".to_string()),
         }
     }
 
@@ -224,12 +250,10 @@ impl Fleet {
                     }
                 },
                 None => {
-                    while process_exists(m.pid) && Instant::now() < end {
+                    while is_agent_process(m.pid, m.id) && Instant::now() < end {
                         std::thread::sleep(Duration::from_millis(5));
                     }
-                    if process_exists(m.pid) && m.left.is_none() {
-                        // Safety: SIGKILL to a hand-started agent of this run.
-                        unsafe { libc::kill(m.pid as libc::pid_t, libc::SIGKILL) };
+                    if m.left.is_none() && kill_hand_started(m.pid, m.id) {
                         killed += 1;
                     }
                 }
@@ -243,5 +267,33 @@ impl Fleet {
 impl Drop for Fleet {
     fn drop(&mut self) {
         self.shut_down(Duration::from_millis(500));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_agent_processes_of_the_right_id_are_recognised() {
+        assert!(!is_agent_process(0, 0));
+        assert!(!is_agent_process(1, 0));
+        assert!(!is_agent_process(u32::MAX, 0));
+        assert!(!is_agent_process(std::process::id(), 0));
+        // A process whose command line has `--run` and `--id 3`, but is not agent 4.
+        let mut child = Command::new("sh")
+            .args(["-c", "sleep 5", "--run", "--id", "3"])
+            .spawn()
+            .unwrap();
+        let pid = child.id();
+        let start = Instant::now();
+        while !is_agent_process(pid, 3) && start.elapsed() < Duration::from_secs(2) {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        assert!(is_agent_process(pid, 3));
+        assert!(!is_agent_process(pid, 4));
+        child.kill().unwrap();
+        child.wait().unwrap();
+        assert!(!is_agent_process(pid, 3));
     }
 }

@@ -72,9 +72,10 @@ enum Command {
         /// Output folder (default: runs/<scenario>-<controller>-<run>).
         #[arg(long)]
         out: Option<PathBuf>,
-        /// Deadline for all commands of one step, in milliseconds.
-        #[arg(long, default_value_t = 5000)]
-        deadline_ms: u64,
+        /// Deadline for all commands of one step, in milliseconds (default: the round
+        /// timeout for each of the controller's phases, plus 1000).
+        #[arg(long)]
+        deadline_ms: Option<u64>,
         /// How long an agent waits for its peers in one round, in milliseconds.
         #[arg(long, default_value_t = 2000)]
         round_timeout_ms: u64,
@@ -243,7 +244,7 @@ fn run(cli: Cli) -> Result<()> {
             let opts = run::RunOptions {
                 controller,
                 out,
-                deadline: std::time::Duration::from_millis(deadline_ms),
+                deadline: deadline_ms.map(std::time::Duration::from_millis),
                 round_timeout: std::time::Duration::from_millis(round_timeout_ms),
             };
             let (summary, dir) = run::run(&s, &text, &opts)?;

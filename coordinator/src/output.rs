@@ -355,6 +355,8 @@ pub struct Summary {
     pub stale_commands: usize,
     /// Step traffic reports that could not be decoded.
     pub malformed_reports: usize,
+    /// Step traffic reports refused (dead agent, old incarnation, other step, repeat).
+    pub stale_reports: usize,
 }
 
 /// Totals over every agent of a distributed run.
@@ -431,6 +433,7 @@ impl Summary {
             traffic: None,
             stale_commands: 0,
             malformed_reports: 0,
+            stale_reports: 0,
         }
     }
 }

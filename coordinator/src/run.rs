@@ -45,8 +45,9 @@ use std::time::{Duration, Instant};
 pub struct RunOptions {
     pub controller: Option<Controller>,
     pub out: Option<PathBuf>,
-    /// How long to wait for all commands of one step.
-    pub deadline: Duration,
+    /// How long to wait for all commands of one step (default: every phase's round
+    /// timeout plus a second).
+    pub deadline: Option<Duration>,
     /// How long agents wait for their peers in one round.
     pub round_timeout: Duration,
 }
@@ -76,6 +77,19 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
             "tvd-central needs every agent's Jacobian at once; it is a centralised reference: use `coordinator simulate`"
         );
     }
+    // A survivor may wait out a round timeout in each phase (a peer dying in each):
+    // a shorter deadline would kill survivors for waiting.
+    let worst = opts.round_timeout * (controller.rounds() + 1);
+    let deadline = match opts.deadline {
+        None => worst + Duration::from_secs(1),
+        Some(d) if d <= worst => bail!(
+            "--deadline-ms {} is not longer than the {} phases' round timeouts ({} ms): agents waiting for a dead peer would miss it",
+            d.as_millis(),
+            controller.rounds() + 1,
+            worst.as_millis()
+        ),
+        Some(d) => d,
+    };
     let n = scenario.agents();
     if n > MAX_BUS_AGENTS {
         bail!("{} agents: the bus addresses at most {MAX_BUS_AGENTS}", n);
@@ -91,7 +105,7 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
         name: name.clone(),
         agents: n,
     };
-    let result = drive(scenario, controller, &out, &bus_id, opts);
+    let result = drive(scenario, controller, &out, &bus_id, opts, deadline);
     // Whatever happened, nothing of the run may stay in shared memory.
     let _ = clean_up_run(&bus_id);
     result.map(|s| (s, out))
@@ -149,18 +163,19 @@ impl Members<'_> {
         self.fleet.current(agent).map_or(0, |m| m.incarnation)
     }
 
-    /// Waits until each `(agent, incarnation)` in `wanted` has announced itself, or
-    /// `deadline`; returns those that did not (stopping early for one that exited).
+    /// Waits until each `(agent, incarnation)` in `wanted` has announced itself from
+    /// the process the coordinator started, or `deadline`; returns those that did not
+    /// (stopping early for one that exited).
     fn wait_ready(&mut self, wanted: &[(usize, u32)], deadline: Instant) -> Result<Vec<usize>> {
         let mut missing: Vec<(usize, u32)> = wanted.to_vec();
         loop {
             for m in self.bus.receive_commands()? {
                 let j = m.header.sender as usize;
                 if m.kind == CMD_READY {
-                    if let Some(k) = missing
-                        .iter()
-                        .position(|&(a, inc)| a == j && inc == m.header.incarnation)
-                    {
+                    let pid = self.fleet.current(j).map(|c| c.pid);
+                    if let Some(k) = missing.iter().position(|&(a, inc)| {
+                        a == j && inc == m.header.incarnation && pid == Some(m.pid)
+                    }) {
                         missing.swap_remove(k);
                     } else {
                         self.joins.push(m);
@@ -290,7 +305,16 @@ impl Members<'_> {
             let j = m.header.sender as usize;
             let inc = m.header.incarnation;
             let newer = self.fleet.current(j).is_none_or(|c| inc > c.incarnation);
-            if !self.plan.is_alive(j) && newer {
+            if !crate::fleet::is_agent_process(m.pid, j) {
+                self.event(
+                    step,
+                    "refused",
+                    j,
+                    None,
+                    Some(Cause::Hand),
+                    format!("pid {} is not an `agent --id {j}` process", m.pid),
+                )?;
+            } else if !self.plan.is_alive(j) && newer {
                 self.fleet.adopt(j, inc, m.pid, step);
                 self.plan.note_alive(j);
                 self.changed = true;
@@ -365,15 +389,18 @@ impl Members<'_> {
                 let j = m.header.sender as usize;
                 if m.kind == CMD_READY {
                     self.joins.push(m);
-                } else if m.kind == CMD_COMMAND
+                    continue;
+                }
+                traffic.command_received(j, std::mem::size_of::<CommandMsg>());
+                if m.kind == CMD_COMMAND
                     && m.header.tick == step as u64
                     && self.plan.is_alive(j)
                     && m.header.incarnation == incarnations[j]
                     && got[j].is_none()
                 {
-                    traffic.command_received(j, std::mem::size_of::<CommandMsg>());
                     got[j] = Some(m);
                 } else {
+                    traffic.command_dropped(j);
                     self.stale += 1;
                 }
             }
@@ -399,6 +426,7 @@ fn drive(
     out: &Path,
     bus_id: &RunBus,
     opts: &RunOptions,
+    deadline: Duration,
 ) -> Result<Summary> {
     let started = Instant::now();
     let n = bus_id.agents;
@@ -456,6 +484,7 @@ fn drive(
     let bar = progress(scenario.steps, &controller.to_string());
     let stepping = Instant::now();
     let mut malformed_reports = 0usize;
+    let mut stale_reports = 0usize;
     let outcome = (|| -> Result<()> {
         for step in 0..scenario.steps {
             m.start_step(step)?;
@@ -479,6 +508,7 @@ fn drive(
                     t,
                     pose: [own[i].point.x, own[i].point.y, own[i].heading],
                     incarnation: m.incarnation(i),
+                    pid: m.fleet.current(i).map_or(0, |c| c.pid),
                     ..TickMsg::new(header, TICK_STEP, n as u32)
                 };
                 match reading {
@@ -509,13 +539,23 @@ fn drive(
                 bus.send_tick(i, msg)?;
                 traffic.tick_sent(i, std::mem::size_of::<TickMsg>());
             }
-            let commands = m.collect(step, Instant::now() + opts.deadline, &mut traffic)?;
+            let commands = m.collect(step, Instant::now() + deadline, &mut traffic)?;
             let mut reports = bus.receive_reports()?;
             // In agent order, so the log does not depend on arrival order.
             reports.sort_by_key(|r| r.as_ref().map_or(u32::MAX, |t| t.agent));
+            let mut reported = vec![false; n];
             for r in reports {
                 match r {
-                    Ok(report) => {
+                    // A report counts only from a live agent's current incarnation, for
+                    // this step, once.
+                    Ok(report)
+                        if (report.agent as usize) < n
+                            && report.step == step as u64
+                            && m.plan.is_alive(report.agent as usize)
+                            && report.incarnation == m.incarnation(report.agent as usize)
+                            && !reported[report.agent as usize] =>
+                    {
+                        reported[report.agent as usize] = true;
                         for &p in &report.lost {
                             m.event(
                                 step,
@@ -537,6 +577,10 @@ fn drive(
                             )?;
                         }
                         traffic.report(&report)?;
+                    }
+                    Ok(_) => {
+                        stale_reports += 1;
+                        traffic.stale_report();
                     }
                     Err(_) => {
                         malformed_reports += 1;
@@ -562,7 +606,7 @@ fn drive(
                         let why = match m.fleet.exit_status(i) {
                             Some(status) => format!("process exited: {status}"),
                             None => {
-                                format!("missed the {:?} command deadline; killed", opts.deadline)
+                                format!("missed the {deadline:?} command deadline; killed")
                             }
                         };
                         m.fleet.kill(i, step);
@@ -653,6 +697,7 @@ fn drive(
     summary.traffic = Some(crate::output::TrafficSummary::of(&traffic.totals));
     summary.stale_commands = m.stale + bus.dropped_commands.get();
     summary.malformed_reports = malformed_reports;
+    summary.stale_reports = stale_reports;
     finish_run(
         out,
         scenario,

@@ -7,7 +7,7 @@
 //! name in its `run.json`).
 
 use anyhow::{Context, Result, bail};
-use coverage::bus::{CTL_KILL, ControlMsg, Header, NO_RESTART, RunBus, send_control};
+use coverage::bus::{CTL_KILL, ControlMsg, ControlSender, Header, NO_RESTART, RunBus};
 use coverage::runfile::RunFile;
 use std::collections::BTreeMap;
 use std::io::{Read, Seek, SeekFrom};
@@ -57,9 +57,10 @@ pub fn kill(run: &str, agent: usize, restart_after: Option<u32>) -> Result<()> {
         agents: file.agents,
     };
     let before = count_kills(&dir, agent);
-    send_control(
-        &bus,
-        ControlMsg {
+    let not_live = || format!("run `{}` is not live (its coordinator is gone)", file.name);
+    let sender = ControlSender::open(&bus).with_context(not_live)?;
+    sender
+        .send(ControlMsg {
             header: Header {
                 run: bus.id(),
                 tick: 0,
@@ -71,11 +72,11 @@ pub fn kill(run: &str, agent: usize, restart_after: Option<u32>) -> Result<()> {
             agent: agent as u32,
             restart_after: restart_after.unwrap_or(NO_RESTART),
             _pad: 0,
-        },
-    )
-    .with_context(|| format!("run `{}` is not live (its coordinator is gone)", file.name))?;
-    // The coordinator acts at the start of its next step: wait to see it logged.
-    let end = Instant::now() + Duration::from_secs(10);
+        })
+        .with_context(not_live)?;
+    // The coordinator acts at the start of its next step: wait to see it logged, with
+    // the request still published.
+    let end = Instant::now() + Duration::from_secs(60);
     while Instant::now() < end {
         if count_kills(&dir, agent) > before {
             println!("run `{}`: agent {agent} killed", file.name);
@@ -83,8 +84,9 @@ pub fn kill(run: &str, agent: usize, restart_after: Option<u32>) -> Result<()> {
         }
         std::thread::sleep(Duration::from_millis(50));
     }
+    drop(sender);
     bail!(
-        "run `{}`: the kill of agent {agent} was sent but is not in events.csv after 10 s",
+        "run `{}`: the kill of agent {agent} was sent but is not in events.csv after 60 s (is the run stuck, or over?)",
         file.name
     )
 }

@@ -94,9 +94,23 @@ impl TrafficLog {
         );
     }
 
+    /// A command the coordinator took off the queue and did not use (a finished step,
+    /// an old incarnation, a second one).
+    pub fn command_dropped(&mut self, agent: usize) {
+        let c = &mut self.totals.coordinator;
+        *c.dropped.entry("stale_tick").or_default() += 1;
+        *c.dropped_from.entry(agent.to_string()).or_default() += 1;
+    }
+
     /// A report that could not be decoded.
     pub fn malformed(&mut self) {
         self.totals.malformed_reports += 1;
+    }
+
+    /// A report from a dead agent or an old incarnation, for another step, or a second
+    /// one.
+    pub fn stale_report(&mut self) {
+        self.totals.stale_reports += 1;
     }
 
     /// One agent's step report: a row, and into the totals.

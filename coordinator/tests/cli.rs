@@ -42,3 +42,22 @@ fn a_bad_controller_list_is_refused() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("unknown controller `bogus`"));
 }
+
+#[test]
+fn a_deadline_shorter_than_the_rounds_is_refused() {
+    let scenario = concat!(env!("CARGO_MANIFEST_DIR"), "/../scenarios/default.toml");
+    let o = coordinator(&[
+        "run",
+        scenario,
+        "--deadline-ms",
+        "3000",
+        "--round-timeout-ms",
+        "2000",
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("--deadline-ms 3000") && err.contains("4000 ms"),
+        "{err}"
+    );
+}

@@ -76,9 +76,11 @@ pub struct TickMsg {
     /// What the agent is handed: [`READING_TOLD`] (the fields above),
     /// [`READING_SENSOR`] (a measurement below) or [`READING_NONE`] (nothing seen).
     pub reading: u32,
-    /// The incarnation the coordinator expects of the recipient: any other process
-    /// subscribed as this agent is not part of the run.
+    /// The incarnation the coordinator expects of the recipient, and its process id:
+    /// any other process subscribed as this agent is not part of the run and exits.
     pub incarnation: u32,
+    pub pid: u32,
+    pub _pad: u32,
     /// The measured target position and its noise covariance (row-major).
     pub z: [f64; 2],
     pub r: [f64; 4],
@@ -105,6 +107,8 @@ impl TickMsg {
             cov_rate: [0.0; 4],
             reading: READING_TOLD,
             incarnation: 0,
+            pid: 0,
+            _pad: 0,
             z: [0.0; 2],
             r: [0.0; 4],
         }
@@ -120,11 +124,26 @@ impl TickMsg {
         }
     }
 
-    /// The linked agents, ascending.
-    pub fn linked(&self) -> Vec<usize> {
-        (0..(self.agents as usize).min(MAX_BUS_AGENTS))
+    /// The linked agents among the first `agents`, ascending.
+    pub fn linked(&self, agents: usize) -> Vec<usize> {
+        (0..agents.min(MAX_BUS_AGENTS))
             .filter(|&j| self.is_linked(j))
             .collect()
+    }
+
+    /// Whether the fields an agent acts on are usable: finite, the pose inside `arena`.
+    pub fn is_well_formed(&self, arena: &crate::geom::Arena) -> bool {
+        let numbers = [self.t]
+            .iter()
+            .chain(&self.pose)
+            .chain(&self.target)
+            .chain(&self.target_velocity)
+            .chain(&self.cov)
+            .chain(&self.cov_rate)
+            .chain(&self.z)
+            .chain(&self.r)
+            .all(|v| v.is_finite());
+        numbers && arena.contains(Vec2::new(self.pose[0], self.pose[1]), 1e-9)
     }
 }
 
@@ -272,7 +291,7 @@ impl RunBus {
     /// never from a config file on the machine.
     ///
     /// Dead nodes are cleaned when a node is created (a restarted agent cleans up after
-    /// its predecessor) and by the coordinator, not each time a service is opened: an
+    /// its predecessor) and when the run ends, not each time a service is opened: an
     /// agent opens one service per peer it talks to, and a scan per open costs
     /// milliseconds with many nodes.
     pub fn config(&self) -> Result<Config, BusError> {
@@ -601,17 +620,31 @@ impl CoordinatorBus {
     }
 }
 
-/// Sends one request to the coordinator of a live run, as a tool would.
-pub fn send_control(run: &RunBus, msg: ControlMsg) -> Result<(), BusError> {
-    let node = run.node("tool")?;
-    let publisher = pubsub::<ControlMsg>(&node, "ctl", None)?
-        .publisher_builder()
-        .create()
-        .map_err(ipc("control publisher"))?;
-    publisher.send_copy(msg).map_err(ipc("send control"))?;
-    // The coordinator drains requests once per step: keep the sample alive until then.
-    std::thread::sleep(Duration::from_millis(200));
-    Ok(())
+/// A tool's end of a live run's control service. Keep it until the coordinator has
+/// acted: a request whose publisher is gone before the coordinator's next read may
+/// never reach it.
+pub struct ControlSender {
+    _node: Node<ipc::Service>,
+    publisher: Pub<ControlMsg>,
+}
+
+impl ControlSender {
+    pub fn open(run: &RunBus) -> Result<Self, BusError> {
+        let node = run.node("tool")?;
+        let publisher = pubsub::<ControlMsg>(&node, "ctl", None)?
+            .publisher_builder()
+            .create()
+            .map_err(ipc("control publisher"))?;
+        Ok(ControlSender {
+            _node: node,
+            publisher,
+        })
+    }
+
+    pub fn send(&self, msg: ControlMsg) -> Result<(), BusError> {
+        self.publisher.send_copy(msg).map_err(ipc("send control"))?;
+        Ok(())
+    }
 }
 
 /// A raw sender into a live run's agent inboxes and report channel, for tools and for
@@ -726,6 +759,11 @@ impl PeerFilter<'_> {
         }
         let (mine, theirs) = (phase(self.kind, self.round), phase(m.kind, m.round));
         if h.tick < self.tick || (h.tick == self.tick && theirs < mine) {
+            return Verdict::Drop(DropReason::StaleTick);
+        }
+        // Nobody can be more than one tick ahead: the next tick starts only after
+        // every command of this one.
+        if h.tick > self.tick + 1 {
             return Verdict::Drop(DropReason::StaleTick);
         }
         if h.tick > self.tick || theirs > mine {
@@ -856,6 +894,11 @@ impl AgentBus {
         })
     }
 
+    /// Agents in the run.
+    pub fn agents(&self) -> usize {
+        self.run.agents
+    }
+
     /// Termination requested, or the coordinator that started us is gone.
     fn check(&self) -> Result<(), BusError> {
         check_termination(&self.node)?;
@@ -912,21 +955,26 @@ impl AgentBus {
                 let mut traffic = self.traffic.borrow_mut();
                 for m in &buf {
                     traffic.received(crate::traffic::COORDINATOR_PEER, Kind::Tick, TICK_BYTES);
+                    let coordinator = crate::traffic::COORDINATOR_PEER;
                     if m.header.run != self.run.id() {
-                        traffic.dropped(crate::traffic::COORDINATOR_PEER, DropReason::OtherRun);
+                        traffic.dropped(coordinator, DropReason::OtherRun);
                     } else if m.header.sender != COORDINATOR {
-                        traffic.dropped(m.header.sender, DropReason::UnknownSender);
+                        traffic.dropped(coordinator, DropReason::UnknownSender);
                     } else if m.kind == TICK_STOP {
                         return Ok(TickEvent::Stop);
                     } else if m.kind != TICK_STEP {
-                        traffic.dropped(crate::traffic::COORDINATOR_PEER, DropReason::Malformed);
-                    } else if m.incarnation != self.incarnation {
+                        traffic.dropped(coordinator, DropReason::Malformed);
+                    } else if m.incarnation != self.incarnation
+                        || (m.pid != 0 && m.pid != std::process::id())
+                    {
                         return Err(BusError::Superseded {
                             run: self.run.name.clone(),
                             agent: self.id,
                             current: m.incarnation,
                             mine: self.incarnation,
                         });
+                    } else if !m.is_well_formed(&self.arena) {
+                        traffic.dropped(coordinator, DropReason::NonFinite);
                     } else if last.is_some_and(|l| m.header.tick <= l)
                         || next.is_some_and(|n| n.header.tick >= m.header.tick)
                     {
@@ -1103,7 +1151,13 @@ impl AgentBus {
                 for m in pending.drain(..) {
                     match filter.classify(&m, &mut incarnations, linked, &got) {
                         Verdict::Use => got.push(m),
-                        Verdict::Later => early.push(m),
+                        // What honest peers can send ahead: a state and every round.
+                        Verdict::Later
+                            if early.len() < 2 * (self.rounds as usize + 2) * self.run.agents =>
+                        {
+                            early.push(m)
+                        }
+                        Verdict::Later => traffic.dropped(m.header.sender, DropReason::Malformed),
                         Verdict::Drop(reason) => traffic.dropped(m.header.sender, reason),
                     }
                 }
@@ -1209,6 +1263,14 @@ mod tests {
         );
         assert_eq!(judge(msg(2, 0, 10, PEER_ROUND, 1)), Verdict::Later);
         assert_eq!(judge(msg(2, 0, 11, PEER_STATE, 0)), Verdict::Later);
+        assert_eq!(
+            judge(msg(2, 0, 12, PEER_STATE, 0)),
+            Verdict::Drop(StaleTick)
+        );
+        assert_eq!(
+            judge(msg(2, 0, u64::MAX, PEER_STATE, 0)),
+            Verdict::Drop(StaleTick)
+        );
         assert_eq!(
             judge(msg(2, 0, 10, PEER_ROUND, 2)),
             Verdict::Drop(Malformed)

@@ -274,6 +274,9 @@ pub struct TrafficTotals {
     pub coordinator: AgentTotals,
     /// Step reports that could not be decoded.
     pub malformed_reports: u64,
+    /// Step reports refused: from a dead agent or an old incarnation, for another
+    /// step, or a second one for the same step.
+    pub stale_reports: u64,
 }
 
 /// How a peer is named in `traffic.json`.
