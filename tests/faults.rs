@@ -145,6 +145,19 @@ fn a_scheduled_kill_and_restart_match_the_reference_and_are_logged() {
     assert_eq!(summary["traffic"]["undelivered"], 0);
     assert!(agent_pids(&dist).iter().all(|&p| !pid_alive(p)));
     assert!(leftovers(&run_name(&dist)).is_empty());
+    // A kill against the finished run is refused, and leaves nothing behind either.
+    let o = coordinator(
+        &["kill", dist.to_str().unwrap(), "--agent", "1"],
+        "",
+        Duration::from_secs(60),
+    );
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("is not live"));
+    assert!(
+        leftovers(&run_name(&dist)).is_empty(),
+        "{:?}",
+        leftovers(&run_name(&dist))
+    );
 }
 
 #[test]

@@ -7,7 +7,9 @@
 //! name in its `run.json`).
 
 use anyhow::{Context, Result, bail};
-use coverage::bus::{CTL_KILL, ControlMsg, ControlSender, Header, NO_RESTART, RunBus};
+use coverage::bus::{
+    CTL_KILL, ControlMsg, ControlSender, Header, NO_RESTART, RunBus, clean_up_run,
+};
 use coverage::runfile::RunFile;
 use std::collections::BTreeMap;
 use std::io::{Read, Seek, SeekFrom};
@@ -58,7 +60,14 @@ pub fn kill(run: &str, agent: usize, restart_after: Option<u32>) -> Result<()> {
     };
     let before = count_kills(&dir, agent);
     let not_live = || format!("run `{}` is not live (its coordinator is gone)", file.name);
-    let sender = ControlSender::open(&bus).with_context(not_live)?;
+    let sender = match ControlSender::open(&bus) {
+        Ok(s) => s,
+        Err(e) => {
+            // Opening made a node under the run's prefix: leave nothing behind.
+            let _ = clean_up_run(&bus);
+            return Err(e).with_context(not_live);
+        }
+    };
     sender
         .send(ControlMsg {
             header: Header {
