@@ -78,8 +78,16 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
         scenario.arena,
         controller.rounds(),
         route,
-    )
-    .with_context(|| format!("agent {id}: cannot join run `{}`", file.name))?;
+    );
+    let bus = match bus {
+        Ok(b) => b,
+        Err(e) => {
+            // The run is over (or was never started): opening made a node under its
+            // prefix, so leave nothing behind.
+            let _ = clean_up_run(&bus_id);
+            return Err(e).with_context(|| format!("agent {id}: cannot join run `{}`", file.name));
+        }
+    };
     let round_timeout = Duration::from_millis(file.round_timeout_ms);
     if route == PeerRoute::Multicast {
         bus.open_outboxes(0..file.agents)?;
