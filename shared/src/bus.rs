@@ -167,6 +167,18 @@ pub struct PeerMsg {
     pub filter: [f64; 24],
 }
 
+impl PeerMsg {
+    /// The kind this message is counted as in the traffic (anything not a round is
+    /// counted as a state message).
+    pub fn traffic_kind(&self) -> Kind {
+        if self.kind == PEER_ROUND {
+            Kind::Round
+        } else {
+            Kind::State
+        }
+    }
+}
+
 impl Default for PeerMsg {
     fn default() -> Self {
         PeerMsg {
@@ -448,6 +460,34 @@ fn inbox<T: std::fmt::Debug + ZeroCopySend + 'static>(
     })
 }
 
+/// Agent `to`'s inbox, to send into.
+fn peer_outbox(node: &Node<ipc::Service>, to: usize) -> Result<Outbox<PeerMsg>, BusError> {
+    outbox::<PeerMsg>(node, &format!("peer.{to}"), None)
+}
+
+/// `map[key]`, opened with `open` the first time.
+fn open_once<T>(
+    map: &mut std::collections::BTreeMap<usize, T>,
+    key: usize,
+    open: impl FnOnce() -> Result<T, BusError>,
+) -> Result<(), BusError> {
+    if let std::collections::btree_map::Entry::Vacant(v) = map.entry(key) {
+        v.insert(open()?);
+    }
+    Ok(())
+}
+
+/// Publishes `bytes` as one slice sample (a step report).
+fn send_bytes(publisher: &SlicePub, bytes: &[u8]) -> Result<(), BusError> {
+    publisher
+        .loan_slice_uninit(bytes.len())
+        .map_err(ipc("loan report"))?
+        .write_from_slice(bytes)
+        .send()
+        .map_err(ipc("send report"))?;
+    Ok(())
+}
+
 /// Checks for SIGINT/SIGTERM without sleeping.
 fn check_termination(node: &Node<ipc::Service>) -> Result<(), BusError> {
     match node.wait(Duration::ZERO) {
@@ -673,23 +713,13 @@ impl Injector {
 
     /// Sends `msg` into agent `to`'s inbox as is.
     pub fn send_peer(&mut self, to: usize, msg: PeerMsg) -> Result<(), BusError> {
-        if let std::collections::btree_map::Entry::Vacant(v) = self.peers.entry(to) {
-            v.insert(outbox::<PeerMsg>(&self.node, &format!("peer.{to}"), None)?);
-        }
+        open_once(&mut self.peers, to, || peer_outbox(&self.node, to))?;
         self.peers[&to].send(msg)
     }
 
     /// Sends `bytes` as a step report.
     pub fn send_report(&self, bytes: &[u8]) -> Result<(), BusError> {
-        let sample = self
-            .report
-            .loan_slice_uninit(bytes.len())
-            .map_err(ipc("loan report"))?;
-        sample
-            .write_from_slice(bytes)
-            .send()
-            .map_err(ipc("send report"))?;
-        Ok(())
+        send_bytes(&self.report, bytes)
     }
 }
 
@@ -1007,20 +1037,17 @@ impl AgentBus {
     /// creates shared-memory connections, milliseconds that would otherwise land in the
     /// first step.
     pub fn open_outboxes(&self, peers: impl IntoIterator<Item = usize>) -> Result<(), BusError> {
-        use std::collections::btree_map::Entry;
         for to in peers.into_iter().filter(|&to| to != self.id as usize) {
             match &self.multicast {
-                Some(m) => {
-                    if let Entry::Vacant(v) = m.notifiers.borrow_mut().entry(to) {
-                        let ev = event(&self.node, &format!("peer.{to}.ev"), None)?;
-                        v.insert(ev.notifier_builder().create().map_err(ipc("notifier"))?);
-                    }
-                }
-                None => {
-                    if let Entry::Vacant(v) = self.outboxes.borrow_mut().entry(to) {
-                        v.insert(outbox::<PeerMsg>(&self.node, &format!("peer.{to}"), None)?);
-                    }
-                }
+                Some(m) => open_once(&mut m.notifiers.borrow_mut(), to, || {
+                    event(&self.node, &format!("peer.{to}.ev"), None)?
+                        .notifier_builder()
+                        .create()
+                        .map_err(ipc("notifier"))
+                })?,
+                None => open_once(&mut self.outboxes.borrow_mut(), to, || {
+                    peer_outbox(&self.node, to)
+                })?,
             }
         }
         Ok(())
@@ -1046,14 +1073,9 @@ impl AgentBus {
                 }
             }
         }
-        let kind = if msg.kind == PEER_STATE {
-            Kind::State
-        } else {
-            Kind::Round
-        };
         let mut traffic = self.traffic.borrow_mut();
         for &j in to {
-            traffic.sent(j as u32, kind, PEER_BYTES);
+            traffic.sent(j as u32, msg.traffic_kind(), PEER_BYTES);
         }
         Ok(())
     }
@@ -1078,15 +1100,7 @@ impl AgentBus {
             };
             report.lost = lost.iter().map(|&j| j as u32).collect();
             report.rejoined = rejoined.iter().map(|&j| j as u32).collect();
-            let bytes = crate::traffic::encode(&report);
-            let sample = self
-                .report
-                .loan_slice_uninit(bytes.len())
-                .map_err(ipc("loan report"))?;
-            sample
-                .write_from_slice(&bytes)
-                .send()
-                .map_err(ipc("send report"))?;
+            send_bytes(&self.report, &crate::traffic::encode(&report))?;
         }
         self.cmd.send(msg)
     }
@@ -1139,12 +1153,7 @@ impl AgentBus {
             {
                 let mut traffic = self.traffic.borrow_mut();
                 for m in &fresh {
-                    let kind = if m.kind == PEER_ROUND {
-                        Kind::Round
-                    } else {
-                        Kind::State
-                    };
-                    traffic.received(m.header.sender, kind, PEER_BYTES);
+                    traffic.received(m.header.sender, m.traffic_kind(), PEER_BYTES);
                 }
                 pending.append(&mut fresh);
                 let mut incarnations = self.incarnations.borrow_mut();
