@@ -194,13 +194,6 @@ impl Fleet {
         }
     }
 
-    /// Marks the current incarnation of `id` as having left at `step`.
-    pub fn mark_left(&mut self, id: usize, step: usize) {
-        if let Some(m) = self.current_mut(id) {
-            m.left.get_or_insert(step);
-        }
-    }
-
     pub fn info(&self) -> Vec<MemberInfo> {
         self.members
             .iter()
@@ -217,14 +210,11 @@ impl Fleet {
 
     /// Ids whose current process has exited.
     pub fn exited(&mut self) -> Vec<usize> {
-        let ids: Vec<usize> = self.members.iter().map(|m| m.id).collect();
-        let mut out: Vec<usize> = Vec::new();
-        for id in ids {
-            if !out.contains(&id) && self.exit_status(id).is_some() {
-                out.push(id);
-            }
-        }
-        out
+        let mut ids: Vec<usize> = self.members.iter().map(|m| m.id).collect();
+        ids.sort_unstable();
+        ids.dedup();
+        ids.retain(|&id| self.exit_status(id).is_some());
+        ids
     }
 
     /// Waits up to `grace` for every child to exit, then kills and reaps the rest;

@@ -204,7 +204,8 @@ impl Members<'_> {
         }
     }
 
-    /// Kills agent `agent` (by the coordinator's hand) and logs it.
+    /// Kills agent `agent` (by the coordinator's hand) and logs it; `restart`: when to
+    /// start it again, for kills from outside the plan (the plan schedules its own).
     fn kill(
         &mut self,
         step: usize,
@@ -213,9 +214,8 @@ impl Members<'_> {
         restart: Option<usize>,
     ) -> Result<()> {
         let was_running = self.fleet.kill(agent, step);
-        if !matches!(cause, Cause::Schedule | Cause::Chaos) {
-            self.plan.note_dead(agent, restart.map(|s| (s, cause)));
-        }
+        // The plan already knows of its own kills (and their restarts).
+        self.plan.note_dead(agent, restart.map(|s| (s, cause)));
         self.changed = true;
         let detail = match (was_running, restart) {
             (true, Some(r)) => format!("restart at step {r}"),
@@ -248,30 +248,28 @@ impl Members<'_> {
                 format!("pid {pid}"),
             )
         } else {
-            self.fleet.kill(agent, step);
-            self.plan.note_dead(agent, None);
-            self.event(
-                step,
-                "dead",
-                agent,
-                None,
-                Some(Cause::External),
-                format!(
-                    "restart failed: did not start within {READY_TIMEOUT:?}; see {}",
-                    self.out.join("logs").display()
-                ),
-            )
+            let why = format!(
+                "restart failed: did not start within {READY_TIMEOUT:?}; see {}",
+                self.out.join("logs").display()
+            );
+            self.declare_dead(step, agent, why)
         }
+    }
+
+    /// Agent `agent` is out of the run, by no one's plan: its process is killed if it
+    /// still runs (so it cannot come back as a zombie), and it is logged `dead`.
+    fn declare_dead(&mut self, step: usize, agent: usize, why: String) -> Result<()> {
+        self.fleet.kill(agent, step);
+        self.plan.note_dead(agent, None);
+        self.changed = true;
+        self.event(step, "dead", agent, None, Some(Cause::External), why)
     }
 
     /// Everything that changes who is alive at the start of `step`.
     fn start_step(&mut self, step: usize) -> Result<()> {
         for e in self.plan.due(step) {
             match e.action {
-                Action::Kill => {
-                    let restart = None; // the plan schedules it
-                    self.kill(step, e.agent, e.cause, restart)?
-                }
+                Action::Kill => self.kill(step, e.agent, e.cause, None)?,
                 Action::Restart => self.restart(step, e.agent, e.cause)?,
             }
         }
@@ -349,17 +347,7 @@ impl Members<'_> {
             if self.plan.is_alive(j)
                 && let Some(status) = self.fleet.exit_status(j)
             {
-                self.fleet.mark_left(j, step);
-                self.plan.note_dead(j, None);
-                self.changed = true;
-                self.event(
-                    step,
-                    "dead",
-                    j,
-                    None,
-                    Some(Cause::External),
-                    format!("process exited: {status}"),
-                )?;
+                self.declare_dead(step, j, format!("process exited: {status}"))?;
             }
         }
         self.write_agents()
@@ -504,11 +492,12 @@ fn drive(
                 if !alive[i] {
                     continue;
                 }
+                let current = m.fleet.current(i);
                 let mut msg = TickMsg {
                     t,
                     pose: [own[i].point.x, own[i].point.y, own[i].heading],
-                    incarnation: m.incarnation(i),
-                    pid: m.fleet.current(i).map_or(0, |c| c.pid),
+                    incarnation: current.map_or(0, |c| c.incarnation),
+                    pid: current.map_or(0, |c| c.pid),
                     ..TickMsg::new(header, TICK_STEP, n as u32)
                 };
                 match reading {
@@ -609,10 +598,7 @@ fn drive(
                                 format!("missed the {deadline:?} command deadline; killed")
                             }
                         };
-                        m.fleet.kill(i, step);
-                        m.plan.note_dead(i, None);
-                        m.changed = true;
-                        m.event(step, "dead", i, None, Some(Cause::External), why)?;
+                        m.declare_dead(step, i, why)?;
                     }
                     None => {}
                 }
