@@ -11,6 +11,8 @@ use coverage::bus::{
     CTL_KILL, ControlMsg, ControlSender, Header, NO_RESTART, RunBus, clean_up_run,
 };
 use coverage::runfile::RunFile;
+use coverage::traffic::Count;
+use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
@@ -183,48 +185,48 @@ pub fn traffic(run: &str, peers: bool) -> Result<String> {
         let json_path = dir.join("traffic.json");
         let text = std::fs::read_to_string(&json_path)
             .with_context(|| format!("cannot read {}", json_path.display()))?;
-        let v: serde_json::Value = serde_json::from_str(&text)
-            .with_context(|| format!("{}: not JSON", json_path.display()))?;
+        let file: TrafficFile = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not a traffic file", json_path.display()))?;
         out += "\nper peer (messages sent / received, all kinds):\n";
-        if let Some(agents) = v["agents"].as_object() {
-            for (a, t) in agents {
-                let sum = |m: &serde_json::Value| -> BTreeMap<String, u64> {
-                    m.as_object()
-                        .map(|o| {
-                            o.iter()
-                                .map(|(peer, kinds)| {
-                                    let n = kinds
-                                        .as_object()
-                                        .map(|k| {
-                                            k.values().filter_map(|c| c["messages"].as_u64()).sum()
-                                        })
-                                        .unwrap_or(0);
-                                    (peer.clone(), n)
-                                })
-                                .collect()
-                        })
-                        .unwrap_or_default()
-                };
-                let sent = sum(&t["sent_to"]);
-                let recv = sum(&t["received_from"]);
-                let mut names: Vec<&String> = sent.keys().chain(recv.keys()).collect();
-                names.sort_by_key(|n| n.parse::<u64>().unwrap_or(u64::MAX));
-                names.dedup();
-                let cells: Vec<String> = names
-                    .iter()
-                    .map(|p| {
-                        format!(
-                            "{p}: {}/{}",
-                            sent.get(*p).copied().unwrap_or(0),
-                            recv.get(*p).copied().unwrap_or(0)
-                        )
-                    })
-                    .collect();
-                out += &format!("  {a:>3} | {}\n", cells.join("  "));
-            }
+        for (a, t) in &file.agents {
+            let (sent, recv) = (messages(&t.sent_to), messages(&t.received_from));
+            let mut names: Vec<&str> = sent.keys().chain(recv.keys()).copied().collect();
+            names.sort_by_key(|n| n.parse::<u64>().unwrap_or(u64::MAX));
+            names.dedup();
+            let cells: Vec<String> = names
+                .iter()
+                .map(|p| {
+                    let count = |m: &BTreeMap<&str, u64>| m.get(p).copied().unwrap_or(0);
+                    format!("{p}: {}/{}", count(&sent), count(&recv))
+                })
+                .collect();
+            out += &format!("  {a:>3} | {}\n", cells.join("  "));
         }
     }
     Ok(out)
+}
+
+/// What `traffic --peers` reads of `traffic.json`: per agent, `peer -> kind -> count`.
+#[derive(Deserialize)]
+struct TrafficFile {
+    #[serde(default)]
+    agents: BTreeMap<String, PeerTotals>,
+}
+
+#[derive(Deserialize)]
+struct PeerTotals {
+    #[serde(default)]
+    sent_to: BTreeMap<String, BTreeMap<String, Count>>,
+    #[serde(default)]
+    received_from: BTreeMap<String, BTreeMap<String, Count>>,
+}
+
+/// Messages per peer, all kinds.
+fn messages(by_peer: &BTreeMap<String, BTreeMap<String, Count>>) -> BTreeMap<&str, u64> {
+    by_peer
+        .iter()
+        .map(|(peer, kinds)| (peer.as_str(), kinds.values().map(|c| c.messages).sum()))
+        .collect()
 }
 
 /// New complete lines appended to a file since `offset` (kept between calls).
