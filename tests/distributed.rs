@@ -34,13 +34,6 @@ fn ok(o: &std::process::Output) {
     );
 }
 
-fn run_name(dir: &Path) -> String {
-    read_json(&dir.join("run.json"))["name"]
-        .as_str()
-        .unwrap()
-        .to_string()
-}
-
 /// The first step at which two trajectory files differ, if any.
 fn first_difference(a: &Path, b: &Path) -> Option<String> {
     let (_, ra) = read_csv(&a.join("trajectories.csv"));

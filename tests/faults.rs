@@ -18,19 +18,32 @@ fn edited(dir: &Path, name: &str, edit: impl Fn(String) -> String) -> PathBuf {
     path
 }
 
-fn run_name(dir: &Path) -> String {
-    read_json(&dir.join("run.json"))["name"]
-        .as_str()
-        .unwrap()
-        .to_string()
-}
-
 /// `events.csv` without the columns only a distributed run knows (incarnation, detail).
 fn events(dir: &Path) -> Vec<Vec<String>> {
     let (_, rows) = read_csv(&dir.join("events.csv"));
     rows.into_iter()
         .map(|r| [0, 2, 3, 4, 6].iter().map(|&k| r[k].clone()).collect())
         .collect()
+}
+
+/// Runs `s` through `simulate` and `run` in `dir` and checks they wrote the same
+/// trajectories, costs, agent rows, estimation and events; returns the run's folder.
+fn run_matches_simulate(dir: &Path, s: &Path) -> PathBuf {
+    let (sim, dist) = (dir.join("sim"), dir.join("run"));
+    coordinator_ok("simulate", s, None, &sim);
+    coordinator_ok("run", s, None, &dist);
+    same_files(
+        &sim,
+        &dist,
+        &[
+            "trajectories.csv",
+            "costs.csv",
+            "agents.csv",
+            "estimation.csv",
+        ],
+    );
+    assert_eq!(events(&sim), events(&dist));
+    dist
 }
 
 fn same_files(a: &Path, b: &Path, files: &[&str]) {
@@ -81,20 +94,7 @@ fn a_scheduled_kill_and_restart_match_the_reference_and_are_logged() {
             .replace("step = 400", "step = 150")
             .replace("restart = 700", "restart = 300")
     });
-    let (sim, dist) = (tmp.path().join("sim"), tmp.path().join("run"));
-    coordinator_ok("simulate", &s, None, &sim);
-    coordinator_ok("run", &s, None, &dist);
-    same_files(
-        &sim,
-        &dist,
-        &[
-            "trajectories.csv",
-            "costs.csv",
-            "agents.csv",
-            "estimation.csv",
-        ],
-    );
-    assert_eq!(events(&sim), events(&dist));
+    let dist = run_matches_simulate(tmp.path(), &s);
 
     let ev = events(&dist);
     let at = |step: &str, event: &str| ev.iter().filter(|r| r[0] == step && r[1] == event).count();
@@ -168,20 +168,7 @@ fn a_chaos_soak_of_thousands_of_steps_matches_the_reference_and_leaves_nothing()
         t.replace("kill_rate = 0.002", "kill_rate = 0.004")
             .replace("restart_after = 60", "restart_after = 25")
     });
-    let (sim, dist) = (tmp.path().join("sim"), tmp.path().join("run"));
-    coordinator_ok("simulate", &s, None, &sim);
-    coordinator_ok("run", &s, None, &dist);
-    same_files(
-        &sim,
-        &dist,
-        &[
-            "trajectories.csv",
-            "costs.csv",
-            "agents.csv",
-            "estimation.csv",
-        ],
-    );
-    assert_eq!(events(&sim), events(&dist));
+    let dist = run_matches_simulate(tmp.path(), &s);
     let ev = events(&dist);
     let kills = ev.iter().filter(|r| r[1] == "kill").count();
     let restarts = ev.iter().filter(|r| r[1] == "restart").count();

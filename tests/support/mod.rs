@@ -209,3 +209,11 @@ pub fn coordinator_ok(subcommand: &str, scenario: &Path, controller: Option<&str
         String::from_utf8_lossy(&o.stderr)
     );
 }
+
+/// The bus name of the run in `dir` (from its `run.json`).
+pub fn run_name(dir: &Path) -> String {
+    read_json(&dir.join("run.json"))["name"]
+        .as_str()
+        .expect("run.json names the run")
+        .to_string()
+}
