@@ -1,0 +1,345 @@
+//! The transport of a distributed run: fixed-size messages over iceoryx2 shared
+//! memory, each publish-subscribe service paired with an event service so waits
+//! sleep until something arrives (no busy polling, which starves a 2-core machine
+//! running many processes). Every wait has a deadline.
+//!
+//! Contract:
+//! - Every message starts with a [`Header`]: run id, tick, sequence number, sender and
+//!   the sender's incarnation. Receivers drop and count (see [`crate::traffic`]) what is
+//!   from another run, a stale tick or incarnation, an unknown or unlinked sender, not
+//!   finite, or outside the arena; they never trust it.
+//! - Services of a run live under a run-specific prefix, so two runs never see each
+//!   other. Their limits are sized from the number of agents, with room for the
+//!   coordinator, tools and restarted agents before dead ones are cleaned.
+//! - The coordinator talks to agent `i` only on `tick.i` (its own pose, its reading,
+//!   and the agents it is linked to this tick: alive and, with a communication radius,
+//!   within it). Agent `i`'s inbox is `peer.i`: with a radius, peer messages are
+//!   unicast to each linked agent, so what an agent receives grows with its neighbours,
+//!   not with N; without one they are published once on `peer` and each linked agent
+//!   is notified on its inbox's event (see [`PeerRoute`]). Either way the sender knows
+//!   its recipients, for the traffic counts. Commands go back on `cmd`,
+//!   step traffic reports (bincode bytes) on `report`, and tools ask the coordinator
+//!   for kills on `ctl`.
+//!
+//! The payload types are defined in one crate (`messages.rs`), so every process
+//! opens the same services with the same type names. `coordinator.rs` and `agent.rs`
+//! are the two ends; `filter.rs` judges peer messages; this module holds the run's
+//! identity, the service builders both ends use, and the clean-up.
+
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use std::time::Duration;
+
+mod agent;
+mod coordinator;
+mod filter;
+mod messages;
+
+pub use agent::{AgentBus, PeerRoute, TickEvent};
+pub use coordinator::{ControlSender, CoordinatorBus, Injector};
+pub use filter::{PeerFilter, Verdict};
+pub use messages::*;
+
+/// How long one wait sleeps before checking for termination and liveness.
+pub const WAIT_SLICE: Duration = Duration::from_millis(100);
+
+/// Why the bus failed.
+#[derive(Debug, thiserror::Error)]
+pub enum BusError {
+    #[error("iceoryx2: {0}")]
+    Ipc(String),
+    #[error("termination requested (SIGINT or SIGTERM)")]
+    Terminated,
+    #[error("the coordinator of run `{0}` is gone")]
+    CoordinatorGone(String),
+    #[error(
+        "agent {agent}: run `{run}` runs incarnation {current} of it; this is incarnation {mine}"
+    )]
+    Superseded {
+        run: String,
+        agent: u32,
+        current: u32,
+        mine: u32,
+    },
+}
+
+fn ipc<E: std::fmt::Debug>(what: &'static str) -> impl Fn(E) -> BusError {
+    move |e| BusError::Ipc(format!("{what}: {e:?}"))
+}
+
+/// A run's identity on the bus.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RunBus {
+    /// Short name; the service prefix is derived from it.
+    pub name: String,
+    /// Number of agents (ids `0..agents`).
+    pub agents: usize,
+}
+
+impl RunBus {
+    /// Run id carried in every header: FNV-1a of the name.
+    pub fn id(&self) -> u64 {
+        self.name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+            (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+        })
+    }
+
+    /// The prefix of every shared-memory object of this run.
+    pub fn prefix(&self) -> String {
+        format!("cov_{}_", self.name)
+    }
+
+    /// The iceoryx2 configuration every process of the run uses. Built from defaults,
+    /// never from a config file on the machine.
+    ///
+    /// Dead nodes are cleaned when a node is created (a restarted agent cleans up after
+    /// its predecessor) and when the run ends, not each time a service is opened: an
+    /// agent opens one service per peer it talks to, and a scan per open costs
+    /// milliseconds with many nodes.
+    pub fn config(&self) -> Result<Config, BusError> {
+        let mut cfg = Config::default();
+        cfg.global.prefix = FileName::new(self.prefix().as_bytes()).map_err(ipc("run prefix"))?;
+        cfg.global.service.cleanup_dead_nodes_on_open = false;
+        Ok(cfg)
+    }
+
+    /// Nodes a service may have: coordinator, every agent twice (a restarted agent
+    /// before its dead predecessor is cleaned), tools.
+    fn max_nodes(&self) -> usize {
+        2 * self.agents + 4
+    }
+
+    fn node(&self, name: &str) -> Result<Node<ipc::Service>, BusError> {
+        NodeBuilder::new()
+            .name(&NodeName::new(name).map_err(ipc("node name"))?)
+            .config(&self.config()?)
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<ipc::Service>()
+            .map_err(ipc("node"))
+    }
+}
+
+type Pub<T> = Publisher<ipc::Service, T, ()>;
+type PubSubFactory<T> =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>;
+type SliceFactory =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], ()>;
+type EventFactory = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
+type Sub<T> = Subscriber<ipc::Service, T, ()>;
+
+/// One direction of a channel: publisher plus notifier.
+struct Outbox<T: std::fmt::Debug + ZeroCopySend + 'static> {
+    publisher: Pub<T>,
+    notifier: Notifier<ipc::Service>,
+}
+
+impl<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> Outbox<T> {
+    fn send(&self, msg: T) -> Result<(), BusError> {
+        self.publisher.send_copy(msg).map_err(ipc("send"))?;
+        self.notifier.notify().map_err(ipc("notify"))?;
+        Ok(())
+    }
+}
+
+/// The other direction: subscriber plus listener.
+struct Inbox<T: std::fmt::Debug + ZeroCopySend + 'static> {
+    subscriber: Sub<T>,
+    listener: Listener<ipc::Service>,
+}
+
+impl<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> Inbox<T> {
+    /// Every message waiting, copied out (each shared-memory slot released at once).
+    fn drain(&self, out: &mut Vec<T>) -> Result<(), BusError> {
+        while let Some(s) = self.subscriber.receive().map_err(ipc("receive"))? {
+            out.push(*s);
+        }
+        Ok(())
+    }
+
+    /// Sleeps until notified or `slice` passes; consumes the notifications. A signal
+    /// ends the sleep early; the caller's next termination check sees a SIGINT/SIGTERM.
+    fn sleep(&self, slice: Duration) -> Result<(), BusError> {
+        match self.listener.timed_wait(|_| {}, slice) {
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
+            Err(e) => Err(ipc("wait")(e)),
+        }
+    }
+}
+
+fn pubsub<T: std::fmt::Debug + ZeroCopySend + 'static>(
+    node: &Node<ipc::Service>,
+    name: &str,
+    limits: Option<(usize, usize, usize)>,
+) -> Result<PubSubFactory<T>, BusError> {
+    let b = node
+        .service_builder(&ServiceName::new(name).map_err(ipc("service name"))?)
+        .publish_subscribe::<T>();
+    match limits {
+        Some((publishers, subscribers, nodes)) => b
+            .max_publishers(publishers)
+            .max_subscribers(subscribers)
+            .max_nodes(nodes)
+            .subscriber_max_buffer_size(8)
+            .history_size(0)
+            .create()
+            .map_err(ipc("create service")),
+        None => b.open().map_err(ipc("open service")),
+    }
+}
+
+fn event(
+    node: &Node<ipc::Service>,
+    name: &str,
+    limits: Option<(usize, usize, usize)>,
+) -> Result<EventFactory, BusError> {
+    let b = node
+        .service_builder(&ServiceName::new(name).map_err(ipc("service name"))?)
+        .event();
+    match limits {
+        Some((notifiers, listeners, nodes)) => b
+            .max_notifiers(notifiers)
+            .max_listeners(listeners)
+            .max_nodes(nodes)
+            .create()
+            .map_err(ipc("create event")),
+        None => b.open().map_err(ipc("open event")),
+    }
+}
+
+/// Limits of a channel when creating it: `((publishers, subscribers), nodes)`, the
+/// same for its event service (notifiers, listeners); `None` opens an existing one.
+type Limits = Option<((usize, usize), usize)>;
+
+/// A channel's publish-subscribe service and its paired event service `<name>.ev`.
+fn channel<T: std::fmt::Debug + ZeroCopySend + 'static>(
+    node: &Node<ipc::Service>,
+    name: &str,
+    limits: Limits,
+) -> Result<(PubSubFactory<T>, EventFactory), BusError> {
+    let flat = limits.map(|((p, s), n)| (p, s, n));
+    Ok((
+        pubsub::<T>(node, name, flat)?,
+        event(node, &format!("{name}.ev"), flat)?,
+    ))
+}
+
+fn outbox<T: std::fmt::Debug + ZeroCopySend + 'static>(
+    node: &Node<ipc::Service>,
+    name: &str,
+    limits: Limits,
+) -> Result<Outbox<T>, BusError> {
+    let (svc, ev) = channel::<T>(node, name, limits)?;
+    Ok(Outbox {
+        publisher: svc.publisher_builder().create().map_err(ipc("publisher"))?,
+        notifier: ev.notifier_builder().create().map_err(ipc("notifier"))?,
+    })
+}
+
+fn inbox<T: std::fmt::Debug + ZeroCopySend + 'static>(
+    node: &Node<ipc::Service>,
+    name: &str,
+    limits: Limits,
+) -> Result<Inbox<T>, BusError> {
+    let (svc, ev) = channel::<T>(node, name, limits)?;
+    Ok(Inbox {
+        subscriber: svc
+            .subscriber_builder()
+            .create()
+            .map_err(ipc("subscriber"))?,
+        listener: ev.listener_builder().create().map_err(ipc("listener"))?,
+    })
+}
+
+/// Agent `to`'s inbox, to send into.
+fn peer_outbox(node: &Node<ipc::Service>, to: usize) -> Result<Outbox<PeerMsg>, BusError> {
+    outbox::<PeerMsg>(node, &format!("peer.{to}"), None)
+}
+
+/// `map[key]`, opened with `open` the first time.
+fn open_once<T>(
+    map: &mut std::collections::BTreeMap<usize, T>,
+    key: usize,
+    open: impl FnOnce() -> Result<T, BusError>,
+) -> Result<(), BusError> {
+    if let std::collections::btree_map::Entry::Vacant(v) = map.entry(key) {
+        v.insert(open()?);
+    }
+    Ok(())
+}
+
+/// Publishes `bytes` as one slice sample (a step report).
+fn send_bytes(publisher: &SlicePub, bytes: &[u8]) -> Result<(), BusError> {
+    publisher
+        .loan_slice_uninit(bytes.len())
+        .map_err(ipc("loan report"))?
+        .write_from_slice(bytes)
+        .send()
+        .map_err(ipc("send report"))?;
+    Ok(())
+}
+
+/// Checks for SIGINT/SIGTERM without sleeping.
+fn check_termination(node: &Node<ipc::Service>) -> Result<(), BusError> {
+    match node.wait(Duration::ZERO) {
+        Err(iceoryx2::node::NodeWaitFailure::TerminationRequest) => Err(BusError::Terminated),
+        _ => Ok(()),
+    }
+}
+
+type SlicePub = Publisher<ipc::Service, [u8], ()>;
+type SliceSub = Subscriber<ipc::Service, [u8], ()>;
+
+/// The step-report service: variable-size bincode bytes, agents to coordinator. (The
+/// slice payload needs its own builder: [`pubsub`] is for fixed-size types.)
+fn report_service(
+    node: &Node<ipc::Service>,
+    limits: Option<(usize, usize, usize)>,
+) -> Result<SliceFactory, BusError> {
+    let b = node
+        .service_builder(&ServiceName::new("report").map_err(ipc("service name"))?)
+        .publish_subscribe::<[u8]>();
+    match limits {
+        Some((publishers, subscribers, nodes)) => b
+            .max_publishers(publishers)
+            .max_subscribers(subscribers)
+            .max_nodes(nodes)
+            .subscriber_max_buffer_size(8)
+            .history_size(0)
+            .create()
+            .map_err(ipc("create report service")),
+        None => b.open().map_err(ipc("open report service")),
+    }
+}
+
+/// The largest step report an agent of an `agents`-agent run can send: per peer and
+/// the coordinator, two directions, four kinds, a dozen bytes each, plus drops.
+fn max_report_len(agents: usize) -> usize {
+    256 + 160 * (agents + 1)
+}
+
+/// Removes what iceoryx2 leaves of a run once no process of it is alive: stale
+/// resources of dead nodes and the per-prefix node counter. Returns the number of
+/// nodes still alive (nothing global is removed while any is).
+pub fn clean_up_run(run: &RunBus) -> Result<usize, BusError> {
+    let cfg = run.config()?;
+    let mut alive = 0;
+    Node::<ipc::Service>::list(&cfg, |s| {
+        match s {
+            NodeState::Dead(view) => {
+                let _ = view.try_remove_stale_resources();
+            }
+            _ => alive += 1,
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(ipc("list nodes"))?;
+    if alive == 0 {
+        // Safety: no node of this run's prefix is alive, and the prefix is unique to it.
+        unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(&cfg) }
+            .map_err(ipc("remove node counter"))?;
+    }
+    Ok(alive)
+}
