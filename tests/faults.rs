@@ -4,8 +4,8 @@
 //! injected into a live run's inboxes is dropped, counted, and changes nothing; what
 //! every agent sent to every other equals what that one received.
 
-use coverage::bus::{Header, Injector, PEER_ROUND, PEER_STATE, PeerMsg, RunBus};
 use coverage_e2e::*;
+use coverage_ipc::bus::{Header, Injector, PEER_ROUND, PEER_STATE, PeerMsg, RunBus};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -392,7 +392,7 @@ fn junk_injected_into_a_live_run_is_dropped_counted_and_changes_nothing() {
     // Agent 1 is restarted early, so its incarnation 0 is stale by the time of the junk.
     let schedule = "[[faults.kill]]\nagent = 1\nstep = 5\nrestart = 10\n";
     let (child, out) = long_run(tmp.path(), schedule);
-    let file = coverage::runfile::RunFile::load(&out).unwrap();
+    let file = coverage_ipc::runfile::RunFile::load(&out).unwrap();
     let bus = RunBus {
         name: file.name.clone(),
         agents: file.agents,
@@ -419,14 +419,14 @@ fn junk_injected_into_a_live_run_is_dropped_counted_and_changes_nothing() {
     }
     inject.send_report(&[0xff, 0x01, 0x02]).unwrap();
     // A well-formed report for a step long past, claiming agent 0 lost agent 3.
-    let forged = coverage::traffic::StepTraffic {
+    let forged = coverage_link::traffic::StepTraffic {
         step: 0,
         agent: 0,
         lost: vec![3],
         ..Default::default()
     };
     inject
-        .send_report(&coverage::traffic::encode(&forged))
+        .send_report(&coverage_ipc::codec::encode(&forged))
         .unwrap();
     let o = coordinator(
         &["kill", out.to_str().unwrap(), "--agent", "17"],

@@ -6,8 +6,7 @@ mod process;
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
-use coverage::engine::agent_config;
-use coverage::scenario::Scenario;
+use coverage_sim::scenario::Scenario;
 use std::path::PathBuf;
 
 #[derive(Parser)]
@@ -50,7 +49,7 @@ fn describe(path: &std::path::Path, id: usize) -> Result<()> {
             s.agents()
         );
     }
-    let c = agent_config(&s, s.controller);
+    let c = s.agent_config(s.controller);
     let p = s.starts[id];
     println!(
         "agent {id} of {} in {}: controller {}, k = {}, v_max = {}, start ({}, {})",

@@ -1,5 +1,5 @@
 //! One agent process in a distributed run: the transport loop around
-//! `coverage::agent::AgentCore`, the same per-agent code the reference engine steps.
+//! `coverage_core::agent::AgentCore`, the same per-agent code the reference engine steps.
 //!
 //! Per tick: wait for the coordinator's tick (own pose, reading, and the agents it is
 //! linked to), send the state to each linked agent, collect theirs, run the
@@ -9,22 +9,21 @@
 //! gone, or when the run has moved on to a newer incarnation of this agent.
 
 use anyhow::{Context, Result};
-use coverage::agent::{AgentCore, Reading, RoundMsg, StateMsg};
-use coverage::barrier::Safety;
-use coverage::bus::{
+use coverage_core::agent::OwnPose;
+use coverage_core::agent::{AgentCore, Reading, RoundMsg, StateMsg};
+use coverage_core::barrier::Safety;
+use coverage_core::controller::Controller;
+use coverage_core::geom::{Mat2, Vec2};
+use coverage_core::kcf::{FilterInfo, Measurement};
+use coverage_core::target::TargetBelief;
+use coverage_ipc::bus::{
     AgentBus, BusError, CMD_COMMAND, CMD_READY, CommandMsg, FLAG_BARRIER_FALLBACK,
     FLAG_BARRIER_FILTERED, FLAG_CELL_CERTAIN, FLAG_CONVERGED, FLAG_ESTIMATE, FLAG_UNICYCLE,
     PEER_ROUND, PEER_STATE, PeerMsg, PeerRoute, READING_NONE, READING_SENSOR, RunBus, TickEvent,
     clean_up_run,
 };
-use coverage::controller::Controller;
-use coverage::engine::agent_config;
-use coverage::geom::{Mat2, Vec2};
-use coverage::kcf::{FilterInfo, Measurement};
-use coverage::physics::OwnPose;
-use coverage::runfile::RunFile;
-use coverage::scenario::Scenario;
-use coverage::target::TargetBelief;
+use coverage_ipc::runfile::RunFile;
+use coverage_sim::scenario::Scenario;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
@@ -49,7 +48,7 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
         );
     }
     let controller: Controller = file.controller.parse()?;
-    let mut core = AgentCore::new(id, agent_config(&scenario, controller));
+    let mut core = AgentCore::new(id, scenario.agent_config(controller));
     let bus_id = RunBus {
         name: file.name.clone(),
         agents: file.agents,
@@ -136,7 +135,7 @@ fn gone(bus: AgentBus, run: &RunBus) -> Exit {
     Exit::CoordinatorGone
 }
 
-fn belief(t: &coverage::bus::TickMsg) -> TargetBelief {
+fn belief(t: &coverage_ipc::bus::TickMsg) -> TargetBelief {
     let m = |a: [f64; 4]| Mat2::new(a[0], a[1], a[2], a[3]);
     TargetBelief {
         position: Vec2::new(t.target[0], t.target[1]),
@@ -149,7 +148,7 @@ fn belief(t: &coverage::bus::TickMsg) -> TargetBelief {
 fn step(
     bus: &AgentBus,
     core: &mut AgentCore,
-    tick: &coverage::bus::TickMsg,
+    tick: &coverage_ipc::bus::TickMsg,
     round_timeout: Duration,
     early: &mut Vec<PeerMsg>,
 ) -> Result<(), BusError> {
@@ -178,7 +177,7 @@ fn step(
         READING_NONE => Reading::Sensor(None),
         _ => Reading::Told(belief(tick)),
     };
-    let failed = |e: coverage::agent::AgentError| BusError::Ipc(format!("agent step: {e}"));
+    let failed = |e: coverage_core::agent::AgentError| BusError::Ipc(format!("agent step: {e}"));
     let state = core.begin_step(own, &reading).map_err(failed)?;
     let msg = PeerMsg {
         header: bus.header(n),

@@ -6,8 +6,8 @@ use crate::output::Summary;
 use crate::plot::{Series, line_plot};
 use crate::simulate::{progress, simulate};
 use anyhow::{Context, Result};
-use coverage::controller::Controller;
-use coverage::scenario::Scenario;
+use coverage_core::controller::Controller;
+use coverage_sim::scenario::Scenario;
 use std::path::Path;
 
 /// Runs every controller and writes `compare.csv`, `compare.md`, `compare.svg`.

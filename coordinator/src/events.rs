@@ -14,7 +14,7 @@
 //! - `rejoined`: agent `agent` heard the presumed-dead `peer` again.
 
 use anyhow::{Context, Result};
-use coverage::faults::{Cause, SettleTime, settle_steps};
+use coverage_sim::faults::{Cause, SettleTime, settle_steps};
 use serde::Serialize;
 use std::fs::File;
 use std::io::BufWriter;

@@ -3,13 +3,13 @@
 //! other implementations. Velocities are before normalisation.
 
 use anyhow::{Context, Result, bail};
-use coverage::cell::Cell;
-use coverage::central;
-use coverage::controller::{lloyd, tvd_cortes, tvd_round, tvd_w};
-use coverage::density::Density;
-use coverage::geom::{Arena, Vec2};
-use coverage::integrals::{CellIntegrals, integrate_cell};
-use coverage::quadrature::Tolerance;
+use coverage_core::cell::Cell;
+use coverage_core::central;
+use coverage_core::controller::{lloyd, tvd_cortes, tvd_round, tvd_w};
+use coverage_core::density::Density;
+use coverage_core::geom::{Arena, Vec2};
+use coverage_core::integrals::{CellIntegrals, integrate_cell};
+use coverage_core::quadrature::Tolerance;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
@@ -154,7 +154,7 @@ pub fn inspect(input: &InspectInput) -> Result<InspectOutput> {
     })
 }
 
-fn to_rows(m: coverage::geom::Mat2) -> [[f64; 2]; 2] {
+fn to_rows(m: coverage_core::geom::Mat2) -> [[f64; 2]; 2] {
     [[m[(0, 0)], m[(0, 1)]], [m[(1, 0)], m[(1, 1)]]]
 }
 

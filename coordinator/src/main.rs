@@ -15,8 +15,8 @@ mod traffic_log;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use coverage::controller::Controller;
-use coverage::scenario::Scenario;
+use coverage_core::controller::Controller;
+use coverage_sim::scenario::Scenario;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
@@ -267,17 +267,17 @@ fn run(cli: Cli) -> Result<()> {
         )?,
         Command::Clean { run } => {
             let dir = Path::new(&run);
-            let name = if dir.join(coverage::runfile::RunFile::NAME).exists() {
-                coverage::runfile::RunFile::load(dir)?.name
+            let name = if dir.join(coverage_ipc::runfile::RunFile::NAME).exists() {
+                coverage_ipc::runfile::RunFile::load(dir)?.name
             } else {
                 run.clone()
             };
-            let bus = coverage::bus::RunBus {
+            let bus = coverage_ipc::bus::RunBus {
                 name: name.clone(),
                 agents: 0,
             };
             let alive =
-                coverage::bus::clean_up_run(&bus).with_context(|| format!("run `{name}`"))?;
+                coverage_ipc::bus::clean_up_run(&bus).with_context(|| format!("run `{name}`"))?;
             if alive > 0 {
                 anyhow::bail!(
                     "run `{name}` still has {alive} live process(es); stop it first (Ctrl-C or `kill`)"

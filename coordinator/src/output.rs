@@ -4,10 +4,10 @@
 //! summary through a temporary file and a rename so it is never half-written.
 
 use anyhow::{Context, Result};
-use coverage::agent::AgentReport;
-use coverage::barrier::Safety;
-use coverage::engine::RunTotals;
-use coverage::geom::Vec2;
+use coverage_core::agent::AgentReport;
+use coverage_core::barrier::Safety;
+use coverage_core::geom::Vec2;
+use coverage_sim::engine::RunTotals;
 use serde::Serialize;
 use std::fs::File;
 use std::io::BufWriter;
@@ -186,7 +186,7 @@ impl RunWriter {
         &mut self,
         step: usize,
         t: f64,
-        e: &coverage::engine::EstimationRecord,
+        e: &coverage_sim::engine::EstimationRecord,
     ) -> Result<()> {
         if self.estimation.is_none() {
             self.estimation = Some(writer(
@@ -240,7 +240,7 @@ impl RunWriter {
         rows: &[AgentRow],
     ) -> Result<()> {
         let points: Vec<Vec2> = positions.iter().map(|&(_, p)| p).collect();
-        let closest = coverage::physics::min_separation(&points);
+        let closest = coverage_sim::physics::min_separation(&points);
         self.min_separation = self.min_separation.min(closest);
         self.costs
             .serialize((
@@ -374,9 +374,9 @@ pub struct TrafficSummary {
 }
 
 impl TrafficSummary {
-    pub fn of(t: &coverage::traffic::TrafficTotals) -> Self {
-        use coverage::traffic::Kind;
-        let peer = |m: &std::collections::BTreeMap<&'static str, coverage::traffic::Count>| {
+    pub fn of(t: &coverage_link::traffic::TrafficTotals) -> Self {
+        use coverage_link::traffic::Kind;
+        let peer = |m: &std::collections::BTreeMap<&'static str, coverage_link::traffic::Count>| {
             [Kind::State, Kind::Round]
                 .iter()
                 .filter_map(|k| m.get(k.name()))

@@ -24,20 +24,22 @@ use crate::output::{AgentRow, RunWriter, Summary, write_json_atomically};
 use crate::simulate::{finish_run, progress};
 use crate::traffic_log::TrafficLog;
 use anyhow::{Context, Result, bail};
-use coverage::agent::Reading;
-use coverage::bus::{
+use coverage_core::agent::Command;
+use coverage_core::agent::Reading;
+use coverage_core::controller::Controller;
+use coverage_core::geom::Vec2;
+use coverage_ipc::bus::{
     BusError, CMD_COMMAND, CMD_READY, CTL_KILL, CommandMsg, CoordinatorBus, FLAG_BARRIER_FALLBACK,
     FLAG_BARRIER_FILTERED, FLAG_CELL_CERTAIN, FLAG_ESTIMATE, FLAG_UNICYCLE, MAX_BUS_AGENTS,
     NO_RESTART, READING_NONE, READING_SENSOR, READING_TOLD, RunBus, TICK_STEP, TICK_STOP, TickMsg,
     clean_up_run,
 };
-use coverage::controller::Controller;
-use coverage::engine::{CentralReference, EstimationRecord, RunTotals, live, readings, true_cost};
-use coverage::faults::{Action, Cause, FaultPlan};
-use coverage::geom::Vec2;
-use coverage::physics::Command;
-use coverage::runfile::RunFile;
-use coverage::scenario::Scenario;
+use coverage_ipc::runfile::RunFile;
+use coverage_sim::engine::{
+    CentralReference, EstimationRecord, RunTotals, live, readings, true_cost,
+};
+use coverage_sim::faults::{Action, Cause, FaultPlan};
+use coverage_sim::scenario::Scenario;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -64,7 +66,7 @@ fn run_name() -> String {
     format!("r{:x}{:x}", std::process::id(), nanos & 0xff_ffff)
 }
 
-fn matrix(m: coverage::geom::Mat2) -> [f64; 4] {
+fn matrix(m: coverage_core::geom::Mat2) -> [f64; 4] {
     [m[(0, 0)], m[(0, 1)], m[(1, 0)], m[(1, 1)]]
 }
 

@@ -5,9 +5,9 @@ use crate::events::{EventLog, EventRow};
 use crate::output::{AgentRow, RunWriter, Summary, write_json_atomically};
 use crate::plot::{Mark, Series, line_plot, marked_plot};
 use anyhow::{Context, Result};
-use coverage::controller::Controller;
-use coverage::engine::{Engine, RunTotals};
-use coverage::scenario::Scenario;
+use coverage_core::controller::Controller;
+use coverage_sim::engine::{Engine, RunTotals};
+use coverage_sim::scenario::Scenario;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::Path;
 use std::time::Instant;
@@ -85,7 +85,7 @@ pub fn simulate(
 
 /// The engine's fault events and the agents' detections, as `coordinator run` logs
 /// them.
-fn record_events(log: &mut EventLog, r: &coverage::engine::StepRecord, dt: f64) -> Result<()> {
+fn record_events(log: &mut EventLog, r: &coverage_sim::engine::StepRecord, dt: f64) -> Result<()> {
     let row = |event, agent, peer, cause| EventRow {
         step: r.step,
         t: r.step as f64 * dt,
@@ -98,8 +98,8 @@ fn record_events(log: &mut EventLog, r: &coverage::engine::StepRecord, dt: f64) 
     };
     for e in &r.events {
         let event = match e.action {
-            coverage::faults::Action::Kill => "kill",
-            coverage::faults::Action::Restart => "restart",
+            coverage_sim::faults::Action::Kill => "kill",
+            coverage_sim::faults::Action::Restart => "restart",
         };
         log.record(row(event, e.agent, None, Some(e.cause)))?;
     }

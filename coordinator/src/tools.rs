@@ -7,11 +7,11 @@
 //! name in its `run.json`).
 
 use anyhow::{Context, Result, bail};
-use coverage::bus::{
+use coverage_ipc::bus::{
     CTL_KILL, ControlMsg, ControlSender, Header, NO_RESTART, RunBus, clean_up_run,
 };
-use coverage::runfile::RunFile;
-use coverage::traffic::Count;
+use coverage_ipc::runfile::RunFile;
+use coverage_link::traffic::Count;
 use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::io::{Read, Seek, SeekFrom};
@@ -76,7 +76,7 @@ pub fn kill(run: &str, agent: usize, restart_after: Option<u32>) -> Result<()> {
                 run: bus.id(),
                 tick: 0,
                 seq: 1,
-                sender: coverage::bus::COORDINATOR - 1,
+                sender: coverage_ipc::bus::COORDINATOR - 1,
                 incarnation: 0,
             },
             kind: CTL_KILL,

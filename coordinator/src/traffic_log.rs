@@ -5,7 +5,7 @@
 
 use crate::output::write_json_atomically;
 use anyhow::{Context, Result};
-use coverage::traffic::{Count, Kind, StepTraffic, TrafficTotals};
+use coverage_link::traffic::{Count, Kind, StepTraffic, TrafficTotals};
 use serde::{Deserialize, Serialize};
 use std::fs::File;
 use std::io::BufWriter;

@@ -116,11 +116,11 @@ impl CoordinatorBus {
     /// Every step report waiting, decoded (or why not).
     pub fn receive_reports(
         &self,
-    ) -> Result<Vec<Result<crate::traffic::StepTraffic, crate::traffic::DecodeError>>, BusError>
+    ) -> Result<Vec<Result<coverage_link::traffic::StepTraffic, crate::codec::DecodeError>>, BusError>
     {
         let mut out = Vec::new();
         while let Some(s) = self.reports.receive().map_err(ipc("receive report"))? {
-            out.push(crate::traffic::decode(s.payload()));
+            out.push(crate::codec::decode(s.payload()));
         }
         Ok(out)
     }

@@ -6,14 +6,14 @@
 //! never silently falls back to a default. `scenarios/` holds the shipped files; the
 //! format is documented field by field on [`ScenarioFile`].
 
-use crate::agent::{ConsensusConfig, Estimation};
-use crate::barrier::BarrierParams;
-use crate::controller::Controller;
 use crate::faults::{Chaos, FaultSchedule, ScheduledKill};
-use crate::geom::{Arena, Vec2};
-use crate::kcf::{CvModel, Mat4, Vec4};
 use crate::sensing::{Blackout, SensorModel};
-use crate::target::{SpreadSchedule, Target, TargetPath, Told};
+use coverage_core::agent::{AgentConfig, ConsensusConfig, Estimation};
+use coverage_core::barrier::BarrierParams;
+use coverage_core::controller::Controller;
+use coverage_core::geom::{Arena, Vec2};
+use coverage_core::kcf::{CvModel, Mat4, Vec4};
+use coverage_core::target::{SpreadSchedule, Target, TargetPath, Told};
 use rand::{Rng, SeedableRng, rngs::StdRng};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
@@ -325,6 +325,28 @@ impl Scenario {
         )
     }
 
+    /// The configuration every agent of this scenario runs with, under `controller`
+    /// (which may differ from the file's).
+    pub fn agent_config(&self, controller: Controller) -> AgentConfig {
+        AgentConfig {
+            arena: self.arena,
+            controller,
+            gain: self.gain,
+            v_max: self.v_max,
+            density_height: self.density_height,
+            density_floor: self.density_floor,
+            tolerance: coverage_core::quadrature::Tolerance::default(),
+            comm_radius: self.comm_radius,
+            estimation: self.estimation.clone(),
+            safety: self.safety,
+            projection: match self.dynamics {
+                Dynamics::Unicycle { projection, .. } => Some(projection),
+                Dynamics::SingleIntegrator => None,
+            },
+            dt: self.dt,
+        }
+    }
+
     /// Number of agents.
     pub fn agents(&self) -> usize {
         self.starts.len()
@@ -433,7 +455,7 @@ fn validate(raw: ScenarioFile, file: &Path) -> Result<Scenario, ScenarioError> {
                 file,
                 "dynamics.projection_distance",
                 d.projection_distance
-                    .unwrap_or(crate::unicycle::PROJECTION_DISTANCE),
+                    .unwrap_or(coverage_core::unicycle::PROJECTION_DISTANCE),
             )?,
             actuator_noise: nonneg("dynamics.actuator_noise", d.actuator_noise)?,
             localisation_noise: nonneg("dynamics.localisation_noise", d.localisation_noise)?,
@@ -478,11 +500,12 @@ fn validate(raw: ScenarioFile, file: &Path) -> Result<Scenario, ScenarioError> {
         Some(c) => {
             let controller = match c.name {
                 None => Controller::TvdD(1),
-                Some(n) => n
-                    .parse()
-                    .map_err(|e: crate::controller::UnknownController| {
-                        ScenarioError::field(file, "controller.name", e.to_string())
-                    })?,
+                Some(n) => {
+                    n.parse()
+                        .map_err(|e: coverage_core::controller::UnknownController| {
+                            ScenarioError::field(file, "controller.name", e.to_string())
+                        })?
+                }
             };
             (
                 controller,

@@ -18,14 +18,14 @@
 //! depend on the machine: quote figures in the README or issue notes as ratios
 //! between rows measured in one run.
 
-use coverage::cell::Cell;
-use coverage::controller::{self, Controller};
-use coverage::density::Density;
-use coverage::engine::Engine;
-use coverage::geom::{Arena, Vec2};
-use coverage::integrals::{CellIntegrals, integrate_cell};
-use coverage::quadrature::Tolerance;
-use coverage::scenario::Scenario;
+use coverage_core::cell::Cell;
+use coverage_core::controller::{self, Controller};
+use coverage_core::density::Density;
+use coverage_core::geom::{Arena, Vec2};
+use coverage_core::integrals::{CellIntegrals, integrate_cell};
+use coverage_core::quadrature::Tolerance;
+use coverage_sim::engine::Engine;
+use coverage_sim::scenario::Scenario;
 use divan::{Bencher, black_box};
 use std::path::Path;
 
@@ -123,9 +123,9 @@ mod step {
 /// barrier takes one constraint per agent heard, here every other agent).
 mod added {
     use super::*;
-    use coverage::barrier::{BarrierParams, constraints, filter};
-    use coverage::geom::Mat2;
-    use coverage::kcf::{CvModel, KcfState, Mat4, Measurement, Vec4};
+    use coverage_core::barrier::{BarrierParams, constraints, filter};
+    use coverage_core::geom::Mat2;
+    use coverage_core::kcf::{CvModel, KcfState, Mat4, Measurement, Vec4};
 
     const MODEL: CvModel = CvModel {
         dt: 0.033,

@@ -3,7 +3,7 @@
 //! counts of all of them.
 
 use super::*;
-use crate::traffic::{DropReason, Kind, TrafficCounter};
+use coverage_link::traffic::{DropReason, Kind, TrafficCounter};
 use std::time::Instant;
 
 /// An agent's end: opens the run's services.
@@ -30,7 +30,7 @@ pub struct AgentBus {
     traffic: std::cell::RefCell<TrafficCounter>,
     /// The newest incarnation heard from each agent.
     incarnations: std::cell::RefCell<Vec<u32>>,
-    arena: crate::geom::Arena,
+    arena: coverage_core::geom::Arena,
     rounds: u32,
 }
 
@@ -74,7 +74,7 @@ impl AgentBus {
         incarnation: u32,
         coordinator_node: Option<u128>,
         parent: Option<u32>,
-        arena: crate::geom::Arena,
+        arena: coverage_core::geom::Arena,
         rounds: u32,
         route: PeerRoute,
     ) -> Result<Self, BusError> {
@@ -180,8 +180,12 @@ impl AgentBus {
             {
                 let mut traffic = self.traffic.borrow_mut();
                 for m in &buf {
-                    traffic.received(crate::traffic::COORDINATOR_PEER, Kind::Tick, TICK_BYTES);
-                    let coordinator = crate::traffic::COORDINATOR_PEER;
+                    traffic.received(
+                        coverage_link::traffic::COORDINATOR_PEER,
+                        Kind::Tick,
+                        TICK_BYTES,
+                    );
+                    let coordinator = coverage_link::traffic::COORDINATOR_PEER;
                     if m.header.run != self.run.id() {
                         traffic.dropped(coordinator, DropReason::OtherRun);
                     } else if m.header.sender != COORDINATOR {
@@ -204,12 +208,17 @@ impl AgentBus {
                     } else if last.is_some_and(|l| m.header.tick <= l)
                         || next.is_some_and(|n| n.header.tick >= m.header.tick)
                     {
-                        traffic.dropped(crate::traffic::COORDINATOR_PEER, DropReason::StaleTick);
+                        traffic.dropped(
+                            coverage_link::traffic::COORDINATOR_PEER,
+                            DropReason::StaleTick,
+                        );
                     } else {
                         if next.is_some() {
                             // A newer tick supersedes one not yet acted on.
-                            traffic
-                                .dropped(crate::traffic::COORDINATOR_PEER, DropReason::StaleTick);
+                            traffic.dropped(
+                                coverage_link::traffic::COORDINATOR_PEER,
+                                DropReason::StaleTick,
+                            );
                         }
                         next = Some(*m);
                     }
@@ -288,7 +297,7 @@ impl AgentBus {
             let mut report = {
                 let mut t = self.traffic.borrow_mut();
                 t.sent(
-                    crate::traffic::COORDINATOR_PEER,
+                    coverage_link::traffic::COORDINATOR_PEER,
                     Kind::Command,
                     COMMAND_BYTES,
                 );
@@ -296,7 +305,7 @@ impl AgentBus {
             };
             report.lost = lost.iter().map(|&j| j as u32).collect();
             report.rejoined = rejoined.iter().map(|&j| j as u32).collect();
-            send_bytes(&self.report, &crate::traffic::encode(&report))?;
+            send_bytes(&self.report, &crate::codec::encode(&report))?;
         }
         self.cmd.send(msg)
     }

@@ -2,8 +2,8 @@
 //! it with a [`DropReason`]. Pure, so every reason is tested without a bus.
 
 use super::messages::{PEER_ROUND, PEER_STATE, PeerMsg};
-use crate::geom::Vec2;
-use crate::traffic::DropReason;
+use coverage_core::geom::Vec2;
+use coverage_link::traffic::DropReason;
 
 /// What to do with a peer message (see [`PeerFilter::classify`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -26,7 +26,7 @@ pub struct PeerFilter<'a> {
     pub round: u32,
     /// The controller's number of extra rounds.
     pub rounds: u32,
-    pub arena: &'a crate::geom::Arena,
+    pub arena: &'a coverage_core::geom::Arena,
 }
 
 fn phase(kind: u32, round: u32) -> u64 {
@@ -96,7 +96,7 @@ impl PeerFilter<'_> {
 mod tests {
     use super::*;
     use crate::bus::Header;
-    use crate::geom::Arena;
+    use coverage_core::geom::Arena;
 
     fn msg(sender: u32, incarnation: u32, tick: u64, kind: u32, round: u32) -> PeerMsg {
         PeerMsg {

@@ -5,7 +5,7 @@
 //!
 //! Contract:
 //! - Every message starts with a [`Header`]: run id, tick, sequence number, sender and
-//!   the sender's incarnation. Receivers drop and count (see [`crate::traffic`]) what is
+//!   the sender's incarnation. Receivers drop and count (see [`coverage_link::traffic`]) what is
 //!   from another run, a stale tick or incarnation, an unknown or unlinked sender, not
 //!   finite, or outside the arena; they never trust it.
 //! - Services of a run live under a run-specific prefix, so two runs never see each

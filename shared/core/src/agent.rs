@@ -26,10 +26,24 @@ use crate::density::{Density, DensityError};
 use crate::geom::{Arena, Mat2, Vec2};
 use crate::integrals::{CellIntegrals, integrate_cell};
 use crate::kcf::{CvModel, FilterError, FilterInfo, KcfState, Mat4, Measurement, Posterior, Vec4};
-use crate::physics::{Command, OwnPose};
 use crate::quadrature::Tolerance;
 use crate::target::TargetBelief;
 use crate::unicycle;
+
+/// What a robot is told about itself: its coverage point and heading.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OwnPose {
+    pub point: Vec2,
+    pub heading: f64,
+}
+
+/// What a robot asks for: a single-integrator velocity for its coverage point and,
+/// for a unicycle, the wheel-level `(v, omega)` it maps to.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Command {
+    pub velocity: Vec2,
+    pub unicycle: Option<(f64, f64)>,
+}
 
 /// Where an agent's belief about the target comes from.
 #[derive(Debug, Clone, PartialEq)]
@@ -575,19 +589,32 @@ impl AgentCore {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::scenario::Scenario;
+    use crate::barrier::BarrierParams;
+    use crate::geom::Arena;
 
+    /// Agent 0 of a lloyd run in the Robotarium arena with barriers on, told the
+    /// target sits still at (1.2, 0) with the default spread (gamma = 10).
     fn core(radius: f64) -> (AgentCore, Reading) {
-        let s = Scenario::parse(
-            &format!(
-                "[agents]\nstarts = [[-0.5, 0.0], [0.5, 0.0], [0.0, 0.5], [1.5, 0.0]]\n\
-                 [communication]\nradius = {radius}\n[safety]\ngamma = 100.0\nradius = 0.17\n"
-            ),
-            std::path::Path::new("t.toml"),
-        )
-        .unwrap();
-        let config = crate::engine::agent_config(&s, Controller::Lloyd);
-        let told = s.target.told(0.0, &s.told);
+        let config = AgentConfig {
+            arena: Arena::ROBOTARIUM,
+            controller: Controller::Lloyd,
+            gain: 0.9,
+            v_max: 0.2,
+            density_height: 1.0,
+            density_floor: 1e-5,
+            tolerance: Tolerance::default(),
+            comm_radius: Some(radius),
+            estimation: Estimation::Told,
+            safety: Some(BarrierParams::default()),
+            projection: None,
+            dt: 0.033,
+        };
+        let told = TargetBelief {
+            position: Vec2::new(1.2, 0.0),
+            velocity: Vec2::zeros(),
+            cov: Mat2::identity() * 0.05,
+            cov_rate: Mat2::zeros(),
+        };
         (AgentCore::new(0, config), Reading::Told(told))
     }
 

@@ -2,8 +2,8 @@
 //! explicit type names, defined in one crate so every process opens the same
 //! services with the same types. Each starts with a [`Header`].
 
-use crate::geom::Vec2;
-use crate::traffic::Kind;
+use coverage_core::geom::Vec2;
+use coverage_link::traffic::Kind;
 use iceoryx2::prelude::*;
 
 /// The sender id of the coordinator.
@@ -14,7 +14,7 @@ pub const MAX_BUS_AGENTS: usize = 1024;
 /// What every message starts with.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("coverage::bus::Header")]
+#[type_name("coverage_ipc::bus::Header")]
 pub struct Header {
     pub run: u64,
     pub tick: u64,
@@ -32,7 +32,7 @@ pub const TICK_STOP: u32 = 1;
 /// when there is one): whom it sends to and waits for.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("coverage::bus::TickMsg")]
+#[type_name("coverage_ipc::bus::TickMsg")]
 pub struct TickMsg {
     pub header: Header,
     pub kind: u32,
@@ -105,7 +105,7 @@ impl TickMsg {
     }
 
     /// Whether the fields an agent acts on are usable: finite, the pose inside `arena`.
-    pub fn is_well_formed(&self, arena: &crate::geom::Arena) -> bool {
+    pub fn is_well_formed(&self, arena: &coverage_core::geom::Arena) -> bool {
         let numbers = [self.t]
             .iter()
             .chain(&self.pose)
@@ -127,7 +127,7 @@ pub const PEER_ROUND: u32 = 1;
 /// Agent to agents: its position (state round) or a TVD-Dk round value.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("coverage::bus::PeerMsg")]
+#[type_name("coverage_ipc::bus::PeerMsg")]
 pub struct PeerMsg {
     pub header: Header,
     pub kind: u32,
@@ -185,7 +185,7 @@ pub const FLAG_ESTIMATE: u32 = 32;
 /// Agent to coordinator: the velocity command and what the agent computed, for logs.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("coverage::bus::CommandMsg")]
+#[type_name("coverage_ipc::bus::CommandMsg")]
 pub struct CommandMsg {
     pub header: Header,
     pub kind: u32,
@@ -216,7 +216,7 @@ pub const NO_RESTART: u32 = u32::MAX;
 /// Tool to coordinator: a request against the live run.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("coverage::bus::ControlMsg")]
+#[type_name("coverage_ipc::bus::ControlMsg")]
 pub struct ControlMsg {
     pub header: Header,
     pub kind: u32,

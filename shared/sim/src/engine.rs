@@ -12,20 +12,21 @@
 //! the centralised filter fuses only live agents' readings); a restarted one starts
 //! afresh, as a new process would.
 
-use crate::agent::{
+use crate::faults::{Action, FaultEvent, FaultPlan};
+use crate::physics::World;
+use crate::scenario::Scenario;
+use coverage_core::agent::Command;
+use coverage_core::agent::{
     AgentConfig, AgentCore, AgentError, AgentReport, Estimation, Reading, RoundMsg, StateMsg,
 };
-use crate::cell::CellError;
-use crate::central::{self, CentralError};
-use crate::controller::Controller;
-use crate::cost::coverage_cost;
-use crate::density::DensityError;
-use crate::faults::{Action, FaultEvent, FaultPlan};
-use crate::geom::Vec2;
-use crate::kcf::{CentralKf, FilterError};
-use crate::physics::{Command, World};
-use crate::quadrature::Tolerance;
-use crate::scenario::{Dynamics, Scenario};
+use coverage_core::cell::CellError;
+use coverage_core::central::{self, CentralError};
+use coverage_core::controller::Controller;
+use coverage_core::cost::coverage_cost;
+use coverage_core::density::DensityError;
+use coverage_core::geom::Vec2;
+use coverage_core::kcf::{CentralKf, FilterError};
+use coverage_core::quadrature::Tolerance;
 
 /// Why a run stops early.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -119,7 +120,7 @@ impl EstimationRecord {
 #[derive(Debug, Clone, PartialEq)]
 pub struct CentralReference {
     kf: CentralKf,
-    model: crate::kcf::CvModel,
+    model: coverage_core::kcf::CvModel,
 }
 
 impl CentralReference {
@@ -208,30 +209,9 @@ impl RunTotals {
 
 /// Accuracy of the logged cost; the same for every run so runs compare.
 pub const COST_TOLERANCE: Tolerance = Tolerance {
-    rtol: crate::quadrature::DEFAULT_RTOL,
-    max_regions: crate::quadrature::DEFAULT_MAX_REGIONS,
+    rtol: coverage_core::quadrature::DEFAULT_RTOL,
+    max_regions: coverage_core::quadrature::DEFAULT_MAX_REGIONS,
 };
-
-/// The configuration every agent of `scenario` runs with.
-pub fn agent_config(scenario: &Scenario, controller: Controller) -> AgentConfig {
-    AgentConfig {
-        arena: scenario.arena,
-        controller,
-        gain: scenario.gain,
-        v_max: scenario.v_max,
-        density_height: scenario.density_height,
-        density_floor: scenario.density_floor,
-        tolerance: Tolerance::default(),
-        comm_radius: scenario.comm_radius,
-        estimation: scenario.estimation.clone(),
-        safety: scenario.safety,
-        projection: match scenario.dynamics {
-            Dynamics::Unicycle { projection, .. } => Some(projection),
-            Dynamics::SingleIntegrator => None,
-        },
-        dt: scenario.dt,
-    }
-}
 
 /// True cost of `positions` at step `step` of `scenario`.
 pub fn true_cost(scenario: &Scenario, step: usize, positions: &[Vec2]) -> Result<f64, EngineError> {
@@ -262,7 +242,7 @@ pub struct Engine {
 impl Engine {
     /// Starts `scenario` with `controller` (which may differ from the file's).
     pub fn new(scenario: &Scenario, controller: Controller) -> Engine {
-        let config = agent_config(scenario, controller);
+        let config = scenario.agent_config(controller);
         Engine {
             scenario: scenario.clone(),
             controller,
@@ -397,7 +377,7 @@ impl Engine {
             .iter()
             .zip(&ints)
             .map(|(&i, g)| {
-                crate::controller::tvd_w(self.agents[i].position(), g, self.scenario.gain)
+                coverage_core::controller::tvd_w(self.agents[i].position(), g, self.scenario.gain)
             })
             .collect();
         let u = central::solve(&w, |a, b| ints[a].block(ids[a], ids[b]))
@@ -550,7 +530,8 @@ mod tests {
             // A certain cell is the true Voronoi cell.
             if rep.cell_certain {
                 let all: Vec<_> = r.positions.iter().copied().enumerate().collect();
-                let truth = crate::cell::Cell::build(rep.id, rep.position, &all, &s.arena).unwrap();
+                let truth =
+                    coverage_core::cell::Cell::build(rep.id, rep.position, &all, &s.arena).unwrap();
                 assert!((truth.area() - rep.cell.area()).abs() < 1e-12);
             }
         }
@@ -576,7 +557,7 @@ mod tests {
     #[test]
     fn state_order_does_not_matter() {
         let s = ideal(0.1, 1);
-        let config = agent_config(&s, Controller::TvdD(1));
+        let config = s.agent_config(Controller::TvdD(1));
         let belief = s.target.told(0.0, &s.told);
         let states: Vec<StateMsg> = s
             .starts
@@ -592,7 +573,7 @@ mod tests {
         reversed.reverse();
         let mut a = AgentCore::new(1, config.clone());
         let mut b = AgentCore::new(1, config);
-        let own = crate::physics::OwnPose {
+        let own = coverage_core::agent::OwnPose {
             point: s.starts[1],
             heading: 0.0,
         };

@@ -7,8 +7,7 @@
 //!   bytes. Dropped messages are counted as received and, in addition, as dropped with
 //!   a [`DropReason`]; so "what i sent to j" equals "what j received from i", and the
 //!   difference is only what never arrived (j died, or its queue overflowed).
-//! - Each step the agent sends its [`StepTraffic`] to the coordinator (bincode, see
-//!   [`encode`]), which writes `traffic.csv` and accumulates [`TrafficTotals`] into
+//! - Each step the agent sends its [`StepTraffic`] to the coordinator (the transport's codec encodes it), which writes `traffic.csv` and accumulates [`TrafficTotals`] into
 //!   `traffic.json`.
 //! - The coordinator is peer [`COORDINATOR_PEER`].
 
@@ -224,33 +223,6 @@ impl TrafficCounter {
     }
 }
 
-/// Why a step report could not be decoded.
-#[derive(Debug, thiserror::Error)]
-#[error("malformed traffic report: {0}")]
-pub struct DecodeError(String);
-
-/// bincode 2 (pinned: 3.0.0 on the registry is an empty release that does not build)
-/// with its standard configuration: variable-length integers, so a step report of a
-/// few peers is a few dozen bytes.
-pub fn encode(t: &StepTraffic) -> Vec<u8> {
-    bincode::serde::encode_to_vec(t, bincode::config::standard())
-        .expect("a StepTraffic always encodes")
-}
-
-/// Decodes a report; trailing bytes or a truncated report are an error.
-pub fn decode(bytes: &[u8]) -> Result<StepTraffic, DecodeError> {
-    let (t, used): (StepTraffic, usize) =
-        bincode::serde::decode_from_slice(bytes, bincode::config::standard())
-            .map_err(|e| DecodeError(e.to_string()))?;
-    if used != bytes.len() {
-        return Err(DecodeError(format!(
-            "{} trailing bytes after the report",
-            bytes.len() - used
-        )));
-    }
-    Ok(t)
-}
-
 /// Totals over a run, per agent: by kind, by peer and kind, drops by reason.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct AgentTotals {
@@ -375,18 +347,6 @@ mod tests {
         assert_eq!(t.peers_sent(), 2);
         let two = t.sent.iter().find(|f| f.peer == 2).unwrap();
         assert_eq!(two.count.messages, 2);
-    }
-
-    #[test]
-    fn reports_round_trip_and_malformed_bytes_are_refused() {
-        let t = sample();
-        let bytes = encode(&t);
-        assert_eq!(decode(&bytes).unwrap(), t);
-        assert!(decode(&bytes[..bytes.len() - 1]).is_err());
-        let mut longer = bytes.clone();
-        longer.push(0);
-        assert!(decode(&longer).is_err());
-        assert!(decode(&[0xff; 5]).is_err());
     }
 
     #[test]

@@ -4,8 +4,8 @@
 //! scheduled blackout. Seeded per (run seed, step, agent), so a run repeats exactly
 //! whatever order agents are served in.
 
-use crate::geom::{Mat2, Vec2};
-use crate::kcf::Measurement;
+use coverage_core::geom::{Mat2, Vec2};
+use coverage_core::kcf::Measurement;
 use rand::{SeedableRng, rngs::StdRng};
 use rand_distr::{Distribution, StandardNormal};
 

@@ -8,8 +8,9 @@
 //! the command is `(v, omega)`, wheel-saturated, forward Euler; the arena's walls stop
 //! a robot whose coverage point would leave it. Noise is seeded per (seed, step, robot).
 
-use crate::geom::{Arena, Vec2};
-use crate::unicycle::{self, Pose};
+use coverage_core::agent::{Command, OwnPose};
+use coverage_core::geom::{Arena, Vec2};
+use coverage_core::unicycle::{self, Pose};
 use rand::{SeedableRng, rngs::StdRng};
 use rand_distr::{Distribution, StandardNormal};
 
@@ -43,21 +44,6 @@ pub enum Dynamics {
         /// Standard deviation of the error on the position each robot is told (m).
         localisation_noise: f64,
     },
-}
-
-/// What a robot is told about itself: its coverage point and heading.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct OwnPose {
-    pub point: Vec2,
-    pub heading: f64,
-}
-
-/// What a robot asks for: a single-integrator velocity for its coverage point and,
-/// for a unicycle, the wheel-level `(v, omega)` it maps to.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Command {
-    pub velocity: Vec2,
-    pub unicycle: Option<(f64, f64)>,
 }
 
 /// Every robot's true state.
@@ -261,7 +247,7 @@ mod tests {
     /// the discrete step and the projection); without them they pass within 5 cm.
     #[test]
     fn barrier_certificates_keep_swapping_unicycles_apart() {
-        use crate::barrier::{BarrierParams, constraints, filter};
+        use coverage_core::barrier::{BarrierParams, constraints, filter};
         let dynamics = Dynamics::Unicycle {
             projection: 0.05,
             actuator_noise: 0.0,

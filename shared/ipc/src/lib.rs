@@ -1,0 +1,4 @@
+//! The iceoryx2 transport of a run on one host.
+pub mod bus;
+pub mod codec;
+pub mod runfile;

@@ -1,0 +1,7 @@
+//! The world side of a run: the scenario (parsed and validated once), the physics of
+//! the robots, their sensors, the fault plan, and the in-process reference engine.
+pub mod engine;
+pub mod faults;
+pub mod physics;
+pub mod scenario;
+pub mod sensing;
