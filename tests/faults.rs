@@ -5,7 +5,8 @@
 //! every agent sent to every other equals what that one received.
 
 use coverage_e2e::*;
-use coverage_ipc::bus::{Header, Injector, PEER_ROUND, PEER_STATE, PeerMsg, RunBus};
+use coverage_ipc::bus::{Injector, RunBus};
+use coverage_ipc::codec::{Header, PeerKind, PeerMsg};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -401,18 +402,18 @@ fn junk_injected_into_a_live_run_is_dropped_counted_and_changes_nothing() {
     let mut inject = Injector::open(&bus).unwrap();
     let now = rows_now(&out) as u64;
     let junk = [
-        peer(id ^ 1, 2, now + 5, PEER_STATE, [0.0, 0.0]),
-        peer(id, 2, now + 5, PEER_STATE, [f64::NAN, 0.0]),
-        peer(id, 2, now + 5, PEER_STATE, [9.0, 0.0]),
-        peer(id, 2, 0, PEER_STATE, [0.1, 0.1]),
-        peer(id, 77, now + 5, PEER_STATE, [0.1, 0.1]),
+        peer(id ^ 1, 2, now + 5, PeerKind::State as u32, [0.0, 0.0]),
+        peer(id, 2, now + 5, PeerKind::State as u32, [f64::NAN, 0.0]),
+        peer(id, 2, now + 5, PeerKind::State as u32, [9.0, 0.0]),
+        peer(id, 2, 0, PeerKind::State as u32, [0.1, 0.1]),
+        peer(id, 77, now + 5, PeerKind::State as u32, [0.1, 0.1]),
         peer(id, 2, now + 5, 9, [0.1, 0.1]),
         PeerMsg {
             round: 5,
-            ..peer(id, 2, now + 5, PEER_ROUND, [0.1, 0.1])
+            ..peer(id, 2, now + 5, PeerKind::Round as u32, [0.1, 0.1])
         },
         // From agent 1's first incarnation, killed at step 5.
-        peer(id, 1, now + 5, PEER_STATE, [0.1, 0.1]),
+        peer(id, 1, now + 5, PeerKind::State as u32, [0.1, 0.1]),
     ];
     for m in junk {
         inject.send_peer(0, m).unwrap();

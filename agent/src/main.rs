@@ -91,23 +91,42 @@ fn run(args: Args) -> Result<()> {
                 Some(k) => k,
                 None => next_incarnation(dir, args.id)?,
             };
+            tracing::info!(agent = args.id, incarnation, "starting");
             match process::run(dir, args.id, incarnation, args.spawned)? {
-                process::Exit::Stopped | process::Exit::Terminated => Ok(()),
+                process::Exit::Stopped => tracing::info!("the run is over; exiting"),
+                process::Exit::Terminated => {
+                    tracing::info!("terminated (SIGINT or SIGTERM); exiting")
+                }
                 process::Exit::CoordinatorGone => {
-                    eprintln!("agent {}: the coordinator is gone; exiting", args.id);
-                    Ok(())
+                    tracing::warn!("the coordinator is gone; exiting")
                 }
             }
+            Ok(())
         }
         (None, Some(path)) => describe(path, args.id),
         (None, None) => bail!("give --run DIR or --scenario FILE"),
     }
 }
 
+/// Logs to stderr (the run's `logs/agent-<id>.log`), at `RUST_LOG`'s levels, `info`
+/// by default so the log tells the agent's story: start, join, presumed deaths,
+/// rejoins, exit.
+fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(false)
+        .init();
+}
+
 fn main() -> std::process::ExitCode {
+    init_logging();
     match run(Args::parse()) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
+            tracing::error!("{e:#}");
             eprintln!("error: {e:#}");
             std::process::ExitCode::FAILURE
         }

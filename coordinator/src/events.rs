@@ -15,6 +15,7 @@
 
 use anyhow::{Context, Result};
 use coverage_sim::faults::{Cause, SettleTime, settle_steps};
+use coverage_sim::membership::{Event, EventKind};
 use serde::Serialize;
 use std::fs::File;
 use std::io::BufWriter;
@@ -25,12 +26,28 @@ use std::path::Path;
 pub struct EventRow {
     pub step: usize,
     pub t: f64,
-    pub event: &'static str,
+    pub event: EventKind,
     pub agent: usize,
     pub peer: Option<usize>,
     pub incarnation: Option<u32>,
     pub cause: Option<Cause>,
     pub detail: String,
+}
+
+impl EventRow {
+    /// The row of `e`, in a run of step length `dt`.
+    pub fn of(e: &Event, dt: f64) -> EventRow {
+        EventRow {
+            step: e.step,
+            t: e.step as f64 * dt,
+            event: e.kind,
+            agent: e.agent,
+            peer: e.peer,
+            incarnation: e.incarnation,
+            cause: e.cause,
+            detail: e.detail.clone(),
+        }
+    }
 }
 
 /// The relative band of "settled".
@@ -41,7 +58,7 @@ pub const SETTLE_TOLERANCE: f64 = 0.05;
 pub struct FaultSummary {
     pub step: usize,
     pub agent: usize,
-    pub event: &'static str,
+    pub event: EventKind,
     pub cause: Option<Cause>,
     /// Survivors that reported the agent lost, and the first step one did.
     pub detected_by: usize,
@@ -102,12 +119,12 @@ impl EventLog {
         let changes: Vec<usize> = self
             .rows
             .iter()
-            .filter(|r| matches!(r.event, "kill" | "dead" | "restart" | "join"))
+            .filter(|r| r.event.is_membership())
             .map(|r| r.step)
             .collect();
         self.rows
             .iter()
-            .filter(|r| matches!(r.event, "kill" | "dead"))
+            .filter(|r| matches!(r.event, EventKind::Kill | EventKind::Dead))
             .map(|k| {
                 let end = changes
                     .iter()
@@ -119,7 +136,9 @@ impl EventLog {
                 let detections: Vec<&EventRow> = self
                     .rows
                     .iter()
-                    .filter(|r| r.event == "lost" && r.peer == Some(k.agent) && r.step >= k.step)
+                    .filter(|r| {
+                        r.event == EventKind::Lost && r.peer == Some(k.agent) && r.step >= k.step
+                    })
                     .filter(|r| r.step < end.max(k.step + 1))
                     .collect();
                 let mut by: Vec<usize> = detections.iter().map(|r| r.agent).collect();

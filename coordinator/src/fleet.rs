@@ -208,21 +208,12 @@ impl Fleet {
             .collect()
     }
 
-    /// Ids whose current process has exited.
-    pub fn exited(&mut self) -> Vec<usize> {
-        let mut ids: Vec<usize> = self.members.iter().map(|m| m.id).collect();
-        ids.sort_unstable();
-        ids.dedup();
-        ids.retain(|&id| self.exit_status(id).is_some());
-        ids
-    }
-
     /// Waits up to `grace` for every child to exit, then kills and reaps the rest;
-    /// hand-started agents still running are killed. Returns how many had to be killed.
-    /// The fleet is empty afterwards (write `agents.json` before).
-    pub fn shut_down(&mut self, grace: Duration) -> usize {
+    /// hand-started agents still running are killed. Returns the ids of those that had
+    /// to be killed. The fleet is empty afterwards (write `agents.json` before).
+    pub fn shut_down(&mut self, grace: Duration) -> Vec<usize> {
         let end = Instant::now() + grace;
-        let mut killed = 0;
+        let mut killed = Vec::new();
         for m in &mut self.members {
             match &mut m.child {
                 Some(c) => loop {
@@ -234,7 +225,7 @@ impl Fleet {
                         Ok(None) => {
                             let _ = c.kill();
                             let _ = c.wait();
-                            killed += 1;
+                            killed.push(m.id);
                             break;
                         }
                     }
@@ -244,7 +235,7 @@ impl Fleet {
                         std::thread::sleep(Duration::from_millis(5));
                     }
                     if m.left.is_none() && kill_hand_started(m.pid, m.id) {
-                        killed += 1;
+                        killed.push(m.id);
                     }
                 }
             }

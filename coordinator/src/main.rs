@@ -8,6 +8,8 @@ mod fleet;
 mod inspect;
 mod output;
 mod plot;
+mod process_link;
+mod recorder;
 mod run;
 mod simulate;
 mod tools;
@@ -296,7 +298,19 @@ fn run(cli: Cli) -> Result<()> {
     Ok(())
 }
 
+/// Diagnostics to stderr at `RUST_LOG`'s levels (`warn` by default: results and
+/// events are printed as lines of their own).
+fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+}
+
 fn main() -> std::process::ExitCode {
+    init_logging();
     match run(Cli::parse()) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {

@@ -4,9 +4,8 @@
 //! summary through a temporary file and a rename so it is never half-written.
 
 use anyhow::{Context, Result};
-use coverage_core::agent::AgentReport;
-use coverage_core::barrier::Safety;
 use coverage_core::geom::Vec2;
+use coverage_link::proto::{BarrierOutcome, StepReport};
 use coverage_sim::engine::RunTotals;
 use serde::Serialize;
 use std::fs::File;
@@ -39,25 +38,24 @@ pub struct AgentRow {
 }
 
 impl AgentRow {
-    /// The row of an engine report; `target` is the true target position.
-    pub fn from_report(r: &AgentReport, target: Vec2) -> AgentRow {
-        let i = &r.integrals;
+    /// Agent `id`'s row from what it reported; `target` is the true target position.
+    pub fn of(id: usize, r: &StepReport, target: Vec2) -> AgentRow {
         AgentRow {
-            id: r.id,
-            mass: i.mass,
-            centroid: i.centroid,
-            cost: i.cost,
-            mass_rate: i.mass_rate,
-            centroid_rate: i.centroid_rate,
+            id,
+            mass: r.mass,
+            centroid: r.centroid,
+            cost: r.cost,
+            mass_rate: r.mass_rate,
+            centroid_rate: r.centroid_rate,
             u: r.u,
             command: r.command,
-            neighbours: r.cell.neighbours().len(),
-            quadrature_error: i.area_error.max(i.edge_error),
+            neighbours: r.neighbours,
+            quadrature_error: r.quadrature_error,
             cell_certain: r.cell_certain,
             heard: r.heard,
-            barrier_filtered: matches!(r.safety, Some(Safety::Filtered(_))),
-            barrier_fallback: matches!(r.safety, Some(Safety::Fallback)),
-            estimate_error: r.estimate.map(|e| (e.position() - target).norm()),
+            barrier_filtered: r.barrier == BarrierOutcome::Filtered,
+            barrier_fallback: r.barrier == BarrierOutcome::Fallback,
+            estimate_error: r.estimate.map(|e| (e - target).norm()),
         }
     }
 }

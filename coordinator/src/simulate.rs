@@ -1,12 +1,12 @@
 //! `coordinator simulate`: the in-process reference engine on one scenario, writing
 //! the run's files as it goes.
 
-use crate::events::{EventLog, EventRow};
-use crate::output::{AgentRow, RunWriter, Summary, write_json_atomically};
+use crate::output::{RunWriter, Summary, write_json_atomically};
 use crate::plot::{Mark, Series, line_plot, marked_plot};
+use crate::recorder::Recorder;
 use anyhow::{Context, Result};
 use coverage_core::controller::Controller;
-use coverage_sim::engine::{Engine, RunTotals};
+use coverage_sim::engine::Engine;
 use coverage_sim::scenario::Scenario;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::Path;
@@ -35,83 +35,31 @@ pub fn simulate(
     bar: &ProgressBar,
 ) -> Result<Summary> {
     let started = Instant::now();
-    let mut writer = RunWriter::create(out)?;
-    let mut events = EventLog::create(out)?;
+    let mut rec = Recorder::create(out, scenario.dt, false, false)?;
     let mut engine = Engine::new(scenario, controller);
-    let mut totals = RunTotals::default();
     while !engine.is_done() {
         let r = engine
             .step()
             .with_context(|| format!("{} with {controller}", scenario.name))?;
-        record_events(&mut events, &r, scenario.dt)?;
-        let positions: Vec<_> = r.positions.iter().copied().enumerate().collect();
-        let rows: Vec<AgentRow> = r
-            .reports
-            .iter()
-            .map(|a| AgentRow::from_report(a, r.target))
-            .collect();
-        writer.write_step(r.step, r.t, r.cost, r.target, &positions, &rows)?;
-        if let Some(e) = &r.estimation {
-            writer.write_estimation(r.step, r.t, e)?;
-        }
-        totals.add_step(r.cost, scenario.dt);
+        rec.record(&r)?;
         bar.inc(1);
     }
     let step_seconds = started.elapsed().as_secs_f64();
     let f = engine.final_state()?;
-    let positions: Vec<_> = f.positions.iter().copied().enumerate().collect();
-    writer.write_final(f.step, f.t, f.cost, f.target, &positions)?;
-    totals.finish(f.cost);
+    rec.write_final(&f)?;
+    rec.totals.finish(f.cost);
     bar.finish_and_clear();
     let mut summary = Summary::new(
         &scenario.name,
         &controller.to_string(),
         scenario.agents(),
         scenario.dt,
-        &totals,
+        &rec.totals,
         started.elapsed().as_secs_f64(),
     );
     summary.step_seconds = step_seconds;
-    finish_run(
-        out,
-        scenario,
-        &controller.to_string(),
-        &writer,
-        &events,
-        &mut summary,
-    )?;
+    finish_run(out, scenario, &controller.to_string(), &rec, &mut summary)?;
     Ok(summary)
-}
-
-/// The engine's fault events and the agents' detections, as `coordinator run` logs
-/// them.
-fn record_events(log: &mut EventLog, r: &coverage_sim::engine::StepRecord, dt: f64) -> Result<()> {
-    let row = |event, agent, peer, cause| EventRow {
-        step: r.step,
-        t: r.step as f64 * dt,
-        event,
-        agent,
-        peer,
-        incarnation: None,
-        cause,
-        detail: String::new(),
-    };
-    for e in &r.events {
-        let event = match e.action {
-            coverage_sim::faults::Action::Kill => "kill",
-            coverage_sim::faults::Action::Restart => "restart",
-        };
-        log.record(row(event, e.agent, None, Some(e.cause)))?;
-    }
-    for a in &r.reports {
-        for &p in &a.lost {
-            log.record(row("lost", a.id, Some(p), None))?;
-        }
-        for &p in &a.rejoined {
-            log.record(row("rejoined", a.id, Some(p), None))?;
-        }
-    }
-    Ok(())
 }
 
 /// The end of every run, in process or distributed: the safety and estimation
@@ -121,10 +69,10 @@ pub fn finish_run(
     out: &Path,
     scenario: &Scenario,
     controller: &str,
-    writer: &RunWriter,
-    events: &EventLog,
+    rec: &Recorder,
     summary: &mut Summary,
 ) -> Result<()> {
+    let (writer, events) = (&rec.writer, &rec.events);
     let window = scenario.faults.settle_window;
     let scenario = scenario.name.as_str();
     summary.min_separation = writer.min_separation;
@@ -136,12 +84,8 @@ pub fn finish_run(
     let steps = summary.completed_steps.min(costs.len());
     summary.faults = events.fault_summary(&costs[..steps], window);
     summary.events = events.rows.len();
-    for r in events
-        .rows
-        .iter()
-        .filter(|r| matches!(r.event, "kill" | "dead" | "restart" | "join"))
-    {
-        marks.push((r.t, format!("{} {}", r.event, r.agent)));
+    for r in events.rows.iter().filter(|r| r.event.is_membership()) {
+        marks.push((r.t, format!("{} {}", r.event.name(), r.agent)));
     }
     finish_estimation(out, scenario, controller, writer, summary)?;
     write_json_atomically(&out.join("summary.json"), summary)?;

@@ -7,9 +7,7 @@
 //! name in its `run.json`).
 
 use anyhow::{Context, Result, bail};
-use coverage_ipc::bus::{
-    CTL_KILL, ControlMsg, ControlSender, Header, NO_RESTART, RunBus, clean_up_run,
-};
+use coverage_ipc::bus::{ControlSender, RunBus, clean_up_run};
 use coverage_ipc::runfile::RunFile;
 use coverage_link::traffic::Count;
 use serde::Deserialize;
@@ -71,19 +69,7 @@ pub fn kill(run: &str, agent: usize, restart_after: Option<u32>) -> Result<()> {
         }
     };
     sender
-        .send(ControlMsg {
-            header: Header {
-                run: bus.id(),
-                tick: 0,
-                seq: 1,
-                sender: coverage_ipc::bus::COORDINATOR - 1,
-                incarnation: 0,
-            },
-            kind: CTL_KILL,
-            agent: agent as u32,
-            restart_after: restart_after.unwrap_or(NO_RESTART),
-            _pad: 0,
-        })
+        .kill(agent as u32, restart_after)
         .with_context(not_live)?;
     // The coordinator acts at the start of its next step: wait to see it logged, with
     // the request still published.

@@ -102,17 +102,6 @@ impl TrafficLog {
         *c.dropped_from.entry(agent.to_string()).or_default() += 1;
     }
 
-    /// A report that could not be decoded.
-    pub fn malformed(&mut self) {
-        self.totals.malformed_reports += 1;
-    }
-
-    /// A report from a dead agent or an old incarnation, for another step, or a second
-    /// one.
-    pub fn stale_report(&mut self) {
-        self.totals.stale_reports += 1;
-    }
-
     /// One agent's step report: a row, and into the totals.
     pub fn report(&mut self, t: &StepTraffic) -> Result<()> {
         let sent = t.sent_total(None);

@@ -511,6 +511,11 @@ impl AgentCore {
         self.u = u;
     }
 
+    /// `w_i = -k (p_i - c_i) + c_i,t` this step (after `receive_states`).
+    pub fn w(&self) -> Vec2 {
+        self.w
+    }
+
     /// The agent's integrals this step (after `receive_states`).
     pub fn integrals(&self) -> Option<&CellIntegrals> {
         self.integrals.as_ref()

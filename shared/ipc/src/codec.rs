@@ -1,18 +1,514 @@
-//! The codec between the domain types of `coverage_link` and the bytes that cross
-//! iceoryx2: one module, so a message's wire form is defined once.
+//! The codec between the domain types of `coverage_link::proto` and what crosses
+//! iceoryx2: the fixed-size `#[repr(C)]` zero-copy payloads of the run's services, and
+//! the variable-length step reports. One module, so a message's wire form is defined
+//! once and nothing outside it sees a wire type's fields.
 //!
-//! Step reports are variable-length: bincode 2 (pinned `=2.0.1`: 3.0.0 on the registry
-//! is an empty release that does not build) with its standard configuration
-//! (variable-length integers, so a report of a few peers is a few dozen bytes).
+//! Contract: every payload starts with a [`Header`] (run id, step, sequence number,
+//! sender, the sender's incarnation). Decoding checks what only the wire knows (the
+//! run id, the sender's kind, the message kind, the shape of the fields) and names what
+//! is wrong as a [`DropReason`]; everything else (staleness, membership, finiteness) is
+//! judged by the agent's driver on the domain value.
+//!
+//! Step reports are bincode 2 (pinned `=2.0.1`: 3.0.0 on the registry is an empty
+//! release that does not build) with its standard configuration (variable-length
+//! integers, so a report of a few peers is a few dozen bytes).
 
-use coverage_link::traffic::StepTraffic;
+use bitflags::bitflags;
+use coverage_core::agent::{Command, OwnPose, Reading, RoundMsg, StateMsg};
+use coverage_core::geom::{Mat2, Vec2};
+use coverage_core::kcf::{FilterInfo, Measurement};
+use coverage_core::target::TargetBelief;
+use coverage_link::proto::{
+    AgentId, BarrierOutcome, PeerBody, PeerMessage, StepOutput, StepReport, Tick, ToAgent,
+};
+use coverage_link::traffic::{DropReason, StepTraffic};
+use iceoryx2::prelude::*;
+
+/// The sender id of the coordinator.
+pub const COORDINATOR: u32 = u32::MAX;
+/// Agents a run's bus can address (the size of the link bitmask).
+pub const MAX_BUS_AGENTS: usize = 1024;
+
+/// What every message starts with.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("coverage::bus::Header")]
+pub struct Header {
+    pub run: u64,
+    pub tick: u64,
+    pub seq: u64,
+    pub sender: u32,
+    pub incarnation: u32,
+}
+
+/// `TickMsg::kind`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum TickKind {
+    Step = 0,
+    Stop = 1,
+}
+
+/// `TickMsg::reading`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum ReadingKind {
+    /// The told belief (`target`, `target_velocity`, `cov`, `cov_rate`).
+    Told = 0,
+    /// A measurement (`z`, `r`).
+    Sensor = 1,
+    /// The sensor saw nothing.
+    Nothing = 2,
+}
+
+/// `PeerMsg::kind`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum PeerKind {
+    State = 0,
+    Round = 1,
+}
+
+/// `CommandMsg::kind`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum CommandKind {
+    /// "I am up", with the pid.
+    Ready = 0,
+    /// The step's command and digest.
+    Command = 1,
+}
+
+/// `ControlMsg::kind`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum ControlKind {
+    Kill = 1,
+}
+
+macro_rules! wire_enum {
+    ($t:ty { $($v:ident),+ }) => {
+        impl TryFrom<u32> for $t {
+            type Error = DropReason;
+            fn try_from(raw: u32) -> Result<Self, DropReason> {
+                $(if raw == <$t>::$v as u32 { return Ok(<$t>::$v); })+
+                Err(DropReason::Malformed)
+            }
+        }
+    };
+}
+wire_enum!(TickKind { Step, Stop });
+wire_enum!(ReadingKind {
+    Told,
+    Sensor,
+    Nothing
+});
+wire_enum!(PeerKind { State, Round });
+wire_enum!(CommandKind { Ready, Command });
+wire_enum!(ControlKind { Kill });
+
+bitflags! {
+    /// `CommandMsg::flags`.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    pub struct CommandFlags: u32 {
+        const CELL_CERTAIN = 1;
+        /// `wheels` holds the unicycle's `(v, omega)`.
+        const UNICYCLE = 4;
+        /// The barrier certificates changed the command.
+        const BARRIER_FILTERED = 8;
+        /// The barrier constraints conflicted and the robot stops.
+        const BARRIER_FALLBACK = 16;
+        /// `estimate` holds the consensus filter's position estimate.
+        const ESTIMATE = 32;
+    }
+}
+
+/// Coordinator to one agent: its own pose and reading, and which agents it is linked
+/// to this step.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("coverage::bus::TickMsg")]
+pub struct TickMsg {
+    pub header: Header,
+    /// A [`TickKind`].
+    pub kind: u32,
+    pub agents: u32,
+    pub links: [u64; MAX_BUS_AGENTS / 64],
+    pub t: f64,
+    /// `(x, y, theta)` of the agent's coverage point.
+    pub pose: [f64; 3],
+    pub target: [f64; 2],
+    pub target_velocity: [f64; 2],
+    /// Row-major 2x2.
+    pub cov: [f64; 4],
+    pub cov_rate: [f64; 4],
+    /// A [`ReadingKind`].
+    pub reading: u32,
+    /// The incarnation the coordinator expects of the recipient, and its process id.
+    pub incarnation: u32,
+    pub pid: u32,
+    pub _pad: u32,
+    /// The measured target position and its noise covariance (row-major).
+    pub z: [f64; 2],
+    pub r: [f64; 4],
+}
+
+/// Agent to agents: its state, or a TVD-Dk round value.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("coverage::bus::PeerMsg")]
+pub struct PeerMsg {
+    pub header: Header,
+    /// A [`PeerKind`].
+    pub kind: u32,
+    pub round: u32,
+    pub value: [f64; 2],
+    /// 1 when `filter` carries the sender's consensus-filter information.
+    pub has_filter: u32,
+    pub _pad: u32,
+    /// `u` (4), `U` (16, row-major) and `xbar` (4) of the state round.
+    pub filter: [f64; 24],
+}
+
+impl Default for PeerMsg {
+    fn default() -> Self {
+        PeerMsg {
+            header: Header::default(),
+            kind: PeerKind::State as u32,
+            round: 0,
+            value: [0.0; 2],
+            has_filter: 0,
+            _pad: 0,
+            filter: [0.0; 24],
+        }
+    }
+}
+
+/// Agent to coordinator: the velocity command and what the agent computed, for logs.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("coverage::bus::CommandMsg")]
+pub struct CommandMsg {
+    pub header: Header,
+    /// A [`CommandKind`].
+    pub kind: u32,
+    pub neighbours: u32,
+    pub heard: u32,
+    /// [`CommandFlags`] bits.
+    pub flags: u32,
+    pub pid: u32,
+    pub _pad: u32,
+    pub command: [f64; 2],
+    /// `(v, omega)` for a unicycle (see [`CommandFlags::UNICYCLE`]).
+    pub wheels: [f64; 2],
+    pub u: [f64; 2],
+    pub mass: f64,
+    pub centroid: [f64; 2],
+    pub cost: f64,
+    pub mass_rate: f64,
+    pub centroid_rate: [f64; 2],
+    pub quadrature_error: f64,
+    /// The consensus filter's position estimate (see [`CommandFlags::ESTIMATE`]).
+    pub estimate: [f64; 2],
+}
+
+/// `restart_after` when the killed agent is not to be restarted.
+pub const NO_RESTART: u32 = u32::MAX;
+
+/// Tool to coordinator: a request against the live run.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("coverage::bus::ControlMsg")]
+pub struct ControlMsg {
+    pub header: Header,
+    /// A [`ControlKind`].
+    pub kind: u32,
+    pub agent: u32,
+    /// Steps after the kill at which to restart the agent ([`NO_RESTART`]: never).
+    pub restart_after: u32,
+    pub _pad: u32,
+}
+
+fn v2(a: [f64; 2]) -> Vec2 {
+    Vec2::new(a[0], a[1])
+}
+
+fn a2(v: Vec2) -> [f64; 2] {
+    [v.x, v.y]
+}
+
+fn m2(a: [f64; 4]) -> Mat2 {
+    Mat2::new(a[0], a[1], a[2], a[3])
+}
+
+fn a4(m: Mat2) -> [f64; 4] {
+    [m[(0, 0)], m[(0, 1)], m[(1, 0)], m[(1, 1)]]
+}
+
+impl TickMsg {
+    fn empty(header: Header, kind: TickKind, agents: usize) -> TickMsg {
+        TickMsg {
+            header,
+            kind: kind as u32,
+            agents: agents as u32,
+            links: [0; MAX_BUS_AGENTS / 64],
+            t: 0.0,
+            pose: [0.0; 3],
+            target: [0.0; 2],
+            target_velocity: [0.0; 2],
+            cov: [0.0; 4],
+            cov_rate: [0.0; 4],
+            reading: ReadingKind::Told as u32,
+            incarnation: 0,
+            pid: 0,
+            _pad: 0,
+            z: [0.0; 2],
+            r: [0.0; 4],
+        }
+    }
+
+    /// The stop tick.
+    pub fn stop(header: Header, agents: usize) -> TickMsg {
+        TickMsg::empty(header, TickKind::Stop, agents)
+    }
+
+    /// `tick` on the wire.
+    pub fn encode(header: Header, tick: &Tick, agents: usize) -> TickMsg {
+        let mut m = TickMsg::empty(header, TickKind::Step, agents);
+        m.t = tick.t;
+        m.pose = [tick.pose.point.x, tick.pose.point.y, tick.pose.heading];
+        m.incarnation = tick.incarnation;
+        m.pid = tick.pid;
+        match &tick.reading {
+            Reading::Told(b) => {
+                m.reading = ReadingKind::Told as u32;
+                m.target = a2(b.position);
+                m.target_velocity = a2(b.velocity);
+                m.cov = a4(b.cov);
+                m.cov_rate = a4(b.cov_rate);
+            }
+            Reading::Sensor(Some(r)) => {
+                m.reading = ReadingKind::Sensor as u32;
+                m.z = a2(r.z);
+                m.r = a4(r.r);
+            }
+            Reading::Sensor(None) => m.reading = ReadingKind::Nothing as u32,
+        }
+        for &j in tick.linked.iter().filter(|&&j| j < MAX_BUS_AGENTS) {
+            m.links[j / 64] |= 1 << (j % 64);
+        }
+        m
+    }
+
+    /// The domain message, or why it cannot be one (another run, not from the
+    /// coordinator, an unknown kind).
+    pub fn decode(&self, run: u64) -> Result<ToAgent, DropReason> {
+        if self.header.run != run {
+            return Err(DropReason::OtherRun);
+        }
+        if self.header.sender != COORDINATOR {
+            return Err(DropReason::UnknownSender);
+        }
+        if TickKind::try_from(self.kind)? == TickKind::Stop {
+            return Ok(ToAgent::Stop);
+        }
+        let reading = match ReadingKind::try_from(self.reading)? {
+            ReadingKind::Told => Reading::Told(TargetBelief {
+                position: v2(self.target),
+                velocity: v2(self.target_velocity),
+                cov: m2(self.cov),
+                cov_rate: m2(self.cov_rate),
+            }),
+            ReadingKind::Sensor => Reading::Sensor(Some(Measurement {
+                z: v2(self.z),
+                r: m2(self.r),
+            })),
+            ReadingKind::Nothing => Reading::Sensor(None),
+        };
+        let agents = (self.agents as usize).min(MAX_BUS_AGENTS);
+        let linked = (0..agents)
+            .filter(|&j| self.links[j / 64] & (1 << (j % 64)) != 0)
+            .collect();
+        Ok(ToAgent::Tick(Box::new(Tick {
+            step: self.header.tick,
+            t: self.t,
+            pose: OwnPose {
+                point: Vec2::new(self.pose[0], self.pose[1]),
+                heading: self.pose[2],
+            },
+            reading,
+            linked,
+            incarnation: self.incarnation,
+            pid: self.pid,
+        })))
+    }
+}
+
+impl PeerMsg {
+    /// `msg` on the wire; `header` carries the step, sender and incarnation.
+    pub fn encode(header: Header, msg: &PeerMessage) -> PeerMsg {
+        match &msg.body {
+            PeerBody::State(s) => PeerMsg {
+                header,
+                kind: PeerKind::State as u32,
+                value: a2(s.position),
+                has_filter: u32::from(s.filter.is_some()),
+                filter: s.filter.map_or([0.0; 24], |f| f.to_array()),
+                ..PeerMsg::default()
+            },
+            PeerBody::Round(r) => PeerMsg {
+                header,
+                kind: PeerKind::Round as u32,
+                round: r.round,
+                value: a2(r.value),
+                ..PeerMsg::default()
+            },
+        }
+    }
+
+    /// The kind it is counted as, whatever its content (an unknown kind counts as a
+    /// state message).
+    pub fn traffic_kind(&self) -> coverage_link::traffic::Kind {
+        match PeerKind::try_from(self.kind) {
+            Ok(PeerKind::Round) => coverage_link::traffic::Kind::Round,
+            _ => coverage_link::traffic::Kind::State,
+        }
+    }
+
+    /// The domain message, or why it cannot be one.
+    pub fn decode(&self, run: u64) -> Result<PeerMessage, DropReason> {
+        let h = self.header;
+        if h.run != run {
+            return Err(DropReason::OtherRun);
+        }
+        if h.sender == COORDINATOR {
+            return Err(DropReason::UnknownSender);
+        }
+        let sender = h.sender as AgentId;
+        let body = match PeerKind::try_from(self.kind)? {
+            PeerKind::State if self.round != 0 => return Err(DropReason::Malformed),
+            PeerKind::State => PeerBody::State(StateMsg {
+                sender,
+                position: v2(self.value),
+                filter: (self.has_filter != 0).then(|| FilterInfo::from_array(&self.filter)),
+            }),
+            PeerKind::Round => PeerBody::Round(RoundMsg {
+                sender,
+                round: self.round,
+                value: v2(self.value),
+            }),
+        };
+        Ok(PeerMessage {
+            step: h.tick,
+            incarnation: h.incarnation,
+            body,
+        })
+    }
+}
+
+impl CommandMsg {
+    /// The "I am up" message of process `pid`.
+    pub fn ready(header: Header, pid: u32) -> CommandMsg {
+        CommandMsg {
+            header,
+            kind: CommandKind::Ready as u32,
+            pid,
+            ..CommandMsg::default()
+        }
+    }
+
+    /// The command and digest of `out` on the wire.
+    pub fn encode(header: Header, out: &StepOutput, pid: u32) -> CommandMsg {
+        let r = &out.report;
+        let mut flags = CommandFlags::empty();
+        flags.set(CommandFlags::CELL_CERTAIN, r.cell_certain);
+        flags.set(CommandFlags::UNICYCLE, out.command.unicycle.is_some());
+        flags.set(
+            CommandFlags::BARRIER_FILTERED,
+            r.barrier == BarrierOutcome::Filtered,
+        );
+        flags.set(
+            CommandFlags::BARRIER_FALLBACK,
+            r.barrier == BarrierOutcome::Fallback,
+        );
+        flags.set(CommandFlags::ESTIMATE, r.estimate.is_some());
+        CommandMsg {
+            header,
+            kind: CommandKind::Command as u32,
+            neighbours: r.neighbours as u32,
+            heard: r.heard as u32,
+            flags: flags.bits(),
+            pid,
+            _pad: 0,
+            command: a2(out.command.velocity),
+            wheels: out.command.unicycle.map_or([0.0; 2], |(v, w)| [v, w]),
+            u: a2(r.u),
+            mass: r.mass,
+            centroid: a2(r.centroid),
+            cost: r.cost,
+            mass_rate: r.mass_rate,
+            centroid_rate: a2(r.centroid_rate),
+            quadrature_error: r.quadrature_error,
+            estimate: r.estimate.map_or([0.0; 2], a2),
+        }
+    }
+
+    /// Whether every number the coordinator acts on or logs is finite.
+    pub fn is_finite(&self) -> bool {
+        [self.mass, self.cost, self.mass_rate, self.quadrature_error]
+            .iter()
+            .chain(&self.command)
+            .chain(&self.wheels)
+            .chain(&self.u)
+            .chain(&self.centroid)
+            .chain(&self.centroid_rate)
+            .chain(&self.estimate)
+            .all(|v| v.is_finite())
+    }
+
+    /// The command and digest (for a [`CommandKind::Command`] message).
+    pub fn decode(&self) -> (Command, StepReport) {
+        let flags = CommandFlags::from_bits_truncate(self.flags);
+        let barrier = if flags.contains(CommandFlags::BARRIER_FALLBACK) {
+            BarrierOutcome::Fallback
+        } else if flags.contains(CommandFlags::BARRIER_FILTERED) {
+            BarrierOutcome::Filtered
+        } else {
+            BarrierOutcome::Unchanged
+        };
+        let command = Command {
+            velocity: v2(self.command),
+            unicycle: flags
+                .contains(CommandFlags::UNICYCLE)
+                .then_some((self.wheels[0], self.wheels[1])),
+        };
+        let report = StepReport {
+            mass: self.mass,
+            centroid: v2(self.centroid),
+            cost: self.cost,
+            mass_rate: self.mass_rate,
+            centroid_rate: v2(self.centroid_rate),
+            u: v2(self.u),
+            command: command.velocity,
+            neighbours: self.neighbours as usize,
+            heard: self.heard as usize,
+            cell_certain: flags.contains(CommandFlags::CELL_CERTAIN),
+            quadrature_error: self.quadrature_error,
+            barrier,
+            estimate: flags
+                .contains(CommandFlags::ESTIMATE)
+                .then(|| v2(self.estimate)),
+        };
+        (command, report)
+    }
+}
 
 /// Why a step report could not be decoded.
 #[derive(Debug, thiserror::Error)]
 #[error("malformed traffic report: {0}")]
 pub struct DecodeError(String);
 
-/// A step report's bytes.
+/// A step report's bytes (its traffic, and whom the agent lost and saw rejoin).
 pub fn encode(t: &StepTraffic) -> Vec<u8> {
     bincode::serde::encode_to_vec(t, bincode::config::standard())
         .expect("a StepTraffic always encodes")
@@ -35,7 +531,17 @@ pub fn decode(bytes: &[u8]) -> Result<StepTraffic, DecodeError> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use coverage_link::traffic::{COORDINATOR_PEER, DropReason, Kind, TrafficCounter};
+    use coverage_link::traffic::{COORDINATOR_PEER, Kind, TrafficCounter};
+
+    fn header(sender: u32) -> Header {
+        Header {
+            run: 42,
+            tick: 7,
+            seq: 1,
+            sender,
+            incarnation: 2,
+        }
+    }
 
     #[test]
     fn reports_round_trip_and_malformed_bytes_are_refused() {
@@ -54,5 +560,82 @@ mod tests {
         longer.push(0);
         assert!(decode(&longer).is_err());
         assert!(decode(&[0xff; 5]).is_err());
+    }
+
+    #[test]
+    fn ticks_and_peer_messages_round_trip() {
+        let tick = Tick {
+            step: 7,
+            t: 0.231,
+            pose: OwnPose {
+                point: Vec2::new(0.1, -0.2),
+                heading: 1.5,
+            },
+            reading: Reading::Sensor(Some(Measurement {
+                z: Vec2::new(1.0, 0.5),
+                r: Mat2::new(0.1, 0.01, 0.01, 0.2),
+            })),
+            linked: vec![0, 3, 70, 1000],
+            incarnation: 2,
+            pid: 99,
+        };
+        let wire = TickMsg::encode(header(COORDINATOR), &tick, 1001);
+        assert_eq!(wire.decode(42), Ok(ToAgent::Tick(Box::new(tick))));
+        assert_eq!(wire.decode(41), Err(DropReason::OtherRun));
+        let mut bad = wire;
+        bad.kind = 9;
+        assert_eq!(bad.decode(42), Err(DropReason::Malformed));
+        let mut forged = wire;
+        forged.header.sender = 3;
+        assert_eq!(forged.decode(42), Err(DropReason::UnknownSender));
+
+        let round = PeerMessage {
+            step: 7,
+            incarnation: 2,
+            body: PeerBody::Round(RoundMsg {
+                sender: 5,
+                round: 1,
+                value: Vec2::new(0.3, 0.4),
+            }),
+        };
+        let wire = PeerMsg::encode(header(5), &round);
+        assert_eq!(wire.decode(42), Ok(round));
+        let mut state_with_round = PeerMsg::encode(header(5), &round);
+        state_with_round.kind = PeerKind::State as u32;
+        assert_eq!(state_with_round.decode(42), Err(DropReason::Malformed));
+    }
+
+    #[test]
+    fn commands_round_trip_with_their_flags() {
+        let report = StepReport {
+            mass: 0.5,
+            centroid: Vec2::new(0.1, 0.2),
+            cost: 0.01,
+            mass_rate: -0.2,
+            centroid_rate: Vec2::new(0.0, 0.1),
+            u: Vec2::new(1.0, 2.0),
+            command: Vec2::new(0.05, 0.1),
+            neighbours: 3,
+            heard: 4,
+            cell_certain: true,
+            quadrature_error: 1e-12,
+            barrier: BarrierOutcome::Filtered,
+            estimate: Some(Vec2::new(1.1, 0.0)),
+        };
+        let out = StepOutput {
+            step: 7,
+            incarnation: 2,
+            command: Command {
+                velocity: report.command,
+                unicycle: Some((0.1, -0.5)),
+            },
+            report,
+            lost: vec![],
+            rejoined: vec![],
+            traffic: None,
+        };
+        let (command, back) = CommandMsg::encode(header(1), &out, 5).decode();
+        assert_eq!(command, out.command);
+        assert_eq!(back, report);
     }
 }

@@ -1,7 +1,8 @@
-//! `run.json`: what a run's folder tells an agent process joining it — the run's bus
-//! name, its size, the controller, and who the coordinator is. The coordinator writes
-//! it before starting any agent; `agent --run DIR --id I` reads it (with the copy of
-//! the scenario beside it, `scenario.toml`).
+//! `run.json`: what a run's folder tells an agent process joining it — the run's
+//! name, its size, the controller, the coordinator's pid, the round timeout, and how to
+//! reach the coordinator on the run's transport (`transport`, one variant per
+//! transport). The coordinator writes it before starting any agent; `agent --run DIR
+//! --id I` reads it (with the effective scenario beside it, `scenario.toml`).
 
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -14,10 +15,18 @@ pub struct RunFile {
     pub agents: usize,
     pub controller: String,
     pub coordinator_pid: u32,
-    /// The coordinator's iceoryx2 node id, as a decimal string.
-    pub coordinator_node: String,
     /// How long an agent waits for its peers in one round, in milliseconds.
     pub round_timeout_ms: u64,
+    pub transport: Transport,
+}
+
+/// How the coordinator is reached.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum Transport {
+    /// iceoryx2 shared memory on this host; the coordinator's node id (decimal), by
+    /// which an agent notices it is gone.
+    Iceoryx2 { coordinator_node: String },
 }
 
 /// Why a run folder cannot be read.
@@ -40,7 +49,10 @@ impl RunFile {
         serde_json::from_str(&text).map_err(|e| RunFileError::Parse(path, e))
     }
 
+    /// The coordinator's iceoryx2 node id, if it parses.
     pub fn coordinator_node(&self) -> Option<u128> {
-        self.coordinator_node.parse().ok()
+        match &self.transport {
+            Transport::Iceoryx2 { coordinator_node } => coordinator_node.parse().ok(),
+        }
     }
 }

@@ -1,414 +1,69 @@
-//! The in-process reference engine: a whole scenario in one process, every agent's
-//! [`AgentCore`] stepped in lockstep with messages passed in memory.
-//!
-//! Contract: step `n` is (1) the true cost `H(p_n, t_n)` with the true density,
-//! (2) every agent begins its step with its own position and what it is told, (3) the
-//! state round, (4) the controller's extra rounds, (5) commands, (6) physics to
-//! `p_{n+1}`. The same per-agent code runs in the agent processes, so a distributed
-//! run can be compared with this one step by step.
-//!
-//! Faults: the scenario's fault plan is played at the start of each step. A killed
-//! agent takes no part (its robot stops where it is, the cost is over the live agents,
-//! the centralised filter fuses only live agents' readings); a restarted one starts
-//! afresh, as a new process would.
+//! The in-process reference engine: the world-side stepper on the in-memory link, so
+//! every agent's driver runs in this process, stepped in lockstep with messages passed
+//! in memory. It is the same driver and the same stepper that a distributed run uses
+//! (see `coverage_link::driver` and [`crate::stepper`]), so the two can be compared
+//! step by step.
 
-use crate::faults::{Action, FaultEvent, FaultPlan};
-use crate::physics::World;
 use crate::scenario::Scenario;
-use coverage_core::agent::Command;
-use coverage_core::agent::{
-    AgentConfig, AgentCore, AgentError, AgentReport, Estimation, Reading, RoundMsg, StateMsg,
-};
-use coverage_core::cell::CellError;
-use coverage_core::central::{self, CentralError};
+use crate::stepper::{FinalState, StepRecord, StepperError, WorldStepper};
+use coverage_core::agent::AgentReport;
 use coverage_core::controller::Controller;
-use coverage_core::cost::coverage_cost;
-use coverage_core::density::DensityError;
-use coverage_core::geom::Vec2;
-use coverage_core::kcf::{CentralKf, FilterError};
-use coverage_core::quadrature::Tolerance;
+use coverage_link::link::Lockstep;
+use coverage_link::memory::Memory;
+use coverage_link::proto::AgentId;
 
-/// Why a run stops early.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum EngineError {
-    #[error("step {step}: {source}")]
-    Agent { step: usize, source: AgentError },
-    #[error("step {step}: cost: {source}")]
-    Cost { step: usize, source: CellError },
-    #[error("step {step}: true density: {source}")]
-    Density { step: usize, source: DensityError },
-    #[error("step {step}: central law: {source}")]
-    Central { step: usize, source: CentralError },
-    #[error("step {step}: centralised Kalman filter: {source}")]
-    CentralFilter { step: usize, source: FilterError },
-    #[error("the run has already taken all {0} steps")]
-    Finished(usize),
-}
-
-/// What one step produced.
-#[derive(Debug, Clone, PartialEq)]
-pub struct StepRecord {
-    pub step: usize,
-    pub t: f64,
-    /// `H(p_n, t_n)` with the true density.
-    pub cost: f64,
-    pub target: Vec2,
-    /// `p_n`, by agent id (true coverage points).
-    pub positions: Vec<Vec2>,
-    pub reports: Vec<AgentReport>,
-    /// Estimation errors, when the agents run the consensus filter.
-    pub estimation: Option<EstimationRecord>,
-    /// Kills and restarts at the start of this step.
-    pub events: Vec<FaultEvent>,
-    /// Who took part in this step.
-    pub alive: Vec<bool>,
-}
-
-/// The positions of the live agents, in id order.
-pub fn live(positions: &[Vec2], alive: &[bool]) -> Vec<Vec2> {
-    positions
-        .iter()
-        .zip(alive)
-        .filter(|(_, a)| **a)
-        .map(|(p, _)| *p)
-        .collect()
-}
-
-/// How well the agents know where the target is, one step.
-#[derive(Debug, Clone, PartialEq)]
-pub struct EstimationRecord {
-    /// `|estimate_i - truth|` per agent.
-    pub errors: Vec<f64>,
-    /// The largest distance between two agents' estimates.
-    pub disagreement: f64,
-    /// The centralised filter's error.
-    pub central_error: f64,
-}
-
-impl EstimationRecord {
-    pub fn new(target: Vec2, reports: &[AgentReport], central: Vec2) -> Self {
-        let est: Vec<Vec2> = reports
-            .iter()
-            .filter_map(|r| r.estimate.map(|e| e.position()))
-            .collect();
-        Self::from_estimates(target, &est, central)
-    }
-
-    /// From the agents' position estimates and the centralised filter's.
-    pub fn from_estimates(target: Vec2, est: &[Vec2], central: Vec2) -> Self {
-        let mut disagreement: f64 = 0.0;
-        for (k, a) in est.iter().enumerate() {
-            for b in &est[k + 1..] {
-                disagreement = disagreement.max((a - b).norm());
-            }
-        }
-        EstimationRecord {
-            errors: est.iter().map(|e| (e - target).norm()).collect(),
-            disagreement,
-            central_error: (central - target).norm(),
-        }
-    }
-
-    pub fn mean_error(&self) -> f64 {
-        self.errors.iter().sum::<f64>() / self.errors.len().max(1) as f64
-    }
-}
-
-/// The centralised Kalman filter fed every agent's measurement, the reference the
-/// consensus filter is judged against; the physics side runs it (it sees every
-/// reading), never an agent.
-#[derive(Debug, Clone, PartialEq)]
-pub struct CentralReference {
-    kf: CentralKf,
-    model: coverage_core::kcf::CvModel,
-}
-
-impl CentralReference {
-    /// `Some` when the scenario's agents run the consensus filter.
-    pub fn for_scenario(scenario: &Scenario) -> Option<Self> {
-        match &scenario.estimation {
-            Estimation::Consensus(c) => Some(CentralReference {
-                kf: CentralKf::new(c.prior_mean, c.prior_cov),
-                model: c.model,
-            }),
-            Estimation::Told => None,
-        }
-    }
-
-    /// Fuses this step's measurements of the live agents; returns the position
-    /// estimate.
-    pub fn update(&mut self, readings: &[Reading], alive: &[bool]) -> Result<Vec2, FilterError> {
-        let all: Vec<_> = readings
-            .iter()
-            .zip(alive)
-            .filter(|(_, a)| **a)
-            .filter_map(|(r, _)| match r {
-                Reading::Sensor(m) => *m,
-                Reading::Told(_) => None,
-            })
-            .collect();
-        Ok(self.kf.update(&all, &self.model)?.position())
-    }
-}
-
-/// What each agent is handed at step `n`: the told belief, or its own sensor's
-/// measurement of the true target from its position.
-pub fn readings(scenario: &Scenario, n: usize, positions: &[Vec2]) -> Vec<Reading> {
-    let t = scenario.time(n);
-    match (&scenario.estimation, &scenario.sensing) {
-        (Estimation::Consensus(_), Some(sensor)) => {
-            let target = scenario.target.truth(t).position;
-            positions
-                .iter()
-                .enumerate()
-                .map(|(i, &p)| Reading::Sensor(sensor.measure(n, i, p, target)))
-                .collect()
-        }
-        _ => {
-            let told = scenario.target.told(t, &scenario.told);
-            positions.iter().map(|_| Reading::Told(told)).collect()
-        }
-    }
-}
-
-/// The state after the last step.
-#[derive(Debug, Clone, PartialEq)]
-pub struct FinalState {
-    pub step: usize,
-    pub t: f64,
-    pub cost: f64,
-    pub target: Vec2,
-    pub positions: Vec<Vec2>,
-}
-
-/// Running totals every run reports: `H_tot = sum_{n < steps} H_n dt`, `H_final`.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct RunTotals {
-    pub h_tot: f64,
-    pub h_final: f64,
-    pub h_min: f64,
-    pub steps: usize,
-}
-
-impl RunTotals {
-    pub fn add_step(&mut self, cost: f64, dt: f64) {
-        self.h_min = if self.steps == 0 {
-            cost
-        } else {
-            self.h_min.min(cost)
-        };
-        self.h_tot += cost * dt;
-        self.steps += 1;
-    }
-
-    pub fn finish(&mut self, final_cost: f64) {
-        self.h_final = final_cost;
-        self.h_min = self.h_min.min(final_cost);
-    }
-}
-
-/// Accuracy of the logged cost; the same for every run so runs compare.
-pub const COST_TOLERANCE: Tolerance = Tolerance {
-    rtol: coverage_core::quadrature::DEFAULT_RTOL,
-    max_regions: coverage_core::quadrature::DEFAULT_MAX_REGIONS,
-};
-
-/// True cost of `positions` at step `step` of `scenario`.
-pub fn true_cost(scenario: &Scenario, step: usize, positions: &[Vec2]) -> Result<f64, EngineError> {
-    let t = scenario.time(step);
-    let density = scenario
-        .target
-        .truth(t)
-        .density(scenario.density_height, scenario.density_floor)
-        .map_err(|source| EngineError::Density { step, source })?;
-    let indexed: Vec<(usize, Vec2)> = positions.iter().copied().enumerate().collect();
-    coverage_cost(&indexed, &density, &scenario.arena, COST_TOLERANCE)
-        .map_err(|source| EngineError::Cost { step, source })
-}
+pub use crate::stepper::{EstimationRecord, RunTotals};
 
 /// A scenario being run in one process.
 pub struct Engine {
-    scenario: Scenario,
-    controller: Controller,
-    agents: Vec<AgentCore>,
-    config: AgentConfig,
-    world: World,
-    faults: FaultPlan,
-    step: usize,
-    /// The centralised Kalman filter run alongside consensus estimation.
-    central: Option<CentralReference>,
+    stepper: WorldStepper<Memory, Lockstep>,
 }
 
 impl Engine {
     /// Starts `scenario` with `controller` (which may differ from the file's).
     pub fn new(scenario: &Scenario, controller: Controller) -> Engine {
-        let config = scenario.agent_config(controller);
+        let link = Memory::new(scenario.agents(), scenario.agent_config(controller));
+        // In memory every output is in once the drivers are idle: no deadline needed.
+        let clock = Lockstep {
+            deadline: std::time::Duration::ZERO,
+        };
         Engine {
-            scenario: scenario.clone(),
-            controller,
-            agents: (0..scenario.agents())
-                .map(|i| AgentCore::new(i, config.clone()))
-                .collect(),
-            config,
-            faults: FaultPlan::new(&scenario.faults, scenario.agents()),
-            world: scenario.world(),
-            step: 0,
-            central: CentralReference::for_scenario(scenario),
+            stepper: WorldStepper::new(scenario, controller, link, clock),
         }
     }
 
     pub fn scenario(&self) -> &Scenario {
-        &self.scenario
+        self.stepper.scenario()
     }
 
     pub fn controller(&self) -> Controller {
-        self.controller
-    }
-
-    /// Steps taken so far.
-    pub fn steps_taken(&self) -> usize {
-        self.step
+        self.stepper.controller()
     }
 
     pub fn is_done(&self) -> bool {
-        self.step >= self.scenario.steps
+        self.stepper.is_done()
     }
 
-    /// Takes step `n` and returns what it produced.
-    pub fn step(&mut self) -> Result<StepRecord, EngineError> {
-        let n = self.step;
-        if self.is_done() {
-            return Err(EngineError::Finished(self.scenario.steps));
-        }
-        let events = self.faults.due(n);
-        for e in &events {
-            if e.action == Action::Restart {
-                self.agents[e.agent] = AgentCore::new(e.agent, self.config.clone());
-            }
-        }
-        let alive = self.faults.alive().to_vec();
-        let t = self.scenario.time(n);
-        let positions = self.world.points();
-        let cost = true_cost(&self.scenario, n, &live(&positions, &alive))?;
-        let agent_err = |source| EngineError::Agent { step: n, source };
-        let readings = readings(&self.scenario, n, &positions);
-        let central = self
-            .central
-            .as_mut()
-            .map(|c| c.update(&readings, &alive))
-            .transpose()
-            .map_err(|source| EngineError::CentralFilter { step: n, source })?;
-
-        let mut states: Vec<StateMsg> = Vec::with_capacity(self.agents.len());
-        for (i, a) in self.agents.iter_mut().enumerate() {
-            if alive[i] {
-                states.push(
-                    a.begin_step(self.world.own_pose(n, i), &readings[i])
-                        .map_err(agent_err)?,
-                );
-            }
-        }
-        let mut round: Vec<RoundMsg> = Vec::new();
-        for (i, a) in self.agents.iter_mut().enumerate() {
-            if alive[i]
-                && let Some(m) = a.receive_states(&states).map_err(agent_err)?
-            {
-                round.push(m);
-            }
-        }
-        while !round.is_empty() {
-            let mut next = Vec::with_capacity(round.len());
-            for (i, a) in self.agents.iter_mut().enumerate() {
-                if alive[i]
-                    && let Some(m) = a.receive_round(&round).map_err(agent_err)?
-                {
-                    next.push(m);
-                }
-            }
-            round = next;
-        }
-        if self.controller == Controller::TvdCentral {
-            self.solve_central(n, &alive)?;
-        }
-        let mut commands: Vec<Option<Command>> = vec![None; self.agents.len()];
-        for (i, a) in self.agents.iter_mut().enumerate() {
-            if alive[i] {
-                commands[i] = Some(a.command().map_err(agent_err)?);
-            }
-        }
-        let reports: Vec<AgentReport> = self
-            .agents
-            .iter()
-            .zip(&alive)
-            .filter(|(_, a)| **a)
-            .filter_map(|(a, _)| a.report())
-            .collect();
-        let target = self.scenario.target.truth(t).position;
-        let estimation = central.map(|c| EstimationRecord::new(target, &reports, c));
-        let record = StepRecord {
-            step: n,
-            t,
-            cost,
-            target,
-            positions,
-            reports,
-            estimation,
-            events,
-            alive,
-        };
-        self.world.apply(n, &commands);
-        self.step += 1;
-        Ok(record)
-    }
-
-    fn solve_central(&mut self, step: usize, alive: &[bool]) -> Result<(), EngineError> {
-        // The live agents, renumbered 0..m for the solve.
-        let ids: Vec<usize> = (0..self.agents.len()).filter(|&i| alive[i]).collect();
-        let ints: Vec<_> = ids
-            .iter()
-            .map(|&i| {
-                self.agents[i]
-                    .integrals()
-                    .cloned()
-                    .expect("integrated this step")
-            })
-            .collect();
-        let w: Vec<Vec2> = ids
-            .iter()
-            .zip(&ints)
-            .map(|(&i, g)| {
-                coverage_core::controller::tvd_w(self.agents[i].position(), g, self.scenario.gain)
-            })
-            .collect();
-        let u = central::solve(&w, |a, b| ints[a].block(ids[a], ids[b]))
-            .map_err(|source| EngineError::Central { step, source })?;
-        for (&i, u) in ids.iter().zip(u) {
-            self.agents[i].set_central_velocity(u);
-        }
-        Ok(())
+    /// Takes the next step and returns what it produced.
+    pub fn step(&mut self) -> Result<StepRecord, StepperError> {
+        self.stepper.step()
     }
 
     /// The state after the last step (or now), with its true cost.
-    pub fn final_state(&self) -> Result<FinalState, EngineError> {
-        let t = self.scenario.time(self.step);
-        let positions = self.world.points();
-        Ok(FinalState {
-            step: self.step,
-            t,
-            cost: true_cost(
-                &self.scenario,
-                self.step,
-                &live(&positions, self.faults.alive()),
-            )?,
-            target: self.scenario.target.truth(t).position,
-            positions,
-        })
+    pub fn final_state(&self) -> Result<FinalState, StepperError> {
+        self.stepper.final_state()
+    }
+
+    /// The full report (with the cell) of `agent`'s last step, while it is live.
+    pub fn agent_report(&self, agent: AgentId) -> Option<&AgentReport> {
+        self.stepper.link().driver(agent)?.last_report()
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use coverage_core::agent::{AgentCore, Reading, StateMsg};
     use std::path::Path;
 
     fn ideal(v: f64, steps: usize) -> Scenario {
@@ -419,14 +74,33 @@ mod tests {
         Scenario::parse(&text, Path::new("ideal.toml")).unwrap()
     }
 
-    fn run(s: &Scenario, c: Controller) -> (RunTotals, Vec<StepRecord>) {
+    /// A step's record with every live agent's full report (cell included).
+    #[derive(Debug, PartialEq)]
+    struct Rec {
+        cost: f64,
+        positions: Vec<coverage_core::geom::Vec2>,
+        reports: Vec<AgentReport>,
+        estimation: Option<EstimationRecord>,
+    }
+
+    fn run(s: &Scenario, c: Controller) -> (RunTotals, Vec<Rec>) {
         let mut e = Engine::new(s, c);
         let mut totals = RunTotals::default();
         let mut recs = Vec::new();
         while !e.is_done() {
             let r = e.step().unwrap();
             totals.add_step(r.cost, s.dt);
-            recs.push(r);
+            let reports = r
+                .reports
+                .iter()
+                .map(|(id, _)| e.agent_report(*id).unwrap().clone())
+                .collect();
+            recs.push(Rec {
+                cost: r.cost,
+                positions: r.positions,
+                reports,
+                estimation: r.estimation,
+            });
         }
         totals.finish(e.final_state().unwrap().cost);
         (totals, recs)
@@ -658,6 +332,6 @@ mod tests {
         let s = ideal(0.0, 1);
         let mut e = Engine::new(&s, Controller::Lloyd);
         e.step().unwrap();
-        assert_eq!(e.step().unwrap_err(), EngineError::Finished(1));
+        assert!(matches!(e.step().unwrap_err(), StepperError::Finished(1)));
     }
 }

@@ -2,6 +2,8 @@
 //! the robots, their sensors, the fault plan, and the in-process reference engine.
 pub mod engine;
 pub mod faults;
+pub mod membership;
 pub mod physics;
 pub mod scenario;
 pub mod sensing;
+pub mod stepper;

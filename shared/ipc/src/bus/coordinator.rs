@@ -3,6 +3,25 @@
 //! input.
 
 use super::*;
+use crate::codec::{COORDINATOR, CommandKind, ControlKind, Header, NO_RESTART};
+use coverage_link::link::LinkEvent;
+use coverage_link::proto::{StepOutput, Tick};
+
+/// A command-channel message, decoded.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Received {
+    /// An agent process is up: `(agent, incarnation, pid)`.
+    Ready {
+        agent: usize,
+        incarnation: u32,
+        pid: u32,
+    },
+    /// A step's command and digest (without its traffic report, which comes apart).
+    Output {
+        agent: usize,
+        output: Box<StepOutput>,
+    },
+}
 
 /// The coordinator's end: creates every service of the run.
 pub struct CoordinatorBus {
@@ -64,7 +83,7 @@ impl CoordinatorBus {
         self.node.id().value()
     }
 
-    pub fn header(&self, tick: u64) -> Header {
+    fn header(&self, tick: u64) -> Header {
         let seq = self.seq.get() + 1;
         self.seq.set(seq);
         Header {
@@ -76,30 +95,54 @@ impl CoordinatorBus {
         }
     }
 
-    /// Sends agent `agent` its tick.
-    pub fn send_tick(&self, agent: usize, msg: TickMsg) -> Result<(), BusError> {
-        self.ticks[agent].send(msg)
+    /// Sends agent `agent` its tick; returns its size on the wire.
+    pub fn send_tick(&self, agent: usize, tick: &Tick) -> Result<usize, BusError> {
+        let msg = TickMsg::encode(self.header(tick.step), tick, self.run.agents);
+        self.ticks[agent].send(msg)?;
+        Ok(std::mem::size_of::<TickMsg>())
     }
 
-    /// Every command message waiting that is of this run, from an agent of it, and
-    /// finite; the rest is dropped and counted in `dropped_commands`.
-    pub fn receive_commands(&self) -> Result<Vec<CommandMsg>, BusError> {
+    /// Sends agent `agent` the stop tick.
+    pub fn send_stop(&self, agent: usize) -> Result<(), BusError> {
+        self.ticks[agent].send(TickMsg::stop(self.header(u64::MAX), self.run.agents))
+    }
+
+    /// Every command message waiting that is of this run, from an agent of it, of a
+    /// known kind and finite, decoded; the rest is dropped and counted in
+    /// `dropped_commands`.
+    pub fn receive_commands(&self) -> Result<Vec<Received>, BusError> {
         let mut buf = Vec::new();
         self.commands.drain(&mut buf)?;
-        let before = buf.len();
-        buf.retain(|m| {
-            m.header.run == self.run.id()
-                && (m.header.sender as usize) < self.run.agents
-                && m.command
-                    .iter()
-                    .chain(&m.u)
-                    .chain(&m.wheels)
-                    .chain(&m.estimate)
-                    .all(|v| v.is_finite())
-        });
-        self.dropped_commands
-            .set(self.dropped_commands.get() + before - buf.len());
-        Ok(buf)
+        let mut out = Vec::with_capacity(buf.len());
+        for m in &buf {
+            let agent = m.header.sender as usize;
+            let kind = CommandKind::try_from(m.kind);
+            let ours = m.header.run == self.run.id() && agent < self.run.agents;
+            match kind {
+                Ok(CommandKind::Ready) if ours => out.push(Received::Ready {
+                    agent,
+                    incarnation: m.header.incarnation,
+                    pid: m.pid,
+                }),
+                Ok(CommandKind::Command) if ours && m.is_finite() => {
+                    let (command, report) = m.decode();
+                    out.push(Received::Output {
+                        agent,
+                        output: Box::new(StepOutput {
+                            step: m.header.tick,
+                            incarnation: m.header.incarnation,
+                            command,
+                            report,
+                            lost: Vec::new(),
+                            rejoined: Vec::new(),
+                            traffic: None,
+                        }),
+                    });
+                }
+                _ => self.dropped_commands.set(self.dropped_commands.get() + 1),
+            }
+        }
+        Ok(out)
     }
 
     /// Sleeps until a command arrives or `slice` passes; fails on SIGINT/SIGTERM.
@@ -125,13 +168,23 @@ impl CoordinatorBus {
         Ok(out)
     }
 
-    /// Every control request of this run waiting.
-    pub fn receive_control(&self) -> Result<Vec<ControlMsg>, BusError> {
+    /// Every control request of this run waiting, as link events.
+    pub fn receive_control(&self) -> Result<Vec<LinkEvent>, BusError> {
         let mut out = Vec::new();
         while let Some(s) = self.control.receive().map_err(ipc("receive control"))? {
-            if s.header.run == self.run.id() {
-                out.push(*s);
+            if s.header.run != self.run.id() {
+                continue;
             }
+            out.push(match ControlKind::try_from(s.kind) {
+                Ok(ControlKind::Kill) => LinkEvent::KillRequest {
+                    agent: u64::from(s.agent),
+                    restart_after: (s.restart_after != NO_RESTART).then_some(s.restart_after),
+                },
+                Err(_) => LinkEvent::BadRequest {
+                    agent: u64::from(s.agent),
+                    detail: format!("unknown request kind {} for agent {}", s.kind, s.agent),
+                },
+            });
         }
         Ok(out)
     }
@@ -143,6 +196,7 @@ impl CoordinatorBus {
 pub struct ControlSender {
     _node: Node<ipc::Service>,
     publisher: Pub<ControlMsg>,
+    run: u64,
 }
 
 impl ControlSender {
@@ -155,10 +209,24 @@ impl ControlSender {
         Ok(ControlSender {
             _node: node,
             publisher,
+            run: run.id(),
         })
     }
 
-    pub fn send(&self, msg: ControlMsg) -> Result<(), BusError> {
+    /// Asks the coordinator to kill `agent`, restarting it `restart_after` steps later
+    /// if given.
+    pub fn kill(&self, agent: u32, restart_after: Option<u32>) -> Result<(), BusError> {
+        let msg = ControlMsg {
+            header: Header {
+                run: self.run,
+                sender: crate::codec::COORDINATOR - 1,
+                ..Header::default()
+            },
+            kind: ControlKind::Kill as u32,
+            agent,
+            restart_after: restart_after.unwrap_or(NO_RESTART),
+            _pad: 0,
+        };
         self.publisher.send_copy(msg).map_err(ipc("send control"))?;
         Ok(())
     }

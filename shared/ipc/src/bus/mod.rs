@@ -21,10 +21,10 @@
 //!   step traffic reports (bincode bytes) on `report`, and tools ask the coordinator
 //!   for kills on `ctl`.
 //!
-//! The payload types are defined in one crate (`messages.rs`), so every process
-//! opens the same services with the same type names. `coordinator.rs` and `agent.rs`
-//! are the two ends; `filter.rs` judges peer messages; this module holds the run's
-//! identity, the service builders both ends use, and the clean-up.
+//! The payload types are defined once, in [`crate::codec`], so every process opens the
+//! same services with the same type names. `coordinator.rs` and `agent.rs` are the two
+//! ends (the agent's implements [`coverage_link::link::AgentLink`]); this module holds
+//! the run's identity, the service builders both ends use, and the clean-up.
 
 use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
@@ -35,39 +35,22 @@ use std::time::Duration;
 
 mod agent;
 mod coordinator;
-mod filter;
-mod messages;
 
-pub use agent::{AgentBus, PeerRoute, TickEvent};
-pub use coordinator::{ControlSender, CoordinatorBus, Injector};
-pub use filter::{PeerFilter, Verdict};
-pub use messages::*;
+use crate::codec::{CommandMsg, ControlMsg, PeerMsg, TickMsg};
+pub use agent::{AgentBus, AgentEndpoint, PeerRoute};
+pub use coordinator::{ControlSender, CoordinatorBus, Injector, Received};
 
 /// How long one wait sleeps before checking for termination and liveness.
 pub const WAIT_SLICE: Duration = Duration::from_millis(100);
 
-/// Why the bus failed.
-#[derive(Debug, thiserror::Error)]
-pub enum BusError {
-    #[error("iceoryx2: {0}")]
-    Ipc(String),
-    #[error("termination requested (SIGINT or SIGTERM)")]
-    Terminated,
-    #[error("the coordinator of run `{0}` is gone")]
-    CoordinatorGone(String),
-    #[error(
-        "agent {agent}: run `{run}` runs incarnation {current} of it; this is incarnation {mine}"
-    )]
-    Superseded {
-        run: String,
-        agent: u32,
-        current: u32,
-        mine: u32,
-    },
-}
+pub use coverage_link::link::LinkError as BusError;
 
-fn ipc<E: std::fmt::Debug>(what: &'static str) -> impl Fn(E) -> BusError {
-    move |e| BusError::Ipc(format!("{what}: {e:?}"))
+/// A transport failure at `what`, keeping the iceoryx2 error as its source.
+fn ipc<E: std::error::Error + Send + Sync + 'static>(what: &'static str) -> impl Fn(E) -> BusError {
+    move |e| BusError::Transport {
+        what: format!("iceoryx2: {what}"),
+        source: Box::new(e),
+    }
 }
 
 /// A run's identity on the bus.

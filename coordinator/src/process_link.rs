@@ -1,0 +1,314 @@
+//! The world's end of a run with one OS process per agent on this host: the iceoryx2
+//! coordinator bus plus the fleet of agent processes, behind [`CoordinatorLink`].
+//!
+//! Liveness: an agent's death is known from its process (the child's exit status, or,
+//! for one started by hand, its pid no longer being an agent process); one that sends
+//! nothing for a step by the deadline is reported missing and is then killed by the
+//! stepper, so it cannot come back as a zombie. `agents.json` is rewritten whenever the
+//! fleet changed, at [`CoordinatorLink::flush`].
+
+use crate::fleet::{Fleet, is_agent_process};
+use crate::output::write_json_atomically;
+use coverage_ipc::bus::{CoordinatorBus, Received};
+use coverage_ipc::codec::CommandMsg;
+use coverage_link::link::{
+    Collected, CoordinatorLink, JoinRequest, LinkError, LinkEvent, LinkStats, Start,
+};
+use coverage_link::proto::{AgentId, FromAgent, StepOutput, ToAgent};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+/// How long a started or restarted agent has to announce itself (at least; a large
+/// swarm gets 200 ms more per agent).
+const READY_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// How long stopped agents get to exit before they are killed.
+const STOP_GRACE: Duration = Duration::from_secs(2);
+
+const COMMAND_BYTES: usize = std::mem::size_of::<CommandMsg>();
+
+pub struct ProcessLink {
+    bus: CoordinatorBus,
+    fleet: Fleet,
+    out: PathBuf,
+    /// The command deadline, named when an agent misses it.
+    deadline: Duration,
+    /// "I am up" messages of agents nobody waited for (started by hand).
+    joins: Vec<JoinRequest>,
+    /// Commands of a finished step, of an old incarnation, or READYs out of place.
+    stale: usize,
+    malformed_reports: usize,
+    stale_reports: usize,
+    changed: bool,
+}
+
+impl ProcessLink {
+    pub fn new(bus: CoordinatorBus, fleet: Fleet, out: PathBuf, deadline: Duration) -> Self {
+        ProcessLink {
+            bus,
+            fleet,
+            out,
+            deadline,
+            joins: Vec::new(),
+            stale: 0,
+            malformed_reports: 0,
+            stale_reports: 0,
+            changed: true,
+        }
+    }
+
+    fn fleet_err(e: anyhow::Error) -> LinkError {
+        LinkError::Fleet(format!("{e:#}"))
+    }
+
+    /// Waits until each `(agent, incarnation)` of `wanted` has announced itself from
+    /// the process started for it, or `deadline`; returns those that did not, with why
+    /// (stopping early for one that exited).
+    fn wait_ready(
+        &mut self,
+        wanted: &[(AgentId, u32)],
+        deadline: Instant,
+        timeout: Duration,
+    ) -> Result<Vec<(AgentId, String)>, LinkError> {
+        let mut missing: Vec<(AgentId, u32)> = wanted.to_vec();
+        loop {
+            for m in self.bus.receive_commands()? {
+                match m {
+                    Received::Ready {
+                        agent,
+                        incarnation,
+                        pid,
+                    } => {
+                        let expected_pid = self.fleet.current(agent).map(|c| c.pid);
+                        let k = missing.iter().position(|&(a, inc)| {
+                            a == agent && inc == incarnation && expected_pid == Some(pid)
+                        });
+                        match k {
+                            Some(k) => {
+                                missing.swap_remove(k);
+                            }
+                            None => self.joins.push(JoinRequest {
+                                agent,
+                                incarnation,
+                                pid,
+                            }),
+                        }
+                    }
+                    Received::Output { .. } => self.stale += 1,
+                }
+            }
+            let mut failed: Vec<(AgentId, String)> = Vec::new();
+            for &(a, _) in wanted {
+                if let Some(status) = self.fleet.exit_status(a) {
+                    failed.push((a, format!("exited before it was up: {status}")));
+                }
+            }
+            missing.retain(|&(a, _)| failed.iter().all(|(f, _)| *f != a));
+            if missing.is_empty() {
+                return Ok(failed);
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                let logs = self.out.join("logs");
+                failed.extend(missing.iter().map(|&(a, _)| {
+                    (
+                        a,
+                        format!("did not start within {timeout:?}; see {}", logs.display()),
+                    )
+                }));
+                return Ok(failed);
+            }
+            self.bus.wait_commands(deadline - now)?;
+        }
+    }
+
+    /// Takes the step reports waiting and hands each valid one's detections and
+    /// traffic to the output of the same agent, step and incarnation.
+    fn attach_reports(
+        &mut self,
+        step: u64,
+        got: &mut [(AgentId, Box<StepOutput>)],
+    ) -> Result<(), LinkError> {
+        let mut reported: Vec<AgentId> = Vec::new();
+        for r in self.bus.receive_reports()? {
+            let Ok(report) = r else {
+                self.malformed_reports += 1;
+                continue;
+            };
+            let agent = report.agent as usize;
+            let slot = got.iter_mut().find(|(a, o)| {
+                *a == agent && o.incarnation == report.incarnation && report.step == step
+            });
+            match slot {
+                Some((_, out)) if !reported.contains(&agent) => {
+                    reported.push(agent);
+                    out.lost = report.lost.iter().map(|&p| p as AgentId).collect();
+                    out.rejoined = report.rejoined.iter().map(|&p| p as AgentId).collect();
+                    out.traffic = Some(report);
+                }
+                _ => self.stale_reports += 1,
+            }
+        }
+        Ok(())
+    }
+}
+
+impl CoordinatorLink for ProcessLink {
+    fn start(
+        &mut self,
+        agents: &[(AgentId, u32)],
+        step: usize,
+    ) -> Result<Vec<(AgentId, Start)>, LinkError> {
+        let mut pids = Vec::with_capacity(agents.len());
+        for &(agent, incarnation) in agents {
+            pids.push(
+                self.fleet
+                    .spawn(agent, incarnation, step)
+                    .map_err(Self::fleet_err)?,
+            );
+        }
+        self.changed = true;
+        let timeout = READY_TIMEOUT.max(Duration::from_millis(200) * agents.len() as u32);
+        let failed = self.wait_ready(agents, Instant::now() + timeout, timeout)?;
+        Ok(agents
+            .iter()
+            .zip(pids)
+            .map(|(&(agent, _), pid)| {
+                let start = match failed.iter().find(|(a, _)| *a == agent) {
+                    Some((_, why)) => Start::Failed(why.clone()),
+                    None => Start::Ready { pid },
+                };
+                (agent, start)
+            })
+            .collect())
+    }
+
+    fn kill(&mut self, agent: AgentId, step: usize) -> Result<bool, LinkError> {
+        self.changed = true;
+        Ok(self.fleet.kill(agent, step))
+    }
+
+    fn admit(&mut self, join: &JoinRequest, step: usize) -> Result<(), LinkError> {
+        self.fleet
+            .adopt(join.agent, join.incarnation, join.pid, step);
+        self.changed = true;
+        Ok(())
+    }
+
+    fn events(&mut self, alive: &[bool]) -> Result<Vec<LinkEvent>, LinkError> {
+        let mut events = self.bus.receive_control()?;
+        for j in std::mem::take(&mut self.joins) {
+            if is_agent_process(j.pid, j.agent) {
+                events.push(LinkEvent::Join(j));
+            } else {
+                events.push(LinkEvent::Refused {
+                    agent: j.agent,
+                    detail: format!("pid {} is not an `agent --id {}` process", j.pid, j.agent),
+                });
+            }
+        }
+        for (agent, &live) in alive.iter().enumerate() {
+            if live && let Some(status) = self.fleet.exit_status(agent) {
+                events.push(LinkEvent::Exited { agent, status });
+            }
+        }
+        Ok(events)
+    }
+
+    fn send(&mut self, agent: AgentId, msg: &ToAgent) -> Result<usize, LinkError> {
+        match msg {
+            ToAgent::Tick(t) => self.bus.send_tick(agent, t),
+            ToAgent::Stop => self.bus.send_stop(agent).map(|()| 0),
+            ToAgent::Central(_) => Err(LinkError::Unsupported("the centralised law's velocities")),
+        }
+    }
+
+    fn collect(
+        &mut self,
+        step: u64,
+        expected: &[(AgentId, u32)],
+        until: Instant,
+    ) -> Result<Collected, LinkError> {
+        let mut out = Collected::default();
+        let mut got: Vec<(AgentId, Box<StepOutput>)> = Vec::with_capacity(expected.len());
+        loop {
+            for m in self.bus.receive_commands()? {
+                match m {
+                    Received::Ready {
+                        agent,
+                        incarnation,
+                        pid,
+                    } => self.joins.push(JoinRequest {
+                        agent,
+                        incarnation,
+                        pid,
+                    }),
+                    Received::Output { agent, output } => {
+                        out.received.push((agent, COMMAND_BYTES));
+                        let wanted = output.step == step
+                            && expected.contains(&(agent, output.incarnation))
+                            && got.iter().all(|(a, _)| *a != agent);
+                        if wanted {
+                            got.push((agent, output));
+                        } else {
+                            out.dropped.push(agent);
+                            self.stale += 1;
+                        }
+                    }
+                }
+            }
+            let waiting: Vec<AgentId> = expected
+                .iter()
+                .map(|&(a, _)| a)
+                .filter(|a| got.iter().all(|(g, _)| g != a))
+                .collect();
+            if waiting.is_empty() {
+                break;
+            }
+            let now = Instant::now();
+            let all_exited = waiting.iter().all(|&a| self.fleet.exit_status(a).is_some());
+            if now >= until || all_exited {
+                for a in waiting {
+                    let why = match self.fleet.exit_status(a) {
+                        Some(status) => format!("process exited: {status}"),
+                        None => format!("missed the {:?} command deadline; killed", self.deadline),
+                    };
+                    out.missing.push((a, why));
+                }
+                break;
+            }
+            self.bus.wait_commands(until - now)?;
+        }
+        self.attach_reports(step, &mut got)?;
+        out.from = got
+            .into_iter()
+            .map(|(a, o)| (a, FromAgent::Output(o)))
+            .collect();
+        Ok(out)
+    }
+
+    fn flush(&mut self) -> Result<(), LinkError> {
+        if self.changed {
+            write_json_atomically(&self.out.join("agents.json"), &self.fleet.info())
+                .map_err(Self::fleet_err)?;
+            self.changed = false;
+        }
+        Ok(())
+    }
+
+    fn stats(&self) -> LinkStats {
+        LinkStats {
+            stale_commands: self.stale + self.bus.dropped_commands.get(),
+            malformed_reports: self.malformed_reports,
+            stale_reports: self.stale_reports,
+        }
+    }
+
+    fn shut_down(&mut self) -> Result<Vec<AgentId>, LinkError> {
+        for (agent, _) in self.fleet.info().iter().map(|m| (m.id, ())) {
+            let _ = self.bus.send_stop(agent);
+        }
+        let _ = write_json_atomically(&self.out.join("agents.json"), &self.fleet.info());
+        Ok(self.fleet.shut_down(STOP_GRACE))
+    }
+}

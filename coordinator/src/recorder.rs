@@ -1,0 +1,104 @@
+//! A run's files from its step records, the same for `simulate` and `run`: the
+//! per-step CSVs, the events, the traffic (for a run over a transport), the running
+//! totals. Written as the run goes, so a crash keeps every completed step.
+
+use crate::events::{EventLog, EventRow};
+use crate::output::{AgentRow, RunWriter};
+use crate::traffic_log::TrafficLog;
+use anyhow::Result;
+use coverage_link::link::LinkStats;
+use coverage_sim::engine::RunTotals;
+use coverage_sim::stepper::{FinalState, StepRecord};
+use std::path::Path;
+
+pub struct Recorder {
+    pub writer: RunWriter,
+    pub events: EventLog,
+    pub traffic: Option<TrafficLog>,
+    pub totals: RunTotals,
+    dt: f64,
+    /// Print membership changes on stderr as they happen.
+    announce: bool,
+}
+
+impl Recorder {
+    /// Opens the run's files in `out`; `traffic.csv` only `with_traffic`.
+    pub fn create(out: &Path, dt: f64, with_traffic: bool, announce: bool) -> Result<Recorder> {
+        Ok(Recorder {
+            writer: RunWriter::create(out)?,
+            events: EventLog::create(out)?,
+            traffic: with_traffic.then(|| TrafficLog::create(out)).transpose()?,
+            totals: RunTotals::default(),
+            dt,
+            announce,
+        })
+    }
+
+    /// One step: its events, its traffic, its rows.
+    pub fn record(&mut self, r: &StepRecord) -> Result<()> {
+        for e in &r.events {
+            if self.announce
+                && (e.kind.is_membership()
+                    || e.kind == coverage_sim::membership::EventKind::Refused)
+            {
+                let detail = if e.detail.is_empty() {
+                    String::new()
+                } else {
+                    format!(" ({})", e.detail)
+                };
+                eprintln!(
+                    "step {}: agent {} {}{detail}",
+                    e.step,
+                    e.agent,
+                    e.kind.name()
+                );
+            }
+            self.events.record(EventRow::of(e, self.dt))?;
+        }
+        if let Some(t) = &mut self.traffic {
+            for &(i, bytes) in &r.world_traffic.ticks {
+                t.tick_sent(i, bytes);
+            }
+            for &(j, bytes) in &r.world_traffic.commands {
+                t.command_received(j, bytes);
+            }
+            for &j in &r.world_traffic.dropped {
+                t.command_dropped(j);
+            }
+            for st in &r.traffic {
+                t.report(st)?;
+            }
+            t.end_step(r.step)?;
+        }
+        let rows: Vec<AgentRow> = r
+            .reports
+            .iter()
+            .map(|(id, rep)| AgentRow::of(*id, rep, r.target))
+            .collect();
+        let positions: Vec<_> = r.positions.iter().copied().enumerate().collect();
+        self.writer
+            .write_step(r.step, r.t, r.cost, r.target, &positions, &rows)?;
+        if let Some(e) = &r.estimation {
+            self.writer.write_estimation(r.step, r.t, e)?;
+        }
+        self.totals.add_step(r.cost, self.dt);
+        Ok(())
+    }
+
+    /// The final state's rows (no control was computed there).
+    pub fn write_final(&mut self, f: &FinalState) -> Result<()> {
+        let positions: Vec<_> = f.positions.iter().copied().enumerate().collect();
+        self.writer
+            .write_final(f.step, f.t, f.cost, f.target, &positions)
+    }
+
+    /// `traffic.json` with the link's drop counts, when the run counts traffic.
+    pub fn finish_traffic(&mut self, stats: LinkStats) -> Result<()> {
+        if let Some(t) = &mut self.traffic {
+            t.totals.malformed_reports = stats.malformed_reports as u64;
+            t.totals.stale_reports = stats.stale_reports as u64;
+            t.write_json()?;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,278 @@
+//! The link contract: what a transport does for each end of a run, over domain types.
+//! The agent-side driver ([`crate::driver`]) and the world-side stepper
+//! (`coverage_sim::stepper`) are written once against these traits; a transport is one
+//! implementation of each (in memory: [`crate::memory`]; iceoryx2: `coverage_ipc`).
+//!
+//! Liveness is part of the contract: a waiting end never guesses a peer's death from
+//! silence. The agent's link answers a wait for peers with [`Inbound::Gone`] when it
+//! knows an awaited peer will not send in this phase; the world's link reports exits
+//! and missing outputs with a reason. A link that cannot observe death directly (today's
+//! iceoryx2 link) concludes it after its round timeout, and says so in that reason.
+//!
+//! Links compose: [`Filtered`] wraps any agent link with a receive-side filter that
+//! may lose messages (network faults are applied at the receiving end, so the receiver
+//! knows the message is lost and does not wait for it).
+
+use crate::proto::{AgentId, FromAgent, PeerMessage, ToAgent};
+use crate::traffic::{DropReason, Kind};
+use std::time::Instant;
+
+/// Why a link failed.
+#[derive(Debug, thiserror::Error)]
+pub enum LinkError {
+    /// SIGINT or SIGTERM arrived while waiting.
+    #[error("termination requested (SIGINT or SIGTERM)")]
+    Terminated,
+    /// The world side of the run is gone (its process died without a word).
+    #[error("the coordinator of run `{0}` is gone")]
+    CoordinatorGone(String),
+    /// The transport failed; `what` says at which operation.
+    #[error("{what}")]
+    Transport {
+        what: String,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+    /// The transport cannot carry this message.
+    #[error("this transport does not carry {0}")]
+    Unsupported(&'static str),
+    /// Starting or stopping an agent failed.
+    #[error("{0}")]
+    Fleet(String),
+    /// An agent run inside the link (in memory) failed.
+    #[error("agent {agent}: {source}")]
+    Agent {
+        agent: AgentId,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+}
+
+impl LinkError {
+    /// A transport failure at `what`, keeping its source.
+    pub fn transport<E: std::error::Error + Send + Sync + 'static>(
+        what: impl Into<String>,
+    ) -> impl FnOnce(E) -> LinkError {
+        let what = what.into();
+        move |e| LinkError::Transport {
+            what,
+            source: Box::new(e),
+        }
+    }
+}
+
+/// What an agent is waiting for, so its link reads the right source.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Wait<'a> {
+    /// The next tick (between steps).
+    Tick,
+    /// Peer messages of phase `phase` (0: states, `1 + r`: round `r`) of `step` from
+    /// the agents of `expected`.
+    Peers {
+        step: u64,
+        phase: u32,
+        expected: &'a [AgentId],
+    },
+    /// The world's answer within a step (the centralised law's velocity).
+    World,
+}
+
+/// What an agent's link hands it.
+// Peer messages are the hot path and are moved, not stored: boxing would cost an
+// allocation per message for nothing.
+#[allow(clippy::large_enum_variant)]
+#[derive(Debug, Clone, PartialEq)]
+pub enum Inbound {
+    /// From the world, with its size on the wire.
+    World(ToAgent, usize),
+    /// From a peer, with its size on the wire.
+    Peer(PeerMessage, usize),
+    /// A message the transport could not take (another run, undecodable, unknown
+    /// kind): counted as received and dropped, never used.
+    Rejected {
+        from: u32,
+        kind: Kind,
+        reason: DropReason,
+        bytes: usize,
+    },
+    /// These awaited peers will not send in the phase waited for.
+    Gone(Vec<AgentId>),
+    /// A message from `from` was lost on the way by a fault the receiver knows of.
+    Lost { from: AgentId, kind: Kind },
+}
+
+/// An agent's end of a run.
+pub trait AgentLink {
+    /// Sends `msg` to each agent of `to`.
+    fn send_peers(&mut self, to: &[AgentId], msg: &PeerMessage) -> Result<(), LinkError>;
+    /// Sends `msg` to the world.
+    fn send_world(&mut self, msg: &FromAgent) -> Result<(), LinkError>;
+    /// The next inbound event for `wait`. A blocking link sleeps until there is one; a
+    /// link that does not block (in memory) returns `None` when there is none yet.
+    fn recv(&mut self, wait: Wait<'_>) -> Result<Option<Inbound>, LinkError>;
+    /// Bytes one message of `kind` takes on this link (0 when nothing is encoded).
+    fn wire_size(&self, kind: Kind) -> usize;
+}
+
+/// How an agent joined or left, as the world's link reports it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum LinkEvent {
+    /// A tool asked to kill `agent` (raw, unchecked), restarting it `restart_after`
+    /// steps later if given.
+    KillRequest {
+        agent: u64,
+        restart_after: Option<u32>,
+    },
+    /// A tool sent a request the link does not know.
+    BadRequest { agent: u64, detail: String },
+    /// An agent started from outside asks to join as `incarnation`.
+    Join(JoinRequest),
+    /// One that cannot be admitted at all (not an agent process of this run).
+    Refused { agent: AgentId, detail: String },
+    /// The agent's process is gone (`status` says how).
+    Exited { agent: AgentId, status: String },
+}
+
+/// An agent started from outside that asks to join.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct JoinRequest {
+    pub agent: AgentId,
+    pub incarnation: u32,
+    pub pid: u32,
+}
+
+/// The outcome of starting an agent.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Start {
+    /// It runs and takes ticks; `pid` is its process (0 in memory).
+    Ready { pid: u32 },
+    /// It did not come up; why.
+    Failed(String),
+}
+
+/// What a collection gathered: the messages of the awaited agents for the step, the
+/// agents that will not send (with why), and what the world's end took off its queue
+/// (for its traffic counts).
+#[derive(Debug, Default)]
+pub struct Collected {
+    pub from: Vec<(AgentId, FromAgent)>,
+    pub missing: Vec<(AgentId, String)>,
+    /// Every command taken, by sender, with its size on the wire.
+    pub received: Vec<(AgentId, usize)>,
+    /// Commands taken but not used (a finished step, an old incarnation, a repeat).
+    pub dropped: Vec<AgentId>,
+}
+
+/// What a world link dropped, for the summary.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct LinkStats {
+    /// Commands that were not for the step collected or not from a current member.
+    pub stale_commands: usize,
+    /// Step reports that could not be decoded.
+    pub malformed_reports: usize,
+    /// Step reports refused (dead agent, old incarnation, other step, repeat).
+    pub stale_reports: usize,
+}
+
+/// The world's end of a run.
+pub trait CoordinatorLink {
+    /// Starts each `(agent, incarnation)` of `agents` at `step`, all at once, and waits
+    /// until each takes ticks or has failed; the outcomes in the same order.
+    fn start(
+        &mut self,
+        agents: &[(AgentId, u32)],
+        step: usize,
+    ) -> Result<Vec<(AgentId, Start)>, LinkError>;
+    /// Stops `agent` at `step`; whether it was still running.
+    fn kill(&mut self, agent: AgentId, step: usize) -> Result<bool, LinkError>;
+    /// Admits an agent that asked to join.
+    fn admit(&mut self, join: &JoinRequest, step: usize) -> Result<(), LinkError>;
+    /// What happened since the last call that the world did not ask for.
+    fn events(&mut self, alive: &[bool]) -> Result<Vec<LinkEvent>, LinkError>;
+    /// Sends `msg` to `agent`; returns its size on the wire.
+    fn send(&mut self, agent: AgentId, msg: &ToAgent) -> Result<usize, LinkError>;
+    /// Collects what the agents of `expected` (id, incarnation) send for `step` until
+    /// each has sent, or is known gone, or `until` passes.
+    fn collect(
+        &mut self,
+        step: u64,
+        expected: &[(AgentId, u32)],
+        until: Instant,
+    ) -> Result<Collected, LinkError>;
+    /// Persists who is a member now, if the link keeps such a record.
+    fn flush(&mut self) -> Result<(), LinkError> {
+        Ok(())
+    }
+    /// What the link dropped so far.
+    fn stats(&self) -> LinkStats {
+        LinkStats::default()
+    }
+    /// Stops every agent; returns those that had to be killed.
+    fn shut_down(&mut self) -> Result<Vec<AgentId>, LinkError>;
+}
+
+/// Whether a peer message reaches its receiver: decided at the receiving end.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Delivery {
+    Deliver,
+    /// Lost on the way: the receiver learns it was lost (and does not wait for it).
+    Lose,
+}
+
+/// A receive-side filter over peer messages (network faults).
+pub trait ReceiveFilter {
+    fn judge(&mut self, receiver: AgentId, msg: &PeerMessage) -> Delivery;
+}
+
+/// Any agent link with a [`ReceiveFilter`] applied to what it receives from peers.
+pub struct Filtered<L, F> {
+    pub inner: L,
+    pub filter: F,
+    pub receiver: AgentId,
+}
+
+impl<L: AgentLink, F: ReceiveFilter> AgentLink for Filtered<L, F> {
+    fn send_peers(&mut self, to: &[AgentId], msg: &PeerMessage) -> Result<(), LinkError> {
+        self.inner.send_peers(to, msg)
+    }
+
+    fn send_world(&mut self, msg: &FromAgent) -> Result<(), LinkError> {
+        self.inner.send_world(msg)
+    }
+
+    fn recv(&mut self, wait: Wait<'_>) -> Result<Option<Inbound>, LinkError> {
+        Ok(match self.inner.recv(wait)? {
+            Some(Inbound::Peer(m, bytes)) => match self.filter.judge(self.receiver, &m) {
+                Delivery::Deliver => Some(Inbound::Peer(m, bytes)),
+                Delivery::Lose => Some(Inbound::Lost {
+                    from: m.sender(),
+                    kind: m.kind(),
+                }),
+            },
+            other => other,
+        })
+    }
+
+    fn wire_size(&self, kind: Kind) -> usize {
+        self.inner.wire_size(kind)
+    }
+}
+
+/// When the world stops collecting a step: the stepper takes one, so lockstep and
+/// (later) the wall clock are two clocks, not two steppers.
+pub trait Clock {
+    /// The instant by which every awaited agent's output for `step` must be in.
+    fn until(&mut self, step: usize) -> Instant;
+}
+
+/// Lockstep: every step waits for every live agent, up to `deadline` after the ticks.
+#[derive(Debug, Clone, Copy)]
+pub struct Lockstep {
+    pub deadline: std::time::Duration,
+}
+
+impl Clock for Lockstep {
+    fn until(&mut self, _step: usize) -> Instant {
+        Instant::now() + self.deadline
+    }
+}

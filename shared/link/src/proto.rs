@@ -1,0 +1,173 @@
+//! What crosses the seam between the world and the agents, and between agents, as
+//! domain values: no wire layout, no transport. A transport's codec maps these to its
+//! bytes and back; the in-memory link passes them as they are.
+//!
+//! Contract: every message names its step and its sender's incarnation; agent ids are
+//! `0..agents`; [`COORDINATOR`] stands for the world side in traffic counts.
+
+use coverage_core::agent::{AgentReport, Command, OwnPose, Reading, RoundMsg, StateMsg};
+use coverage_core::barrier::Safety;
+use coverage_core::geom::Vec2;
+use coverage_core::integrals::CellIntegrals;
+
+/// An agent's id in a run: `0..agents`.
+pub type AgentId = usize;
+
+/// The peer id that stands for the coordinator in traffic counts.
+pub const COORDINATOR: u32 = crate::traffic::COORDINATOR_PEER;
+
+/// World to one agent, at the start of a step: its own pose and reading, and whom it is
+/// linked to (alive and, with a communication radius, within it by the positions
+/// handed out): whom it sends to and waits for.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Tick {
+    pub step: u64,
+    pub t: f64,
+    pub pose: OwnPose,
+    pub reading: Reading,
+    /// Linked agents, ascending, without the recipient.
+    pub linked: Vec<AgentId>,
+    /// The incarnation the world expects of the recipient, and its process id (0: any):
+    /// any other process acting as this agent is not part of the run.
+    pub incarnation: u32,
+    pub pid: u32,
+}
+
+/// What the world tells an agent.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ToAgent {
+    Tick(Box<Tick>),
+    /// The centralised reference law's velocity (only under `tvd-central`, in process).
+    Central(Vec2),
+    /// The run is over: exit.
+    Stop,
+}
+
+/// Agent to agent, within one step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PeerMessage {
+    pub step: u64,
+    pub incarnation: u32,
+    pub body: PeerBody,
+}
+
+/// The two kinds of peer message.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PeerBody {
+    /// "Here I am" (and the consensus filter's information).
+    State(StateMsg),
+    /// A TVD-Dk round value.
+    Round(RoundMsg),
+}
+
+impl PeerMessage {
+    pub fn sender(&self) -> AgentId {
+        match &self.body {
+            PeerBody::State(s) => s.sender,
+            PeerBody::Round(r) => r.sender,
+        }
+    }
+
+    /// The traffic kind it is counted as.
+    pub fn kind(&self) -> crate::traffic::Kind {
+        match self.body {
+            PeerBody::State(_) => crate::traffic::Kind::State,
+            PeerBody::Round(_) => crate::traffic::Kind::Round,
+        }
+    }
+}
+
+/// What the barrier certificates did to a command.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum BarrierOutcome {
+    /// Off, or the command was already safe.
+    #[default]
+    Unchanged,
+    /// The command was changed to the nearest safe one.
+    Filtered,
+    /// The constraints conflicted: the robot stops.
+    Fallback,
+}
+
+/// What one agent computed in one step, as the logs need it: a flat, copyable digest
+/// of [`AgentReport`] (the cell's polygon stays with the agent).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepReport {
+    pub mass: f64,
+    pub centroid: Vec2,
+    pub cost: f64,
+    pub mass_rate: f64,
+    pub centroid_rate: Vec2,
+    /// The law's velocity before normalisation.
+    pub u: Vec2,
+    /// The command's velocity (after the barrier certificates).
+    pub command: Vec2,
+    /// Voronoi neighbours of its cell.
+    pub neighbours: usize,
+    /// Agents whose state it used.
+    pub heard: usize,
+    pub cell_certain: bool,
+    /// The larger of the area and edge quadrature error estimates.
+    pub quadrature_error: f64,
+    pub barrier: BarrierOutcome,
+    /// The consensus filter's position estimate, if it runs one.
+    pub estimate: Option<Vec2>,
+}
+
+impl StepReport {
+    /// The digest of `r`: the one mapping from an agent's report to what is logged.
+    pub fn of(r: &AgentReport) -> StepReport {
+        let i = &r.integrals;
+        StepReport {
+            mass: i.mass,
+            centroid: i.centroid,
+            cost: i.cost,
+            mass_rate: i.mass_rate,
+            centroid_rate: i.centroid_rate,
+            u: r.u,
+            command: r.command,
+            neighbours: r.cell.neighbours().len(),
+            heard: r.heard,
+            cell_certain: r.cell_certain,
+            quadrature_error: i.area_error.max(i.edge_error),
+            barrier: match r.safety {
+                Some(Safety::Filtered(_)) => BarrierOutcome::Filtered,
+                Some(Safety::Fallback) => BarrierOutcome::Fallback,
+                _ => BarrierOutcome::Unchanged,
+            },
+            estimate: r.estimate.map(|e| e.position()),
+        }
+    }
+}
+
+/// What an agent hands the world at the end of its step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepOutput {
+    pub step: u64,
+    pub incarnation: u32,
+    pub command: Command,
+    pub report: StepReport,
+    /// Peers it presumed dead this step, and presumed-dead peers it heard again.
+    pub lost: Vec<AgentId>,
+    pub rejoined: Vec<AgentId>,
+    /// What it sent, received and dropped this step (`None` when the transport lost
+    /// the report but not the command).
+    pub traffic: Option<crate::traffic::StepTraffic>,
+}
+
+/// Under `tvd-central` only: an agent's `w_i` and integrals, for the world side to
+/// solve the centralised law.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CentralRequest {
+    pub step: u64,
+    pub position: Vec2,
+    pub w: Vec2,
+    pub integrals: CellIntegrals,
+}
+
+/// What an agent tells the world.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FromAgent {
+    Output(Box<StepOutput>),
+    Central(Box<CentralRequest>),
+}

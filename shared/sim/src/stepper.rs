@@ -1,0 +1,500 @@
+//! The world-side stepper, written once for every transport: faults and membership,
+//! the true cost, the ticks, the collection of every live agent's output, and the
+//! physics, over any [`CoordinatorLink`] and on any [`Clock`].
+//!
+//! Contract: step `n` is (1) membership ([`Membership::start_step`]), (2) the true cost
+//! `H(p_n, t_n)` over the live agents with the true density, (3) each live agent's tick
+//! (its own pose and reading, and the live agents within the communication radius by
+//! the poses handed out), (4) under `tvd-central` only, the centralised law solved from
+//! the agents' requests, (5) the outputs collected until the clock says stop, an agent
+//! that sent nothing declared dead, (6) physics to `p_{n+1}`. A killed agent's robot
+//! stops where it is; the centralised filter fuses only live agents' readings.
+
+use crate::faults::FaultPlan;
+use crate::membership::{Event, EventKind, Membership, MembershipError};
+use crate::physics::World;
+use crate::scenario::Scenario;
+use coverage_core::agent::{Command, Estimation, Reading};
+use coverage_core::cell::CellError;
+use coverage_core::central::{self, CentralError};
+use coverage_core::controller::Controller;
+use coverage_core::cost::coverage_cost;
+use coverage_core::density::DensityError;
+use coverage_core::geom::Vec2;
+use coverage_core::kcf::{CentralKf, FilterError};
+use coverage_core::quadrature::Tolerance;
+use coverage_link::link::{Clock, CoordinatorLink, LinkError};
+use coverage_link::proto::{AgentId, FromAgent, StepReport, Tick, ToAgent};
+use coverage_link::traffic::StepTraffic;
+
+/// Why a run stops early.
+#[derive(Debug, thiserror::Error)]
+pub enum StepperError {
+    #[error("step {step}: {source}")]
+    Link { step: usize, source: LinkError },
+    #[error(transparent)]
+    Membership(#[from] MembershipError),
+    #[error("step {step}: cost: {source}")]
+    Cost { step: usize, source: CellError },
+    #[error("step {step}: true density: {source}")]
+    Density { step: usize, source: DensityError },
+    #[error("step {step}: central law: {source}")]
+    Central { step: usize, source: CentralError },
+    #[error("step {step}: centralised Kalman filter: {source}")]
+    CentralFilter { step: usize, source: FilterError },
+    #[error("step {step}: agent {agent} sent no central request")]
+    NoCentralRequest { step: usize, agent: AgentId },
+    #[error("the run has already taken all {0} steps")]
+    Finished(usize),
+}
+
+impl StepperError {
+    /// Whether the run was stopped by SIGINT/SIGTERM rather than failing.
+    pub fn is_termination(&self) -> bool {
+        matches!(
+            self,
+            StepperError::Link {
+                source: LinkError::Terminated,
+                ..
+            } | StepperError::Membership(MembershipError::Link(LinkError::Terminated))
+        )
+    }
+}
+
+/// What the world side sent and took in one step, for its traffic counts.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct WorldTraffic {
+    /// Ticks sent, by recipient, with their size on the wire.
+    pub ticks: Vec<(AgentId, usize)>,
+    /// Commands taken, by sender, with their size.
+    pub commands: Vec<(AgentId, usize)>,
+    /// Commands taken but not used.
+    pub dropped: Vec<AgentId>,
+}
+
+/// What one step produced.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepRecord {
+    pub step: usize,
+    pub t: f64,
+    /// `H(p_n, t_n)` with the true density, over the live agents.
+    pub cost: f64,
+    pub target: Vec2,
+    /// `p_n`, by agent id (true coverage points).
+    pub positions: Vec<Vec2>,
+    /// What each agent that answered computed, in id order.
+    pub reports: Vec<(AgentId, StepReport)>,
+    /// Estimation errors, when the agents run the consensus filter.
+    pub estimation: Option<EstimationRecord>,
+    /// Membership changes and detections, in the order they happened.
+    pub events: Vec<Event>,
+    /// The agents' step traffic reports, in id order.
+    pub traffic: Vec<StepTraffic>,
+    pub world_traffic: WorldTraffic,
+    /// Who took part in this step.
+    pub alive: Vec<bool>,
+}
+
+/// The positions of the live agents, in id order.
+pub fn live(positions: &[Vec2], alive: &[bool]) -> Vec<Vec2> {
+    positions
+        .iter()
+        .zip(alive)
+        .filter(|(_, a)| **a)
+        .map(|(p, _)| *p)
+        .collect()
+}
+
+/// How well the agents know where the target is, one step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EstimationRecord {
+    /// `|estimate_i - truth|` per agent.
+    pub errors: Vec<f64>,
+    /// The largest distance between two agents' estimates.
+    pub disagreement: f64,
+    /// The centralised filter's error.
+    pub central_error: f64,
+}
+
+impl EstimationRecord {
+    /// From the agents' position estimates and the centralised filter's.
+    pub fn from_estimates(target: Vec2, est: &[Vec2], central: Vec2) -> Self {
+        let mut disagreement: f64 = 0.0;
+        for (k, a) in est.iter().enumerate() {
+            for b in &est[k + 1..] {
+                disagreement = disagreement.max((a - b).norm());
+            }
+        }
+        EstimationRecord {
+            errors: est.iter().map(|e| (e - target).norm()).collect(),
+            disagreement,
+            central_error: (central - target).norm(),
+        }
+    }
+
+    pub fn mean_error(&self) -> f64 {
+        self.errors.iter().sum::<f64>() / self.errors.len().max(1) as f64
+    }
+}
+
+/// The centralised Kalman filter fed every agent's measurement, the reference the
+/// consensus filter is judged against; the physics side runs it (it sees every
+/// reading), never an agent.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CentralReference {
+    kf: CentralKf,
+    model: coverage_core::kcf::CvModel,
+}
+
+impl CentralReference {
+    /// `Some` when the scenario's agents run the consensus filter.
+    pub fn for_scenario(scenario: &Scenario) -> Option<Self> {
+        match &scenario.estimation {
+            Estimation::Consensus(c) => Some(CentralReference {
+                kf: CentralKf::new(c.prior_mean, c.prior_cov),
+                model: c.model,
+            }),
+            Estimation::Told => None,
+        }
+    }
+
+    /// Fuses this step's measurements of the live agents; returns the position
+    /// estimate.
+    pub fn update(&mut self, readings: &[Reading], alive: &[bool]) -> Result<Vec2, FilterError> {
+        let all: Vec<_> = readings
+            .iter()
+            .zip(alive)
+            .filter(|(_, a)| **a)
+            .filter_map(|(r, _)| match r {
+                Reading::Sensor(m) => *m,
+                Reading::Told(_) => None,
+            })
+            .collect();
+        Ok(self.kf.update(&all, &self.model)?.position())
+    }
+}
+
+/// What each agent is handed at step `n`: the told belief, or its own sensor's
+/// measurement of the true target from its position.
+pub fn readings(scenario: &Scenario, n: usize, positions: &[Vec2]) -> Vec<Reading> {
+    let t = scenario.time(n);
+    match (&scenario.estimation, &scenario.sensing) {
+        (Estimation::Consensus(_), Some(sensor)) => {
+            let target = scenario.target.truth(t).position;
+            positions
+                .iter()
+                .enumerate()
+                .map(|(i, &p)| Reading::Sensor(sensor.measure(n, i, p, target)))
+                .collect()
+        }
+        _ => {
+            let told = scenario.target.told(t, &scenario.told);
+            positions.iter().map(|_| Reading::Told(told)).collect()
+        }
+    }
+}
+
+/// The state after the last step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FinalState {
+    pub step: usize,
+    pub t: f64,
+    pub cost: f64,
+    pub target: Vec2,
+    pub positions: Vec<Vec2>,
+}
+
+/// Running totals every run reports: `H_tot = sum_{n < steps} H_n dt`, `H_final`.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RunTotals {
+    pub h_tot: f64,
+    pub h_final: f64,
+    pub h_min: f64,
+    pub steps: usize,
+}
+
+impl RunTotals {
+    pub fn add_step(&mut self, cost: f64, dt: f64) {
+        self.h_min = if self.steps == 0 {
+            cost
+        } else {
+            self.h_min.min(cost)
+        };
+        self.h_tot += cost * dt;
+        self.steps += 1;
+    }
+
+    pub fn finish(&mut self, final_cost: f64) {
+        self.h_final = final_cost;
+        self.h_min = self.h_min.min(final_cost);
+    }
+}
+
+/// Accuracy of the logged cost; the same for every run so runs compare.
+pub const COST_TOLERANCE: Tolerance = Tolerance {
+    rtol: coverage_core::quadrature::DEFAULT_RTOL,
+    max_regions: coverage_core::quadrature::DEFAULT_MAX_REGIONS,
+};
+
+/// True cost of `positions` at step `step` of `scenario`.
+pub fn true_cost(
+    scenario: &Scenario,
+    step: usize,
+    positions: &[Vec2],
+) -> Result<f64, StepperError> {
+    let t = scenario.time(step);
+    let density = scenario
+        .target
+        .truth(t)
+        .density(scenario.density_height, scenario.density_floor)
+        .map_err(|source| StepperError::Density { step, source })?;
+    let indexed: Vec<(usize, Vec2)> = positions.iter().copied().enumerate().collect();
+    coverage_cost(&indexed, &density, &scenario.arena, COST_TOLERANCE)
+        .map_err(|source| StepperError::Cost { step, source })
+}
+
+/// A run's world side over `link`, on `clock`.
+pub struct WorldStepper<L, C> {
+    scenario: Scenario,
+    controller: Controller,
+    link: L,
+    clock: C,
+    world: World,
+    members: Membership,
+    central: Option<CentralReference>,
+    step: usize,
+    started: bool,
+}
+
+impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
+    /// The world side of `scenario` under `controller` (which may differ from the
+    /// file's); no agent is started before the first [`step`](Self::step) or
+    /// [`start`](Self::start).
+    pub fn new(scenario: &Scenario, controller: Controller, link: L, clock: C) -> Self {
+        WorldStepper {
+            scenario: scenario.clone(),
+            controller,
+            link,
+            clock,
+            world: scenario.world(),
+            members: Membership::new(FaultPlan::new(&scenario.faults, scenario.agents())),
+            central: CentralReference::for_scenario(scenario),
+            step: 0,
+            started: false,
+        }
+    }
+
+    pub fn scenario(&self) -> &Scenario {
+        &self.scenario
+    }
+
+    pub fn controller(&self) -> Controller {
+        self.controller
+    }
+
+    pub fn link(&self) -> &L {
+        &self.link
+    }
+
+    pub fn link_mut(&mut self) -> &mut L {
+        &mut self.link
+    }
+
+    /// Steps completed.
+    pub fn steps_done(&self) -> usize {
+        self.step
+    }
+
+    pub fn is_done(&self) -> bool {
+        self.step >= self.scenario.steps
+    }
+
+    /// Starts every agent (done by the first step if not called).
+    pub fn start(&mut self) -> Result<(), StepperError> {
+        if !self.started {
+            self.members.start_all(&mut self.link)?;
+            self.started = true;
+        }
+        Ok(())
+    }
+
+    /// Takes the next step and returns what it produced.
+    pub fn step(&mut self) -> Result<StepRecord, StepperError> {
+        let n = self.step;
+        if self.is_done() {
+            return Err(StepperError::Finished(self.scenario.steps));
+        }
+        self.start()?;
+        let link_err = |source| StepperError::Link { step: n, source };
+        self.members.start_step(&mut self.link, n)?;
+        let alive = self.members.alive().to_vec();
+        let t = self.scenario.time(n);
+        let positions = self.world.points();
+        let cost = true_cost(&self.scenario, n, &live(&positions, &alive))?;
+        let readings = readings(&self.scenario, n, &positions);
+        let central = self
+            .central
+            .as_mut()
+            .map(|c| c.update(&readings, &alive))
+            .transpose()
+            .map_err(|source| StepperError::CentralFilter { step: n, source })?;
+        let mut world_traffic = WorldTraffic::default();
+        for (i, reading) in readings.into_iter().enumerate() {
+            if alive[i] {
+                let tick = self.tick(n, t, i, reading, &alive);
+                let bytes = self
+                    .link
+                    .send(i, &ToAgent::Tick(Box::new(tick)))
+                    .map_err(link_err)?;
+                world_traffic.ticks.push((i, bytes));
+            }
+        }
+        let expected: Vec<(AgentId, u32)> = (0..alive.len())
+            .filter(|&i| alive[i])
+            .map(|i| (i, self.members.incarnation(i)))
+            .collect();
+        if self.controller == Controller::TvdCentral {
+            self.solve_central(n, &expected)?;
+        }
+        let until = self.clock.until(n);
+        let mut collected = self
+            .link
+            .collect(n as u64, &expected, until)
+            .map_err(link_err)?;
+        world_traffic.commands = std::mem::take(&mut collected.received);
+        world_traffic.dropped = std::mem::take(&mut collected.dropped);
+        collected.from.sort_by_key(|(id, _)| *id);
+        let mut reports = Vec::with_capacity(collected.from.len());
+        let mut traffic = Vec::new();
+        let mut commands: Vec<Option<Command>> = vec![None; alive.len()];
+        for (id, msg) in collected.from {
+            let FromAgent::Output(out) = msg else {
+                continue;
+            };
+            for &p in &out.lost {
+                self.members
+                    .event(n, EventKind::Lost, id, Some(p), None, String::new());
+            }
+            for &p in &out.rejoined {
+                self.members
+                    .event(n, EventKind::Rejoined, id, Some(p), None, String::new());
+            }
+            traffic.extend(out.traffic);
+            commands[id] = Some(out.command);
+            reports.push((id, out.report));
+        }
+        collected.missing.sort_by_key(|(id, _)| *id);
+        for (id, why) in collected.missing {
+            if self.members.alive()[id] {
+                self.members.declare_dead(&mut self.link, n, id, why)?;
+            }
+        }
+        self.link.flush().map_err(link_err)?;
+        let target = self.scenario.target.truth(t).position;
+        let estimation = central.map(|c| {
+            let estimates: Vec<Vec2> = reports.iter().filter_map(|(_, r)| r.estimate).collect();
+            EstimationRecord::from_estimates(target, &estimates, c)
+        });
+        let record = StepRecord {
+            step: n,
+            t,
+            cost,
+            target,
+            positions,
+            reports,
+            estimation,
+            events: self.members.take_events(),
+            traffic,
+            world_traffic,
+            alive,
+        };
+        self.world.apply(n, &commands);
+        self.step += 1;
+        Ok(record)
+    }
+
+    /// Agent `i`'s tick: its own pose and reading, and whom it is linked to (the live
+    /// agents within the radius by the poses handed out: the radio; the agents apply
+    /// the same test to what they hear).
+    fn tick(&self, n: usize, t: f64, i: AgentId, reading: Reading, alive: &[bool]) -> Tick {
+        let own = |j| self.world.own_pose(n, j);
+        let me = own(i);
+        let linked = (0..alive.len())
+            .filter(|&j| j != i && alive[j])
+            .filter(|&j| {
+                self.scenario
+                    .comm_radius
+                    .is_none_or(|r| (own(j).point - me.point).norm() <= r)
+            })
+            .collect();
+        Tick {
+            step: n as u64,
+            t,
+            pose: me,
+            reading,
+            linked,
+            incarnation: self.members.incarnation(i),
+            pid: self.members.pid(i),
+        }
+    }
+
+    /// The centralised reference law: every live agent's request, solved at once, each
+    /// agent sent its velocity.
+    fn solve_central(
+        &mut self,
+        step: usize,
+        expected: &[(AgentId, u32)],
+    ) -> Result<(), StepperError> {
+        let link_err = |source| StepperError::Link { step, source };
+        let until = self.clock.until(step);
+        let got = self
+            .link
+            .collect(step as u64, expected, until)
+            .map_err(link_err)?;
+        let mut requests = Vec::with_capacity(expected.len());
+        for &(id, _) in expected {
+            let request = got.from.iter().find_map(|(a, m)| match m {
+                FromAgent::Central(c) if *a == id => Some(c),
+                _ => None,
+            });
+            match request {
+                Some(r) => requests.push((id, r)),
+                None => return Err(StepperError::NoCentralRequest { step, agent: id }),
+            }
+        }
+        let ids: Vec<AgentId> = requests.iter().map(|(id, _)| *id).collect();
+        let w: Vec<Vec2> = requests.iter().map(|(_, r)| r.w).collect();
+        // The live agents, renumbered 0..m for the solve.
+        let u = central::solve(&w, |a, b| requests[a].1.integrals.block(ids[a], ids[b]))
+            .map_err(|source| StepperError::Central { step, source })?;
+        for (&id, u) in ids.iter().zip(u) {
+            self.link.send(id, &ToAgent::Central(u)).map_err(link_err)?;
+        }
+        Ok(())
+    }
+
+    /// The state after the last step (or now), with its true cost.
+    pub fn final_state(&self) -> Result<FinalState, StepperError> {
+        let t = self.scenario.time(self.step);
+        let positions = self.world.points();
+        Ok(FinalState {
+            step: self.step,
+            t,
+            cost: true_cost(
+                &self.scenario,
+                self.step,
+                &live(&positions, self.members.alive()),
+            )?,
+            target: self.scenario.target.truth(t).position,
+            positions,
+        })
+    }
+
+    /// Stops every agent; returns those that had to be killed.
+    pub fn shut_down(&mut self) -> Result<Vec<AgentId>, StepperError> {
+        self.link.shut_down().map_err(|source| StepperError::Link {
+            step: self.step,
+            source,
+        })
+    }
+}
