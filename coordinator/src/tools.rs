@@ -10,6 +10,7 @@ use anyhow::{Context, Result, bail};
 use coverage_ipc::bus::{ControlSender, RunBus, clean_up_run};
 use coverage_ipc::runfile::RunFile;
 use coverage_link::traffic::Count;
+use coverage_sim::membership::EventKind;
 use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::io::{Read, Seek, SeekFrom};
@@ -94,7 +95,7 @@ fn count_kills(dir: &Path, agent: usize) -> usize {
     };
     r.records()
         .flatten()
-        .filter(|row| &row[2] == "kill" && row[3].parse() == Ok(agent))
+        .filter(|row| &row[2] == EventKind::Kill.name() && row[3].parse() == Ok(agent))
         .count()
 }
 

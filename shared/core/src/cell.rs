@@ -194,12 +194,6 @@ impl Cell {
             .fold(0.0, f64::max)
     }
 
-    /// Mean of the vertices, an interior point of a non-degenerate cell.
-    pub fn vertex_mean(&self) -> Vec2 {
-        let n = self.vertices.len().max(1) as f64;
-        self.vertices.iter().sum::<Vec2>() / n
-    }
-
     /// The cell as a parry2d convex polygon, for point and distance queries; `None`
     /// for a degenerate cell.
     pub fn to_parry(&self) -> Option<ConvexPolygon> {

@@ -532,3 +532,305 @@ pub fn advance<L: AgentLink + ?Sized>(
         driver.handle(event, link)?;
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::link::{Delivery, Filtered, ReceiveFilter};
+    use coverage_core::agent::{AgentConfig, Estimation, OwnPose};
+    use coverage_core::controller::Controller;
+    use coverage_core::geom::{Mat2, Vec2};
+    use coverage_core::quadrature::Tolerance;
+    use coverage_core::target::TargetBelief;
+    use std::collections::VecDeque;
+
+    fn config(controller: Controller) -> AgentConfig {
+        AgentConfig {
+            arena: Arena::ROBOTARIUM,
+            controller,
+            gain: 0.9,
+            v_max: 0.2,
+            density_height: 1.0,
+            density_floor: 1e-5,
+            tolerance: Tolerance::default(),
+            comm_radius: None,
+            estimation: Estimation::Told,
+            safety: None,
+            projection: None,
+            dt: 0.033,
+        }
+    }
+
+    fn driver(id: AgentId, controller: Controller) -> AgentDriver {
+        AgentDriver::new(
+            DriverConfig {
+                id,
+                incarnation: 0,
+                pid: 0,
+                agents: 4,
+                arena: Arena::ROBOTARIUM,
+            },
+            AgentCore::new(id, config(controller)),
+        )
+    }
+
+    fn tick(step: u64, me: AgentId, incarnation: u32) -> Tick {
+        Tick {
+            step,
+            t: 0.0,
+            pose: OwnPose {
+                point: Vec2::new(-1.0 + 0.5 * me as f64, 0.1 * me as f64),
+                heading: 0.0,
+            },
+            reading: Reading::Told(TargetBelief {
+                position: Vec2::new(1.2, 0.0),
+                velocity: Vec2::zeros(),
+                cov: Mat2::identity() * 0.05,
+                cov_rate: Mat2::zeros(),
+            }),
+            linked: (0..4).filter(|&j| j != me).collect(),
+            incarnation,
+            pid: 0,
+        }
+    }
+
+    fn state(sender: AgentId, step: u64) -> PeerMessage {
+        PeerMessage {
+            step,
+            incarnation: 0,
+            body: PeerBody::State(StateMsg {
+                sender,
+                position: Vec2::new(-1.0 + 0.5 * sender as f64, 0.1 * sender as f64),
+                filter: None,
+            }),
+        }
+    }
+
+    /// A link fed by a script; what is sent is recorded. Returns `None` when the script
+    /// is used up, as the in-memory link does when its queues are empty.
+    #[derive(Default)]
+    struct Script {
+        inbound: VecDeque<Inbound>,
+        peers: Vec<(Vec<AgentId>, PeerMessage)>,
+        world: Vec<FromAgent>,
+    }
+
+    impl AgentLink for Script {
+        fn send_peers(&mut self, to: &[AgentId], msg: &PeerMessage) -> Result<(), LinkError> {
+            self.peers.push((to.to_vec(), *msg));
+            Ok(())
+        }
+        fn send_world(&mut self, msg: &FromAgent) -> Result<(), LinkError> {
+            self.world.push(msg.clone());
+            Ok(())
+        }
+        fn recv(&mut self, _wait: Wait<'_>) -> Result<Option<Inbound>, LinkError> {
+            Ok(self.inbound.pop_front())
+        }
+        fn wire_size(&self, _kind: Kind) -> usize {
+            10
+        }
+    }
+
+    fn world(t: Tick) -> Inbound {
+        Inbound::World(ToAgent::Tick(Box::new(t)), 10)
+    }
+
+    #[test]
+    fn a_step_closes_when_every_linked_peer_is_heard_and_not_before() {
+        let mut d = driver(0, Controller::Lloyd);
+        let mut link = Script::default();
+        link.inbound.extend([
+            world(tick(0, 0, 0)),
+            Inbound::Peer(state(1, 0), 10),
+            Inbound::Peer(state(2, 0), 10),
+        ]);
+        advance(&mut d, &mut link).unwrap();
+        assert_eq!(link.peers.len(), 1, "the state went out once");
+        assert_eq!(link.peers[0].0, vec![1, 2, 3]);
+        assert!(link.world.is_empty(), "agent 3 is still awaited");
+        assert_eq!(
+            d.wait(),
+            Wait::Peers {
+                step: 0,
+                phase: 0,
+                expected: &[3]
+            }
+        );
+        link.inbound.push_back(Inbound::Peer(state(3, 0), 10));
+        advance(&mut d, &mut link).unwrap();
+        let [FromAgent::Output(out)] = link.world.as_slice() else {
+            panic!("one output: {:?}", link.world);
+        };
+        assert_eq!(out.report.heard, 3);
+        let t = out.traffic.as_ref().unwrap();
+        assert_eq!(t.sent_total(Some(Kind::State)).messages, 3);
+        assert_eq!(t.received_total(Some(Kind::State)).messages, 3);
+        assert_eq!(t.sent_total(Some(Kind::Command)).bytes, 10);
+        assert!(d.is_idle());
+    }
+
+    #[test]
+    fn a_peer_the_link_calls_gone_is_not_waited_for_in_later_phases() {
+        let mut d = driver(0, Controller::TvdD(2));
+        let mut link = Script::default();
+        link.inbound.extend([
+            world(tick(0, 0, 0)),
+            Inbound::Peer(state(1, 0), 10),
+            Inbound::Peer(state(2, 0), 10),
+            Inbound::Gone(vec![3]),
+        ]);
+        advance(&mut d, &mut link).unwrap();
+        // Round 0 goes to every linked agent, but only 1 and 2 are awaited.
+        assert_eq!(link.peers.len(), 2);
+        assert_eq!(link.peers[1].0, vec![1, 2, 3]);
+        assert_eq!(
+            d.wait(),
+            Wait::Peers {
+                step: 0,
+                phase: 1,
+                expected: &[1, 2]
+            }
+        );
+    }
+
+    /// Loses every message from agent 2.
+    struct LoseFrom2;
+    impl ReceiveFilter for LoseFrom2 {
+        fn judge(&mut self, _receiver: AgentId, msg: &PeerMessage) -> Delivery {
+            if msg.sender() == 2 {
+                Delivery::Lose
+            } else {
+                Delivery::Deliver
+            }
+        }
+    }
+
+    #[test]
+    fn a_message_lost_by_a_receive_side_fault_is_known_lost_not_waited_for() {
+        let mut d = driver(0, Controller::Lloyd);
+        let mut script = Script::default();
+        script.inbound.extend([
+            world(tick(0, 0, 0)),
+            Inbound::Peer(state(1, 0), 10),
+            Inbound::Peer(state(2, 0), 10),
+            Inbound::Peer(state(3, 0), 10),
+        ]);
+        let mut link = Filtered {
+            inner: script,
+            filter: LoseFrom2,
+            receiver: 0,
+        };
+        advance(&mut d, &mut link).unwrap();
+        let [FromAgent::Output(out)] = link.inner.world.as_slice() else {
+            panic!("the step closed: {:?}", link.inner.world);
+        };
+        assert_eq!(out.report.heard, 2, "agent 2's state never arrived");
+    }
+
+    #[test]
+    fn a_tick_for_another_incarnation_stops_the_driver_naming_both() {
+        let mut d = driver(1, Controller::Lloyd);
+        let mut link = Script::default();
+        link.inbound.push_back(world(tick(0, 1, 4)));
+        let e = advance(&mut d, &mut link).unwrap_err();
+        assert!(matches!(
+            e,
+            DriverError::Superseded {
+                agent: 1,
+                expected: 4,
+                mine: 0,
+                ..
+            }
+        ));
+        assert_eq!(
+            e.to_string(),
+            "the run expects incarnation 4 of agent 1; this is incarnation 0"
+        );
+    }
+
+    #[test]
+    fn peer_messages_are_judged_and_bad_ones_named() {
+        let mut d = driver(0, Controller::TvdD(2));
+        let mut link = Script::default();
+        link.inbound.extend([
+            world(tick(10, 0, 0)),
+            Inbound::Peer(state(1, 10), 10),
+            Inbound::Peer(state(2, 10), 10),
+            Inbound::Peer(state(3, 10), 10),
+        ]);
+        advance(&mut d, &mut link).unwrap();
+        // Now collecting round 0 of step 10.
+        assert_eq!(
+            d.wait(),
+            Wait::Peers {
+                step: 10,
+                phase: 1,
+                expected: &[1, 2, 3]
+            }
+        );
+        let round = |sender, step, round, value: [f64; 2], incarnation| PeerMessage {
+            step,
+            incarnation,
+            body: PeerBody::Round(RoundMsg {
+                sender,
+                round,
+                value: Vec2::new(value[0], value[1]),
+            }),
+        };
+        use DropReason::*;
+        assert_eq!(d.judge(&round(1, 10, 0, [0.1, 0.2], 0)), Verdict::Use);
+        assert_eq!(
+            d.judge(&round(9, 10, 0, [0.1, 0.2], 0)),
+            Verdict::Drop(UnknownSender)
+        );
+        assert_eq!(
+            d.judge(&round(0, 10, 0, [0.1, 0.2], 0)),
+            Verdict::Drop(UnknownSender)
+        );
+        assert_eq!(
+            d.judge(&round(2, 9, 0, [0.1, 0.2], 0)),
+            Verdict::Drop(StaleTick)
+        );
+        assert_eq!(d.judge(&state(2, 10)), Verdict::Drop(StaleTick));
+        assert_eq!(d.judge(&round(2, 10, 1, [0.1, 0.2], 0)), Verdict::Later);
+        assert_eq!(d.judge(&state(2, 11)), Verdict::Later);
+        assert_eq!(d.judge(&state(2, 12)), Verdict::Drop(StaleTick));
+        assert_eq!(d.judge(&state(2, u64::MAX)), Verdict::Drop(StaleTick));
+        assert_eq!(
+            d.judge(&round(2, 10, 2, [0.1, 0.2], 0)),
+            Verdict::Drop(Malformed)
+        );
+        assert_eq!(
+            d.judge(&round(2, 10, 0, [f64::NAN, 0.2], 0)),
+            Verdict::Drop(NonFinite)
+        );
+        let mut far = state(2, 11);
+        if let PeerBody::State(s) = &mut far.body {
+            s.position = Vec2::new(5.0, 0.0);
+        }
+        assert_eq!(d.judge(&far), Verdict::Drop(OutsideArena));
+        // A newer incarnation is taken and makes the older one stale.
+        d.handle(Inbound::Peer(round(2, 10, 0, [0.1, 0.2], 3), 10), &mut link)
+            .unwrap();
+        assert_eq!(
+            d.judge(&round(2, 10, 0, [0.1, 0.2], 2)),
+            Verdict::Drop(StaleIncarnation)
+        );
+        assert_eq!(
+            d.judge(&round(2, 10, 0, [0.1, 0.2], 3)),
+            Verdict::Drop(Duplicate)
+        );
+    }
+
+    #[test]
+    fn a_linked_set_without_a_peer_makes_it_unlinked() {
+        let mut d = driver(0, Controller::Lloyd);
+        let mut link = Script::default();
+        let mut t = tick(0, 0, 0);
+        t.linked = vec![1, 2];
+        link.inbound.push_back(world(t));
+        advance(&mut d, &mut link).unwrap();
+        assert_eq!(d.judge(&state(3, 0)), Verdict::Drop(DropReason::Unlinked));
+    }
+}

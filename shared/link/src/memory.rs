@@ -216,3 +216,72 @@ impl CoordinatorLink for Memory {
         Ok(Vec::new())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::proto::Tick;
+    use coverage_core::agent::{Estimation, OwnPose, Reading};
+    use coverage_core::controller::Controller;
+    use coverage_core::geom::{Arena, Mat2, Vec2};
+    use coverage_core::quadrature::Tolerance;
+    use coverage_core::target::TargetBelief;
+    use std::time::Duration;
+
+    fn tick(step: u64, me: AgentId, linked: Vec<AgentId>) -> ToAgent {
+        ToAgent::Tick(Box::new(Tick {
+            step,
+            t: 0.0,
+            pose: OwnPose {
+                point: Vec2::new(-1.0 + 0.7 * me as f64, 0.2),
+                heading: 0.0,
+            },
+            reading: Reading::Told(TargetBelief {
+                position: Vec2::new(1.2, 0.0),
+                velocity: Vec2::zeros(),
+                cov: Mat2::identity() * 0.05,
+                cov_rate: Mat2::zeros(),
+            }),
+            linked,
+            incarnation: 0,
+            pid: 0,
+        }))
+    }
+
+    #[test]
+    fn drivers_waiting_for_an_agent_that_never_sends_are_told_it_is_gone() {
+        let config = AgentConfig {
+            arena: Arena::ROBOTARIUM,
+            controller: Controller::TvdD(1),
+            gain: 0.9,
+            v_max: 0.2,
+            density_height: 1.0,
+            density_floor: 1e-5,
+            tolerance: Tolerance::default(),
+            comm_radius: None,
+            estimation: Estimation::Told,
+            safety: None,
+            projection: None,
+            dt: 0.033,
+        };
+        let mut m = Memory::new(3, config);
+        m.start(&[(0, 0), (1, 0), (2, 0)], 0).unwrap();
+        assert!(m.kill(2, 0).unwrap());
+        // Both survivors are told agent 2 is linked (a stale view): they must not hang.
+        m.send(0, &tick(0, 0, vec![1, 2])).unwrap();
+        m.send(1, &tick(0, 1, vec![0, 2])).unwrap();
+        let until = Instant::now() + Duration::from_secs(1);
+        let got = m.collect(0, &[(0, 0), (1, 0)], until).unwrap();
+        assert!(got.missing.is_empty(), "{:?}", got.missing);
+        assert_eq!(got.from.len(), 2);
+        for (_, msg) in &got.from {
+            let FromAgent::Output(out) = msg else {
+                panic!("an output: {msg:?}");
+            };
+            assert_eq!(out.report.heard, 1);
+        }
+        // A killed agent's queue takes nothing.
+        assert_eq!(m.send(2, &tick(1, 2, vec![])).unwrap(), 0);
+        assert!(m.driver(2).is_none());
+    }
+}

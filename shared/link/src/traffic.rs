@@ -32,8 +32,6 @@ pub enum Kind {
 }
 
 impl Kind {
-    pub const ALL: [Kind; 4] = [Kind::Tick, Kind::State, Kind::Round, Kind::Command];
-
     pub fn name(self) -> &'static str {
         match self {
             Kind::Tick => "tick",
