@@ -14,7 +14,7 @@
 //! Agents are placed by the scenario loader (`count = N`, `placement = "random"`,
 //! `seed = 1`); the density has its mean at (1.2, 0) moving at (0, 0.1) m/s.
 //!
-//! Run with `cargo bench -p coverage-shared --bench control_step`. Absolute times
+//! Run with `cargo bench -p coverage-sim --bench control_step`. Absolute times
 //! depend on the machine: quote figures in the README or issue notes as ratios
 //! between rows measured in one run.
 
