@@ -125,10 +125,7 @@ pub struct FaultPlan {
 /// A 64-bit mix of the seed and the step (SplitMix64's finaliser), so each step's
 /// chaos draws are independent of how many were drawn before.
 fn mix(seed: u64, step: usize) -> u64 {
-    let mut z = seed ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+    crate::seed::splitmix64(seed ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15))
 }
 
 impl FaultPlan {

@@ -5,5 +5,6 @@ pub mod faults;
 pub mod membership;
 pub mod physics;
 pub mod scenario;
+pub mod seed;
 pub mod sensing;
 pub mod stepper;

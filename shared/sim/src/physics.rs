@@ -58,13 +58,11 @@ pub struct World {
 }
 
 fn normal(seed: u64, step: usize, robot: usize, salt: u64) -> StdRng {
-    let mut z = seed
+    let z = seed
         ^ salt
         ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
         ^ (robot as u64).wrapping_mul(0xD1B5_4A32_D192_ED03);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    StdRng::seed_from_u64(z ^ (z >> 31))
+    StdRng::seed_from_u64(crate::seed::splitmix64(z))
 }
 
 impl World {

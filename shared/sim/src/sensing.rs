@@ -64,11 +64,9 @@ impl SensorModel {
 
 /// SplitMix64-style mixing of the three seeds into one.
 fn mix(seed: u64, step: u64, agent: u64) -> u64 {
-    let mut z =
-        seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ agent.wrapping_mul(0xC2B2_AE3D_27D4_EB4F);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+    crate::seed::splitmix64(
+        seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ agent.wrapping_mul(0xC2B2_AE3D_27D4_EB4F),
+    )
 }
 
 #[cfg(test)]
