@@ -12,54 +12,6 @@ use std::fs::File;
 use std::io::BufWriter;
 use std::path::Path;
 
-/// One agent's row of `agents.csv`, from the engine's report or an agent's command.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct AgentRow {
-    pub id: usize,
-    pub mass: f64,
-    pub centroid: Vec2,
-    pub cost: f64,
-    pub mass_rate: f64,
-    pub centroid_rate: Vec2,
-    pub u: Vec2,
-    pub command: Vec2,
-    pub neighbours: usize,
-    pub quadrature_error: f64,
-    /// Whether the agent's cell is certainly its true Voronoi cell.
-    pub cell_certain: bool,
-    /// Agents whose state the agent used.
-    pub heard: usize,
-    /// The barrier certificates changed the command.
-    pub barrier_filtered: bool,
-    /// The barrier constraints conflicted: the robot was stopped.
-    pub barrier_fallback: bool,
-    /// `|estimate - truth|` of the agent's consensus filter, if it runs one.
-    pub estimate_error: Option<f64>,
-}
-
-impl AgentRow {
-    /// Agent `id`'s row from what it reported; `target` is the true target position.
-    pub fn of(id: usize, r: &StepReport, target: Vec2) -> AgentRow {
-        AgentRow {
-            id,
-            mass: r.mass,
-            centroid: r.centroid,
-            cost: r.cost,
-            mass_rate: r.mass_rate,
-            centroid_rate: r.centroid_rate,
-            u: r.u,
-            command: r.command,
-            neighbours: r.neighbours,
-            quadrature_error: r.quadrature_error,
-            cell_certain: r.cell_certain,
-            heard: r.heard,
-            barrier_filtered: r.barrier == BarrierOutcome::Filtered,
-            barrier_fallback: r.barrier == BarrierOutcome::Fallback,
-            estimate_error: r.estimate.map(|e| (e - target).norm()),
-        }
-    }
-}
-
 /// One row of `agents.csv`, in column order.
 #[derive(Serialize)]
 struct AgentCsv {
@@ -227,7 +179,8 @@ impl RunWriter {
         (n > 0).then(|| ((a / n as f64).sqrt(), (c / n as f64).sqrt()))
     }
 
-    /// One step's rows: the cost, the positions and (when given) each agent's report.
+    /// One step's rows: the cost, the positions and (when given) what each agent
+    /// reported; `target` is the true target position (for the estimate's error).
     pub fn write_step(
         &mut self,
         step: usize,
@@ -235,7 +188,7 @@ impl RunWriter {
         cost: f64,
         target: Vec2,
         positions: &[(usize, Vec2)],
-        rows: &[AgentRow],
+        rows: &[(usize, StepReport)],
     ) -> Result<()> {
         let points: Vec<Vec2> = positions.iter().map(|&(_, p)| p).collect();
         let closest = coverage_sim::physics::min_separation(&points);
@@ -255,13 +208,15 @@ impl RunWriter {
                 .serialize((step, id, p.x, p.y))
                 .context("cannot write trajectories.csv")?;
         }
-        for r in rows {
-            self.barrier_interventions += usize::from(r.barrier_filtered);
-            self.barrier_fallbacks += usize::from(r.barrier_fallback);
+        for (id, r) in rows {
+            let filtered = r.barrier == BarrierOutcome::Filtered;
+            let fallback = r.barrier == BarrierOutcome::Fallback;
+            self.barrier_interventions += usize::from(filtered);
+            self.barrier_fallbacks += usize::from(fallback);
             self.agents
                 .serialize(AgentCsv {
                     step,
-                    agent: r.id,
+                    agent: *id,
                     mass: r.mass,
                     centroid_x: r.centroid.x,
                     centroid_y: r.centroid.y,
@@ -277,9 +232,9 @@ impl RunWriter {
                     heard: r.heard,
                     cell_certain: r.cell_certain,
                     quadrature_error: r.quadrature_error,
-                    barrier_filtered: r.barrier_filtered,
-                    barrier_fallback: r.barrier_fallback,
-                    estimate_error: r.estimate_error,
+                    barrier_filtered: filtered,
+                    barrier_fallback: fallback,
+                    estimate_error: r.estimate.map(|e| (e - target).norm()),
                 })
                 .context("cannot write agents.csv")?;
         }

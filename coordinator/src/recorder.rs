@@ -3,7 +3,7 @@
 //! totals. Written as the run goes, so a crash keeps every completed step.
 
 use crate::events::{EventLog, EventRow};
-use crate::output::{AgentRow, RunWriter};
+use crate::output::RunWriter;
 use crate::traffic_log::TrafficLog;
 use anyhow::Result;
 use coverage_link::link::LinkStats;
@@ -70,14 +70,9 @@ impl Recorder {
             }
             t.end_step(r.step)?;
         }
-        let rows: Vec<AgentRow> = r
-            .reports
-            .iter()
-            .map(|(id, rep)| AgentRow::of(*id, rep, r.target))
-            .collect();
         let positions: Vec<_> = r.positions.iter().copied().enumerate().collect();
         self.writer
-            .write_step(r.step, r.t, r.cost, r.target, &positions, &rows)?;
+            .write_step(r.step, r.t, r.cost, r.target, &positions, &r.reports)?;
         if let Some(e) = &r.estimation {
             self.writer.write_estimation(r.step, r.t, e)?;
         }
