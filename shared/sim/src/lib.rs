@@ -3,5 +3,6 @@
 pub mod engine;
 pub mod faults;
 pub mod physics;
+pub mod placement;
 pub mod scenario;
 pub mod sensing;

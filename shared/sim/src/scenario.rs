@@ -3,19 +3,22 @@
 //! Contract: [`Scenario::load`] and [`Scenario::parse`] either return a scenario
 //! every later module can trust, or an error naming the file and the field
 //! (`dynamics.v_max`, `agents.starts[2]`, ...). Unknown fields are refused so a typo
-//! never silently falls back to a default. `scenarios/` holds the shipped files; the
-//! format is documented field by field on [`ScenarioFile`].
+//! never silently falls back to a default. `scenarios/` holds the shipped files; the format is documented table by
+//! table on [`ScenarioFile`].
 
-use crate::faults::{Chaos, FaultSchedule, ScheduledKill};
-use crate::sensing::{Blackout, SensorModel};
-use coverage_core::agent::{AgentConfig, ConsensusConfig, Estimation};
+pub(crate) mod de;
+mod raw;
+pub(crate) mod validate;
+
+pub use raw::*;
+
+use crate::faults::FaultSchedule;
+use crate::sensing::SensorModel;
+use coverage_core::agent::{AgentConfig, Estimation};
 use coverage_core::barrier::BarrierParams;
 use coverage_core::controller::Controller;
 use coverage_core::geom::{Arena, Vec2};
-use coverage_core::kcf::{CvModel, Mat4, Vec4};
-use coverage_core::target::{SpreadSchedule, Target, TargetPath, Told};
-use rand::{Rng, SeedableRng, rngs::StdRng};
-use serde::Deserialize;
+use coverage_core::target::{Target, Told};
 use std::path::{Path, PathBuf};
 
 /// Why a scenario is refused.
@@ -32,6 +35,11 @@ pub enum ScenarioError {
         field: String,
         message: String,
     },
+    #[error("{file}: cannot write the effective scenario: {source}")]
+    Write {
+        file: PathBuf,
+        source: toml::ser::Error,
+    },
 }
 
 impl ScenarioError {
@@ -47,201 +55,9 @@ impl ScenarioError {
     pub fn field_name(&self) -> Option<&str> {
         match self {
             ScenarioError::Field { field, .. } => Some(field),
-            ScenarioError::Read { .. } => None,
+            _ => None,
         }
     }
-}
-
-/// The file as written. Every table but `agents` is optional and defaults to the
-/// paper's ideal study.
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ScenarioFile {
-    /// Short name, used in output; defaults to the file stem.
-    pub name: Option<String>,
-    pub description: Option<String>,
-    /// Number of control steps (default 1500).
-    pub steps: Option<usize>,
-    /// Step length in seconds (default 0.033).
-    pub dt: Option<f64>,
-    /// Seed of every random choice in the run (default 0).
-    pub seed: Option<u64>,
-    pub arena: Option<ArenaSection>,
-    pub agents: AgentsSection,
-    pub dynamics: Option<DynamicsSection>,
-    pub controller: Option<ControllerSection>,
-    pub density: Option<DensitySection>,
-    pub target: Option<TargetSection>,
-    pub told: Option<ToldSection>,
-    pub communication: Option<CommunicationSection>,
-    pub sensing: Option<SensingSection>,
-    pub estimation: Option<EstimationSection>,
-    pub safety: Option<SafetySection>,
-    pub faults: Option<FaultsSection>,
-}
-
-/// `[[faults.kill]]` entries (`agent`, `step`, optional `restart` step) and an
-/// optional `[faults.chaos]` table (`kill_rate` per live agent and step,
-/// `restart_after` steps, `min_alive` default 1, `seed` default the scenario's), and
-/// `settle_window` (steps after a kill used to measure settling, default 300).
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct FaultsSection {
-    pub kill: Option<Vec<KillEntry>>,
-    pub chaos: Option<ChaosSection>,
-    pub settle_window: Option<usize>,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct KillEntry {
-    pub agent: usize,
-    pub step: usize,
-    pub restart: Option<usize>,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ChaosSection {
-    pub kill_rate: f64,
-    pub restart_after: Option<usize>,
-    pub min_alive: Option<usize>,
-    pub seed: Option<u64>,
-}
-
-/// Each robot's target sensor: noise `sigma0 + kappa * d`, `range` (m, default
-/// unlimited), `blackouts = [[start_step, end_step], ...]` (end exclusive).
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SensingSection {
-    pub sigma0: Option<f64>,
-    pub kappa: Option<f64>,
-    pub range: Option<f64>,
-    pub blackouts: Option<Vec<[usize; 2]>>,
-}
-
-/// `source = "told"` (default: the controllers are told, see `[told]`) or
-/// `source = "consensus"`: each agent runs a Kalman consensus filter with
-/// `consensus_gain` (eps), `accel_noise` (q), `base_sigma` (the density's spread
-/// without uncertainty, default from `[density.spread]`), and a prior at
-/// `prior_position` with `prior_position_sigma` and `prior_velocity_sigma`.
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct EstimationSection {
-    pub source: Option<String>,
-    pub consensus_gain: Option<f64>,
-    pub accel_noise: Option<f64>,
-    pub base_sigma: Option<f64>,
-    pub prior_position: Option<[f64; 2]>,
-    pub prior_position_sigma: Option<f64>,
-    pub prior_velocity_sigma: Option<f64>,
-}
-
-/// `radius`: agents hear only agents within it, in metres (default: unlimited).
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct CommunicationSection {
-    pub radius: Option<f64>,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ArenaSection {
-    pub xmin: f64,
-    pub xmax: f64,
-    pub ymin: f64,
-    pub ymax: f64,
-}
-
-/// Either explicit `starts`, or `count` agents placed by `placement`.
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct AgentsSection {
-    pub starts: Option<Vec<[f64; 2]>>,
-    pub count: Option<usize>,
-    /// `random` (uniform, seeded, at least `min_spacing` apart) or `grid`.
-    pub placement: Option<String>,
-    pub min_spacing: Option<f64>,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct DynamicsSection {
-    /// `single-integrator` or `unicycle`.
-    pub model: Option<String>,
-    /// Speed limit in m/s (default 0.2).
-    pub v_max: Option<f64>,
-    /// Unicycle: initial headings in degrees, one per agent (default 0).
-    pub headings_deg: Option<Vec<f64>>,
-    /// Unicycle: projection distance of the coverage point (default 0.05 m).
-    pub projection_distance: Option<f64>,
-    /// Unicycle: relative standard deviation of the applied `(v, omega)`.
-    pub actuator_noise: Option<f64>,
-    /// Unicycle: standard deviation of the position each robot is told (m).
-    pub localisation_noise: Option<f64>,
-}
-
-/// Decentralised barrier certificates: `gamma` (default 100), `radius` (0.17 m).
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SafetySection {
-    pub gamma: Option<f64>,
-    pub radius: Option<f64>,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ControllerSection {
-    /// `lloyd`, `tvd-cortes`, `tvd-d1`, `tvd-d<k>`, `tvd-central` (default tvd-d1).
-    pub name: Option<String>,
-    /// Gain `k` (default 0.9).
-    pub k: Option<f64>,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct DensitySection {
-    /// Bump height (default 1).
-    pub a: Option<f64>,
-    /// Floor (default 1e-5).
-    pub b: Option<f64>,
-    pub spread: Option<SpreadSection>,
-}
-
-/// `schedule = "constant"` with `gamma` or `sigma`; or `schedule = "linear"` with
-/// `sigma_start`, `sigma_end` and `over_steps` (default: the run's steps).
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SpreadSection {
-    pub schedule: Option<String>,
-    pub gamma: Option<f64>,
-    pub sigma: Option<f64>,
-    pub sigma_start: Option<f64>,
-    pub sigma_end: Option<f64>,
-    pub over_steps: Option<usize>,
-}
-
-/// `path = "static"` with `position`; or `path = "lemniscate"` with `amplitude`,
-/// `peak_speed`, optional `centre` and `phase` (radians).
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct TargetSection {
-    pub path: Option<String>,
-    pub position: Option<[f64; 2]>,
-    pub amplitude: Option<f64>,
-    pub peak_speed: Option<f64>,
-    pub centre: Option<[f64; 2]>,
-    pub phase: Option<f64>,
-}
-
-/// What the controllers are told: `velocity_scale`, `velocity_rotation_deg`,
-/// `spread_rate` (whether the spread's rate is known).
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ToldSection {
-    pub velocity_scale: Option<f64>,
-    pub velocity_rotation_deg: Option<f64>,
-    pub spread_rate: Option<bool>,
 }
 
 pub use crate::physics::Dynamics;
@@ -292,25 +108,7 @@ impl Scenario {
 
     /// Parses and validates scenario text; `file` names it in errors.
     pub fn parse(text: &str, file: &Path) -> Result<Scenario, ScenarioError> {
-        let de = toml::Deserializer::parse(text).map_err(|e| {
-            ScenarioError::field(file, "(syntax)", e.to_string().trim().replace('\n', " "))
-        })?;
-        let raw: ScenarioFile = serde_path_to_error::deserialize(de).map_err(|e| {
-            let path = e.path().to_string();
-            let message = e.into_inner().message().to_string();
-            // serde reports a missing field at its parent: name the field itself.
-            let missing = message
-                .strip_prefix("missing field `")
-                .and_then(|m| m.split('`').next());
-            let field = match (path.as_str(), missing) {
-                (".", Some(m)) => m.to_string(),
-                (p, Some(m)) => format!("{p}.{m}"),
-                (".", None) => "(top level)".to_string(),
-                (p, None) => p.to_string(),
-            };
-            ScenarioError::field(file, field, message)
-        })?;
-        validate(raw, file)
+        ScenarioFile::parse(text, file)?.validate(file)
     }
 
     /// The physics side at the start of the run: every robot at its start.
@@ -358,695 +156,10 @@ impl Scenario {
     }
 }
 
-fn positive(file: &Path, field: &str, v: f64) -> Result<f64, ScenarioError> {
-    if v.is_finite() && v > 0.0 {
-        Ok(v)
-    } else {
-        Err(ScenarioError::field(
-            file,
-            field,
-            format!("must be a positive number, got {v}"),
-        ))
-    }
-}
-
-fn finite(file: &Path, field: &str, v: f64) -> Result<f64, ScenarioError> {
-    if v.is_finite() {
-        Ok(v)
-    } else {
-        Err(ScenarioError::field(
-            file,
-            field,
-            format!("must be finite, got {v}"),
-        ))
-    }
-}
-
-fn validate(raw: ScenarioFile, file: &Path) -> Result<Scenario, ScenarioError> {
-    let name = raw.name.unwrap_or_else(|| {
-        file.file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_else(|| "scenario".into())
-    });
-    let steps = raw.steps.unwrap_or(1500);
-    if steps == 0 || steps > 10_000_000 {
-        return Err(ScenarioError::field(
-            file,
-            "steps",
-            format!("must be in 1..=10000000, got {steps}"),
-        ));
-    }
-    let dt = positive(file, "dt", raw.dt.unwrap_or(0.033))?;
-    if dt > 1.0 {
-        return Err(ScenarioError::field(
-            file,
-            "dt",
-            format!("must be at most 1 s, got {dt}"),
-        ));
-    }
-    let seed = raw.seed.unwrap_or(0);
-    let arena = match raw.arena {
-        None => Arena::ROBOTARIUM,
-        Some(a) => Arena::new(a.xmin, a.xmax, a.ymin, a.ymax)
-            .map_err(|e| ScenarioError::field(file, "arena", e.to_string()))?,
-    };
-    let starts = agent_starts(&raw.agents, &arena, seed, file)?;
-
-    let dynamics_section = raw.dynamics.unwrap_or(DynamicsSection {
-        model: None,
-        v_max: None,
-        headings_deg: None,
-        projection_distance: None,
-        actuator_noise: None,
-        localisation_noise: None,
-    });
-    let d = &dynamics_section;
-    let nonneg = |field: &str, v: Option<f64>| -> Result<f64, ScenarioError> {
-        let v = finite(file, field, v.unwrap_or(0.0))?;
-        if v < 0.0 {
-            return Err(ScenarioError::field(file, field, "must be >= 0"));
-        }
-        Ok(v)
-    };
-    let dynamics = match dynamics_section
-        .model
-        .as_deref()
-        .unwrap_or("single-integrator")
-    {
-        "single-integrator" => {
-            for (name, set) in [
-                ("headings_deg", d.headings_deg.is_some()),
-                ("projection_distance", d.projection_distance.is_some()),
-                ("actuator_noise", d.actuator_noise.is_some()),
-                ("localisation_noise", d.localisation_noise.is_some()),
-            ] {
-                if set {
-                    return Err(ScenarioError::field(
-                        file,
-                        format!("dynamics.{name}"),
-                        "only for model = \"unicycle\"",
-                    ));
-                }
-            }
-            Dynamics::SingleIntegrator
-        }
-        "unicycle" => Dynamics::Unicycle {
-            projection: positive(
-                file,
-                "dynamics.projection_distance",
-                d.projection_distance
-                    .unwrap_or(coverage_core::unicycle::PROJECTION_DISTANCE),
-            )?,
-            actuator_noise: nonneg("dynamics.actuator_noise", d.actuator_noise)?,
-            localisation_noise: nonneg("dynamics.localisation_noise", d.localisation_noise)?,
-        },
-        other => {
-            return Err(ScenarioError::field(
-                file,
-                "dynamics.model",
-                format!("unknown model `{other}`: expected single-integrator or unicycle"),
-            ));
-        }
-    };
-    let start_headings = match &d.headings_deg {
-        None => vec![0.0; starts.len()],
-        Some(h) if h.len() == starts.len() => h
-            .iter()
-            .map(|v| finite(file, "dynamics.headings_deg", *v).map(f64::to_radians))
-            .collect::<Result<_, _>>()?,
-        Some(h) => {
-            return Err(ScenarioError::field(
-                file,
-                "dynamics.headings_deg",
-                format!("has {} headings for {} agents", h.len(), starts.len()),
-            ));
-        }
-    };
-    let safety = match raw.safety {
-        None => None,
-        Some(sf) => Some(BarrierParams {
-            gamma: positive(file, "safety.gamma", sf.gamma.unwrap_or(100.0))?,
-            safety_radius: positive(file, "safety.radius", sf.radius.unwrap_or(0.17))?,
-        }),
-    };
-    let v_max = positive(
-        file,
-        "dynamics.v_max",
-        dynamics_section.v_max.unwrap_or(0.2),
-    )?;
-
-    let (controller, gain) = match raw.controller {
-        None => (Controller::TvdD(1), 0.9),
-        Some(c) => {
-            let controller = match c.name {
-                None => Controller::TvdD(1),
-                Some(n) => {
-                    n.parse()
-                        .map_err(|e: coverage_core::controller::UnknownController| {
-                            ScenarioError::field(file, "controller.name", e.to_string())
-                        })?
-                }
-            };
-            (
-                controller,
-                positive(file, "controller.k", c.k.unwrap_or(0.9))?,
-            )
-        }
-    };
-
-    let density = raw.density.unwrap_or(DensitySection {
-        a: None,
-        b: None,
-        spread: None,
-    });
-    let density_height = finite(file, "density.a", density.a.unwrap_or(1.0))?;
-    if density_height < 0.0 {
-        return Err(ScenarioError::field(file, "density.a", "must be >= 0"));
-    }
-    let density_floor = positive(file, "density.b", density.b.unwrap_or(1e-5))?;
-    let spread = spread_schedule(density.spread, steps, dt, file)?;
-
-    let path = target_path(raw.target, file)?;
-    let told = match raw.told {
-        None => Told::default(),
-        Some(t) => Told {
-            velocity_scale: finite(file, "told.velocity_scale", t.velocity_scale.unwrap_or(1.0))?,
-            velocity_rotation: finite(
-                file,
-                "told.velocity_rotation_deg",
-                t.velocity_rotation_deg.unwrap_or(0.0),
-            )?
-            .to_radians(),
-            spread_rate: t.spread_rate.unwrap_or(true),
-        },
-    };
-    let sensing = match raw.sensing {
-        None => None,
-        Some(sn) => {
-            let mut blackouts = Vec::new();
-            for (k, [a, b]) in sn.blackouts.unwrap_or_default().into_iter().enumerate() {
-                if a >= b {
-                    return Err(ScenarioError::field(
-                        file,
-                        format!("sensing.blackouts[{k}]"),
-                        format!("start {a} must be before end {b}"),
-                    ));
-                }
-                blackouts.push(Blackout { start: a, end: b });
-            }
-            let sigma0 = finite(file, "sensing.sigma0", sn.sigma0.unwrap_or(0.02))?;
-            let kappa = finite(file, "sensing.kappa", sn.kappa.unwrap_or(0.05))?;
-            if sigma0 <= 0.0 || kappa < 0.0 {
-                return Err(ScenarioError::field(
-                    file,
-                    "sensing",
-                    "need sigma0 > 0 and kappa >= 0",
-                ));
-            }
-            Some(SensorModel {
-                sigma0,
-                kappa,
-                range: sn
-                    .range
-                    .map(|r| positive(file, "sensing.range", r))
-                    .transpose()?,
-                blackouts,
-                seed,
-            })
-        }
-    };
-    let base_sigma_default = spread.sigma(0.0).0;
-    let estimation = match raw.estimation {
-        None => Estimation::Told,
-        Some(e) => match e.source.as_deref().unwrap_or("told") {
-            "told" => Estimation::Told,
-            "consensus" => {
-                if sensing.is_none() {
-                    return Err(ScenarioError::field(
-                        file,
-                        "estimation.source",
-                        "consensus estimation needs a [sensing] table",
-                    ));
-                }
-                let pos = e.prior_position.unwrap_or([0.0, 0.0]);
-                let ps = positive(
-                    file,
-                    "estimation.prior_position_sigma",
-                    e.prior_position_sigma.unwrap_or(1.0),
-                )?;
-                let vs = positive(
-                    file,
-                    "estimation.prior_velocity_sigma",
-                    e.prior_velocity_sigma.unwrap_or(0.2),
-                )?;
-                Estimation::Consensus(ConsensusConfig {
-                    gain: finite(
-                        file,
-                        "estimation.consensus_gain",
-                        e.consensus_gain.unwrap_or(0.5),
-                    )?
-                    .max(0.0),
-                    model: CvModel {
-                        dt,
-                        accel_noise: positive(
-                            file,
-                            "estimation.accel_noise",
-                            e.accel_noise.unwrap_or(0.01),
-                        )?,
-                    },
-                    base_sigma: positive(
-                        file,
-                        "estimation.base_sigma",
-                        e.base_sigma.unwrap_or(base_sigma_default),
-                    )?,
-                    prior_mean: Vec4::new(
-                        finite(file, "estimation.prior_position", pos[0])?,
-                        finite(file, "estimation.prior_position", pos[1])?,
-                        0.0,
-                        0.0,
-                    ),
-                    prior_cov: Mat4::from_diagonal(&Vec4::new(ps * ps, ps * ps, vs * vs, vs * vs)),
-                })
-            }
-            other => {
-                return Err(ScenarioError::field(
-                    file,
-                    "estimation.source",
-                    format!("unknown source `{other}`: expected told or consensus"),
-                ));
-            }
-        },
-    };
-    let comm_radius = match raw.communication.and_then(|c| c.radius) {
-        None => None,
-        Some(r) => Some(positive(file, "communication.radius", r)?),
-    };
-    let faults = match raw.faults {
-        None => FaultSchedule::default(),
-        Some(f) => fault_schedule(f, starts.len(), steps, seed, file)?,
-    };
-    Ok(Scenario {
-        faults,
-        start_headings,
-        safety,
-        sensing,
-        estimation,
-        comm_radius,
-        name,
-        description: raw.description.unwrap_or_default(),
-        steps,
-        dt,
-        seed,
-        arena,
-        starts,
-        dynamics,
-        v_max,
-        controller,
-        gain,
-        density_height,
-        density_floor,
-        target: Target { path, spread },
-        told,
-    })
-}
-
-fn fault_schedule(
-    raw: FaultsSection,
-    agents: usize,
-    steps: usize,
-    seed: u64,
-    file: &Path,
-) -> Result<FaultSchedule, ScenarioError> {
-    let mut kills = Vec::new();
-    for (i, k) in raw.kill.unwrap_or_default().into_iter().enumerate() {
-        let field = |f: &str| format!("faults.kill[{i}].{f}");
-        if k.agent >= agents {
-            return Err(ScenarioError::field(
-                file,
-                field("agent"),
-                format!(
-                    "agent {} does not exist: the scenario has {agents} (ids 0..{agents})",
-                    k.agent
-                ),
-            ));
-        }
-        if k.step >= steps {
-            return Err(ScenarioError::field(
-                file,
-                field("step"),
-                format!("step {} is past the run's {steps} steps", k.step),
-            ));
-        }
-        if let Some(r) = k.restart
-            && r <= k.step
-        {
-            return Err(ScenarioError::field(
-                file,
-                field("restart"),
-                format!("must come after the kill at step {}, got {r}", k.step),
-            ));
-        }
-        // Kills of one agent must not overlap: the agent is alive at each kill.
-        if let Some((j, _)) = kills
-            .iter()
-            .enumerate()
-            .find(|(_, o): &(usize, &ScheduledKill)| {
-                o.agent == k.agent && k.step >= o.step && o.restart.is_none_or(|r| k.step < r)
-            })
-        {
-            return Err(ScenarioError::field(
-                file,
-                field("step"),
-                format!(
-                    "agent {} is already dead at step {} (killed by faults.kill[{j}])",
-                    k.agent, k.step
-                ),
-            ));
-        }
-        kills.push(ScheduledKill {
-            agent: k.agent,
-            step: k.step,
-            restart: k.restart,
-        });
-    }
-    // Somebody must be alive at every step for the cost to be defined.
-    for k in &kills {
-        let dead = kills
-            .iter()
-            .filter(|o| o.step <= k.step && o.restart.is_none_or(|r| r > k.step))
-            .count();
-        if dead >= agents {
-            return Err(ScenarioError::field(
-                file,
-                "faults.kill",
-                format!("every agent is dead at step {}", k.step),
-            ));
-        }
-    }
-    let chaos = match raw.chaos {
-        None => None,
-        Some(c) => {
-            if !(0.0..=1.0).contains(&c.kill_rate) {
-                return Err(ScenarioError::field(
-                    file,
-                    "faults.chaos.kill_rate",
-                    format!("must be a probability in [0, 1], got {}", c.kill_rate),
-                ));
-            }
-            let min_alive = c.min_alive.unwrap_or(1);
-            if min_alive == 0 || min_alive > agents {
-                return Err(ScenarioError::field(
-                    file,
-                    "faults.chaos.min_alive",
-                    format!("must be in 1..={agents}, got {min_alive}"),
-                ));
-            }
-            if c.restart_after == Some(0) {
-                return Err(ScenarioError::field(
-                    file,
-                    "faults.chaos.restart_after",
-                    "must be at least 1 step",
-                ));
-            }
-            Some(Chaos {
-                kill_rate: c.kill_rate,
-                restart_after: c.restart_after,
-                min_alive,
-                seed: c.seed.unwrap_or(seed),
-            })
-        }
-    };
-    let settle_window = raw.settle_window.unwrap_or(crate::faults::SETTLE_WINDOW);
-    if settle_window < 10 {
-        return Err(ScenarioError::field(
-            file,
-            "faults.settle_window",
-            format!("must be at least 10 steps, got {settle_window}"),
-        ));
-    }
-    Ok(FaultSchedule {
-        kills,
-        chaos,
-        settle_window,
-    })
-}
-
-fn agent_starts(
-    agents: &AgentsSection,
-    arena: &Arena,
-    seed: u64,
-    file: &Path,
-) -> Result<Vec<Vec2>, ScenarioError> {
-    match (&agents.starts, agents.count) {
-        (Some(_), Some(_)) => Err(ScenarioError::field(
-            file,
-            "agents",
-            "give either `starts` or `count`, not both",
-        )),
-        (None, None) => Err(ScenarioError::field(
-            file,
-            "agents",
-            "give `starts` or `count`",
-        )),
-        (Some(starts), None) => {
-            if starts.is_empty() || starts.len() > MAX_AGENTS {
-                return Err(ScenarioError::field(
-                    file,
-                    "agents.starts",
-                    format!("needs 1..={MAX_AGENTS} agents, got {}", starts.len()),
-                ));
-            }
-            starts
-                .iter()
-                .enumerate()
-                .map(|(i, &[x, y])| {
-                    let p = Vec2::new(x, y);
-                    let inside = x.is_finite() && y.is_finite() && arena.contains(p, 0.0);
-                    if !inside {
-                        Err(ScenarioError::field(
-                            file,
-                            format!("agents.starts[{i}]"),
-                            format!("({x}, {y}) is not a finite point inside the arena"),
-                        ))
-                    } else {
-                        Ok(p)
-                    }
-                })
-                .collect()
-        }
-        (None, Some(count)) => {
-            if count == 0 || count > MAX_AGENTS {
-                return Err(ScenarioError::field(
-                    file,
-                    "agents.count",
-                    format!("must be in 1..={MAX_AGENTS}, got {count}"),
-                ));
-            }
-            let placement = agents.placement.as_deref().unwrap_or("random");
-            match placement {
-                "grid" => Ok(grid(count, arena)),
-                "random" => {
-                    let area = arena.width() * arena.height();
-                    let default_spacing = 0.5 * (area / count as f64).sqrt();
-                    let spacing = agents.min_spacing.unwrap_or(default_spacing);
-                    if !spacing.is_finite() || spacing < 0.0 {
-                        return Err(ScenarioError::field(
-                            file,
-                            "agents.min_spacing",
-                            "must be >= 0",
-                        ));
-                    }
-                    random_starts(count, arena, spacing, seed).ok_or_else(|| {
-                        ScenarioError::field(
-                            file,
-                            "agents.min_spacing",
-                            format!("cannot place {count} agents {spacing} m apart in the arena"),
-                        )
-                    })
-                }
-                other => Err(ScenarioError::field(
-                    file,
-                    "agents.placement",
-                    format!("unknown placement `{other}`: expected random or grid"),
-                )),
-            }
-        }
-    }
-}
-
-/// `count` points on the most square grid that fits, cell-centred.
-fn grid(count: usize, arena: &Arena) -> Vec<Vec2> {
-    let aspect = arena.width() / arena.height();
-    let cols = ((count as f64 * aspect).sqrt().ceil() as usize).max(1);
-    let rows = count.div_ceil(cols);
-    (0..count)
-        .map(|k| {
-            let (r, c) = (k / cols, k % cols);
-            Vec2::new(
-                arena.xmin + arena.width() * (c as f64 + 0.5) / cols as f64,
-                arena.ymin + arena.height() * (r as f64 + 0.5) / rows as f64,
-            )
-        })
-        .collect()
-}
-
-/// Uniform points at least `spacing` apart and from the walls, by seeded rejection.
-fn random_starts(count: usize, arena: &Arena, spacing: f64, seed: u64) -> Option<Vec<Vec2>> {
-    let mut rng = StdRng::seed_from_u64(seed ^ 0x5eed_57a7);
-    let margin = (0.5 * spacing).min(0.25 * arena.width().min(arena.height()));
-    let mut out: Vec<Vec2> = Vec::with_capacity(count);
-    let mut tries = 0;
-    while out.len() < count {
-        tries += 1;
-        if tries > 200_000 {
-            return None;
-        }
-        let p = Vec2::new(
-            rng.random_range(arena.xmin + margin..=arena.xmax - margin),
-            rng.random_range(arena.ymin + margin..=arena.ymax - margin),
-        );
-        if out.iter().all(|q| (q - p).norm() >= spacing) {
-            out.push(p);
-        }
-    }
-    Some(out)
-}
-
-fn spread_schedule(
-    spread: Option<SpreadSection>,
-    steps: usize,
-    dt: f64,
-    file: &Path,
-) -> Result<SpreadSchedule, ScenarioError> {
-    let Some(s) = spread else {
-        return Ok(SpreadSchedule::Constant {
-            sigma: (0.5f64 / 10.0).sqrt(),
-        });
-    };
-    match s.schedule.as_deref().unwrap_or("constant") {
-        "constant" => {
-            let sigma = match (s.gamma, s.sigma) {
-                (Some(_), Some(_)) => {
-                    return Err(ScenarioError::field(
-                        file,
-                        "density.spread",
-                        "give either `gamma` or `sigma`, not both",
-                    ));
-                }
-                (Some(g), None) => (0.5 / positive(file, "density.spread.gamma", g)?).sqrt(),
-                (None, Some(sg)) => positive(file, "density.spread.sigma", sg)?,
-                (None, None) => (0.5f64 / 10.0).sqrt(),
-            };
-            for (name, v) in [("sigma_start", s.sigma_start), ("sigma_end", s.sigma_end)] {
-                if v.is_some() {
-                    return Err(ScenarioError::field(
-                        file,
-                        format!("density.spread.{name}"),
-                        "only for schedule = \"linear\"",
-                    ));
-                }
-            }
-            Ok(SpreadSchedule::Constant { sigma })
-        }
-        "linear" => {
-            let need = |name: &str, v: Option<f64>| {
-                let field = format!("density.spread.{name}");
-                v.ok_or_else(|| {
-                    ScenarioError::field(file, &field, "required for schedule = \"linear\"")
-                })
-                .and_then(|v| positive(file, &field, v))
-            };
-            let start = need("sigma_start", s.sigma_start)?;
-            let end = need("sigma_end", s.sigma_end)?;
-            let over = s.over_steps.unwrap_or(steps);
-            if over == 0 {
-                return Err(ScenarioError::field(
-                    file,
-                    "density.spread.over_steps",
-                    "must be positive",
-                ));
-            }
-            Ok(SpreadSchedule::Linear {
-                start,
-                end,
-                duration: over as f64 * dt,
-            })
-        }
-        other => Err(ScenarioError::field(
-            file,
-            "density.spread.schedule",
-            format!("unknown schedule `{other}`: expected constant or linear"),
-        )),
-    }
-}
-
-fn target_path(target: Option<TargetSection>, file: &Path) -> Result<TargetPath, ScenarioError> {
-    let Some(t) = target else {
-        return Ok(TargetPath::Static {
-            position: Vec2::new(1.2, 0.0),
-        });
-    };
-    let point = |field: &str, v: [f64; 2]| {
-        if v.iter().all(|c| c.is_finite()) {
-            Ok(Vec2::new(v[0], v[1]))
-        } else {
-            Err(ScenarioError::field(file, field, "must be finite"))
-        }
-    };
-    match t.path.as_deref().unwrap_or("static") {
-        "static" => {
-            for (name, present) in [
-                ("amplitude", t.amplitude.is_some()),
-                ("peak_speed", t.peak_speed.is_some()),
-                ("phase", t.phase.is_some()),
-            ] {
-                if present {
-                    return Err(ScenarioError::field(
-                        file,
-                        format!("target.{name}"),
-                        "only for path = \"lemniscate\"",
-                    ));
-                }
-            }
-            Ok(TargetPath::Static {
-                position: point("target.position", t.position.unwrap_or([1.2, 0.0]))?,
-            })
-        }
-        "lemniscate" => {
-            if t.position.is_some() {
-                return Err(ScenarioError::field(
-                    file,
-                    "target.position",
-                    "only for path = \"static\" (use `centre` to move the lemniscate)",
-                ));
-            }
-            let amplitude = positive(file, "target.amplitude", t.amplitude.unwrap_or(1.2))?;
-            let peak_speed = finite(file, "target.peak_speed", t.peak_speed.unwrap_or(0.0))?;
-            if peak_speed < 0.0 {
-                return Err(ScenarioError::field(
-                    file,
-                    "target.peak_speed",
-                    "must be >= 0",
-                ));
-            }
-            Ok(TargetPath::Lemniscate {
-                centre: point("target.centre", t.centre.unwrap_or([0.0, 0.0]))?,
-                amplitude,
-                peak_speed,
-                phase: finite(file, "target.phase", t.phase.unwrap_or(0.0))?,
-            })
-        }
-        other => Err(ScenarioError::field(
-            file,
-            "target.path",
-            format!("unknown path `{other}`: expected static or lemniscate"),
-        )),
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use coverage_core::target::{SpreadSchedule, TargetPath};
 
     const IDEAL: &str = r#"
         steps = 1500
@@ -1161,31 +274,6 @@ mod tests {
     }
 
     #[test]
-    fn placements_are_seeded_and_spaced() {
-        let text = "seed = 7\n[agents]\ncount = 16\nplacement = \"random\"\n";
-        let a = parse(text).unwrap();
-        let b = parse(text).unwrap();
-        assert_eq!(a.starts, b.starts);
-        for (i, p) in a.starts.iter().enumerate() {
-            assert!(a.arena.contains(*p, 0.0));
-            for q in &a.starts[i + 1..] {
-                assert!((p - q).norm() > 0.1);
-            }
-        }
-        let g = parse("[agents]\ncount = 64\nplacement = \"grid\"\n").unwrap();
-        assert_eq!(g.agents(), 64);
-        assert!(g.starts.iter().all(|p| g.arena.contains(*p, 0.0)));
-        assert_eq!(
-            field_of("[agents]\ncount = 64\nplacement = \"hex\"\n"),
-            "agents.placement"
-        );
-        assert_eq!(
-            field_of("[agents]\ncount = 500\nmin_spacing = 1.0\n"),
-            "agents.min_spacing"
-        );
-    }
-
-    #[test]
     fn linear_spread_and_told_velocity() {
         let text = format!(
             "{IDEAL}\n[density.spread]\nschedule = \"linear\"\nsigma_start = 0.2\nsigma_end = 0.7\n[told]\nvelocity_scale = 0.5\nvelocity_rotation_deg = 30\n"
@@ -1195,5 +283,211 @@ mod tests {
             matches!(s.target.spread, SpreadSchedule::Linear { duration, .. } if (duration - 49.5).abs() < 1e-9)
         );
         assert!((s.told.velocity_rotation - 30f64.to_radians()).abs() < 1e-15);
+    }
+
+    #[test]
+    fn tags_pick_the_variant_and_default_without_one() {
+        let spread = |body: &str| parse(&format!("{IDEAL}\n[density.spread]\n{body}\n"));
+        let constant = spread("sigma = 0.3").unwrap();
+        assert_eq!(
+            constant.target.spread,
+            SpreadSchedule::Constant { sigma: 0.3 }
+        );
+        let linear = spread("schedule = \"linear\"\nsigma_start = 0.2\nsigma_end = 0.3").unwrap();
+        assert!(matches!(
+            linear.target.spread,
+            SpreadSchedule::Linear { .. }
+        ));
+        let fixed = parse(
+            &IDEAL
+                .replace("path = \"lemniscate\"", "position = [0.5, 0.5]")
+                .replace("amplitude = 1.2", "")
+                .replace("peak_speed = 0.1", ""),
+        )
+        .unwrap();
+        assert_eq!(
+            fixed.target.path,
+            TargetPath::Static {
+                position: Vec2::new(0.5, 0.5)
+            }
+        );
+        let model = |body: &str| parse(&format!("{IDEAL}\n[dynamics]\n{body}\n"));
+        assert_eq!(
+            model("v_max = 0.3").unwrap().dynamics,
+            Dynamics::SingleIntegrator
+        );
+        let unicycle = model("model = \"unicycle\"\nactuator_noise = 0.1").unwrap();
+        assert!(
+            matches!(unicycle.dynamics, Dynamics::Unicycle { actuator_noise, .. } if actuator_noise == 0.1)
+        );
+        let sensed = format!("{IDEAL}\n[sensing]\nsigma0 = 0.02\n[estimation]\n");
+        assert_eq!(parse(&sensed).unwrap().estimation, Estimation::Told);
+        let consensus = parse(&format!("{sensed}source = \"consensus\"\n")).unwrap();
+        assert!(matches!(consensus.estimation, Estimation::Consensus(_)));
+    }
+
+    #[test]
+    fn fields_of_another_variant_are_refused_naming_the_tag() {
+        let e = parse(&format!("{IDEAL}\n[dynamics]\nheadings_deg = [0.0]\n")).unwrap_err();
+        assert_eq!(e.field_name(), Some("dynamics.headings_deg"));
+        assert!(e.to_string().contains("as no `model` is given"), "{e}");
+        let e = parse(&IDEAL.replace("path = \"lemniscate\"", "path = \"static\"")).unwrap_err();
+        assert_eq!(e.field_name(), Some("target.amplitude"));
+        assert!(e.to_string().contains("path = \"static\""), "{e}");
+        let table = |name: &str, body: &str| field_of(&format!("{IDEAL}\n[{name}]\n{body}\n"));
+        assert_eq!(table("dynamics", "model = \"bicycle\""), "dynamics.model");
+        assert_eq!(
+            table("dynamics", "model = \"unicycle\"\nv_max = \"fast\""),
+            "dynamics.v_max"
+        );
+        assert_eq!(
+            table("estimation", "source = \"oracle\""),
+            "estimation.source"
+        );
+        assert_eq!(
+            table("estimation", "consensus_gain = 0.5"),
+            "estimation.consensus_gain"
+        );
+        assert_eq!(
+            table("density.spread", "schedule = \"cubic\""),
+            "density.spread.schedule"
+        );
+        assert_eq!(
+            table("density.spread", "sigma_start = 0.2"),
+            "density.spread.sigma_start"
+        );
+        assert_eq!(
+            field_of(&IDEAL.replace("\"lemniscate\"", "\"circle\"")),
+            "target.path"
+        );
+        assert_eq!(
+            field_of(&IDEAL.replace("amplitude = 1.2", "amplitude = [1]")),
+            "target.amplitude"
+        );
+    }
+
+    #[test]
+    fn every_tables_values_are_checked_naming_the_field() {
+        let table = |name: &str, body: &str| field_of(&format!("{IDEAL}\n[{name}]\n{body}\n"));
+        let cases = [
+            (
+                "arena",
+                "xmin = 1.0\nxmax = 0.0\nymin = 0.0\nymax = 1.0",
+                "arena",
+            ),
+            (
+                "dynamics",
+                "model = \"unicycle\"\nprojection_distance = 0.0",
+                "dynamics.projection_distance",
+            ),
+            (
+                "dynamics",
+                "model = \"unicycle\"\nactuator_noise = -1.0",
+                "dynamics.actuator_noise",
+            ),
+            (
+                "dynamics",
+                "model = \"unicycle\"\nlocalisation_noise = nan",
+                "dynamics.localisation_noise",
+            ),
+            (
+                "dynamics",
+                "model = \"unicycle\"\nheadings_deg = [0.0]",
+                "dynamics.headings_deg",
+            ),
+            ("safety", "gamma = 0.0", "safety.gamma"),
+            ("safety", "radius = -0.1", "safety.radius"),
+            ("density", "a = -1.0", "density.a"),
+            ("density", "b = 0.0", "density.b"),
+            ("density.spread", "gamma = 0.0", "density.spread.gamma"),
+            ("density.spread", "sigma = -1.0", "density.spread.sigma"),
+            (
+                "density.spread",
+                "gamma = 1.0\nsigma = 1.0",
+                "density.spread",
+            ),
+            (
+                "density.spread",
+                "schedule = \"linear\"\nsigma_start = 0.2\nsigma_end = 0.0",
+                "density.spread.sigma_end",
+            ),
+            (
+                "density.spread",
+                "schedule = \"linear\"\nsigma_start = 0.2\nsigma_end = 0.3\nover_steps = 0",
+                "density.spread.over_steps",
+            ),
+            ("told", "velocity_scale = inf", "told.velocity_scale"),
+            (
+                "told",
+                "velocity_rotation_deg = nan",
+                "told.velocity_rotation_deg",
+            ),
+            ("sensing", "sigma0 = 0.0", "sensing"),
+            ("sensing", "range = 0.0", "sensing.range"),
+            ("sensing", "blackouts = [[5, 5]]", "sensing.blackouts[0]"),
+            ("estimation", "source = \"consensus\"", "estimation.source"),
+            ("communication", "radius = 0.0", "communication.radius"),
+            ("faults", "settle_window = 3", "faults.settle_window"),
+        ];
+        for (name, body, field) in cases {
+            assert_eq!(table(name, body), field, "[{name}] {body}");
+        }
+        let sensed = |body: &str| {
+            field_of(&format!(
+                "{IDEAL}\n[sensing]\n[estimation]\nsource = \"consensus\"\n{body}\n"
+            ))
+        };
+        assert_eq!(sensed("accel_noise = 0.0"), "estimation.accel_noise");
+        assert_eq!(
+            sensed("prior_position = [nan, 0.0]"),
+            "estimation.prior_position"
+        );
+        assert_eq!(
+            sensed("prior_velocity_sigma = 0.0"),
+            "estimation.prior_velocity_sigma"
+        );
+        assert_eq!(
+            field_of(&IDEAL.replace("[target]", "[target]\ncentre = [inf, 0.0]")),
+            "target.centre"
+        );
+        assert_eq!(
+            field_of(&IDEAL.replace("\"lloyd\"", "\"lloyd\"\nk = 0.0")),
+            "controller.k"
+        );
+    }
+
+    /// Every shipped scenario.
+    fn shipped() -> Vec<(PathBuf, String)> {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scenarios");
+        let mut files: Vec<_> = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+            .map(|p| (p.clone(), std::fs::read_to_string(p).unwrap()))
+            .collect();
+        files.sort();
+        assert!(files.len() >= 20);
+        files
+    }
+
+    #[test]
+    fn shipped_scenarios_survive_writing_and_reading_back() {
+        for (path, text) in shipped() {
+            let raw = ScenarioFile::parse(&text, &path).unwrap();
+            let written = raw.to_toml(&path).unwrap();
+            assert_eq!(
+                ScenarioFile::parse(&written, &path).unwrap(),
+                raw,
+                "{}",
+                path.display()
+            );
+            let s = Scenario::parse(&text, &path).unwrap();
+            assert_eq!(
+                Scenario::parse(&written, &path).unwrap(),
+                s,
+                "{}",
+                path.display()
+            );
+        }
     }
 }

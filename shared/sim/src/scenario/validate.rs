@@ -1,0 +1,571 @@
+//! From the file as written to a [`Scenario`]: one check per table, applying the
+//! defaults.
+//!
+//! Contract: a value out of range is refused with the file and the dotted field
+//! (`dynamics.v_max`); a valid file gives the same scenario every time.
+
+use super::raw::*;
+use super::{Dynamics, Scenario, ScenarioError};
+use crate::faults::{Chaos, FaultSchedule, ScheduledKill};
+use crate::sensing::{Blackout, SensorModel};
+use coverage_core::agent::{ConsensusConfig, Estimation};
+use coverage_core::barrier::BarrierParams;
+use coverage_core::controller::{Controller, UnknownController};
+use coverage_core::geom::{Arena, Vec2};
+use coverage_core::kcf::{CvModel, Mat4, Vec4};
+use coverage_core::target::{SpreadSchedule, Target, TargetPath, Told};
+use std::path::Path;
+
+/// The spread without `gamma` or `sigma`: gamma = 10.
+fn default_sigma() -> f64 {
+    (0.5f64 / 10.0).sqrt()
+}
+
+/// Builds the errors of one file and checks single values.
+pub(crate) struct Check<'a> {
+    file: &'a Path,
+}
+
+impl Check<'_> {
+    pub(crate) fn error(
+        &self,
+        field: impl Into<String>,
+        message: impl Into<String>,
+    ) -> ScenarioError {
+        ScenarioError::field(self.file, field, message)
+    }
+
+    fn positive(&self, field: &str, v: f64) -> Result<f64, ScenarioError> {
+        if v.is_finite() && v > 0.0 {
+            Ok(v)
+        } else {
+            Err(self.error(field, format!("must be a positive number, got {v}")))
+        }
+    }
+
+    fn finite(&self, field: &str, v: f64) -> Result<f64, ScenarioError> {
+        if v.is_finite() {
+            Ok(v)
+        } else {
+            Err(self.error(field, format!("must be finite, got {v}")))
+        }
+    }
+
+    fn non_negative(&self, field: &str, v: f64) -> Result<f64, ScenarioError> {
+        let v = self.finite(field, v)?;
+        if v < 0.0 {
+            return Err(self.error(field, "must be >= 0"));
+        }
+        Ok(v)
+    }
+
+    fn point(&self, field: &str, [x, y]: [f64; 2]) -> Result<Vec2, ScenarioError> {
+        if x.is_finite() && y.is_finite() {
+            Ok(Vec2::new(x, y))
+        } else {
+            Err(self.error(field, "must be finite"))
+        }
+    }
+}
+
+impl ScenarioFile {
+    /// Checks every table and applies the defaults; `file` names the file in errors
+    /// and, without a `name`, names the scenario by its stem.
+    pub fn validate(&self, file: &Path) -> Result<Scenario, ScenarioError> {
+        let check = Check { file };
+        let steps = self.steps.unwrap_or(1500);
+        if steps == 0 || steps > 10_000_000 {
+            return Err(check.error("steps", format!("must be in 1..=10000000, got {steps}")));
+        }
+        let dt = check.positive("dt", self.dt.unwrap_or(0.033))?;
+        if dt > 1.0 {
+            return Err(check.error("dt", format!("must be at most 1 s, got {dt}")));
+        }
+        let seed = self.seed.unwrap_or(0);
+        let arena = match &self.arena {
+            None => Arena::ROBOTARIUM,
+            Some(a) => a.validate(&check)?,
+        };
+        let starts = self.agents.starts(&check, &arena, seed)?;
+        let motion = self
+            .dynamics
+            .clone()
+            .unwrap_or_default()
+            .validate(&check, starts.len())?;
+        let safety = self
+            .safety
+            .as_ref()
+            .map(|s| s.validate(&check))
+            .transpose()?;
+        let (controller, gain) = self
+            .controller
+            .clone()
+            .unwrap_or_default()
+            .validate(&check)?;
+        let density = self
+            .density
+            .clone()
+            .unwrap_or_default()
+            .validate(&check, steps, dt)?;
+        let path = match &self.target {
+            None => TargetPath::Static {
+                position: Vec2::new(1.2, 0.0),
+            },
+            Some(t) => t.validate(&check)?,
+        };
+        let told = self
+            .told
+            .as_ref()
+            .map_or(Ok(Told::default()), |t| t.validate(&check))?;
+        let sensing = self
+            .sensing
+            .as_ref()
+            .map(|s| s.validate(&check, seed))
+            .transpose()?;
+        let estimation = match &self.estimation {
+            None => Estimation::Told,
+            Some(e) => e.validate(&check, sensing.is_some(), density.spread.sigma(0.0).0, dt)?,
+        };
+        let comm_radius = match self.communication.as_ref().and_then(|c| c.radius) {
+            None => None,
+            Some(r) => Some(check.positive("communication.radius", r)?),
+        };
+        let faults = match &self.faults {
+            None => FaultSchedule::default(),
+            Some(f) => f.validate(&check, starts.len(), steps, seed)?,
+        };
+        Ok(Scenario {
+            name: self.name.clone().unwrap_or_else(|| stem(file)),
+            description: self.description.clone().unwrap_or_default(),
+            steps,
+            dt,
+            seed,
+            arena,
+            starts,
+            dynamics: motion.dynamics,
+            v_max: motion.v_max,
+            controller,
+            gain,
+            density_height: density.height,
+            density_floor: density.floor,
+            target: Target {
+                path,
+                spread: density.spread,
+            },
+            told,
+            comm_radius,
+            sensing,
+            start_headings: motion.headings,
+            safety,
+            estimation,
+            faults,
+        })
+    }
+}
+
+fn stem(file: &Path) -> String {
+    file.file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "scenario".into())
+}
+
+impl ArenaSection {
+    fn validate(&self, check: &Check) -> Result<Arena, ScenarioError> {
+        Arena::new(self.xmin, self.xmax, self.ymin, self.ymax)
+            .map_err(|e| check.error("arena", e.to_string()))
+    }
+}
+
+/// The `[dynamics]` table's values.
+struct Motion {
+    dynamics: Dynamics,
+    v_max: f64,
+    /// Radians, one per agent.
+    headings: Vec<f64>,
+}
+
+impl DynamicsSection {
+    fn validate(&self, check: &Check, agents: usize) -> Result<Motion, ScenarioError> {
+        let (dynamics, v_max, headings) = match self {
+            DynamicsSection::SingleIntegrator(s) => (Dynamics::SingleIntegrator, s.v_max, None),
+            DynamicsSection::Unicycle(u) => (u.dynamics(check)?, u.v_max, u.headings_deg.as_ref()),
+        };
+        let headings = match headings {
+            None => vec![0.0; agents],
+            Some(h) if h.len() == agents => h
+                .iter()
+                .map(|v| {
+                    check
+                        .finite("dynamics.headings_deg", *v)
+                        .map(f64::to_radians)
+                })
+                .collect::<Result<_, _>>()?,
+            Some(h) => {
+                return Err(check.error(
+                    "dynamics.headings_deg",
+                    format!("has {} headings for {agents} agents", h.len()),
+                ));
+            }
+        };
+        Ok(Motion {
+            dynamics,
+            v_max: check.positive("dynamics.v_max", v_max.unwrap_or(0.2))?,
+            headings,
+        })
+    }
+}
+
+impl UnicycleModel {
+    fn dynamics(&self, check: &Check) -> Result<Dynamics, ScenarioError> {
+        Ok(Dynamics::Unicycle {
+            projection: check.positive(
+                "dynamics.projection_distance",
+                self.projection_distance
+                    .unwrap_or(coverage_core::unicycle::PROJECTION_DISTANCE),
+            )?,
+            actuator_noise: check.non_negative(
+                "dynamics.actuator_noise",
+                self.actuator_noise.unwrap_or(0.0),
+            )?,
+            localisation_noise: check.non_negative(
+                "dynamics.localisation_noise",
+                self.localisation_noise.unwrap_or(0.0),
+            )?,
+        })
+    }
+}
+
+impl SafetySection {
+    fn validate(&self, check: &Check) -> Result<BarrierParams, ScenarioError> {
+        Ok(BarrierParams {
+            gamma: check.positive("safety.gamma", self.gamma.unwrap_or(100.0))?,
+            safety_radius: check.positive("safety.radius", self.radius.unwrap_or(0.17))?,
+        })
+    }
+}
+
+impl ControllerSection {
+    fn validate(&self, check: &Check) -> Result<(Controller, f64), ScenarioError> {
+        let controller = match &self.name {
+            None => Controller::TvdD(1),
+            Some(n) => n
+                .parse()
+                .map_err(|e: UnknownController| check.error("controller.name", e.to_string()))?,
+        };
+        Ok((
+            controller,
+            check.positive("controller.k", self.k.unwrap_or(0.9))?,
+        ))
+    }
+}
+
+/// The `[density]` table's values.
+struct Density {
+    height: f64,
+    floor: f64,
+    spread: SpreadSchedule,
+}
+
+impl DensitySection {
+    fn validate(&self, check: &Check, steps: usize, dt: f64) -> Result<Density, ScenarioError> {
+        Ok(Density {
+            height: check.non_negative("density.a", self.a.unwrap_or(1.0))?,
+            floor: check.positive("density.b", self.b.unwrap_or(1e-5))?,
+            spread: match &self.spread {
+                None => SpreadSchedule::Constant {
+                    sigma: default_sigma(),
+                },
+                Some(s) => s.validate(check, steps, dt)?,
+            },
+        })
+    }
+}
+
+impl SpreadSection {
+    fn validate(
+        &self,
+        check: &Check,
+        steps: usize,
+        dt: f64,
+    ) -> Result<SpreadSchedule, ScenarioError> {
+        match self {
+            SpreadSection::Constant(c) => {
+                let sigma = match (c.gamma, c.sigma) {
+                    (Some(_), Some(_)) => {
+                        return Err(check
+                            .error("density.spread", "give either `gamma` or `sigma`, not both"));
+                    }
+                    (Some(g), None) => (0.5 / check.positive("density.spread.gamma", g)?).sqrt(),
+                    (None, Some(s)) => check.positive("density.spread.sigma", s)?,
+                    (None, None) => default_sigma(),
+                };
+                Ok(SpreadSchedule::Constant { sigma })
+            }
+            SpreadSection::Linear(l) => {
+                let over = l.over_steps.unwrap_or(steps);
+                if over == 0 {
+                    return Err(check.error("density.spread.over_steps", "must be positive"));
+                }
+                Ok(SpreadSchedule::Linear {
+                    start: check.positive("density.spread.sigma_start", l.sigma_start)?,
+                    end: check.positive("density.spread.sigma_end", l.sigma_end)?,
+                    duration: over as f64 * dt,
+                })
+            }
+        }
+    }
+}
+
+impl TargetSection {
+    fn validate(&self, check: &Check) -> Result<TargetPath, ScenarioError> {
+        match self {
+            TargetSection::Static(s) => Ok(TargetPath::Static {
+                position: check.point("target.position", s.position.unwrap_or([1.2, 0.0]))?,
+            }),
+            TargetSection::Lemniscate(l) => Ok(TargetPath::Lemniscate {
+                centre: check.point("target.centre", l.centre.unwrap_or([0.0, 0.0]))?,
+                amplitude: check.positive("target.amplitude", l.amplitude.unwrap_or(1.2))?,
+                peak_speed: check.non_negative("target.peak_speed", l.peak_speed.unwrap_or(0.0))?,
+                phase: check.finite("target.phase", l.phase.unwrap_or(0.0))?,
+            }),
+        }
+    }
+}
+
+impl ToldSection {
+    fn validate(&self, check: &Check) -> Result<Told, ScenarioError> {
+        let rotation = self.velocity_rotation_deg.unwrap_or(0.0);
+        Ok(Told {
+            velocity_scale: check
+                .finite("told.velocity_scale", self.velocity_scale.unwrap_or(1.0))?,
+            velocity_rotation: check
+                .finite("told.velocity_rotation_deg", rotation)?
+                .to_radians(),
+            spread_rate: self.spread_rate.unwrap_or(true),
+        })
+    }
+}
+
+impl SensingSection {
+    fn validate(&self, check: &Check, seed: u64) -> Result<SensorModel, ScenarioError> {
+        let blackouts = self
+            .blackouts
+            .iter()
+            .flatten()
+            .enumerate()
+            .map(|(k, &[start, end])| {
+                if start < end {
+                    Ok(Blackout { start, end })
+                } else {
+                    Err(check.error(
+                        format!("sensing.blackouts[{k}]"),
+                        format!("start {start} must be before end {end}"),
+                    ))
+                }
+            })
+            .collect::<Result<_, _>>()?;
+        let sigma0 = check.finite("sensing.sigma0", self.sigma0.unwrap_or(0.02))?;
+        let kappa = check.finite("sensing.kappa", self.kappa.unwrap_or(0.05))?;
+        if sigma0 <= 0.0 || kappa < 0.0 {
+            return Err(check.error("sensing", "need sigma0 > 0 and kappa >= 0"));
+        }
+        Ok(SensorModel {
+            sigma0,
+            kappa,
+            range: self
+                .range
+                .map(|r| check.positive("sensing.range", r))
+                .transpose()?,
+            blackouts,
+            seed,
+        })
+    }
+}
+
+impl EstimationSection {
+    /// `base_sigma` is the default spread without uncertainty (the density's at t = 0).
+    fn validate(
+        &self,
+        check: &Check,
+        sensing: bool,
+        base_sigma: f64,
+        dt: f64,
+    ) -> Result<Estimation, ScenarioError> {
+        match self {
+            EstimationSection::Told(_) => Ok(Estimation::Told),
+            EstimationSection::Consensus(_) if !sensing => Err(check.error(
+                "estimation.source",
+                "consensus estimation needs a [sensing] table",
+            )),
+            EstimationSection::Consensus(c) => c.validate(check, base_sigma, dt),
+        }
+    }
+}
+
+impl ConsensusSource {
+    fn validate(
+        &self,
+        check: &Check,
+        base_sigma: f64,
+        dt: f64,
+    ) -> Result<Estimation, ScenarioError> {
+        let [x, y] = self.prior_position.unwrap_or([0.0, 0.0]);
+        let ps = check.positive(
+            "estimation.prior_position_sigma",
+            self.prior_position_sigma.unwrap_or(1.0),
+        )?;
+        let vs = check.positive(
+            "estimation.prior_velocity_sigma",
+            self.prior_velocity_sigma.unwrap_or(0.2),
+        )?;
+        let gain = check.finite(
+            "estimation.consensus_gain",
+            self.consensus_gain.unwrap_or(0.5),
+        )?;
+        Ok(Estimation::Consensus(ConsensusConfig {
+            gain: gain.max(0.0),
+            model: CvModel {
+                dt,
+                accel_noise: check
+                    .positive("estimation.accel_noise", self.accel_noise.unwrap_or(0.01))?,
+            },
+            base_sigma: check.positive(
+                "estimation.base_sigma",
+                self.base_sigma.unwrap_or(base_sigma),
+            )?,
+            prior_mean: Vec4::new(
+                check.finite("estimation.prior_position", x)?,
+                check.finite("estimation.prior_position", y)?,
+                0.0,
+                0.0,
+            ),
+            prior_cov: Mat4::from_diagonal(&Vec4::new(ps * ps, ps * ps, vs * vs, vs * vs)),
+        }))
+    }
+}
+
+impl FaultsSection {
+    fn validate(
+        &self,
+        check: &Check,
+        agents: usize,
+        steps: usize,
+        seed: u64,
+    ) -> Result<FaultSchedule, ScenarioError> {
+        let mut kills: Vec<ScheduledKill> = Vec::new();
+        for (i, k) in self.kill.iter().flatten().enumerate() {
+            kills.push(k.validate(check, i, &kills, agents, steps)?);
+        }
+        // Somebody must be alive at every step for the cost to be defined.
+        for k in &kills {
+            let dead = kills
+                .iter()
+                .filter(|o| o.step <= k.step && o.restart.is_none_or(|r| r > k.step))
+                .count();
+            if dead >= agents {
+                return Err(check.error(
+                    "faults.kill",
+                    format!("every agent is dead at step {}", k.step),
+                ));
+            }
+        }
+        let settle_window = self.settle_window.unwrap_or(crate::faults::SETTLE_WINDOW);
+        if settle_window < 10 {
+            return Err(check.error(
+                "faults.settle_window",
+                format!("must be at least 10 steps, got {settle_window}"),
+            ));
+        }
+        Ok(FaultSchedule {
+            kills,
+            chaos: self
+                .chaos
+                .as_ref()
+                .map(|c| c.validate(check, agents, seed))
+                .transpose()?,
+            settle_window,
+        })
+    }
+}
+
+impl KillEntry {
+    /// The `i`th kill, given the ones before it.
+    fn validate(
+        &self,
+        check: &Check,
+        i: usize,
+        earlier: &[ScheduledKill],
+        agents: usize,
+        steps: usize,
+    ) -> Result<ScheduledKill, ScenarioError> {
+        let field = |f: &str| format!("faults.kill[{i}].{f}");
+        if self.agent >= agents {
+            return Err(check.error(
+                field("agent"),
+                format!(
+                    "agent {} does not exist: the scenario has {agents} (ids 0..{agents})",
+                    self.agent
+                ),
+            ));
+        }
+        if self.step >= steps {
+            return Err(check.error(
+                field("step"),
+                format!("step {} is past the run's {steps} steps", self.step),
+            ));
+        }
+        if let Some(r) = self.restart
+            && r <= self.step
+        {
+            return Err(check.error(
+                field("restart"),
+                format!("must come after the kill at step {}, got {r}", self.step),
+            ));
+        }
+        // Kills of one agent must not overlap: the agent is alive at each kill.
+        let overlap = earlier.iter().position(|o| {
+            o.agent == self.agent && self.step >= o.step && o.restart.is_none_or(|r| self.step < r)
+        });
+        if let Some(j) = overlap {
+            return Err(check.error(
+                field("step"),
+                format!(
+                    "agent {} is already dead at step {} (killed by faults.kill[{j}])",
+                    self.agent, self.step
+                ),
+            ));
+        }
+        Ok(ScheduledKill {
+            agent: self.agent,
+            step: self.step,
+            restart: self.restart,
+        })
+    }
+}
+
+impl ChaosSection {
+    fn validate(&self, check: &Check, agents: usize, seed: u64) -> Result<Chaos, ScenarioError> {
+        if !(0.0..=1.0).contains(&self.kill_rate) {
+            return Err(check.error(
+                "faults.chaos.kill_rate",
+                format!("must be a probability in [0, 1], got {}", self.kill_rate),
+            ));
+        }
+        let min_alive = self.min_alive.unwrap_or(1);
+        if min_alive == 0 || min_alive > agents {
+            return Err(check.error(
+                "faults.chaos.min_alive",
+                format!("must be in 1..={agents}, got {min_alive}"),
+            ));
+        }
+        if self.restart_after == Some(0) {
+            return Err(check.error("faults.chaos.restart_after", "must be at least 1 step"));
+        }
+        Ok(Chaos {
+            kill_rate: self.kill_rate,
+            restart_after: self.restart_after,
+            min_alive,
+            seed: self.seed.unwrap_or(seed),
+        })
+    }
+}
