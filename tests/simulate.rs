@@ -153,7 +153,7 @@ fn a_malformed_scenario_is_refused_naming_file_and_field() {
 }
 
 #[test]
-fn a_malformed_fault_schedule_or_chaos_flag_is_refused_naming_the_field() {
+fn a_malformed_fault_schedule_or_chaos_flag_is_refused_naming_the_field_or_flag() {
     let tmp = tempfile::tempdir().unwrap();
     let text = std::fs::read_to_string(scenario("faults-kill-one.toml"))
         .unwrap()
@@ -189,7 +189,11 @@ fn a_malformed_fault_schedule_or_chaos_flag_is_refused_naming_the_field() {
     );
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("faults.chaos.kill_rate"), "{err}");
+    // The flag caused it: the file is not to blame.
+    assert!(
+        err.contains("--chaos-kill-rate: ") && !err.contains("chaos.toml"),
+        "{err}"
+    );
     assert!(!out.exists());
 }
 

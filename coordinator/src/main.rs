@@ -16,7 +16,7 @@ mod traffic_log;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use coverage_core::controller::Controller;
-use coverage_sim::scenario::Scenario;
+use coverage_sim::scenario::{ChaosSection, Effective, Overrides, Scenario};
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
@@ -37,6 +37,9 @@ enum Command {
     Simulate {
         /// Scenario file (TOML).
         scenario: PathBuf,
+        /// Number of agents (replaces the scenario's starts by seeded random ones).
+        #[arg(long)]
+        agents: Option<usize>,
         /// Controller: lloyd, tvd-cortes, tvd-d1, tvd-d<k>, tvd-central (default: the file's).
         #[arg(long)]
         controller: Option<Controller>,
@@ -128,61 +131,25 @@ struct ChaosArgs {
 }
 
 impl ChaosArgs {
-    /// The scenario text with its `[faults.chaos]` replaced as asked, re-validated so
-    /// a bad value is reported like a bad file.
-    fn apply(&self, text: &str) -> String {
-        let Some(rate) = self.chaos_kill_rate else {
-            return text.to_string();
-        };
-        let mut out = String::new();
-        let mut skipping = false;
-        for line in text.lines() {
-            let t = line.trim();
-            if t.starts_with('[') {
-                skipping = t == "[faults.chaos]";
-            }
-            if !skipping {
-                out += line;
-                out.push('\n');
-            }
-        }
-        out += &format!("\n[faults.chaos]\nkill_rate = {rate:?}\n");
-        if let Some(r) = self.chaos_restart_after {
-            out += &format!("restart_after = {r}\n");
-        }
-        if let Some(m) = self.chaos_min_alive {
-            out += &format!("min_alive = {m}\n");
-        }
-        if let Some(s) = self.chaos_seed {
-            out += &format!("seed = {s}\n");
-        }
-        out
+    /// The `[faults.chaos]` table the flags ask for, if any.
+    fn table(&self) -> Option<ChaosSection> {
+        self.chaos_kill_rate.map(|kill_rate| ChaosSection {
+            kill_rate,
+            restart_after: self.chaos_restart_after,
+            min_alive: self.chaos_min_alive,
+            seed: self.chaos_seed,
+        })
     }
 }
 
 /// The scenario `coordinator run` uses when given none.
 const DEFAULT_SCENARIO: &str = include_str!("../../scenarios/default.toml");
 
-/// The scenario text with its `[agents]` table replaced by `count = n` (seeded
-/// random placement), keeping everything else.
-fn with_agent_count(text: &str, n: usize) -> String {
-    let mut out = String::new();
-    let mut skipping = false;
-    for line in text.lines() {
-        let t = line.trim();
-        if t.starts_with('[') {
-            skipping = t == "[agents]";
-            if skipping {
-                out += &format!("[agents]\ncount = {n}\nplacement = \"random\"\n");
-                continue;
-            }
-        }
-        if !skipping {
-            out += line;
-            out.push('\n');
-        }
-    }
-    out
+/// Reads `path`, applies the flags' overrides and validates the result.
+fn load_with(path: &Path, overrides: &Overrides) -> Result<Effective> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("{}: cannot read", path.display()))?;
+    Ok(Scenario::parse_with(&text, path, overrides)?)
 }
 
 fn load(path: &Path) -> Result<Scenario> {
@@ -193,13 +160,17 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Simulate {
             scenario,
+            agents,
             controller,
             out,
             chaos,
         } => {
-            let text = std::fs::read_to_string(&scenario)
-                .with_context(|| format!("{}: cannot read", scenario.display()))?;
-            let s = Scenario::parse(&chaos.apply(&text), &scenario)?;
+            let overrides = Overrides {
+                agents,
+                controller,
+                chaos: chaos.table(),
+            };
+            let s = load_with(&scenario, &overrides)?.scenario;
             let c = controller.unwrap_or(s.controller);
             let out = out.unwrap_or_else(|| PathBuf::from("runs").join(format!("{}-{c}", s.name)));
             let bar = simulate::progress(s.steps, &c.to_string());
@@ -227,27 +198,24 @@ fn run(cli: Cli) -> Result<()> {
             round_timeout_ms,
             chaos,
         } => {
-            let (text, name) = match &scenario {
-                Some(p) => (
-                    std::fs::read_to_string(p)
-                        .with_context(|| format!("{}: cannot read", p.display()))?,
-                    p.clone(),
-                ),
-                None => (DEFAULT_SCENARIO.to_string(), PathBuf::from("default.toml")),
+            let overrides = Overrides {
+                agents,
+                controller,
+                chaos: chaos.table(),
             };
-            let text = match agents {
-                Some(n) => with_agent_count(&text, n),
-                None => text,
+            let effective = match &scenario {
+                Some(p) => load_with(p, &overrides)?,
+                None => {
+                    Scenario::parse_with(DEFAULT_SCENARIO, Path::new("default.toml"), &overrides)?
+                }
             };
-            let text = chaos.apply(&text);
-            let s = Scenario::parse(&text, &name)?;
             let opts = run::RunOptions {
                 controller,
                 out,
                 deadline: deadline_ms.map(std::time::Duration::from_millis),
                 round_timeout: std::time::Duration::from_millis(round_timeout_ms),
             };
-            let (summary, dir) = run::run(&s, &text, &opts)?;
+            let (summary, dir) = run::run(&effective.scenario, &effective.text, &opts)?;
             println!("{}", simulate::one_line(&summary, &dir));
         }
         Command::Kill {

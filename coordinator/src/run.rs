@@ -70,8 +70,9 @@ fn matrix(m: coverage_core::geom::Mat2) -> [f64; 4] {
     [m[(0, 0)], m[(0, 1)], m[(1, 0)], m[(1, 1)]]
 }
 
-/// Runs `scenario` (whose text is `text`) with one process per agent; returns the
-/// summary and the run's folder.
+/// Runs `scenario` with one process per agent; returns the summary and the run's
+/// folder. `text` states `scenario` (after any command-line overrides): it is the
+/// run's `scenario.toml`, which every agent reads.
 pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summary, PathBuf)> {
     let controller = opts.controller.unwrap_or(scenario.controller);
     if controller == Controller::TvdCentral {

@@ -61,3 +61,57 @@ fn a_deadline_shorter_than_the_rounds_is_refused() {
         "{err}"
     );
 }
+
+/// A scenario of three steps whose `[agents]` header carries a comment, in a fresh
+/// folder; and the output folder a run of it would use.
+fn commented_scenario() -> (tempfile::TempDir, String, std::path::PathBuf) {
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("tiny.toml");
+    std::fs::write(
+        &path,
+        "steps = 3\n\n[agents]   # the robots\n\
+         starts = [[-1.2, -0.6], [1.1, -0.7], [1.0, 0.7], [-1.0, 0.8]]\n",
+    )
+    .unwrap();
+    let out = tmp.path().join("out");
+    (tmp, path.to_str().unwrap().to_string(), out)
+}
+
+#[test]
+fn agents_replaces_the_starts_whatever_the_comments() {
+    let (_tmp, path, out) = commented_scenario();
+    let o = coordinator(&[
+        "simulate",
+        &path,
+        "--agents",
+        "7",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["agents"], 7);
+    let trajectories = std::fs::read_to_string(out.join("trajectories.csv")).unwrap();
+    let first_step = trajectories
+        .lines()
+        .skip(1)
+        .filter(|l| l.starts_with("0,"))
+        .count();
+    assert_eq!(first_step, 7, "{trajectories}");
+}
+
+#[test]
+fn zero_agents_are_refused_naming_the_flag() {
+    let (_tmp, path, out) = commented_scenario();
+    for cmd in ["simulate", "run"] {
+        let o = coordinator(&[cmd, &path, "--agents", "0", "--out", out.to_str().unwrap()]);
+        assert!(!o.status.success());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            err.contains("--agents: ") && !err.contains("tiny.toml"),
+            "{err}"
+        );
+        assert!(!out.exists(), "nothing written for a refused flag");
+    }
+}

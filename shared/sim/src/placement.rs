@@ -77,6 +77,14 @@ impl<'de> Deserialize<'de> for AgentsSection {
 }
 
 impl AgentsSection {
+    /// `count` agents at seeded random points (what `--agents` asks for).
+    pub fn random(count: usize) -> Self {
+        AgentsSection::Placed(Placement::Random(RandomPlacement {
+            count,
+            min_spacing: None,
+        }))
+    }
+
     /// The start points in `arena`; `seed` drives the random placement.
     pub(crate) fn starts(
         &self,

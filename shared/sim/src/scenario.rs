@@ -1,15 +1,18 @@
 //! Scenario files: a TOML format, parsed and validated once into typed values.
 //!
-//! Contract: [`Scenario::load`] and [`Scenario::parse`] either return a scenario
-//! every later module can trust, or an error naming the file and the field
-//! (`dynamics.v_max`, `agents.starts[2]`, ...). Unknown fields are refused so a typo
-//! never silently falls back to a default. `scenarios/` holds the shipped files; the format is documented table by
+//! Contract: [`Scenario::load`], [`Scenario::parse`] and [`Scenario::parse_with`]
+//! either return a scenario every later module can trust, or an error naming the file
+//! and the field (`dynamics.v_max`, `agents.starts[2]`, ...), or the command-line flag
+//! that caused it. Unknown fields are refused so a typo never silently falls back to
+//! a default. `scenarios/` holds the shipped files; the format is documented table by
 //! table on [`ScenarioFile`].
 
 pub(crate) mod de;
+mod overrides;
 mod raw;
 pub(crate) mod validate;
 
+pub use overrides::{Effective, Overrides};
 pub use raw::*;
 
 use crate::faults::FaultSchedule;
@@ -35,6 +38,9 @@ pub enum ScenarioError {
         field: String,
         message: String,
     },
+    /// A command-line override's value, refused (`--agents: ...`).
+    #[error("{flag}: {message}")]
+    Flag { flag: &'static str, message: String },
     #[error("{file}: cannot write the effective scenario: {source}")]
     Write {
         file: PathBuf,
@@ -109,6 +115,23 @@ impl Scenario {
     /// Parses and validates scenario text; `file` names it in errors.
     pub fn parse(text: &str, file: &Path) -> Result<Scenario, ScenarioError> {
         ScenarioFile::parse(text, file)?.validate(file)
+    }
+
+    /// Parses scenario text, applies `overrides` to it and validates the result: the
+    /// effective scenario, and its TOML (which parses back to the same scenario).
+    pub fn parse_with(
+        text: &str,
+        file: &Path,
+        overrides: &Overrides,
+    ) -> Result<Effective, ScenarioError> {
+        let mut raw = ScenarioFile::parse(text, file)?;
+        overrides.apply(&mut raw);
+        let scenario = raw.validate(file).map_err(|e| overrides.blame(e))?;
+        // Without a `name`, the scenario is named after its file: the text, written
+        // under another name, must keep it.
+        raw.name = Some(scenario.name.clone());
+        let text = format!("{}{}", overrides.header(file), raw.to_toml(file)?);
+        Ok(Effective { scenario, text })
     }
 
     /// The physics side at the start of the run: every robot at its start.
@@ -488,6 +511,30 @@ mod tests {
                 "{}",
                 path.display()
             );
+        }
+    }
+
+    #[test]
+    fn effective_scenarios_read_back_the_same_under_another_name() {
+        let flags = [
+            Overrides::default(),
+            Overrides {
+                agents: Some(7),
+                controller: Some(Controller::TvdD(2)),
+                chaos: Some(ChaosSection {
+                    kill_rate: 0.01,
+                    restart_after: Some(30),
+                    min_alive: Some(2),
+                    seed: Some(u64::MAX),
+                }),
+            },
+        ];
+        for (path, text) in shipped() {
+            for overrides in &flags {
+                let e = Scenario::parse_with(&text, &path, overrides).unwrap();
+                let back = Scenario::parse(&e.text, Path::new("scenario.toml")).unwrap();
+                assert_eq!(back, e.scenario, "{} with {overrides}", path.display());
+            }
         }
     }
 }
