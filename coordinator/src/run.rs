@@ -45,8 +45,9 @@ fn run_name() -> String {
     format!("r{:x}{:x}", std::process::id(), nanos & 0xff_ffff)
 }
 
-/// Runs `scenario` (whose text is `text`) with one process per agent; returns the
-/// summary and the run's folder.
+/// Runs `scenario` with one process per agent; returns the summary and the run's
+/// folder. `text` states `scenario` (after any command-line overrides): it is the
+/// run's `scenario.toml`, which every agent reads.
 pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summary, PathBuf)> {
     let controller = opts.controller.unwrap_or(scenario.controller);
     if controller == Controller::TvdCentral {

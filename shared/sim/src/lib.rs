@@ -4,6 +4,7 @@ pub mod engine;
 pub mod faults;
 pub mod membership;
 pub mod physics;
+pub mod placement;
 pub mod scenario;
 pub mod seed;
 pub mod sensing;
