@@ -296,3 +296,27 @@ fn clean_removes_what_a_run_killed_whole_left_behind() {
     ok(&o);
     assert!(leftovers(&name).is_empty(), "{:?}", leftovers(&name));
 }
+
+#[test]
+fn agents_flag_gives_that_many_processes_whatever_comments_the_file_holds() {
+    let tmp = tempfile::tempdir().unwrap();
+    let text = "steps = 20\n[agents]   # the robots\nstarts = [[-1.0, 0.0], [1.0, 0.0]]\n";
+    let s = tmp.path().join("commented.toml");
+    std::fs::write(&s, text).unwrap();
+    let (run, sim) = (tmp.path().join("run"), tmp.path().join("sim"));
+    let path = s.to_str().unwrap();
+    for (sub, out) in [("run", &run), ("simulate", &sim)] {
+        ok(&coordinator(
+            &[sub, path, "--agents", "7", "--out", out.to_str().unwrap()],
+            "",
+            DEADLINE,
+        ));
+    }
+    assert_eq!(agent_pids(&run).len(), 7);
+    assert_eq!(read_json(&run.join("summary.json"))["agents"], 7);
+    // The run's scenario.toml is the effective one: what the agents loaded.
+    let effective = std::fs::read_to_string(run.join("scenario.toml")).unwrap();
+    assert!(effective.contains("count = 7"), "{effective}");
+    assert_eq!(first_difference(&sim, &run), None);
+    assert!(leftovers(&run_name(&run)).is_empty());
+}
