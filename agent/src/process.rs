@@ -79,6 +79,7 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
             pid: std::process::id(),
             agents: file.agents,
             arena: config.arena,
+            count_traffic: true,
         },
         AgentCore::new(id, config),
     );

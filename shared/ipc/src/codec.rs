@@ -387,11 +387,11 @@ impl PeerMsg {
         let sender = h.sender as AgentId;
         let body = match PeerKind::try_from(self.kind)? {
             PeerKind::State if self.round != 0 => return Err(DropReason::Malformed),
-            PeerKind::State => PeerBody::State(StateMsg {
+            PeerKind::State => PeerBody::State(std::sync::Arc::new(StateMsg {
                 sender,
                 position: v2(self.value),
                 filter: (self.has_filter != 0).then(|| FilterInfo::from_array(&self.filter)),
-            }),
+            })),
             PeerKind::Round => PeerBody::Round(RoundMsg {
                 sender,
                 round: self.round,
@@ -599,7 +599,7 @@ mod tests {
             }),
         };
         let wire = PeerMsg::encode(header(5), &round);
-        assert_eq!(wire.decode(42), Ok(round));
+        assert_eq!(wire.decode(42), Ok(round.clone()));
         let mut state_with_round = PeerMsg::encode(header(5), &round);
         state_with_round.kind = PeerKind::State as u32;
         assert_eq!(state_with_round.decode(42), Err(DropReason::Malformed));

@@ -64,6 +64,9 @@ pub struct DriverConfig {
     /// Agents in the run.
     pub agents: usize,
     pub arena: Arena,
+    /// Whether to count traffic and report it each step (off for a link without a
+    /// wire, whose counts would mean nothing).
+    pub count_traffic: bool,
 }
 
 /// What a received peer message is for.
@@ -97,10 +100,10 @@ struct StepState {
     phase: u32,
     /// Linked this step: whom it sends to and takes messages from.
     linked: Vec<AgentId>,
-    /// Whom it still waits for in this phase.
+    /// Whom it still waits for in this phase, ascending.
     waiting: Vec<AgentId>,
-    /// Heard in this phase.
-    heard: Vec<AgentId>,
+    /// Heard in this phase, by agent id (a mask: judged once per message).
+    heard: Vec<bool>,
     states: Vec<StateMsg>,
     rounds: Vec<RoundMsg>,
 }
@@ -123,6 +126,8 @@ pub struct AgentDriver {
     last_step: Option<u64>,
     /// Messages for a later phase, counted when they arrived.
     early: Vec<PeerMessage>,
+    /// The buffer `early` is swapped with while it is re-judged (keeps both allocations).
+    rejudge: Vec<PeerMessage>,
     /// The newest incarnation heard from each agent.
     incarnations: Vec<u32>,
     traffic: TrafficCounter,
@@ -132,6 +137,11 @@ pub struct AgentDriver {
 
 impl AgentDriver {
     pub fn new(config: DriverConfig, core: AgentCore) -> AgentDriver {
+        let traffic = if config.count_traffic {
+            TrafficCounter::default()
+        } else {
+            TrafficCounter::off()
+        };
         AgentDriver {
             incarnations: vec![0; config.agents],
             config,
@@ -139,7 +149,8 @@ impl AgentDriver {
             stage: Stage::Idle,
             last_step: None,
             early: Vec::new(),
-            traffic: TrafficCounter::default(),
+            rejudge: Vec::new(),
+            traffic,
             last_report: None,
         }
     }
@@ -265,27 +276,29 @@ impl AgentDriver {
             return Ok(());
         }
         self.last_step = Some(t.step);
-        let linked: Vec<AgentId> = t
+        let mut linked: Vec<AgentId> = t
             .linked
             .iter()
             .copied()
             .filter(|&j| j != c.id && j < c.agents)
             .collect();
+        linked.sort_unstable();
+        linked.dedup();
         let state = self.core.begin_step(t.pose, &t.reading)?;
         let msg = PeerMessage {
             step: t.step,
             incarnation: c.incarnation,
-            body: PeerBody::State(state),
+            body: PeerBody::State(std::sync::Arc::new(state)),
         };
         self.send_peers(&linked, &msg, link)?;
         self.stage = Stage::Collecting(StepState {
             step: t.step,
             phase: 0,
             waiting: linked.clone(),
+            heard: vec![false; self.config.agents],
+            states: Vec::with_capacity(linked.len()),
+            rounds: Vec::with_capacity(linked.len()),
             linked,
-            heard: Vec::new(),
-            states: Vec::new(),
-            rounds: Vec::new(),
         });
         self.take_early(link)
     }
@@ -353,10 +366,11 @@ impl AgentDriver {
         if m.step > s.step || theirs > s.phase {
             return Verdict::Later;
         }
-        if !s.linked.contains(&j) {
+        // `linked` is ascending (the tick's order, filtered).
+        if s.linked.binary_search(&j).is_err() {
             return Verdict::Drop(DropReason::Unlinked);
         }
-        if s.heard.contains(&j) {
+        if s.heard[j] {
             return Verdict::Drop(DropReason::Duplicate);
         }
         Verdict::Use
@@ -385,10 +399,12 @@ impl AgentDriver {
                 let Stage::Collecting(s) = &mut self.stage else {
                     unreachable!("judge uses only while collecting");
                 };
-                s.heard.push(j);
-                s.waiting.retain(|&k| k != j);
+                s.heard[j] = true;
+                if let Ok(k) = s.waiting.binary_search(&j) {
+                    s.waiting.remove(k);
+                }
                 match m.body {
-                    PeerBody::State(st) => s.states.push(st),
+                    PeerBody::State(st) => s.states.push(*st),
                     PeerBody::Round(r) => s.rounds.push(r),
                 }
             }
@@ -403,9 +419,12 @@ impl AgentDriver {
 
     /// Re-judges the messages kept for later against the phase now collected.
     fn take_early<L: AgentLink + ?Sized>(&mut self, link: &mut L) -> Result<(), DriverError> {
-        for m in std::mem::take(&mut self.early) {
+        std::mem::swap(&mut self.early, &mut self.rejudge);
+        let mut kept = std::mem::take(&mut self.rejudge);
+        for m in kept.drain(..) {
             self.take(m);
         }
+        self.rejudge = kept;
         self.close_phase_if_done(link)
     }
 
@@ -450,7 +469,8 @@ impl AgentDriver {
                 };
                 self.send_peers(&s.linked.clone(), &msg, link)?;
                 // Only peers heard in the phase before are waited for.
-                s.waiting = std::mem::take(&mut s.heard);
+                s.waiting = (0..s.heard.len()).filter(|&j| s.heard[j]).collect();
+                s.heard.iter_mut().for_each(|h| *h = false);
                 s.phase += 1;
                 self.stage = Stage::Collecting(s);
                 self.take_early(link)
@@ -467,9 +487,10 @@ impl AgentDriver {
         let report = self.core.report().expect("a complete step has a report");
         self.traffic
             .sent(COORDINATOR, Kind::Command, link.wire_size(Kind::Command));
-        let traffic: StepTraffic =
+        let traffic: Option<StepTraffic> = (!self.traffic.is_off()).then(|| {
             self.traffic
-                .take(s.step, self.config.id as u32, self.config.incarnation);
+                .take(s.step, self.config.id as u32, self.config.incarnation)
+        });
         for &p in &report.lost {
             tracing::info!(
                 step = s.step,
@@ -487,7 +508,7 @@ impl AgentDriver {
             report: StepReport::of(&report),
             lost: report.lost.clone(),
             rejoined: report.rejoined.clone(),
-            traffic: Some(traffic),
+            traffic,
         };
         self.last_report = Some(report);
         self.stage = Stage::Idle;
@@ -569,6 +590,7 @@ mod tests {
                 pid: 0,
                 agents: 4,
                 arena: Arena::ROBOTARIUM,
+                count_traffic: true,
             },
             AgentCore::new(id, config(controller)),
         )
@@ -598,11 +620,11 @@ mod tests {
         PeerMessage {
             step,
             incarnation: 0,
-            body: PeerBody::State(StateMsg {
+            body: PeerBody::State(std::sync::Arc::new(StateMsg {
                 sender,
                 position: Vec2::new(-1.0 + 0.5 * sender as f64, 0.1 * sender as f64),
                 filter: None,
-            }),
+            })),
         }
     }
 
@@ -617,7 +639,7 @@ mod tests {
 
     impl AgentLink for Script {
         fn send_peers(&mut self, to: &[AgentId], msg: &PeerMessage) -> Result<(), LinkError> {
-            self.peers.push((to.to_vec(), *msg));
+            self.peers.push((to.to_vec(), msg.clone()));
             Ok(())
         }
         fn send_world(&mut self, msg: &FromAgent) -> Result<(), LinkError> {
@@ -807,7 +829,7 @@ mod tests {
         );
         let mut far = state(2, 11);
         if let PeerBody::State(s) = &mut far.body {
-            s.position = Vec2::new(5.0, 0.0);
+            std::sync::Arc::make_mut(s).position = Vec2::new(5.0, 0.0);
         }
         assert_eq!(d.judge(&far), Verdict::Drop(OutsideArena));
         // A newer incarnation is taken and makes the older one stale.

@@ -39,7 +39,7 @@ struct End<'a> {
 impl AgentLink for End<'_> {
     fn send_peers(&mut self, to: &[AgentId], msg: &PeerMessage) -> Result<(), LinkError> {
         for &j in to {
-            self.hub.peers[j].push_back(*msg);
+            self.hub.peers[j].push_back(msg.clone());
         }
         Ok(())
     }
@@ -136,6 +136,7 @@ impl CoordinatorLink for Memory {
                 pid: 0,
                 agents: self.drivers.len(),
                 arena: self.config.arena,
+                count_traffic: false,
             };
             self.clear(agent);
             self.drivers[agent] = Some(AgentDriver::new(
@@ -177,12 +178,15 @@ impl CoordinatorLink for Memory {
         _until: Instant,
     ) -> Result<Collected, LinkError> {
         self.hub.stuck = false;
+        let mut answered = vec![false; self.drivers.len()];
         loop {
             let progressed = self.pass()?;
-            let answered = |id: AgentId, hub: &Hub| hub.to_world.iter().any(|(a, _)| *a == id);
+            for (a, _) in &self.hub.to_world {
+                answered[*a] = true;
+            }
             let pending = expected
                 .iter()
-                .any(|&(id, _)| self.drivers[id].is_some() && !answered(id, &self.hub));
+                .any(|&(id, _)| self.drivers[id].is_some() && !answered[id]);
             if !pending || (!progressed && self.hub.stuck) {
                 break;
             }

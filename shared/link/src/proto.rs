@@ -44,7 +44,7 @@ pub enum ToAgent {
 }
 
 /// Agent to agent, within one step.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct PeerMessage {
     pub step: u64,
     pub incarnation: u32,
@@ -52,10 +52,12 @@ pub struct PeerMessage {
 }
 
 /// The two kinds of peer message.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub enum PeerBody {
-    /// "Here I am" (and the consensus filter's information).
-    State(StateMsg),
+    /// "Here I am" (and the consensus filter's information). Shared, not copied: one
+    /// state goes to every linked agent, and with the filter's information it is
+    /// large (over 200 bytes), while a message is moved several times on its way.
+    State(std::sync::Arc<StateMsg>),
     /// A TVD-Dk round value.
     Round(RoundMsg),
 }

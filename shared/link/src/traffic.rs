@@ -163,50 +163,106 @@ impl StepTraffic {
     }
 }
 
+/// Peers counted in dense per-peer slots (agent ids below this); others (the
+/// coordinator, forged ids) go to a map.
+const DENSE_PEERS: usize = 4096;
+
+/// Counts per peer and kind: a slot per agent id (the hot path, once per message),
+/// a map for the rest.
+#[derive(Debug, Clone, Default)]
+struct PerPeer {
+    dense: Vec<[Count; 4]>,
+    other: BTreeMap<(u32, Kind), Count>,
+}
+
+impl PerPeer {
+    fn add(&mut self, peer: u32, kind: Kind, bytes: usize) {
+        let c = match usize::try_from(peer).ok().filter(|&p| p < DENSE_PEERS) {
+            Some(p) => {
+                if self.dense.len() <= p {
+                    self.dense.resize(p + 1, [Count::default(); 4]);
+                }
+                &mut self.dense[p][kind as usize]
+            }
+            None => self.other.entry((peer, kind)).or_default(),
+        };
+        c.messages += 1;
+        c.bytes += bytes as u64;
+    }
+
+    /// The flows counted, by peer then kind, leaving the counts empty.
+    fn take(&mut self) -> Vec<Flow> {
+        const KINDS: [Kind; 4] = [Kind::Tick, Kind::State, Kind::Round, Kind::Command];
+        let mut flows = Vec::new();
+        for (peer, counts) in self.dense.iter_mut().enumerate() {
+            for (kind, count) in KINDS.iter().zip(counts.iter_mut()) {
+                if count.messages > 0 {
+                    flows.push(Flow {
+                        peer: peer as u32,
+                        kind: *kind,
+                        count: std::mem::take(count),
+                    });
+                }
+            }
+        }
+        flows.extend(
+            std::mem::take(&mut self.other)
+                .into_iter()
+                .map(|((peer, kind), count)| Flow { peer, kind, count }),
+        );
+        flows
+    }
+}
+
 /// The running count of one agent's current step.
 #[derive(Debug, Clone, Default)]
 pub struct TrafficCounter {
-    sent: BTreeMap<(u32, Kind), Count>,
-    received: BTreeMap<(u32, Kind), Count>,
+    sent: PerPeer,
+    received: PerPeer,
     dropped: BTreeMap<(u32, DropReason), u64>,
+    /// Counts nothing (a link without a wire: nothing to count, nobody to report to).
+    off: bool,
 }
 
 impl TrafficCounter {
+    /// A counter that counts nothing.
+    pub fn off() -> TrafficCounter {
+        TrafficCounter {
+            off: true,
+            ..TrafficCounter::default()
+        }
+    }
+
+    pub fn is_off(&self) -> bool {
+        self.off
+    }
+
     pub fn sent(&mut self, peer: u32, kind: Kind, bytes: usize) {
-        let c = self.sent.entry((peer, kind)).or_default();
-        c.messages += 1;
-        c.bytes += bytes as u64;
+        if !self.off {
+            self.sent.add(peer, kind, bytes);
+        }
     }
 
     pub fn received(&mut self, peer: u32, kind: Kind, bytes: usize) {
-        let c = self.received.entry((peer, kind)).or_default();
-        c.messages += 1;
-        c.bytes += bytes as u64;
+        if !self.off {
+            self.received.add(peer, kind, bytes);
+        }
     }
 
     pub fn dropped(&mut self, peer: u32, reason: DropReason) {
-        *self.dropped.entry((peer, reason)).or_default() += 1;
-    }
-
-    /// Messages dropped so far this step.
-    pub fn dropped_so_far(&self) -> u64 {
-        self.dropped.values().sum()
+        if !self.off {
+            *self.dropped.entry((peer, reason)).or_default() += 1;
+        }
     }
 
     /// The step's counts, leaving the counter empty for the next step.
     pub fn take(&mut self, step: u64, agent: u32, incarnation: u32) -> StepTraffic {
-        let flows = |m: &mut BTreeMap<(u32, Kind), Count>| {
-            std::mem::take(m)
-                .into_iter()
-                .map(|((peer, kind), count)| Flow { peer, kind, count })
-                .collect()
-        };
         StepTraffic {
             step,
             agent,
             incarnation,
-            sent: flows(&mut self.sent),
-            received: flows(&mut self.received),
+            sent: self.sent.take(),
+            received: self.received.take(),
             dropped: std::mem::take(&mut self.dropped)
                 .into_iter()
                 .map(|((peer, reason), messages)| Dropped {

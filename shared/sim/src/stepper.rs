@@ -14,7 +14,7 @@ use crate::faults::FaultPlan;
 use crate::membership::{Event, EventKind, Membership, MembershipError};
 use crate::physics::World;
 use crate::scenario::Scenario;
-use coverage_core::agent::{Command, Estimation, Reading};
+use coverage_core::agent::{Command, Estimation, OwnPose, Reading};
 use coverage_core::cell::CellError;
 use coverage_core::central::{self, CentralError};
 use coverage_core::controller::Controller;
@@ -339,9 +339,12 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
             .transpose()
             .map_err(|source| StepperError::CentralFilter { step: n, source })?;
         let mut world_traffic = WorldTraffic::default();
+        let own: Vec<OwnPose> = (0..alive.len())
+            .map(|i| self.world.own_pose(n, i))
+            .collect();
         for (i, reading) in readings.into_iter().enumerate() {
             if alive[i] {
-                let tick = self.tick(n, t, i, reading, &alive);
+                let tick = self.tick(n, t, i, reading, &own, &alive);
                 let bytes = self
                     .link
                     .send(i, &ToAgent::Tick(Box::new(tick)))
@@ -416,15 +419,22 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
     /// Agent `i`'s tick: its own pose and reading, and whom it is linked to (the live
     /// agents within the radius by the poses handed out: the radio; the agents apply
     /// the same test to what they hear).
-    fn tick(&self, n: usize, t: f64, i: AgentId, reading: Reading, alive: &[bool]) -> Tick {
-        let own = |j| self.world.own_pose(n, j);
-        let me = own(i);
+    fn tick(
+        &self,
+        n: usize,
+        t: f64,
+        i: AgentId,
+        reading: Reading,
+        own: &[OwnPose],
+        alive: &[bool],
+    ) -> Tick {
+        let me = own[i];
         let linked = (0..alive.len())
             .filter(|&j| j != i && alive[j])
             .filter(|&j| {
                 self.scenario
                     .comm_radius
-                    .is_none_or(|r| (own(j).point - me.point).norm() <= r)
+                    .is_none_or(|r| (own[j].point - me.point).norm() <= r)
             })
             .collect();
         Tick {
