@@ -372,12 +372,18 @@ impl AgentCore {
     /// integrate; returns the first round message if the controller has rounds.
     /// The result does not depend on the order the states arrived in: they are used
     /// in sender order, so a distributed run reproduces the reference bit for bit.
-    pub fn receive_states(&mut self, states: &[StateMsg]) -> Result<Option<RoundMsg>, AgentError> {
+    ///
+    /// The states may be held by value or shared (`Arc<StateMsg>`): one state reaches
+    /// every linked agent, and an in-process run need not copy it for each.
+    pub fn receive_states<S: std::borrow::Borrow<StateMsg>>(
+        &mut self,
+        states: &[S],
+    ) -> Result<Option<RoundMsg>, AgentError> {
         if self.phase != Phase::AwaitingStates {
             return Err(self.out_of_order("receive_states"));
         }
         let mut known: Vec<(usize, Vec2)> = Vec::with_capacity(states.len());
-        for s in states {
+        for s in states.iter().map(|s| s.borrow()) {
             if s.sender == self.id {
                 continue;
             }
@@ -404,8 +410,8 @@ impl AgentCore {
         if self.filter.is_some() {
             let heard: Vec<StateMsg> = states
                 .iter()
+                .map(|s| *s.borrow())
                 .filter(|s| known.iter().any(|(id, _)| *id == s.sender))
-                .copied()
                 .collect();
             let d = self.fuse(&heard, &cell.neighbours())?;
             self.density = Some(d);

@@ -104,7 +104,8 @@ struct StepState {
     waiting: Vec<AgentId>,
     /// Heard in this phase, by agent id (a mask: judged once per message).
     heard: Vec<bool>,
-    states: Vec<StateMsg>,
+    /// Shared with the sender's other recipients (see [`PeerBody::State`]).
+    states: Vec<std::sync::Arc<StateMsg>>,
     rounds: Vec<RoundMsg>,
 }
 
@@ -404,7 +405,7 @@ impl AgentDriver {
                     s.waiting.remove(k);
                 }
                 match m.body {
-                    PeerBody::State(st) => s.states.push(*st),
+                    PeerBody::State(st) => s.states.push(st),
                     PeerBody::Round(r) => s.rounds.push(r),
                 }
             }
