@@ -201,21 +201,12 @@ fn with_schedule(dir: &Path, steps: usize, schedule: &str) -> PathBuf {
     })
 }
 
-/// Starts a long run of six agents with short timeouts and `schedule` for faults.
+/// Starts a long run of six agents with `schedule` for faults.
 fn long_run(dir: &Path, schedule: &str) -> (std::process::Child, PathBuf) {
     let s = with_schedule(dir, 1_000_000, schedule);
     // Under `runs/` so that tools can name the run by its name from `dir`.
     let out = dir.join("runs").join("long");
-    let child = spawn_coordinator(&[
-        "run",
-        s.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--round-timeout-ms",
-        "400",
-        "--deadline-ms",
-        "1500",
-    ]);
+    let child = spawn_coordinator(&["run", s.to_str().unwrap(), "--out", out.to_str().unwrap()]);
     wait_for_rows(&out.join("costs.csv"), 30, Duration::from_secs(60));
     (child, out)
 }

@@ -56,7 +56,6 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
         coordinator_node,
         parent: spawned.then(std::os::unix::process::parent_id),
         route,
-        round_timeout: Duration::from_millis(file.round_timeout_ms),
     };
     let mut link = match AgentBus::open(&run, &endpoint) {
         Ok(b) => b,

@@ -77,13 +77,11 @@ enum Command {
         /// Output folder (default: runs/<scenario>-<controller>-<run>).
         #[arg(long)]
         out: Option<PathBuf>,
-        /// Deadline for all commands of one step, in milliseconds (default: the round
-        /// timeout for each of the controller's phases, plus 1000).
-        #[arg(long)]
-        deadline_ms: Option<u64>,
-        /// How long an agent waits for its peers in one round, in milliseconds.
-        #[arg(long, default_value_t = 2000)]
-        round_timeout_ms: u64,
+        /// How long an agent may show no sign of life within a step before it is taken
+        /// as hung and killed, in milliseconds (at least 5000). Agents wait for every
+        /// live peer; this bounds every wait.
+        #[arg(long, default_value_t = run::HEALTH_TIMEOUT.as_millis() as u64)]
+        health_timeout_ms: u64,
         #[command(flatten)]
         chaos: ChaosArgs,
     },
@@ -196,8 +194,7 @@ fn run(cli: Cli) -> Result<()> {
             agents,
             controller,
             out,
-            deadline_ms,
-            round_timeout_ms,
+            health_timeout_ms,
             chaos,
         } => {
             let overrides = Overrides {
@@ -214,8 +211,7 @@ fn run(cli: Cli) -> Result<()> {
             let opts = run::RunOptions {
                 controller,
                 out,
-                deadline: deadline_ms.map(std::time::Duration::from_millis),
-                round_timeout: std::time::Duration::from_millis(round_timeout_ms),
+                health_timeout: std::time::Duration::from_millis(health_timeout_ms),
             };
             let (summary, dir) = run::run(&effective.scenario, &effective.text, &opts)?;
             println!("{}", simulate::one_line(&summary, &dir));

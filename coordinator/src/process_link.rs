@@ -2,17 +2,19 @@
 //! coordinator bus plus the fleet of agent processes, behind [`CoordinatorLink`].
 //!
 //! Liveness: an agent's death is known from its process (the child's exit status, or,
-//! for one started by hand, its pid no longer being an agent process); one that sends
-//! nothing for a step by the deadline is reported missing and is then killed by the
-//! stepper, so it cannot come back as a zombie. `agents.json` is rewritten whenever the
-//! fleet changed, at [`CoordinatorLink::flush`].
+//! for one started by hand, its pid no longer being an agent process). An agent that
+//! waits for its peers says so every heartbeat; one that shows no sign of life for the
+//! health timeout is hung (stopped, or stuck) and is killed. Either way the agents
+//! still waiting are told at once that it is gone, so nobody waits on silence and a
+//! step ends only when every live agent has answered. `agents.json` is rewritten
+//! whenever the fleet changed, at [`CoordinatorLink::flush`].
 
 use crate::fleet::{Fleet, is_agent_process};
 use crate::output::write_json_atomically;
 use coverage_ipc::bus::{CoordinatorBus, Received};
 use coverage_ipc::codec::CommandMsg;
 use coverage_link::link::{
-    Collected, CoordinatorLink, JoinRequest, LinkError, LinkEvent, LinkStats, Start,
+    Collected, CoordinatorLink, JoinRequest, LinkError, LinkEvent, LinkStats, Missing, Start,
 };
 use coverage_link::proto::{AgentId, FromAgent, StepOutput, ToAgent};
 use std::path::PathBuf;
@@ -31,8 +33,7 @@ pub struct ProcessLink {
     bus: CoordinatorBus,
     fleet: Fleet,
     out: PathBuf,
-    /// The command deadline, named when an agent misses it.
-    deadline: Duration,
+
     /// "I am up" messages of agents nobody waited for (started by hand).
     joins: Vec<JoinRequest>,
     /// Commands of a finished step, of an old incarnation, or READYs out of place.
@@ -43,12 +44,11 @@ pub struct ProcessLink {
 }
 
 impl ProcessLink {
-    pub fn new(bus: CoordinatorBus, fleet: Fleet, out: PathBuf, deadline: Duration) -> Self {
+    pub fn new(bus: CoordinatorBus, fleet: Fleet, out: PathBuf) -> Self {
         ProcessLink {
             bus,
             fleet,
             out,
-            deadline,
             joins: Vec::new(),
             stale: 0,
             malformed_reports: 0,
@@ -94,7 +94,7 @@ impl ProcessLink {
                             }),
                         }
                     }
-                    Received::Output { .. } => self.stale += 1,
+                    Received::Output { .. } | Received::Alive { .. } => self.stale += 1,
                 }
             }
             let mut failed: Vec<(AgentId, String)> = Vec::new();
@@ -219,19 +219,34 @@ impl CoordinatorLink for ProcessLink {
         match msg {
             ToAgent::Tick(t) => self.bus.send_tick(agent, t),
             ToAgent::Stop => self.bus.send_stop(agent).map(|()| 0),
+            ToAgent::Gone { step, peers } => self.bus.send_gone(agent, *step, peers).map(|()| 0),
             ToAgent::Central(_) => Err(LinkError::Unsupported("the centralised law's velocities")),
         }
     }
 
+    /// Waits until every agent of `expected` has answered or is out: its process
+    /// exited, or it showed no sign of life (an output or a heartbeat) for the health
+    /// window, `until` less now, since the step began or since its last sign. An agent
+    /// found out is killed and the agents still waiting are told at once.
     fn collect(
         &mut self,
         step: u64,
         expected: &[(AgentId, u32)],
         until: Instant,
     ) -> Result<Collected, LinkError> {
+        let start = Instant::now();
+        let health = until.saturating_duration_since(start);
         let mut out = Collected::default();
         let mut got: Vec<(AgentId, Box<StepOutput>)> = Vec::with_capacity(expected.len());
+        let mut last_sign: Vec<(AgentId, Instant)> =
+            expected.iter().map(|&(a, _)| (a, start)).collect();
+        let sign = |last_sign: &mut Vec<(AgentId, Instant)>, a: AgentId, at: Instant| {
+            if let Some(s) = last_sign.iter_mut().find(|(b, _)| *b == a) {
+                s.1 = at;
+            }
+        };
         loop {
+            let now = Instant::now();
             for m in self.bus.receive_commands()? {
                 match m {
                     Received::Ready {
@@ -243,12 +258,14 @@ impl CoordinatorLink for ProcessLink {
                         incarnation,
                         pid,
                     }),
+                    Received::Alive { agent } => sign(&mut last_sign, agent, now),
                     Received::Output { agent, output } => {
                         out.received.push((agent, COMMAND_BYTES));
                         let wanted = output.step == step
                             && expected.contains(&(agent, output.incarnation))
                             && got.iter().all(|(a, _)| *a != agent);
                         if wanted {
+                            sign(&mut last_sign, agent, now);
                             got.push((agent, output));
                         } else {
                             out.dropped.push(agent);
@@ -261,23 +278,35 @@ impl CoordinatorLink for ProcessLink {
                 .iter()
                 .map(|&(a, _)| a)
                 .filter(|a| got.iter().all(|(g, _)| g != a))
+                .filter(|a| out.missing.iter().all(|(m, _)| m != a))
                 .collect();
             if waiting.is_empty() {
                 break;
             }
-            let now = Instant::now();
-            let all_exited = waiting.iter().all(|&a| self.fleet.exit_status(a).is_some());
-            if now >= until || all_exited {
-                for a in waiting {
-                    let why = match self.fleet.exit_status(a) {
-                        Some(status) => format!("process exited: {status}"),
-                        None => format!("missed the {:?} command deadline; killed", self.deadline),
-                    };
-                    out.missing.push((a, why));
+            let mut gone = Vec::new();
+            for &a in &waiting {
+                let silent = last_sign
+                    .iter()
+                    .find(|(b, _)| *b == a)
+                    .map_or(Duration::ZERO, |(_, t)| now.saturating_duration_since(*t));
+                if let Some(status) = self.fleet.exit_status(a) {
+                    out.missing.push((a, Missing::Exited(status)));
+                    gone.push(a);
+                } else if silent >= health {
+                    self.fleet.kill(a, step as usize);
+                    self.changed = true;
+                    out.missing.push((a, Missing::Hung(silent)));
+                    gone.push(a);
                 }
-                break;
             }
-            self.bus.wait_commands(until - now)?;
+            if !gone.is_empty() {
+                for &b in waiting.iter().filter(|b| !gone.contains(b)) {
+                    self.bus.send_gone(b, step, &gone)?;
+                }
+                continue;
+            }
+            self.bus
+                .wait_commands(health.min(Duration::from_millis(100)))?;
         }
         self.attach_reports(step, &mut got)?;
         out.from = got

@@ -1,7 +1,7 @@
 //! `coordinator run`: one OS process per agent over iceoryx2. The world-side stepper
 //! (the same one `simulate` runs, see `coverage_sim::stepper`) on the process link
 //! ([`crate::process_link`]): the coordinator owns the clock, delivers each agent only
-//! its own pose and reading, waits for commands with a deadline, steps the physics and
+//! its own pose and reading, waits for every live agent's command, steps the physics and
 //! logs the true cost. It never computes a cell or a control.
 //!
 //! Lockstep: tick, state round, the controller's extra rounds (agent to agent),
@@ -29,12 +29,17 @@ use std::time::{Duration, Instant};
 pub struct RunOptions {
     pub controller: Option<Controller>,
     pub out: Option<PathBuf>,
-    /// How long to wait for all commands of one step (default: every phase's round
-    /// timeout plus a second).
-    pub deadline: Option<Duration>,
-    /// How long agents wait for their peers in one round.
-    pub round_timeout: Duration,
+    /// How long an agent may show no sign of life within a step before it is taken
+    /// as hung and killed (the bound on every wait; see [`MIN_HEALTH_TIMEOUT`]).
+    pub health_timeout: Duration,
 }
+
+/// The health timeout's floor: several heartbeats, so a waiting agent is never taken
+/// for a hung one on a busy machine.
+pub const MIN_HEALTH_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// The health timeout by default.
+pub const HEALTH_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// A short name unique to this run on this machine (pid and clock), used for the
 /// shared-memory prefix; short because iceoryx2 object names are long already.
@@ -55,19 +60,15 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
             "tvd-central needs every agent's Jacobian at once; it is a centralised reference: use `coordinator simulate`"
         );
     }
-    // A survivor may wait out a round timeout in each phase (a peer dying in each):
-    // a shorter deadline would kill survivors for waiting.
-    let worst = opts.round_timeout * (controller.rounds() + 1);
-    let deadline = match opts.deadline {
-        None => worst + Duration::from_secs(1),
-        Some(d) if d <= worst => bail!(
-            "--deadline-ms {} is not longer than the {} phases' round timeouts ({} ms): agents waiting for a dead peer would miss it",
-            d.as_millis(),
-            controller.rounds() + 1,
-            worst.as_millis()
-        ),
-        Some(d) => d,
-    };
+    if opts.health_timeout < MIN_HEALTH_TIMEOUT {
+        bail!(
+            "--health-timeout-ms {}: must be at least {} (several heartbeats of {} ms, so a waiting agent is never taken for a hung one)",
+            opts.health_timeout.as_millis(),
+            MIN_HEALTH_TIMEOUT.as_millis(),
+            coverage_ipc::bus::HEARTBEAT.as_millis()
+        );
+    }
+    let deadline = opts.health_timeout;
     let n = scenario.agents();
     if n > MAX_BUS_AGENTS {
         bail!("{} agents: the bus addresses at most {MAX_BUS_AGENTS}", n);
@@ -83,7 +84,7 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
         name: name.clone(),
         agents: n,
     };
-    let result = drive(scenario, controller, &out, &bus_id, opts, deadline);
+    let result = drive(scenario, controller, &out, &bus_id, deadline);
     // Whatever happened, nothing of the run may stay in shared memory.
     let _ = clean_up_run(&bus_id);
     result.map(|s| (s, out))
@@ -95,8 +96,7 @@ fn drive(
     controller: Controller,
     out: &Path,
     bus_id: &RunBus,
-    opts: &RunOptions,
-    deadline: Duration,
+    health_timeout: Duration,
 ) -> Result<Summary> {
     let started = Instant::now();
     let n = bus_id.agents;
@@ -108,19 +108,21 @@ fn drive(
             agents: n,
             controller: controller.to_string(),
             coordinator_pid: std::process::id(),
-            round_timeout_ms: opts.round_timeout.as_millis() as u64,
+            health_timeout_ms: health_timeout.as_millis() as u64,
             transport: Transport::Iceoryx2 {
                 coordinator_node: bus.node_id().to_string(),
             },
         },
     )?;
-    let link = ProcessLink::new(
-        bus,
-        Fleet::new(agent_binary()?, out),
-        out.to_path_buf(),
-        deadline,
+    let link = ProcessLink::new(bus, Fleet::new(agent_binary()?, out), out.to_path_buf());
+    let mut stepper = WorldStepper::new(
+        scenario,
+        controller,
+        link,
+        Lockstep {
+            deadline: health_timeout,
+        },
     );
-    let mut stepper = WorldStepper::new(scenario, controller, link, Lockstep { deadline });
     let mut rec = Recorder::create(out, scenario.dt, true, true)?;
     if let Err(e) = stepper.start() {
         let _ = stepper.shut_down();

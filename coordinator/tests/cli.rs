@@ -44,22 +44,27 @@ fn a_bad_controller_list_is_refused() {
 }
 
 #[test]
-fn a_deadline_shorter_than_the_rounds_is_refused() {
+fn a_health_timeout_too_short_to_mean_anything_is_refused_naming_the_flag() {
     let scenario = concat!(env!("CARGO_MANIFEST_DIR"), "/../scenarios/default.toml");
-    let o = coordinator(&[
-        "run",
-        scenario,
-        "--deadline-ms",
-        "3000",
-        "--round-timeout-ms",
-        "2000",
-    ]);
-    assert!(!o.status.success());
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        err.contains("--deadline-ms 3000") && err.contains("4000 ms"),
-        "{err}"
-    );
+    for ms in ["0", "4999"] {
+        let out = tempfile::tempdir().unwrap();
+        let dir = out.path().join("never");
+        let o = coordinator(&[
+            "run",
+            scenario,
+            "--health-timeout-ms",
+            ms,
+            "--out",
+            dir.to_str().unwrap(),
+        ]);
+        assert!(!o.status.success());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            err.contains(&format!("--health-timeout-ms {ms}")) && err.contains("at least 5000"),
+            "{err}"
+        );
+        assert!(!dir.exists(), "nothing is written for a refused flag");
+    }
 }
 
 /// A scenario of three steps whose `[agents]` header carries a comment, in a fresh

@@ -47,6 +47,8 @@ pub struct Header {
 pub enum TickKind {
     Step = 0,
     Stop = 1,
+    /// Within step `header.tick`: the agents in `links` are out of the run.
+    Gone = 2,
 }
 
 /// `TickMsg::reading`.
@@ -77,6 +79,9 @@ pub enum CommandKind {
     Ready = 0,
     /// The step's command and digest.
     Command = 1,
+    /// "Still here, waiting": sent while an agent waits long for its peers, so the
+    /// coordinator can tell a waiting agent from a hung one.
+    Alive = 2,
 }
 
 /// `ControlMsg::kind`.
@@ -97,14 +102,18 @@ macro_rules! wire_enum {
         }
     };
 }
-wire_enum!(TickKind { Step, Stop });
+wire_enum!(TickKind { Step, Stop, Gone });
 wire_enum!(ReadingKind {
     Told,
     Sensor,
     Nothing
 });
 wire_enum!(PeerKind { State, Round });
-wire_enum!(CommandKind { Ready, Command });
+wire_enum!(CommandKind {
+    Ready,
+    Command,
+    Alive
+});
 wire_enum!(ControlKind { Kill });
 
 bitflags! {
@@ -272,6 +281,26 @@ impl TickMsg {
         TickMsg::empty(header, TickKind::Stop, agents)
     }
 
+    /// The world's word, within step `step`, that `peers` are out of the run.
+    pub fn gone(header: Header, peers: &[AgentId], agents: usize) -> TickMsg {
+        let mut m = TickMsg::empty(header, TickKind::Gone, agents);
+        m.set_links(peers);
+        m
+    }
+
+    fn set_links(&mut self, agents: &[AgentId]) {
+        for &j in agents.iter().filter(|&&j| j < MAX_BUS_AGENTS) {
+            self.links[j / 64] |= 1 << (j % 64);
+        }
+    }
+
+    fn links(&self) -> Vec<AgentId> {
+        let agents = (self.agents as usize).min(MAX_BUS_AGENTS);
+        (0..agents)
+            .filter(|&j| self.links[j / 64] & (1 << (j % 64)) != 0)
+            .collect()
+    }
+
     /// `tick` on the wire.
     pub fn encode(header: Header, tick: &Tick, agents: usize) -> TickMsg {
         let mut m = TickMsg::empty(header, TickKind::Step, agents);
@@ -294,9 +323,7 @@ impl TickMsg {
             }
             Reading::Sensor(None) => m.reading = ReadingKind::Nothing as u32,
         }
-        for &j in tick.linked.iter().filter(|&&j| j < MAX_BUS_AGENTS) {
-            m.links[j / 64] |= 1 << (j % 64);
-        }
+        m.set_links(&tick.linked);
         m
     }
 
@@ -309,8 +336,15 @@ impl TickMsg {
         if self.header.sender != COORDINATOR {
             return Err(DropReason::UnknownSender);
         }
-        if TickKind::try_from(self.kind)? == TickKind::Stop {
-            return Ok(ToAgent::Stop);
+        match TickKind::try_from(self.kind)? {
+            TickKind::Stop => return Ok(ToAgent::Stop),
+            TickKind::Gone => {
+                return Ok(ToAgent::Gone {
+                    step: self.header.tick,
+                    peers: self.links(),
+                });
+            }
+            TickKind::Step => {}
         }
         let reading = match ReadingKind::try_from(self.reading)? {
             ReadingKind::Told => Reading::Told(TargetBelief {
@@ -325,10 +359,7 @@ impl TickMsg {
             })),
             ReadingKind::Nothing => Reading::Sensor(None),
         };
-        let agents = (self.agents as usize).min(MAX_BUS_AGENTS);
-        let linked = (0..agents)
-            .filter(|&j| self.links[j / 64] & (1 << (j % 64)) != 0)
-            .collect();
+        let linked = self.links();
         Ok(ToAgent::Tick(Box::new(Tick {
             step: self.header.tick,
             t: self.t,
@@ -413,6 +444,15 @@ impl CommandMsg {
             header,
             kind: CommandKind::Ready as u32,
             pid,
+            ..CommandMsg::default()
+        }
+    }
+
+    /// "Still here, waiting within step `header.tick`".
+    pub fn alive(header: Header) -> CommandMsg {
+        CommandMsg {
+            header,
+            kind: CommandKind::Alive as u32,
             ..CommandMsg::default()
         }
     }

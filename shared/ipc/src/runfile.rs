@@ -1,5 +1,5 @@
 //! `run.json`: what a run's folder tells an agent process joining it — the run's
-//! name, its size, the controller, the coordinator's pid, the round timeout, and how to
+//! name, its size, the controller, the coordinator's pid, the health timeout, and how to
 //! reach the coordinator on the run's transport (`transport`, one variant per
 //! transport). The coordinator writes it before starting any agent; `agent --run DIR
 //! --id I` reads it (with the effective scenario beside it, `scenario.toml`).
@@ -15,8 +15,9 @@ pub struct RunFile {
     pub agents: usize,
     pub controller: String,
     pub coordinator_pid: u32,
-    /// How long an agent waits for its peers in one round, in milliseconds.
-    pub round_timeout_ms: u64,
+    /// How long an agent may show no sign of life within a step before it is taken as
+    /// hung, in milliseconds.
+    pub health_timeout_ms: u64,
     pub transport: Transport,
 }
 

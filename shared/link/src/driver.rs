@@ -102,6 +102,8 @@ struct StepState {
     linked: Vec<AgentId>,
     /// Whom it still waits for in this phase, ascending.
     waiting: Vec<AgentId>,
+    /// Peers the link or the world said are gone this step: not awaited again.
+    gone: Vec<AgentId>,
     /// Heard in this phase, by agent id (a mask: judged once per message).
     heard: Vec<bool>,
     /// Shared with the sender's other recipients (see [`PeerBody::State`]).
@@ -196,7 +198,7 @@ impl AgentDriver {
         match event {
             Inbound::World(msg, bytes) => {
                 let kind = match msg {
-                    ToAgent::Tick(_) | ToAgent::Stop => Kind::Tick,
+                    ToAgent::Tick(_) | ToAgent::Stop | ToAgent::Gone { .. } => Kind::Tick,
                     ToAgent::Central(_) => Kind::Command,
                 };
                 self.traffic.received(COORDINATOR, kind, bytes);
@@ -219,6 +221,7 @@ impl AgentDriver {
             Inbound::Gone(peers) => {
                 if let Stage::Collecting(s) = &mut self.stage {
                     s.waiting.retain(|j| !peers.contains(j));
+                    s.gone.extend(peers);
                 }
                 self.close_phase_if_done(link)
             }
@@ -242,6 +245,15 @@ impl AgentDriver {
                 Ok(())
             }
             (ToAgent::Tick(t), Stage::Idle) => self.tick(*t, link),
+            (ToAgent::Gone { step, peers }, _) => {
+                if let Stage::Collecting(s) = &mut self.stage
+                    && s.step == step
+                {
+                    s.waiting.retain(|j| !peers.contains(j));
+                    s.gone.extend(peers);
+                }
+                self.close_phase_if_done(link)
+            }
             (ToAgent::Central(u), Stage::Central(_)) => {
                 let Stage::Central(s) = std::mem::replace(&mut self.stage, Stage::Idle) else {
                     unreachable!("matched above");
@@ -296,6 +308,7 @@ impl AgentDriver {
             step: t.step,
             phase: 0,
             waiting: linked.clone(),
+            gone: Vec::new(),
             heard: vec![false; self.config.agents],
             states: Vec::with_capacity(linked.len()),
             rounds: Vec::with_capacity(linked.len()),
@@ -469,8 +482,11 @@ impl AgentDriver {
                     body: PeerBody::Round(round),
                 };
                 self.send_peers(&s.linked.clone(), &msg, link)?;
-                // Only peers heard in the phase before are waited for.
-                s.waiting = (0..s.heard.len()).filter(|&j| s.heard[j]).collect();
+                // Only peers heard in the phase before, and not gone since, are waited
+                // for.
+                s.waiting = (0..s.heard.len())
+                    .filter(|&j| s.heard[j] && !s.gone.contains(&j))
+                    .collect();
                 s.heard.iter_mut().for_each(|h| *h = false);
                 s.phase += 1;
                 self.stage = Stage::Collecting(s);

@@ -156,11 +156,33 @@ pub enum Start {
 #[derive(Debug, Default)]
 pub struct Collected {
     pub from: Vec<(AgentId, FromAgent)>,
-    pub missing: Vec<(AgentId, String)>,
+    pub missing: Vec<(AgentId, Missing)>,
     /// Every command taken, by sender, with its size on the wire.
     pub received: Vec<(AgentId, usize)>,
     /// Commands taken but not used (a finished step, an old incarnation, a repeat).
     pub dropped: Vec<AgentId>,
+}
+
+/// Why an awaited agent sent nothing for a step.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Missing {
+    /// Its process exited (how).
+    Exited(String),
+    /// Alive but without a sign of life for this long: hung (stopped, or stuck). The
+    /// link has killed it and told the others it is gone.
+    Hung(std::time::Duration),
+    /// It sent nothing and the link knows no more.
+    Silent,
+}
+
+impl std::fmt::Display for Missing {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Missing::Exited(status) => write!(f, "process exited: {status}"),
+            Missing::Hung(d) => write!(f, "no sign of life for {d:.1?}; killed"),
+            Missing::Silent => write!(f, "sent nothing"),
+        }
+    }
 }
 
 /// What a world link dropped, for the summary.

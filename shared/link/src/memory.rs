@@ -10,7 +10,8 @@
 
 use crate::driver::{AgentDriver, DriverConfig, advance};
 use crate::link::{
-    AgentLink, Collected, CoordinatorLink, Inbound, JoinRequest, LinkError, LinkEvent, Start, Wait,
+    AgentLink, Collected, CoordinatorLink, Inbound, JoinRequest, LinkError, LinkEvent, Missing,
+    Start, Wait,
 };
 use crate::proto::{AgentId, FromAgent, PeerMessage, ToAgent};
 use crate::traffic::Kind;
@@ -207,7 +208,7 @@ impl CoordinatorLink for Memory {
         }
         for &(id, _) in expected {
             if !out.from.iter().any(|(a, _)| *a == id) {
-                out.missing.push((id, "sent nothing".to_string()));
+                out.missing.push((id, Missing::Silent));
             }
         }
         Ok(out)

@@ -39,6 +39,12 @@ pub enum ToAgent {
     Tick(Box<Tick>),
     /// The centralised reference law's velocity (only under `tvd-central`, in process).
     Central(Vec2),
+    /// The world's word, within step `step`, that these agents are out of the run (their
+    /// process exited, or it hung and was killed): nobody waits for them any more.
+    Gone {
+        step: u64,
+        peers: Vec<AgentId>,
+    },
     /// The run is over: exit.
     Stop,
 }

@@ -8,7 +8,7 @@
 //! agent that sent nothing for the step.
 
 use crate::faults::{Action, Cause, FaultPlan};
-use coverage_link::link::{CoordinatorLink, JoinRequest, LinkError, LinkEvent, Start};
+use coverage_link::link::{CoordinatorLink, JoinRequest, LinkError, LinkEvent, Missing, Start};
 use coverage_link::proto::AgentId;
 use serde::Serialize;
 
@@ -30,6 +30,9 @@ pub enum EventKind {
     Lost,
     /// `agent` heard the presumed-dead `peer` again.
     Rejoined,
+    /// The agent's process was alive but made no progress past the health timeout
+    /// (stopped or stuck): killed, the run goes on without it.
+    Hung,
 }
 
 impl EventKind {
@@ -42,6 +45,7 @@ impl EventKind {
             EventKind::Refused => "refused",
             EventKind::Lost => "lost",
             EventKind::Rejoined => "rejoined",
+            EventKind::Hung => "hung",
         }
     }
 
@@ -49,7 +53,11 @@ impl EventKind {
     pub fn is_membership(self) -> bool {
         matches!(
             self,
-            EventKind::Kill | EventKind::Dead | EventKind::Restart | EventKind::Join
+            EventKind::Kill
+                | EventKind::Dead
+                | EventKind::Hung
+                | EventKind::Restart
+                | EventKind::Join
         )
     }
 }
@@ -351,16 +359,36 @@ impl Membership {
         agent: AgentId,
         why: String,
     ) -> Result<(), MembershipError> {
+        self.declare_out(link, step, agent, EventKind::Dead, why)
+    }
+
+    /// `agent` sent nothing for `step`: out of the run, logged `hung` when the link
+    /// found it hung, else `dead`.
+    pub fn declare_missing<L: CoordinatorLink>(
+        &mut self,
+        link: &mut L,
+        step: usize,
+        agent: AgentId,
+        missing: &Missing,
+    ) -> Result<(), MembershipError> {
+        let kind = match missing {
+            Missing::Hung(_) => EventKind::Hung,
+            Missing::Exited(_) | Missing::Silent => EventKind::Dead,
+        };
+        self.declare_out(link, step, agent, kind, missing.to_string())
+    }
+
+    fn declare_out<L: CoordinatorLink>(
+        &mut self,
+        link: &mut L,
+        step: usize,
+        agent: AgentId,
+        kind: EventKind,
+        why: String,
+    ) -> Result<(), MembershipError> {
         link.kill(agent, step)?;
         self.plan.note_dead(agent, None);
-        self.event(
-            step,
-            EventKind::Dead,
-            agent,
-            None,
-            Some(Cause::External),
-            why,
-        );
+        self.event(step, kind, agent, None, Some(Cause::External), why);
         Ok(())
     }
 }

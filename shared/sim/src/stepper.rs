@@ -387,9 +387,10 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
             reports.push((id, out.report));
         }
         collected.missing.sort_by_key(|(id, _)| *id);
-        for (id, why) in collected.missing {
+        for (id, missing) in collected.missing {
             if self.members.alive()[id] {
-                self.members.declare_dead(&mut self.link, n, id, why)?;
+                self.members
+                    .declare_missing(&mut self.link, n, id, &missing)?;
             }
         }
         self.link.flush().map_err(link_err)?;

@@ -3,9 +3,12 @@
 //! behind [`AgentLink`].
 //!
 //! Liveness: the agent notices the coordinator is gone from its node's state (and,
-//! when the coordinator started it, from its parent process); a peer awaited in a
-//! phase is reported [`Inbound::Gone`] once the round timeout has passed since the
-//! phase began (iceoryx2 0.10 gives this end no direct word of a peer's death).
+//! when the coordinator started it, from its parent process). It never concludes from
+//! silence that a peer is gone: it waits until the peer's message comes or the
+//! coordinator, which sees every agent process, says the peer is out
+//! ([`ToAgent::Gone`](coverage_link::proto::ToAgent::Gone) on the tick service). While
+//! it waits it tells the coordinator, every [`HEARTBEAT`], that it is alive, so the
+//! coordinator can tell it from an agent that hangs.
 
 use super::*;
 use crate::codec::{self, Header};
@@ -36,6 +39,10 @@ struct Multicast {
 /// How long without a tick before the agent checks that the coordinator is alive.
 const TICK_PATIENCE: Duration = Duration::from_millis(250);
 
+/// How often a waiting agent tells the coordinator it is alive (and checks that the
+/// coordinator is).
+pub const HEARTBEAT: Duration = Duration::from_secs(1);
+
 /// An agent's end: opens the run's services.
 pub struct AgentBus {
     run: RunBus,
@@ -54,9 +61,8 @@ pub struct AgentBus {
     /// The parent process at start, when the coordinator started this agent.
     parent: Option<u32>,
     seq: u64,
-    round_timeout: Duration,
-    /// The phase waited for and when the wait began.
-    phase: Option<((u64, u32), Instant)>,
+    /// When this agent last told the coordinator anything.
+    last_beat: Instant,
     /// Decoded messages not yet handed out.
     pending: VecDeque<Inbound>,
     /// Raw messages drained, reused.
@@ -78,8 +84,6 @@ pub struct AgentEndpoint {
     /// The coordinator's pid when it started this agent (checked every wait slice).
     pub parent: Option<u32>,
     pub route: PeerRoute,
-    /// How long a phase waits for a silent peer before taking it as gone.
-    pub round_timeout: Duration,
 }
 
 impl AgentBus {
@@ -121,8 +125,7 @@ impl AgentBus {
             coordinator_node: at.coordinator_node,
             parent: at.parent,
             seq: 0,
-            round_timeout: at.round_timeout,
-            phase: None,
+            last_beat: Instant::now(),
             pending: VecDeque::new(),
             buf_ticks: Vec::new(),
             buf_peers: Vec::new(),
@@ -253,6 +256,7 @@ impl AgentBus {
         loop {
             self.drain_ticks()?;
             if let Some(m) = self.pending.pop_front() {
+                self.last_beat = Instant::now();
                 return Ok(m);
             }
             self.check()?;
@@ -266,37 +270,29 @@ impl AgentBus {
         }
     }
 
-    /// Waits for a peer message of phase `(step, phase)`; after the round timeout the
-    /// peers still `expected` are reported gone.
-    fn wait_peers(
-        &mut self,
-        step: u64,
-        phase: u32,
-        expected: &[AgentId],
-    ) -> Result<Inbound, BusError> {
-        let started = match self.phase {
-            Some((p, at)) if p == (step, phase) => at,
-            _ => {
-                let now = Instant::now();
-                self.phase = Some(((step, phase), now));
-                now
-            }
-        };
-        let deadline = started + self.round_timeout;
+    /// Waits for a peer message, or the coordinator's word (a peer gone, the run
+    /// stopped), within step `step`; tells the coordinator it is alive every
+    /// [`HEARTBEAT`] meanwhile.
+    fn wait_peers(&mut self, step: u64) -> Result<Inbound, BusError> {
         loop {
             if let Some(m) = self.pending.pop_front() {
                 return Ok(m);
             }
+            self.drain_ticks()?;
             self.drain_peers()?;
             if let Some(m) = self.pending.pop_front() {
                 return Ok(m);
             }
             self.check()?;
-            let now = Instant::now();
-            if now >= deadline {
-                return Ok(Inbound::Gone(expected.to_vec()));
+            if self.last_beat.elapsed() >= HEARTBEAT {
+                if !self.coordinator_alive() {
+                    return Err(BusError::CoordinatorGone(self.run.name.clone()));
+                }
+                let beat = CommandMsg::alive(self.header(step));
+                self.cmd.send(beat)?;
+                self.last_beat = Instant::now();
             }
-            self.inbox.sleep((deadline - now).min(WAIT_SLICE))?;
+            self.inbox.sleep(WAIT_SLICE)?;
         }
     }
 }
@@ -336,6 +332,7 @@ impl AgentLink for AgentBus {
             send_bytes(&self.report, &codec::encode(&report))?;
         }
         let header = self.header(out.step);
+        self.last_beat = Instant::now();
         self.cmd
             .send(CommandMsg::encode(header, out, std::process::id()))
     }
@@ -343,11 +340,7 @@ impl AgentLink for AgentBus {
     fn recv(&mut self, wait: Wait<'_>) -> Result<Option<Inbound>, BusError> {
         match wait {
             Wait::Tick => self.wait_tick().map(Some),
-            Wait::Peers {
-                step,
-                phase,
-                expected,
-            } => self.wait_peers(step, phase, expected).map(Some),
+            Wait::Peers { step, .. } => self.wait_peers(step).map(Some),
             Wait::World => Err(BusError::Unsupported("the centralised law's velocities")),
         }
     }

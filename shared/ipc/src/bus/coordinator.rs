@@ -21,6 +21,8 @@ pub enum Received {
         agent: usize,
         output: Box<StepOutput>,
     },
+    /// An agent is alive and waiting (for its peers) within a step.
+    Alive { agent: usize },
 }
 
 /// The coordinator's end: creates every service of the run.
@@ -102,6 +104,12 @@ impl CoordinatorBus {
         Ok(std::mem::size_of::<TickMsg>())
     }
 
+    /// Tells agent `agent`, within step `step`, that `peers` are out of the run.
+    pub fn send_gone(&self, agent: usize, step: u64, peers: &[usize]) -> Result<(), BusError> {
+        let msg = TickMsg::gone(self.header(step), peers, self.run.agents);
+        self.ticks[agent].send(msg)
+    }
+
     /// Sends agent `agent` the stop tick.
     pub fn send_stop(&self, agent: usize) -> Result<(), BusError> {
         self.ticks[agent].send(TickMsg::stop(self.header(u64::MAX), self.run.agents))
@@ -124,6 +132,7 @@ impl CoordinatorBus {
                     incarnation: m.header.incarnation,
                     pid: m.pid,
                 }),
+                Ok(CommandKind::Alive) if ours => out.push(Received::Alive { agent }),
                 Ok(CommandKind::Command) if ours && m.is_finite() => {
                     let (command, report) = m.decode();
                     out.push(Received::Output {

@@ -37,7 +37,7 @@ mod agent;
 mod coordinator;
 
 use crate::codec::{CommandMsg, ControlMsg, PeerMsg, TickMsg};
-pub use agent::{AgentBus, AgentEndpoint, PeerRoute};
+pub use agent::{AgentBus, AgentEndpoint, HEARTBEAT, PeerRoute};
 pub use coordinator::{ControlSender, CoordinatorBus, Injector, Received};
 
 /// How long one wait sleeps before checking for termination and liveness.
