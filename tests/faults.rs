@@ -463,6 +463,9 @@ fn junk_injected_into_a_live_run_is_dropped_counted_and_changes_nothing() {
     let summary = read_json(&out.join("summary.json"));
     assert_eq!(summary["malformed_reports"], 1);
     assert_eq!(summary["stale_reports"], 1);
+    // Rejected input is counted apart and does not make the run inexact.
+    assert_eq!(summary["rejected_messages"], 8);
+    assert_eq!(summary["exact"], true, "{}", summary["degraded"]);
     let (_, ev) = read_csv(&out.join("events.csv"));
     assert!(
         !ev.iter().any(|r| r[2] == "lost" && r[4] == "3"),
@@ -528,4 +531,86 @@ fn per_agent_traffic_follows_neighbour_count_with_a_radius() {
     );
     assert!(o.status.success());
     assert!(String::from_utf8_lossy(&o.stdout).contains("finished"));
+}
+
+/// A six-agent run of `steps` steps (no scheduled fault), started in the background
+/// with `extra` flags; returns once it has logged 100 steps.
+fn background_run(
+    dir: &Path,
+    steps: usize,
+    extra: &[&str],
+) -> (std::process::Child, PathBuf, PathBuf) {
+    let s = with_schedule(dir, steps, "");
+    let out = dir.join("paused");
+    let mut args = vec!["run", s.to_str().unwrap(), "--out", out.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    let child = spawn_coordinator(&args);
+    wait_for_rows(&out.join("costs.csv"), 100, Duration::from_secs(60));
+    (child, out, s)
+}
+
+#[test]
+fn an_agent_paused_for_less_than_the_health_timeout_changes_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (child, out, s) = background_run(tmp.path(), 3000, &["--strict"]);
+    let pid = current_pid(&out, 2);
+    signal(pid, "STOP", false);
+    std::thread::sleep(Duration::from_secs(3));
+    signal(pid, "CONT", false);
+    let o = child.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stdout)
+            .trim_end()
+            .ends_with("exact")
+    );
+    let summary = read_json(&out.join("summary.json"));
+    assert_eq!(summary["exact"], true, "{}", summary["degraded"]);
+    assert!(events(&out).is_empty(), "{:?}", events(&out));
+    // Everyone waited for the paused agent: the run is the reference, bit for bit.
+    let sim = tmp.path().join("sim");
+    coordinator_ok("simulate", &s, None, &sim);
+    same_files(
+        &sim,
+        &out,
+        &[
+            "trajectories.csv",
+            "costs.csv",
+            "agents.csv",
+            "estimation.csv",
+        ],
+    );
+    assert!(leftovers(&run_name(&out)).is_empty());
+}
+
+#[test]
+fn an_agent_paused_past_the_health_timeout_is_hung_killed_and_the_run_goes_on() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (child, out, _) = background_run(
+        tmp.path(),
+        600,
+        &["--health-timeout-ms", "5000", "--strict"],
+    );
+    let pid = current_pid(&out, 2);
+    signal(pid, "STOP", false);
+    let o = child.wait_with_output().unwrap();
+    // The run completes, says it is degraded, and --strict makes that an error.
+    assert!(!o.status.success());
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(stdout.contains("DEGRADED: 1 hung agent"), "{stdout}");
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(stderr.contains("--strict: the run is degraded"), "{stderr}");
+    let (_, costs) = read_csv(&out.join("costs.csv"));
+    assert_eq!(costs.len(), 601, "every step and the final state");
+    let hung: Vec<_> = events(&out)
+        .into_iter()
+        .filter(|r| r[1] == "hung")
+        .collect();
+    assert_eq!(hung.len(), 1, "{:?}", events(&out));
+    assert_eq!(hung[0][2], "2");
+    let summary = read_json(&out.join("summary.json"));
+    assert_eq!(summary["exact"], false);
+    assert_eq!(summary["degraded"]["hung_agents"], 1);
+    assert!(!pid_alive(pid), "the hung agent was killed");
+    assert!(leftovers(&run_name(&out)).is_empty());
 }

@@ -82,6 +82,10 @@ enum Command {
         /// live peer; this bounds every wait.
         #[arg(long, default_value_t = run::HEALTH_TIMEOUT.as_millis() as u64)]
         health_timeout_ms: u64,
+        /// Exit non-zero when the run is not exact (see `exact` in summary.json); its
+        /// files are written all the same.
+        #[arg(long)]
+        strict: bool,
         #[command(flatten)]
         chaos: ChaosArgs,
     },
@@ -195,6 +199,7 @@ fn run(cli: Cli) -> Result<()> {
             controller,
             out,
             health_timeout_ms,
+            strict,
             chaos,
         } => {
             let overrides = Overrides {
@@ -215,6 +220,13 @@ fn run(cli: Cli) -> Result<()> {
             };
             let (summary, dir) = run::run(&effective.scenario, &effective.text, &opts)?;
             println!("{}", simulate::one_line(&summary, &dir));
+            if strict && !summary.exact {
+                anyhow::bail!(
+                    "--strict: the run is degraded ({}); see {}",
+                    summary.degraded.describe(),
+                    dir.join("summary.json").display()
+                );
+            }
         }
         Command::Kill {
             run,

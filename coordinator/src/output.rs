@@ -310,6 +310,53 @@ pub struct Summary {
     pub malformed_reports: usize,
     /// Step traffic reports refused (dead agent, old incarnation, other step, repeat).
     pub stale_reports: usize,
+    /// Whether the run is what it claims: every message the protocol and the
+    /// scenario's own faults say should reach a controller did, and nothing else did
+    /// (rejected input is counted apart, in `rejected_messages`).
+    pub exact: bool,
+    /// What broke exactness (all zero when `exact`).
+    pub degraded: Degraded,
+    /// Messages refused as not of the protocol (another run, unknown sender, malformed,
+    /// not finite, outside the arena, duplicate, unlinked): counted, never used.
+    pub rejected_messages: u64,
+}
+
+/// What made a run differ from the protocol's promise.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct Degraded {
+    /// Peer messages that arrived after their phase had closed without them.
+    pub late_messages: u64,
+    /// Commands that arrived after their step, or from an incarnation already out.
+    pub late_commands: u64,
+    /// Agents whose process died by no fault of the scenario (`dead` events).
+    pub unplanned_deaths: u64,
+    /// Agents killed for making no progress (`hung` events).
+    pub hung_agents: u64,
+    /// Times an agent presumed a peer dead that was alive and taking part.
+    pub false_presumptions: u64,
+}
+
+impl Degraded {
+    pub fn is_exact(&self) -> bool {
+        *self == Degraded::default()
+    }
+
+    /// The degradation in words, e.g. "1 hung agent, 5 late messages".
+    pub fn describe(&self) -> String {
+        let parts = [
+            (self.hung_agents, "hung agent"),
+            (self.unplanned_deaths, "unplanned death"),
+            (self.false_presumptions, "false presumption of death"),
+            (self.late_messages, "late message"),
+            (self.late_commands, "late command"),
+        ];
+        parts
+            .iter()
+            .filter(|(n, _)| *n > 0)
+            .map(|(n, what)| format!("{n} {what}{}", if *n == 1 { "" } else { "s" }))
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
 }
 
 /// Totals over every agent of a distributed run.
@@ -387,6 +434,9 @@ impl Summary {
             stale_commands: 0,
             malformed_reports: 0,
             stale_reports: 0,
+            exact: true,
+            degraded: Degraded::default(),
+            rejected_messages: 0,
         }
     }
 }

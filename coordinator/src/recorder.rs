@@ -7,7 +7,9 @@ use crate::output::RunWriter;
 use crate::traffic_log::TrafficLog;
 use anyhow::Result;
 use coverage_link::link::LinkStats;
+use coverage_link::traffic::{DropReason, TrafficTotals};
 use coverage_sim::engine::RunTotals;
+use coverage_sim::membership::EventKind;
 use coverage_sim::stepper::{FinalState, StepRecord};
 use std::path::Path;
 
@@ -16,6 +18,9 @@ pub struct Recorder {
     pub events: EventLog,
     pub traffic: Option<TrafficLog>,
     pub totals: RunTotals,
+    /// What broke exactness so far (late messages are added from the traffic at the
+    /// end).
+    pub degraded: crate::output::Degraded,
     dt: f64,
     /// Print membership changes on stderr as they happen.
     announce: bool,
@@ -29,6 +34,7 @@ impl Recorder {
             events: EventLog::create(out)?,
             traffic: with_traffic.then(|| TrafficLog::create(out)).transpose()?,
             totals: RunTotals::default(),
+            degraded: Default::default(),
             dt,
             announce,
         })
@@ -52,6 +58,15 @@ impl Recorder {
                     e.agent,
                     e.kind.name()
                 );
+            }
+            match e.kind {
+                EventKind::Hung => self.degraded.hung_agents += 1,
+                EventKind::Dead => self.degraded.unplanned_deaths += 1,
+                // A peer presumed dead that took part in this very step.
+                EventKind::Lost if e.peer.is_some_and(|p| r.alive.get(p) == Some(&true)) => {
+                    self.degraded.false_presumptions += 1
+                }
+                _ => {}
             }
             self.events.record(EventRow::of(e, self.dt))?;
         }
@@ -87,13 +102,50 @@ impl Recorder {
             .write_final(f.step, f.t, f.cost, f.target, &positions)
     }
 
-    /// `traffic.json` with the link's drop counts, when the run counts traffic.
+    /// `traffic.json` with the link's drop counts, when the run counts traffic; the
+    /// late messages and commands into the degradation.
     pub fn finish_traffic(&mut self, stats: LinkStats) -> Result<()> {
         if let Some(t) = &mut self.traffic {
             t.totals.malformed_reports = stats.malformed_reports as u64;
             t.totals.stale_reports = stats.stale_reports as u64;
             t.write_json()?;
+            self.degraded.late_messages = count_dropped(&t.totals, DropReason::Late);
+            self.degraded.late_commands = t
+                .totals
+                .coordinator
+                .dropped
+                .get(DropReason::Late.name())
+                .copied()
+                .unwrap_or(0);
         }
         Ok(())
     }
+
+    /// Messages the agents refused as not of the protocol (every drop but a late one).
+    pub fn rejected_messages(&self) -> u64 {
+        self.traffic.as_ref().map_or(0, |t| {
+            t.totals
+                .agents
+                .values()
+                .flat_map(|a| a.dropped.iter())
+                .filter(|(reason, _)| **reason != DropReason::Late.name())
+                .map(|(_, n)| n)
+                .sum()
+        })
+    }
+
+    /// Fills the summary's exactness from what was recorded.
+    pub fn judge(&self, summary: &mut crate::output::Summary) {
+        summary.degraded = self.degraded;
+        summary.exact = self.degraded.is_exact();
+        summary.rejected_messages = self.rejected_messages();
+    }
+}
+
+/// Messages the agents dropped for `reason`.
+fn count_dropped(t: &TrafficTotals, reason: DropReason) -> u64 {
+    t.agents
+        .values()
+        .filter_map(|a| a.dropped.get(reason.name()))
+        .sum()
 }

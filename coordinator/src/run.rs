@@ -187,6 +187,7 @@ fn drive(
     summary.stale_commands = stats.stale_commands;
     summary.malformed_reports = stats.malformed_reports;
     summary.stale_reports = stats.stale_reports;
+    rec.judge(&mut summary);
     finish_run(out, scenario, &controller.to_string(), &rec, &mut summary)?;
     if interrupted {
         bail!(

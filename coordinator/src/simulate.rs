@@ -58,6 +58,7 @@ pub fn simulate(
         started.elapsed().as_secs_f64(),
     );
     summary.step_seconds = step_seconds;
+    rec.judge(&mut summary);
     finish_run(out, scenario, &controller.to_string(), &rec, &mut summary)?;
     Ok(summary)
 }
@@ -151,10 +152,16 @@ pub fn plot_cost(
     )
 }
 
-/// The one-line summary printed after a run.
+/// The one-line summary printed after a run; it ends by saying whether the run is
+/// exact or how it is degraded.
 pub fn one_line(s: &Summary, out: &Path) -> String {
+    let verdict = if s.exact {
+        "exact".to_string()
+    } else {
+        format!("DEGRADED: {}", s.degraded.describe())
+    };
     format!(
-        "{} / {}: {} agents, {} steps, H_tot = {:.6}, H_final = {:.6} ({:.2} s) -> {}",
+        "{} / {}: {} agents, {} steps, H_tot = {:.6}, H_final = {:.6} ({:.2} s) -> {}; {verdict}",
         s.scenario,
         s.controller,
         s.agents,

@@ -5,7 +5,7 @@
 
 use crate::output::write_json_atomically;
 use anyhow::{Context, Result};
-use coverage_link::traffic::{Count, Kind, StepTraffic, TrafficTotals};
+use coverage_link::traffic::{Count, DropReason, Kind, StepTraffic, TrafficTotals};
 use serde::{Deserialize, Serialize};
 use std::fs::File;
 use std::io::BufWriter;
@@ -98,7 +98,7 @@ impl TrafficLog {
     /// an old incarnation, a second one).
     pub fn command_dropped(&mut self, agent: usize) {
         let c = &mut self.totals.coordinator;
-        *c.dropped.entry("stale_tick").or_default() += 1;
+        *c.dropped.entry(DropReason::Late.name()).or_default() += 1;
         *c.dropped_from.entry(agent.to_string()).or_default() += 1;
     }
 

@@ -370,7 +370,13 @@ impl AgentDriver {
             }
         };
         if m.step < s.step || (m.step == s.step && theirs < s.phase) {
-            return Verdict::Drop(DropReason::StaleTick);
+            // Honest lateness is at most a step old; anything older was never sent by
+            // a peer of this run in time.
+            return Verdict::Drop(if m.step + 1 >= s.step {
+                DropReason::Late
+            } else {
+                DropReason::StaleTick
+            });
         }
         // Nobody can be more than one step ahead: the next tick comes only after every
         // command of this one.
@@ -827,11 +833,12 @@ mod tests {
             d.judge(&round(0, 10, 0, [0.1, 0.2], 0)),
             Verdict::Drop(UnknownSender)
         );
+        assert_eq!(d.judge(&round(2, 9, 0, [0.1, 0.2], 0)), Verdict::Drop(Late));
         assert_eq!(
-            d.judge(&round(2, 9, 0, [0.1, 0.2], 0)),
+            d.judge(&round(2, 8, 0, [0.1, 0.2], 0)),
             Verdict::Drop(StaleTick)
         );
-        assert_eq!(d.judge(&state(2, 10)), Verdict::Drop(StaleTick));
+        assert_eq!(d.judge(&state(2, 10)), Verdict::Drop(Late));
         assert_eq!(d.judge(&round(2, 10, 1, [0.1, 0.2], 0)), Verdict::Later);
         assert_eq!(d.judge(&state(2, 11)), Verdict::Later);
         assert_eq!(d.judge(&state(2, 12)), Verdict::Drop(StaleTick));

@@ -48,8 +48,12 @@ impl Kind {
 pub enum DropReason {
     /// Its run id is not this run's.
     OtherRun,
-    /// From a tick already over.
+    /// From a step long over (older than the one before the current), or more than a
+    /// step ahead: no honest peer sends it.
     StaleTick,
+    /// Arrived after its phase had closed without it (this step or the one before):
+    /// an honest message the receiver stopped waiting for.
+    Late,
     /// From an incarnation older than one already heard from that sender.
     StaleIncarnation,
     /// A value is NaN or infinite.
@@ -71,6 +75,7 @@ impl DropReason {
         match self {
             DropReason::OtherRun => "other_run",
             DropReason::StaleTick => "stale_tick",
+            DropReason::Late => "late",
             DropReason::StaleIncarnation => "stale_incarnation",
             DropReason::NonFinite => "non_finite",
             DropReason::OutsideArena => "outside_arena",
