@@ -334,6 +334,8 @@ pub struct Degraded {
     pub hung_agents: u64,
     /// Times an agent presumed a peer dead that was alive and taking part.
     pub false_presumptions: u64,
+    /// Waits broken because a message never came (`stalled` events).
+    pub stalled_waits: u64,
 }
 
 impl Degraded {
@@ -347,6 +349,7 @@ impl Degraded {
             (self.hung_agents, "hung agent"),
             (self.unplanned_deaths, "unplanned death"),
             (self.false_presumptions, "false presumption of death"),
+            (self.stalled_waits, "stalled wait"),
             (self.late_messages, "late message"),
             (self.late_commands, "late command"),
         ];

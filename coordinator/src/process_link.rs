@@ -12,7 +12,7 @@
 use crate::fleet::{Fleet, is_agent_process};
 use crate::output::write_json_atomically;
 use coverage_ipc::bus::{CoordinatorBus, Received};
-use coverage_ipc::codec::CommandMsg;
+use coverage_ipc::codec::{CommandMsg, TickMsg};
 use coverage_link::link::{
     Collected, CoordinatorLink, JoinRequest, LinkError, LinkEvent, LinkStats, Missing, Start,
 };
@@ -28,6 +28,7 @@ const READY_TIMEOUT: Duration = Duration::from_secs(30);
 const STOP_GRACE: Duration = Duration::from_secs(2);
 
 const COMMAND_BYTES: usize = std::mem::size_of::<CommandMsg>();
+const TICK_BYTES: usize = std::mem::size_of::<TickMsg>();
 
 pub struct ProcessLink {
     bus: CoordinatorBus,
@@ -240,6 +241,9 @@ impl CoordinatorLink for ProcessLink {
         let mut got: Vec<(AgentId, Box<StepOutput>)> = Vec::with_capacity(expected.len());
         let mut last_sign: Vec<(AgentId, Instant)> =
             expected.iter().map(|&(a, _)| (a, start)).collect();
+        // When an output last came in: a wait that outlives every output by the health
+        // window, with the waiting agents alive, waits for a message that was lost.
+        let mut progress = start;
         let sign = |last_sign: &mut Vec<(AgentId, Instant)>, a: AgentId, at: Instant| {
             if let Some(s) = last_sign.iter_mut().find(|(b, _)| *b == a) {
                 s.1 = at;
@@ -258,7 +262,12 @@ impl CoordinatorLink for ProcessLink {
                         incarnation,
                         pid,
                     }),
-                    Received::Alive { agent } => sign(&mut last_sign, agent, now),
+                    Received::Alive { agent, incarnation } => {
+                        // Only the awaited incarnation's heartbeat keeps it from being hung.
+                        if expected.contains(&(agent, incarnation)) {
+                            sign(&mut last_sign, agent, now);
+                        }
+                    }
                     Received::Output { agent, output } => {
                         out.received.push((agent, COMMAND_BYTES));
                         let wanted = output.step == step
@@ -266,6 +275,7 @@ impl CoordinatorLink for ProcessLink {
                             && got.iter().all(|(a, _)| *a != agent);
                         if wanted {
                             sign(&mut last_sign, agent, now);
+                            progress = now;
                             got.push((agent, output));
                         } else {
                             out.dropped.push(agent);
@@ -302,7 +312,25 @@ impl CoordinatorLink for ProcessLink {
             if !gone.is_empty() {
                 for &b in waiting.iter().filter(|b| !gone.contains(b)) {
                     self.bus.send_gone(b, step, &gone)?;
+                    out.sent.push((b, TICK_BYTES));
                 }
+                progress = now;
+                continue;
+            }
+            if now.saturating_duration_since(progress) >= health {
+                // Everyone still waiting is alive (heartbeating) and nothing has moved
+                // for the health window: tell each to go on without the others.
+                for &b in &waiting {
+                    let others: Vec<AgentId> = expected
+                        .iter()
+                        .map(|&(a, _)| a)
+                        .filter(|&a| a != b)
+                        .collect();
+                    self.bus.send_gone(b, step, &others)?;
+                    out.sent.push((b, TICK_BYTES));
+                    out.stalled.push(b);
+                }
+                progress = now;
                 continue;
             }
             self.bus

@@ -9,7 +9,7 @@ use anyhow::Result;
 use coverage_link::link::LinkStats;
 use coverage_link::traffic::{DropReason, TrafficTotals};
 use coverage_sim::engine::RunTotals;
-use coverage_sim::membership::EventKind;
+use coverage_sim::membership::{Event, EventKind};
 use coverage_sim::stepper::{FinalState, StepRecord};
 use std::path::Path;
 
@@ -42,34 +42,7 @@ impl Recorder {
 
     /// One step: its events, its traffic, its rows.
     pub fn record(&mut self, r: &StepRecord) -> Result<()> {
-        for e in &r.events {
-            if self.announce
-                && (e.kind.is_membership()
-                    || e.kind == coverage_sim::membership::EventKind::Refused)
-            {
-                let detail = if e.detail.is_empty() {
-                    String::new()
-                } else {
-                    format!(" ({})", e.detail)
-                };
-                eprintln!(
-                    "step {}: agent {} {}{detail}",
-                    e.step,
-                    e.agent,
-                    e.kind.name()
-                );
-            }
-            match e.kind {
-                EventKind::Hung => self.degraded.hung_agents += 1,
-                EventKind::Dead => self.degraded.unplanned_deaths += 1,
-                // A peer presumed dead that took part in this very step.
-                EventKind::Lost if e.peer.is_some_and(|p| r.alive.get(p) == Some(&true)) => {
-                    self.degraded.false_presumptions += 1
-                }
-                _ => {}
-            }
-            self.events.record(EventRow::of(e, self.dt))?;
-        }
+        self.record_events(&r.events, Some(&r.alive))?;
         if let Some(t) = &mut self.traffic {
             for &(i, bytes) in &r.world_traffic.ticks {
                 t.tick_sent(i, bytes);
@@ -92,6 +65,39 @@ impl Recorder {
             self.writer.write_estimation(r.step, r.t, e)?;
         }
         self.totals.add_step(r.cost, self.dt);
+        Ok(())
+    }
+
+    /// Events, as they happened; `alive`: who took part in their step, when it was
+    /// completed (to tell a false presumption of death).
+    pub fn record_events(&mut self, events: &[Event], alive: Option<&[bool]>) -> Result<()> {
+        for e in events {
+            if self.announce && (e.kind.is_membership() || e.kind == EventKind::Refused) {
+                let detail = if e.detail.is_empty() {
+                    String::new()
+                } else {
+                    format!(" ({})", e.detail)
+                };
+                eprintln!(
+                    "step {}: agent {} {}{detail}",
+                    e.step,
+                    e.agent,
+                    e.kind.name()
+                );
+            }
+            let took_part = |p: usize| alive.is_some_and(|a| a.get(p) == Some(&true));
+            match e.kind {
+                EventKind::Hung => self.degraded.hung_agents += 1,
+                EventKind::Dead => self.degraded.unplanned_deaths += 1,
+                EventKind::Stalled => self.degraded.stalled_waits += 1,
+                // A peer presumed dead that took part in this very step.
+                EventKind::Lost if e.peer.is_some_and(took_part) => {
+                    self.degraded.false_presumptions += 1
+                }
+                _ => {}
+            }
+            self.events.record(EventRow::of(e, self.dt))?;
+        }
         Ok(())
     }
 
@@ -128,7 +134,9 @@ impl Recorder {
                 .agents
                 .values()
                 .flat_map(|a| a.dropped.iter())
-                .filter(|(reason, _)| **reason != DropReason::Late.name())
+                .filter(|(reason, _)| {
+                    **reason != DropReason::Late.name() && **reason != DropReason::Injected.name()
+                })
                 .map(|(_, n)| n)
                 .sum()
         })

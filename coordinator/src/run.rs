@@ -153,6 +153,11 @@ fn drive(
     }
     let step_seconds = stepping.elapsed().as_secs_f64();
     bar.finish_and_clear();
+    // What the unfinished step had already changed (kills, restarts, joins) is logged.
+    let pending = stepper.take_pending_events();
+    if let Err(e) = rec.record_events(&pending, None) {
+        failure.get_or_insert(e);
+    }
     // Stop the agents first, whatever happened.
     let killed = stepper.shut_down()?;
     if !killed.is_empty() {

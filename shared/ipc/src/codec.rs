@@ -493,15 +493,14 @@ impl CommandMsg {
         }
     }
 
-    /// Whether every number the coordinator acts on or logs is finite.
+    /// Whether every number the coordinator acts on is finite (the command, and the
+    /// law's velocity and estimate it logs); the cell's integrals are logged as they
+    /// are, as the in-memory link does.
     pub fn is_finite(&self) -> bool {
-        [self.mass, self.cost, self.mass_rate, self.quadrature_error]
+        self.command
             .iter()
-            .chain(&self.command)
             .chain(&self.wheels)
             .chain(&self.u)
-            .chain(&self.centroid)
-            .chain(&self.centroid_rate)
             .chain(&self.estimate)
             .all(|v| v.is_finite())
     }

@@ -111,6 +111,14 @@ struct StepState {
     rounds: Vec<RoundMsg>,
 }
 
+/// A message kept for its phase: delivered, or known lost on the way (then its phase
+/// does not wait for its sender, and nothing of it is used).
+#[derive(Debug, Clone, PartialEq)]
+struct Early {
+    msg: PeerMessage,
+    lost: bool,
+}
+
 /// How [`advance`] returned.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Progress {
@@ -128,9 +136,9 @@ pub struct AgentDriver {
     stage: Stage,
     last_step: Option<u64>,
     /// Messages for a later phase, counted when they arrived.
-    early: Vec<PeerMessage>,
+    early: Vec<Early>,
     /// The buffer `early` is swapped with while it is re-judged (keeps both allocations).
-    rejudge: Vec<PeerMessage>,
+    rejudge: Vec<Early>,
     /// The newest incarnation heard from each agent.
     incarnations: Vec<u32>,
     traffic: TrafficCounter,
@@ -225,10 +233,9 @@ impl AgentDriver {
                 }
                 self.close_phase_if_done(link)
             }
-            Inbound::Lost { from, .. } => {
-                if let Stage::Collecting(s) = &mut self.stage {
-                    s.waiting.retain(|&j| j != from);
-                }
+            Inbound::Lost(m) => {
+                self.traffic.received(m.sender() as u32, m.kind(), 0);
+                self.take(Early { msg: m, lost: true });
                 self.close_phase_if_done(link)
             }
         }
@@ -396,9 +403,11 @@ impl AgentDriver {
         Verdict::Use
     }
 
-    /// Early messages kept at most: a state and every round from every agent, twice.
+    /// Early messages kept at most from one sender: what an honest peer can send
+    /// ahead (this step's remaining rounds, the next step's state and rounds). Per
+    /// sender, so junk under one name cannot crowd out another's messages.
     fn early_cap(&self) -> usize {
-        2 * (self.core.config().controller.rounds() as usize + 2) * self.config.agents
+        2 * (self.core.config().controller.rounds() as usize + 1)
     }
 
     fn peer<L: AgentLink + ?Sized>(
@@ -406,16 +415,28 @@ impl AgentDriver {
         m: PeerMessage,
         link: &mut L,
     ) -> Result<(), DriverError> {
-        self.take(m);
+        self.take(Early {
+            msg: m,
+            lost: false,
+        });
         self.close_phase_if_done(link)
     }
 
     /// Judges and files one message.
-    fn take(&mut self, m: PeerMessage) {
-        let j = m.sender();
-        match self.judge(&m) {
+    fn take(&mut self, e: Early) {
+        let j = e.msg.sender();
+        match self.judge(&e.msg) {
+            Verdict::Use if e.lost => {
+                // Known lost: not awaited, not heard (so not awaited later either).
+                self.traffic.dropped(j as u32, DropReason::Injected);
+                if let Stage::Collecting(s) = &mut self.stage
+                    && let Ok(k) = s.waiting.binary_search(&j)
+                {
+                    s.waiting.remove(k);
+                }
+            }
             Verdict::Use => {
-                self.incarnations[j] = m.incarnation;
+                self.incarnations[j] = e.msg.incarnation;
                 let Stage::Collecting(s) = &mut self.stage else {
                     unreachable!("judge uses only while collecting");
                 };
@@ -423,15 +444,22 @@ impl AgentDriver {
                 if let Ok(k) = s.waiting.binary_search(&j) {
                     s.waiting.remove(k);
                 }
-                match m.body {
+                match e.msg.body {
                     PeerBody::State(st) => s.states.push(st),
                     PeerBody::Round(r) => s.rounds.push(r),
                 }
             }
-            Verdict::Later if self.early.len() < self.early_cap() => self.early.push(m),
-            Verdict::Later => self.traffic.dropped(j as u32, DropReason::Malformed),
+            Verdict::Later => {
+                let kept = self.early.iter().filter(|k| k.msg.sender() == j).count();
+                if kept < self.early_cap() {
+                    self.early.push(e);
+                } else {
+                    self.traffic.dropped(j as u32, DropReason::Malformed);
+                }
+            }
             Verdict::Drop(reason) => {
                 tracing::debug!(from = j, reason = reason.name(), "dropped a peer message");
+                let reason = if e.lost { DropReason::Injected } else { reason };
                 self.traffic.dropped(j as u32, reason)
             }
         }
@@ -441,8 +469,8 @@ impl AgentDriver {
     fn take_early<L: AgentLink + ?Sized>(&mut self, link: &mut L) -> Result<(), DriverError> {
         std::mem::swap(&mut self.early, &mut self.rejudge);
         let mut kept = std::mem::take(&mut self.rejudge);
-        for m in kept.drain(..) {
-            self.take(m);
+        for e in kept.drain(..) {
+            self.take(e);
         }
         self.rejudge = kept;
         self.close_phase_if_done(link)

@@ -97,8 +97,9 @@ pub enum Inbound {
     },
     /// These awaited peers will not send in the phase waited for.
     Gone(Vec<AgentId>),
-    /// A message from `from` was lost on the way by a fault the receiver knows of.
-    Lost { from: AgentId, kind: Kind },
+    /// This message was lost on the way by a fault the receiver knows of: its phase
+    /// does not wait for it.
+    Lost(PeerMessage),
 }
 
 /// An agent's end of a run.
@@ -161,6 +162,13 @@ pub struct Collected {
     pub received: Vec<(AgentId, usize)>,
     /// Commands taken but not used (a finished step, an old incarnation, a repeat).
     pub dropped: Vec<AgentId>,
+    /// What the world's end sent during the collection (the word that a peer is gone),
+    /// by recipient, with its size on the wire.
+    pub sent: Vec<(AgentId, usize)>,
+    /// Agents alive and waiting, with every agent they could wait for answered or out,
+    /// for the health window: a message they wait for will never come (lost on the
+    /// way). They were told to go on without it.
+    pub stalled: Vec<AgentId>,
 }
 
 /// Why an awaited agent sent nothing for a step.
@@ -266,10 +274,7 @@ impl<L: AgentLink, F: ReceiveFilter> AgentLink for Filtered<L, F> {
         Ok(match self.inner.recv(wait)? {
             Some(Inbound::Peer(m, bytes)) => match self.filter.judge(self.receiver, &m) {
                 Delivery::Deliver => Some(Inbound::Peer(m, bytes)),
-                Delivery::Lose => Some(Inbound::Lost {
-                    from: m.sender(),
-                    kind: m.kind(),
-                }),
+                Delivery::Lose => Some(Inbound::Lost(m)),
             },
             other => other,
         })

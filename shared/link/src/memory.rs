@@ -27,6 +27,8 @@ struct Hub {
     to_world: Vec<(AgentId, FromAgent)>,
     /// Set after a pass in which no driver took anything.
     stuck: bool,
+    /// Which agents have a live driver.
+    live: Vec<bool>,
     /// Events taken in the current pass.
     taken: usize,
 }
@@ -57,8 +59,15 @@ impl AgentLink for End<'_> {
                 .map(|m| Inbound::World(m, 0)),
             Wait::Peers { expected, .. } => match self.hub.peers[self.id].pop_front() {
                 Some(m) => Some(Inbound::Peer(m, 0)),
-                None if self.hub.stuck && !expected.is_empty() => {
-                    Some(Inbound::Gone(expected.to_vec()))
+                // Nothing moves: those awaited that are not live will never send. (A
+                // live one always gets its tick here, so it is only ever late.)
+                None if self.hub.stuck => {
+                    let gone: Vec<AgentId> = expected
+                        .iter()
+                        .copied()
+                        .filter(|&j| !self.hub.live[j])
+                        .collect();
+                    (!gone.is_empty()).then_some(Inbound::Gone(gone))
                 }
                 None => None,
             },
@@ -86,6 +95,7 @@ impl Memory {
             hub: Hub {
                 to_agent: vec![VecDeque::new(); agents],
                 peers: vec![VecDeque::new(); agents],
+                live: vec![false; agents],
                 ..Hub::default()
             },
             drivers: (0..agents).map(|_| None).collect(),
@@ -140,6 +150,7 @@ impl CoordinatorLink for Memory {
                 count_traffic: false,
             };
             self.clear(agent);
+            self.hub.live[agent] = true;
             self.drivers[agent] = Some(AgentDriver::new(
                 config,
                 AgentCore::new(agent, self.config.clone()),
@@ -151,6 +162,7 @@ impl CoordinatorLink for Memory {
 
     fn kill(&mut self, agent: AgentId, _step: usize) -> Result<bool, LinkError> {
         self.clear(agent);
+        self.hub.live[agent] = false;
         Ok(self.drivers[agent].take().is_some())
     }
 
@@ -218,6 +230,7 @@ impl CoordinatorLink for Memory {
         for d in &mut self.drivers {
             *d = None;
         }
+        self.hub.live.iter_mut().for_each(|l| *l = false);
         Ok(Vec::new())
     }
 }

@@ -68,6 +68,9 @@ pub enum DropReason {
     Duplicate,
     /// An unknown kind, or a round the controller does not have.
     Malformed,
+    /// Lost by a fault the scenario injects at the receiving end (not a degradation:
+    /// the scenario says so).
+    Injected,
 }
 
 impl DropReason {
@@ -83,6 +86,7 @@ impl DropReason {
             DropReason::Unlinked => "unlinked",
             DropReason::Duplicate => "duplicate",
             DropReason::Malformed => "malformed",
+            DropReason::Injected => "injected",
         }
     }
 }

@@ -3,7 +3,7 @@
 //! and agents whose process the link saw exit. Every change is an [`Event`].
 //!
 //! Contract: at the start of a step, [`Membership::start_step`] plays, in this order,
-//! the plan's events, the link's kill requests, the joins, then the exits; between two
+//! the plan's events, the link's kill requests, the exits, then the joins; between two
 //! steps nothing else changes who is alive, except [`Membership::declare_dead`] for an
 //! agent that sent nothing for the step.
 
@@ -33,6 +33,9 @@ pub enum EventKind {
     /// The agent's process was alive but made no progress past the health timeout
     /// (stopped or stuck): killed, the run goes on without it.
     Hung,
+    /// The agent waited, alive, past the health timeout for messages that never came
+    /// (lost on the way): told to go on without them.
+    Stalled,
 }
 
 impl EventKind {
@@ -46,6 +49,7 @@ impl EventKind {
             EventKind::Lost => "lost",
             EventKind::Rejoined => "rejoined",
             EventKind::Hung => "hung",
+            EventKind::Stalled => "stalled",
         }
     }
 
@@ -189,16 +193,18 @@ impl Membership {
                 LinkEvent::Join(_) | LinkEvent::Exited { .. } => {}
             }
         }
+        // Exits before joins: an exit the link saw refers to the process that was
+        // the agent until now, never to one admitted below.
+        for e in &happened {
+            if let LinkEvent::Exited { agent, status } = e
+                && self.plan.is_alive(*agent)
+            {
+                self.declare_dead(link, step, *agent, format!("process exited: {status}"))?;
+            }
+        }
         for e in &happened {
             if let LinkEvent::Join(j) = e {
                 self.join(link, step, j)?;
-            }
-        }
-        for e in happened {
-            if let LinkEvent::Exited { agent, status } = e
-                && self.plan.is_alive(agent)
-            {
-                self.declare_dead(link, step, agent, format!("process exited: {status}"))?;
             }
         }
         link.flush()?;

@@ -364,6 +364,17 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
             .link
             .collect(n as u64, &expected, until)
             .map_err(link_err)?;
+        world_traffic.ticks.append(&mut collected.sent);
+        for &id in &collected.stalled {
+            self.members.event(
+                n,
+                EventKind::Stalled,
+                id,
+                None,
+                None,
+                "waited past the health timeout for messages that never came; told to go on without them".into(),
+            );
+        }
         world_traffic.commands = std::mem::take(&mut collected.received);
         world_traffic.dropped = std::mem::take(&mut collected.dropped);
         collected.from.sort_by_key(|(id, _)| *id);
@@ -499,6 +510,12 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
             target: self.scenario.target.truth(t).position,
             positions,
         })
+    }
+
+    /// Events of a step that did not complete (interrupted or failed), so they can
+    /// still be logged.
+    pub fn take_pending_events(&mut self) -> Vec<Event> {
+        self.members.take_events()
     }
 
     /// Stops every agent; returns those that had to be killed.

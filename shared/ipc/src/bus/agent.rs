@@ -63,6 +63,8 @@ pub struct AgentBus {
     seq: u64,
     /// When this agent last told the coordinator anything.
     last_beat: Instant,
+    /// The step of the last tick taken (what a heartbeat is about).
+    step: u64,
     /// Decoded messages not yet handed out.
     pending: VecDeque<Inbound>,
     /// Raw messages drained, reused.
@@ -126,6 +128,7 @@ impl AgentBus {
             parent: at.parent,
             seq: 0,
             last_beat: Instant::now(),
+            step: 0,
             pending: VecDeque::new(),
             buf_ticks: Vec::new(),
             buf_peers: Vec::new(),
@@ -256,7 +259,11 @@ impl AgentBus {
         loop {
             self.drain_ticks()?;
             if let Some(m) = self.pending.pop_front() {
+                // A step begins: the coordinator counts silence from here.
                 self.last_beat = Instant::now();
+                if let Inbound::World(coverage_link::proto::ToAgent::Tick(t), _) = &m {
+                    self.step = t.step;
+                }
                 return Ok(m);
             }
             self.check()?;
@@ -268,6 +275,16 @@ impl AgentBus {
             }
             self.tick.sleep(WAIT_SLICE.min(TICK_PATIENCE))?;
         }
+    }
+
+    /// Tells the coordinator this agent is alive, if a heartbeat is due.
+    fn beat_if_due(&mut self) -> Result<(), BusError> {
+        if self.last_beat.elapsed() >= HEARTBEAT {
+            let beat = CommandMsg::alive(self.header(self.step));
+            self.cmd.send(beat)?;
+            self.last_beat = Instant::now();
+        }
+        Ok(())
     }
 
     /// Waits for a peer message, or the coordinator's word (a peer gone, the run
@@ -284,14 +301,11 @@ impl AgentBus {
                 return Ok(m);
             }
             self.check()?;
-            if self.last_beat.elapsed() >= HEARTBEAT {
-                if !self.coordinator_alive() {
-                    return Err(BusError::CoordinatorGone(self.run.name.clone()));
-                }
-                let beat = CommandMsg::alive(self.header(step));
-                self.cmd.send(beat)?;
-                self.last_beat = Instant::now();
+            self.step = step;
+            if self.last_beat.elapsed() >= HEARTBEAT && !self.coordinator_alive() {
+                return Err(BusError::CoordinatorGone(self.run.name.clone()));
             }
+            self.beat_if_due()?;
             self.inbox.sleep(WAIT_SLICE)?;
         }
     }
@@ -299,6 +313,7 @@ impl AgentBus {
 
 impl AgentLink for AgentBus {
     fn send_peers(&mut self, to: &[AgentId], msg: &PeerMessage) -> Result<(), BusError> {
+        self.step = msg.step;
         self.open_outboxes(to.iter().copied())?;
         let wire = PeerMsg::encode(self.header(msg.step), msg);
         match &self.multicast {

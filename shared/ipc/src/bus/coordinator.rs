@@ -21,8 +21,8 @@ pub enum Received {
         agent: usize,
         output: Box<StepOutput>,
     },
-    /// An agent is alive and waiting (for its peers) within a step.
-    Alive { agent: usize },
+    /// An agent (this incarnation of it) is alive and waiting for its peers.
+    Alive { agent: usize, incarnation: u32 },
 }
 
 /// The coordinator's end: creates every service of the run.
@@ -132,7 +132,10 @@ impl CoordinatorBus {
                     incarnation: m.header.incarnation,
                     pid: m.pid,
                 }),
-                Ok(CommandKind::Alive) if ours => out.push(Received::Alive { agent }),
+                Ok(CommandKind::Alive) if ours => out.push(Received::Alive {
+                    agent,
+                    incarnation: m.header.incarnation,
+                }),
                 Ok(CommandKind::Command) if ours && m.is_finite() => {
                     let (command, report) = m.decode();
                     out.push(Received::Output {
