@@ -168,8 +168,13 @@ impl AgentBus {
         Ok(())
     }
 
-    /// Whether the coordinator's node is still alive.
+    /// Whether the coordinator's node is still alive. A spawned agent knows from its
+    /// parent process (checked every wait slice, a system call); listing the run's
+    /// nodes costs a file operation per node, so only an agent started by hand does it.
     fn coordinator_alive(&self) -> bool {
+        if self.parent.is_some() {
+            return true;
+        }
         let Ok(cfg) = self.run.config() else {
             return true;
         };
