@@ -320,3 +320,26 @@ fn agents_flag_gives_that_many_processes_whatever_comments_the_file_holds() {
     assert_eq!(first_difference(&sim, &run), None);
     assert!(leftovers(&run_name(&run)).is_empty());
 }
+
+#[test]
+fn one_hundred_and_twenty_eight_agent_processes_are_exact() {
+    // The size at which round timeouts used to drop messages in silence on this machine.
+    let tmp = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(scenario("swarm-64.toml"))
+        .unwrap()
+        .replace("steps = 300", "steps = 15");
+    let s = tmp.path().join("swarm.toml");
+    std::fs::write(&s, text).unwrap();
+    let path = s.to_str().unwrap();
+    let (run, sim) = (tmp.path().join("run"), tmp.path().join("sim"));
+    for (sub, out) in [("run", &run), ("simulate", &sim)] {
+        let mut args = vec![sub, path, "--agents", "128", "--out", out.to_str().unwrap()];
+        if sub == "run" {
+            args.push("--strict");
+        }
+        ok(&coordinator(&args, "", DEADLINE));
+    }
+    assert_eq!(read_json(&run.join("summary.json"))["exact"], true);
+    assert_eq!(first_difference(&sim, &run), None);
+    assert!(leftovers(&run_name(&run)).is_empty());
+}
