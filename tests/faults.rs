@@ -614,3 +614,137 @@ fn an_agent_paused_past_the_health_timeout_is_hung_killed_and_the_run_goes_on() 
     assert!(!pid_alive(pid), "the hung agent was killed");
     assert!(leftovers(&run_name(&out)).is_empty());
 }
+
+/// Sends `sig` to `pid`, whether or not it still exists (a chaos kill may have won).
+fn try_signal(pid: u32, sig: &str) {
+    let _ = std::process::Command::new("kill")
+        .args([&format!("-{sig}"), &pid.to_string()])
+        .stderr(std::process::Stdio::null())
+        .status();
+}
+
+#[test]
+fn a_soak_of_chaos_kills_restarts_and_pauses_on_twelve_agents_stays_exact() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = scenario("chaos.toml");
+    let chaos = [
+        "--agents",
+        "12",
+        "--chaos-kill-rate",
+        "0.01",
+        "--chaos-restart-after",
+        "10",
+        "--chaos-min-alive",
+        "4",
+    ];
+    let out = tmp.path().join("soak");
+    let mut args = vec!["run", s.to_str().unwrap(), "--out", out.to_str().unwrap()];
+    args.extend(chaos);
+    args.push("--strict");
+    let mut child = spawn_coordinator(&args);
+    wait_for_rows(&out.join("costs.csv"), 50, Duration::from_secs(120));
+    // Pause agents now and then, each for well under the health timeout.
+    let mut pauses = 0;
+    let mut x: u64 = 0x2545_f491_4f6c_dd1d;
+    let start = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        assert!(
+            start.elapsed() < Duration::from_secs(240),
+            "the soak did not end"
+        );
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        let pid = current_pid(&out, x % 12);
+        try_signal(pid, "STOP");
+        std::thread::sleep(Duration::from_millis(100 + x % 400));
+        try_signal(pid, "CONT");
+        pauses += 1;
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    let o = child.wait_with_output().unwrap();
+    assert!(
+        o.status.success(),
+        "{pauses} pauses; {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(pauses >= 5, "only {pauses} pauses");
+    let summary = read_json(&out.join("summary.json"));
+    assert_eq!(summary["exact"], true, "{}", summary["degraded"]);
+    let ev = events(&out);
+    let kills = ev.iter().filter(|r| r[1] == "kill").count();
+    let restarts = ev.iter().filter(|r| r[1] == "restart").count();
+    assert!(
+        kills >= 100 && restarts >= 90,
+        "{kills} kills, {restarts} restarts"
+    );
+    // The faults are the scenario's: the reference plays the same ones.
+    let sim = tmp.path().join("sim");
+    let mut args = vec![
+        "simulate",
+        s.to_str().unwrap(),
+        "--out",
+        sim.to_str().unwrap(),
+    ];
+    args.extend(chaos);
+    let o = coordinator(&args, "", Duration::from_secs(300));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    same_files(
+        &sim,
+        &out,
+        &[
+            "trajectories.csv",
+            "costs.csv",
+            "agents.csv",
+            "estimation.csv",
+        ],
+    );
+    assert_eq!(events(&sim), events(&out));
+    traffic_is_consistent(&out);
+    let pids = agent_pids(&out);
+    assert_eq!(pids.len(), 12 + restarts);
+    assert!(
+        pids.iter().all(|&p| !pid_alive(p)),
+        "an agent outlived its run"
+    );
+    assert!(leftovers(&run_name(&out)).is_empty());
+}
+
+#[test]
+fn with_every_agent_dead_the_cost_is_undefined_never_zero() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = scenario("default.toml");
+    let out = tmp.path().join("empty");
+    let child = spawn_coordinator(&[
+        "run",
+        s.to_str().unwrap(),
+        "--agents",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    wait_for_rows(&out.join("costs.csv"), 50, Duration::from_secs(60));
+    for id in [0, 1] {
+        signal(current_pid(&out, id), "KILL", false);
+    }
+    let o = child.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let summary = read_json(&out.join("summary.json"));
+    let empty = summary["steps_without_agents"].as_u64().unwrap();
+    assert!(empty > 1000, "{empty} steps without agents");
+    assert_eq!(summary["exact"], false, "two unplanned deaths");
+    let (header, costs) = read_csv(&out.join("costs.csv"));
+    let cost = header.iter().position(|h| h == "cost").unwrap();
+    let undefined = costs.iter().filter(|r| r[cost].is_empty()).count();
+    assert_eq!(
+        undefined as u64,
+        empty + 1,
+        "every empty step and the final state"
+    );
+    assert!(costs.iter().all(|r| r[cost] != "0" && r[cost] != "0.0"));
+    let said: Vec<_> = events(&out)
+        .into_iter()
+        .filter(|r| r[1] == "no_live_agent")
+        .collect();
+    assert_eq!(said.len(), 1, "{:?}", events(&out));
+}

@@ -197,7 +197,8 @@ impl RunWriter {
             .serialize((
                 step,
                 t,
-                cost,
+                // Undefined (no live agent): empty, never 0.
+                cost.is_finite().then_some(cost),
                 target.x,
                 target.y,
                 closest.is_finite().then_some(closest),
@@ -238,7 +239,9 @@ impl RunWriter {
                 })
                 .context("cannot write agents.csv")?;
         }
-        self.series.push((t, cost));
+        if cost.is_finite() {
+            self.series.push((t, cost));
+        }
         self.flush()
     }
 
@@ -280,6 +283,9 @@ pub struct Summary {
     pub h_min: f64,
     /// Step at which the run stopped (== steps when complete).
     pub completed_steps: usize,
+    /// Steps with no live agent: their cost is undefined (empty in costs.csv) and not
+    /// in `H_tot`.
+    pub steps_without_agents: usize,
     pub wall_seconds: f64,
     /// Time spent stepping (the step loop only: no start-up, no final plot).
     pub step_seconds: f64,
@@ -371,9 +377,13 @@ pub struct TrafficSummary {
     pub peer_bytes_sent: u64,
     /// Received messages that were dropped (malformed, stale, unlinked, ...).
     pub dropped: u64,
-    /// Sent but never taken off the recipient's inbox (it died first, or its queue
-    /// overflowed): sent minus received, over every pair of agents.
-    pub undelivered: i64,
+    /// Sent but never taken off the recipient's inbox (it died before reading them):
+    /// over every ordered pair of agents and kind, what `i` sent `j` beyond what `j`
+    /// received from `i`. Never negative.
+    pub undelivered: u64,
+    /// Received but never reported sent: the sender died before its step report went
+    /// out (what `j` received from `i` beyond what `i` reported sending `j`).
+    pub unreported: u64,
 }
 
 impl TrafficSummary {
@@ -391,6 +401,7 @@ impl TrafficSummary {
             .map(|a| peer(&a.sent))
             .fold((0, 0), |x, y| (x.0 + y.0, x.1 + y.1));
         let received: u64 = t.agents.values().map(|a| peer(&a.received).0).sum();
+        let pairs = Self::pairs(t);
         TrafficSummary {
             peer_messages_sent: sent,
             peer_messages_received: received,
@@ -400,8 +411,26 @@ impl TrafficSummary {
                 .values()
                 .map(|a| a.dropped.values().sum::<u64>())
                 .sum(),
-            undelivered: sent as i64 - received as i64,
+            undelivered: pairs.0,
+            unreported: pairs.1,
         }
+    }
+
+    /// `(undelivered, unreported)` over every ordered pair of agents and peer kind.
+    fn pairs(t: &coverage_link::traffic::TrafficTotals) -> (u64, u64) {
+        use coverage_link::traffic::Kind;
+        let (mut undelivered, mut unreported) = (0, 0);
+        for (&i, a) in &t.agents {
+            for (&j, b) in &t.agents {
+                for kind in [Kind::State, Kind::Round] {
+                    let sent = a.sent_to(j, Some(kind));
+                    let received = b.received_from(i, Some(kind));
+                    undelivered += sent.saturating_sub(received);
+                    unreported += received.saturating_sub(sent);
+                }
+            }
+        }
+        (undelivered, unreported)
     }
 }
 
@@ -424,6 +453,7 @@ impl Summary {
             h_final: totals.h_final,
             h_min: totals.h_min,
             completed_steps: totals.steps,
+            steps_without_agents: totals.steps_without_agents,
             wall_seconds: wall,
             step_seconds: wall,
             min_separation: f64::INFINITY,
@@ -451,4 +481,35 @@ pub fn write_json_atomically<T: Serialize>(path: &Path, value: &T) -> Result<()>
     std::fs::write(&tmp, text + "\n").with_context(|| format!("cannot write {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use coverage_link::traffic::{Kind, TrafficCounter, TrafficTotals};
+
+    #[test]
+    fn traffic_balances_per_pair_and_never_goes_negative() {
+        let mut totals = TrafficTotals::default();
+        // Agent 1 sends 3 states to 2, and agent 2 took 5 from it: 2 were sent by an
+        // incarnation of 1 whose report never came. Agent 2 sends 4 to 1, who took 1.
+        let mut one = TrafficCounter::default();
+        for _ in 0..3 {
+            one.sent(2, Kind::State, 10);
+        }
+        one.received(2, Kind::State, 10);
+        let mut two = TrafficCounter::default();
+        for _ in 0..5 {
+            two.received(1, Kind::State, 10);
+        }
+        for _ in 0..4 {
+            two.sent(1, Kind::State, 10);
+        }
+        totals.add(&one.take(0, 1, 0));
+        totals.add(&two.take(0, 2, 0));
+        let t = TrafficSummary::of(&totals);
+        assert_eq!((t.peer_messages_sent, t.peer_messages_received), (7, 6));
+        assert_eq!(t.undelivered, 3, "2 sent 4 to 1, who took 1");
+        assert_eq!(t.unreported, 2, "2 took 5 from 1, who reported 3");
+    }
 }

@@ -4,10 +4,10 @@
 //! implementation of each (in memory: [`crate::memory`]; iceoryx2: `coverage_ipc`).
 //!
 //! Liveness is part of the contract: a waiting end never guesses a peer's death from
-//! silence. The agent's link answers a wait for peers with [`Inbound::Gone`] when it
-//! knows an awaited peer will not send in this phase; the world's link reports exits
-//! and missing outputs with a reason. A link that cannot observe death directly (today's
-//! iceoryx2 link) concludes it after its round timeout, and says so in that reason.
+//! silence. The agent's link answers a wait for peers with [`Inbound::Gone`] (or the
+//! world's [`ToAgent::Gone`](crate::proto::ToAgent::Gone)) only when it knows an awaited
+//! peer will not send; the world's link reports exits, hung agents and broken waits
+//! with a reason ([`Missing`], [`Collected::stalled`]).
 //!
 //! Links compose: [`Filtered`] wraps any agent link with a receive-side filter that
 //! may lose messages (network faults are applied at the receiving end, so the receiver

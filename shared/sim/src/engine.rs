@@ -335,3 +335,22 @@ mod tests {
         assert!(matches!(e.step().unwrap_err(), StepperError::Finished(1)));
     }
 }
+
+#[cfg(test)]
+mod totals {
+    use super::*;
+
+    #[test]
+    fn steps_without_a_live_agent_are_counted_not_summed() {
+        let mut t = RunTotals::default();
+        for cost in [f64::NAN, 2.0, f64::NAN, 1.0] {
+            t.add_step(cost, 0.5);
+        }
+        t.finish(f64::NAN);
+        assert_eq!(t.steps, 4);
+        assert_eq!(t.steps_without_agents, 2);
+        assert_eq!(t.h_tot, 1.5);
+        assert_eq!(t.h_min, 1.0);
+        assert!(t.h_final.is_nan());
+    }
+}

@@ -30,6 +30,10 @@ pub enum EventKind {
     Lost,
     /// `agent` heard the presumed-dead `peer` again.
     Rejoined,
+    /// No agent is alive from this step on (filed under the last to leave): the cost
+    /// is undefined until one comes back.
+    #[serde(rename = "no_live_agent")]
+    NoLiveAgent,
     /// The agent's process was alive but made no progress past the health timeout
     /// (stopped or stuck): killed, the run goes on without it.
     Hung,
@@ -50,6 +54,7 @@ impl EventKind {
             EventKind::Rejoined => "rejoined",
             EventKind::Hung => "hung",
             EventKind::Stalled => "stalled",
+            EventKind::NoLiveAgent => "no_live_agent",
         }
     }
 
@@ -95,6 +100,8 @@ pub struct Membership {
     /// The newest incarnation started of each agent, and its process id.
     current: Vec<Option<(u32, u32)>>,
     events: Vec<Event>,
+    /// Who left the run last (killed, dead or hung).
+    last_left: Option<AgentId>,
 }
 
 impl Membership {
@@ -103,6 +110,7 @@ impl Membership {
             current: vec![None; plan.alive().len()],
             plan,
             events: Vec::new(),
+            last_left: None,
         }
     }
 
@@ -118,6 +126,11 @@ impl Membership {
     /// The process id of `agent`'s newest incarnation (0 when none or in memory).
     pub fn pid(&self, agent: AgentId) -> u32 {
         self.current[agent].map_or(0, |(_, p)| p)
+    }
+
+    /// The agent that left the run last (for a swarm-wide event).
+    pub fn last_to_leave(&self) -> Option<AgentId> {
+        self.last_left
     }
 
     /// The events since the last call.
@@ -269,6 +282,7 @@ impl Membership {
     ) -> Result<(), MembershipError> {
         let was_running = link.kill(agent, step)?;
         self.plan.note_dead(agent, restart.map(|s| (s, cause)));
+        self.last_left = Some(agent);
         let detail = match (was_running, restart) {
             (true, Some(r)) => format!("restart at step {r}"),
             (true, None) => String::new(),
@@ -394,6 +408,7 @@ impl Membership {
     ) -> Result<(), MembershipError> {
         link.kill(agent, step)?;
         self.plan.note_dead(agent, None);
+        self.last_left = Some(agent);
         self.event(step, kind, agent, None, Some(Cause::External), why);
         Ok(())
     }

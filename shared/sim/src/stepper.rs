@@ -7,7 +7,7 @@
 //! (its own pose and reading, and the live agents within the communication radius by
 //! the poses handed out), (4) under `tvd-central` only, the centralised law solved from
 //! the agents' requests, (5) the outputs collected until the clock says stop, an agent
-//! that sent nothing declared dead, (6) physics to `p_{n+1}`. A killed agent's robot
+//! that sent nothing declared out (`dead`, or `hung`), (6) physics to `p_{n+1}`. A killed agent's robot
 //! stops where it is; the centralised filter fuses only live agents' readings.
 
 use crate::faults::FaultPlan;
@@ -204,28 +204,34 @@ pub struct FinalState {
     pub positions: Vec<Vec2>,
 }
 
-/// Running totals every run reports: `H_tot = sum_{n < steps} H_n dt`, `H_final`.
+/// Running totals every run reports: `H_tot = sum_{n < steps} H_n dt` over the steps
+/// whose cost is defined, `H_final` (NaN when undefined), and how many steps had no
+/// live agent (their cost is undefined, never 0).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct RunTotals {
     pub h_tot: f64,
     pub h_final: f64,
     pub h_min: f64,
     pub steps: usize,
+    /// Steps whose cost is undefined: no agent was alive.
+    pub steps_without_agents: usize,
 }
 
 impl RunTotals {
     pub fn add_step(&mut self, cost: f64, dt: f64) {
-        self.h_min = if self.steps == 0 {
-            cost
+        if cost.is_nan() {
+            self.steps_without_agents += 1;
         } else {
-            self.h_min.min(cost)
-        };
-        self.h_tot += cost * dt;
+            let first = self.steps == self.steps_without_agents;
+            self.h_min = if first { cost } else { self.h_min.min(cost) };
+            self.h_tot += cost * dt;
+        }
         self.steps += 1;
     }
 
     pub fn finish(&mut self, final_cost: f64) {
         self.h_final = final_cost;
+        // `min` ignores a NaN final cost.
         self.h_min = self.h_min.min(final_cost);
     }
 }
@@ -242,6 +248,10 @@ pub fn true_cost(
     step: usize,
     positions: &[Vec2],
 ) -> Result<f64, StepperError> {
+    if positions.is_empty() {
+        // Nobody covers anything: the cost is undefined, not perfect.
+        return Ok(f64::NAN);
+    }
     let t = scenario.time(step);
     let density = scenario
         .target
@@ -264,6 +274,8 @@ pub struct WorldStepper<L, C> {
     central: Option<CentralReference>,
     step: usize,
     started: bool,
+    /// Whether the last step had a live agent (to log when the swarm empties).
+    had_agents: bool,
 }
 
 impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
@@ -281,6 +293,7 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
             central: CentralReference::for_scenario(scenario),
             step: 0,
             started: false,
+            had_agents: true,
         }
     }
 
@@ -331,6 +344,19 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
         let t = self.scenario.time(n);
         let positions = self.world.points();
         let cost = true_cost(&self.scenario, n, &live(&positions, &alive))?;
+        if cost.is_nan() && self.had_agents {
+            // The swarm just emptied: said once per stretch, under the last to leave.
+            let last = self.members.last_to_leave().unwrap_or_default();
+            self.members.event(
+                n,
+                EventKind::NoLiveAgent,
+                last,
+                None,
+                None,
+                "no live agent: the cost is undefined until one comes back".into(),
+            );
+        }
+        self.had_agents = !cost.is_nan();
         let readings = readings(&self.scenario, n, &positions);
         let central = self
             .central

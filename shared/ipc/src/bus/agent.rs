@@ -198,6 +198,9 @@ impl AgentBus {
     ) -> Result<(), BusError> {
         let me = self.id as usize;
         for to in peers.into_iter().filter(|&to| to != me) {
+            // Opening takes milliseconds each, and a first step may open dozens on a
+            // busy machine: keep telling the coordinator this agent is alive.
+            self.beat_if_due()?;
             match &mut self.multicast {
                 Some(m) => open_once(&mut m.notifiers, to, || {
                     event(&self.node, &format!("peer.{to}.ev"), None)?
