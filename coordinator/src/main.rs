@@ -11,6 +11,7 @@ mod plot;
 mod process_link;
 mod recorder;
 mod run;
+mod run_dir;
 mod simulate;
 mod tools;
 mod traffic_log;
@@ -45,9 +46,12 @@ enum Command {
         /// Controller: lloyd, tvd-cortes, tvd-d1, tvd-d<k>, tvd-central (default: the file's).
         #[arg(long)]
         controller: Option<Controller>,
-        /// Output folder (default: runs/<scenario>-<controller>).
+        /// Output folder (default: runs/<scenario>-<controller>-<unique>).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Replace the run in `--out` if it holds one (its files only).
+        #[arg(long)]
+        force: bool,
         #[command(flatten)]
         chaos: ChaosArgs,
     },
@@ -86,6 +90,9 @@ enum Command {
         /// files are written all the same.
         #[arg(long)]
         strict: bool,
+        /// Replace the run in `--out` if it holds one (its files only).
+        #[arg(long)]
+        force: bool,
         #[command(flatten)]
         chaos: ChaosArgs,
     },
@@ -167,6 +174,7 @@ fn run(cli: Cli) -> Result<()> {
             agents,
             controller,
             out,
+            force,
             chaos,
         } => {
             let overrides = Overrides {
@@ -176,7 +184,8 @@ fn run(cli: Cli) -> Result<()> {
             };
             let s = load_with(&scenario, &overrides)?.scenario;
             let c = controller.unwrap_or(s.controller);
-            let out = out.unwrap_or_else(|| PathBuf::from("runs").join(format!("{}-{c}", s.name)));
+            let out = out.unwrap_or_else(|| run_dir::default_dir(&format!("{}-{c}", s.name)));
+            run_dir::prepare(&out, force)?;
             let bar = simulate::progress(s.steps, &c.to_string());
             let summary = simulate::simulate(&s, c, &out, &bar)?;
             println!("{}", simulate::one_line(&summary, &out));
@@ -200,6 +209,7 @@ fn run(cli: Cli) -> Result<()> {
             out,
             health_timeout_ms,
             strict,
+            force,
             chaos,
         } => {
             let overrides = Overrides {
@@ -216,6 +226,7 @@ fn run(cli: Cli) -> Result<()> {
             let opts = run::RunOptions {
                 controller,
                 out,
+                force,
                 health_timeout: std::time::Duration::from_millis(health_timeout_ms),
             };
             let (summary, dir) = run::run(&effective.scenario, &effective.text, &opts)?;

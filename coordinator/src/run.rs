@@ -29,6 +29,8 @@ use std::time::{Duration, Instant};
 pub struct RunOptions {
     pub controller: Option<Controller>,
     pub out: Option<PathBuf>,
+    /// Replace the run `out` holds, if any.
+    pub force: bool,
     /// How long an agent may show no sign of life within a step before it is taken
     /// as hung and killed (the bound on every wait; see [`MIN_HEALTH_TIMEOUT`]).
     pub health_timeout: Duration,
@@ -77,7 +79,7 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
     let out = opts.out.clone().unwrap_or_else(|| {
         PathBuf::from("runs").join(format!("{}-{controller}-{name}", scenario.name))
     });
-    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    crate::run_dir::prepare(&out, opts.force)?;
     std::fs::write(out.join(RunFile::SCENARIO), text).context("cannot write scenario.toml")?;
 
     let bus_id = RunBus {

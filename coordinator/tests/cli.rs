@@ -120,3 +120,37 @@ fn zero_agents_are_refused_naming_the_flag() {
         assert!(!out.exists(), "nothing written for a refused flag");
     }
 }
+
+#[test]
+fn out_holding_another_run_is_refused_unless_forced() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = tmp.path().join("short.toml");
+    std::fs::write(&s, "steps = 3\n[agents]\nstarts = [[-0.5, 0.0], [0.5, 0.0]]\n").unwrap();
+    let out = tmp.path().join("out");
+    let args = |force: bool| {
+        let mut a = vec![
+            "simulate".to_string(),
+            s.display().to_string(),
+            "--out".into(),
+            out.display().to_string(),
+        ];
+        if force {
+            a.push("--force".into());
+        }
+        a
+    };
+    let run = |a: Vec<String>| {
+        let a: Vec<&str> = a.iter().map(String::as_str).collect();
+        coordinator(&a)
+    };
+    assert!(run(args(false)).status.success());
+    // A stale file of another kind of run, beside the new one.
+    std::fs::write(out.join("traffic.csv"), "old").unwrap();
+    let o = run(args(false));
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("already holds a run") && err.contains("--force"), "{err}");
+    assert!(run(args(true)).status.success());
+    assert!(!out.join("traffic.csv").exists(), "--force cleared the old run's files");
+    assert!(out.join("summary.json").exists());
+}
