@@ -197,7 +197,13 @@ fn ctrl_c_stops_every_agent_and_leaves_nothing_behind() {
     let o = child.wait_with_output().unwrap();
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("interrupted after"), "{err}");
+    // The message names the last completed step, which is the last row of costs.csv.
+    let (_, costs) = read_csv(&out.join("costs.csv"));
+    let last = costs.last().expect("rows")[0].clone();
+    assert!(
+        err.contains(&format!("interrupted after step {last} (")),
+        "{err} (last row {last})"
+    );
     wait_gone(&pids, Duration::from_secs(2));
     assert!(
         leftovers(&run_name(&out)).is_empty(),

@@ -529,8 +529,11 @@ fn per_agent_traffic_follows_neighbour_count_with_a_radius() {
         "",
         Duration::from_secs(60),
     );
-    assert!(o.status.success());
-    assert!(String::from_utf8_lossy(&o.stdout).contains("finished"));
+    // A finished run has nothing to watch: said in words, and an error.
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("has finished: nothing to watch"), "{err}");
+    assert!(o.stdout.is_empty());
 }
 
 /// A six-agent run of `steps` steps (no scheduled fault), started in the background

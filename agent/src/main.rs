@@ -39,6 +39,11 @@ struct Args {
     spawned: bool,
 }
 
+/// Whether the process `pid` exists (pids 0 and 1 are never a coordinator).
+pub fn coordinator_pid_alive(pid: u32) -> bool {
+    std::path::Path::new(&format!("/proc/{pid}")).exists() && pid > 1
+}
+
 fn describe(path: &std::path::Path, id: usize) -> Result<()> {
     let s = Scenario::load(path)?;
     if id >= s.agents() {

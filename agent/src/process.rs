@@ -63,7 +63,17 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
             // The run is over (or was never started): opening made a node under its
             // prefix, so leave nothing behind.
             let _ = clean_up_run(&run);
-            return Err(e).with_context(|| format!("agent {id}: cannot join run `{}`", file.name));
+            // Opening fails when the run's services are gone: say that in words.
+            let live = crate::coordinator_pid_alive(file.coordinator_pid);
+            let why = if live {
+                format!("agent {id}: cannot join run `{}`", file.name)
+            } else {
+                format!(
+                    "agent {id}: cannot join run `{}`: it is not live (its coordinator, pid {}, is gone)",
+                    file.name, file.coordinator_pid
+                )
+            };
+            return Err(e).context(why);
         }
     };
     if route == PeerRoute::Multicast {
@@ -86,7 +96,9 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
         Ok(Progress::Stopped | Progress::Idle) => Ok(Exit::Stopped),
         Err(DriverError::Link(LinkError::Terminated)) => Ok(Exit::Terminated),
         Err(DriverError::Link(LinkError::CoordinatorGone(_))) => Ok(gone(link, &run)),
-        Err(e) => Err(e).with_context(|| format!("agent {id}")),
+        // The agent's own errors name it already; a transport's does not.
+        Err(e @ DriverError::Link(_)) => Err(e).with_context(|| format!("agent {id}")),
+        Err(e) => Err(e.into()),
     }
 }
 

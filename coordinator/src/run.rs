@@ -13,7 +13,7 @@ use crate::fleet::{Fleet, agent_binary};
 use crate::output::{Summary, write_json_atomically};
 use crate::process_link::ProcessLink;
 use crate::recorder::Recorder;
-use crate::simulate::{finish_run, progress};
+use crate::simulate::{ProgressLines, finish_run, progress};
 use anyhow::{Context, Result, bail};
 use coverage_core::controller::Controller;
 use coverage_ipc::bus::{CoordinatorBus, RunBus, clean_up_run};
@@ -131,6 +131,8 @@ fn drive(
         return Err(e).context("the run could not start");
     }
     let bar = progress(scenario.steps, &controller.to_string());
+    let mut lines =
+        ProgressLines::new(scenario.steps, &format!("{} / {controller}", scenario.name));
     let stepping = Instant::now();
     let mut failure = None;
     let mut interrupted = false;
@@ -142,6 +144,7 @@ fn drive(
                     break;
                 }
                 bar.inc(1);
+                lines.step(r.step + 1, rec.events.rows.len());
             }
             Err(e) if e.is_termination() => {
                 interrupted = true;
@@ -197,9 +200,16 @@ fn drive(
     rec.judge(&mut summary);
     finish_run(out, scenario, &controller.to_string(), &rec, &mut summary)?;
     if interrupted {
+        let done = match steps_done {
+            0 => "before step 0 completed".to_string(),
+            n => format!(
+                "after step {} ({n} of {} steps completed, the last row of costs.csv)",
+                n - 1,
+                scenario.steps
+            ),
+        };
         bail!(
-            "interrupted after {steps_done} of {} steps; files in {} hold every completed step",
-            scenario.steps,
+            "interrupted {done}; files in {} hold every completed step",
             out.display()
         );
     }

@@ -12,19 +12,59 @@ use indicatif::{ProgressBar, ProgressStyle};
 use std::path::Path;
 use std::time::Instant;
 
-/// A progress bar on stderr for long runs; hidden when stderr is not a terminal.
+/// A progress bar on stderr for long runs; hidden when stderr is not a terminal (see
+/// [`ProgressLines`] for that case). No ETA: early estimates mislead.
 pub fn progress(steps: usize, label: &str) -> ProgressBar {
     if steps < 200 {
         return ProgressBar::hidden();
     }
     let bar = ProgressBar::new(steps as u64);
     bar.set_style(
-        ProgressStyle::with_template("{prefix:>12} [{bar:40}] {pos}/{len} steps, {eta} left")
-            .expect("valid template")
-            .progress_chars("=> "),
+        ProgressStyle::with_template(
+            "{prefix:>12} [{bar:40}] {pos}/{len} steps, {per_sec}, {elapsed}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
     );
     bar.set_prefix(label.to_string());
     bar
+}
+
+/// Without a terminal (piped, in CI), a line on stderr every few seconds instead of a
+/// bar: steps done, steps/s, events so far.
+pub struct ProgressLines {
+    label: String,
+    steps: usize,
+    start: std::time::Instant,
+    last: std::time::Instant,
+    on: bool,
+}
+
+impl ProgressLines {
+    const EVERY: std::time::Duration = std::time::Duration::from_secs(5);
+
+    pub fn new(steps: usize, label: &str) -> ProgressLines {
+        let now = std::time::Instant::now();
+        ProgressLines {
+            label: label.to_string(),
+            steps,
+            start: now,
+            last: now,
+            on: steps >= 200 && !std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        }
+    }
+
+    /// After `done` steps, with `events` rows in events.csv.
+    pub fn step(&mut self, done: usize, events: usize) {
+        if self.on && self.last.elapsed() >= Self::EVERY {
+            self.last = std::time::Instant::now();
+            let rate = done as f64 / self.start.elapsed().as_secs_f64().max(1e-9);
+            eprintln!(
+                "{}: {done} of {} steps, {rate:.1} steps/s, {events} events",
+                self.label, self.steps
+            );
+        }
+    }
 }
 
 /// Runs `scenario` with `controller`, writes into `out`, returns the summary.
@@ -37,12 +77,15 @@ pub fn simulate(
     let started = Instant::now();
     let mut rec = Recorder::create(out, scenario.dt, false, false)?;
     let mut engine = Engine::new(scenario, controller);
+    let mut lines =
+        ProgressLines::new(scenario.steps, &format!("{} / {controller}", scenario.name));
     while !engine.is_done() {
         let r = engine
             .step()
             .with_context(|| format!("{} with {controller}", scenario.name))?;
         rec.record(&r)?;
         bar.inc(1);
+        lines.step(r.step + 1, rec.events.rows.len());
     }
     let step_seconds = started.elapsed().as_secs_f64();
     let f = engine.final_state()?;

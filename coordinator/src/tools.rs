@@ -241,7 +241,15 @@ fn read_new_lines(path: &Path, offset: &mut u64, partial: &mut String) -> Vec<St
 pub fn top(run: &str, interval: Duration, once: bool) -> Result<()> {
     let dir = resolve_run(run)?;
     let name = RunFile::load(&dir)?.name;
+    if dir.join("summary.json").exists() {
+        bail!(
+            "run `{name}` has finished: nothing to watch (its totals: `coordinator traffic {}`)",
+            dir.display()
+        );
+    }
     let path = dir.join("traffic.csv");
+    // Clear the screen between tables only on a terminal, never into a file or pipe.
+    let clear = !once && std::io::IsTerminal::is_terminal(&std::io::stdout());
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -298,7 +306,7 @@ pub fn top(run: &str, interval: Duration, once: bool) -> Result<()> {
             };
             last_step = newest;
             let done = dir.join("summary.json").exists();
-            if !once {
+            if clear {
                 print!("\x1b[2J\x1b[H");
             }
             println!(

@@ -125,7 +125,11 @@ fn zero_agents_are_refused_naming_the_flag() {
 fn out_holding_another_run_is_refused_unless_forced() {
     let tmp = tempfile::tempdir().unwrap();
     let s = tmp.path().join("short.toml");
-    std::fs::write(&s, "steps = 3\n[agents]\nstarts = [[-0.5, 0.0], [0.5, 0.0]]\n").unwrap();
+    std::fs::write(
+        &s,
+        "steps = 3\n[agents]\nstarts = [[-0.5, 0.0], [0.5, 0.0]]\n",
+    )
+    .unwrap();
     let out = tmp.path().join("out");
     let args = |force: bool| {
         let mut a = vec![
@@ -149,8 +153,14 @@ fn out_holding_another_run_is_refused_unless_forced() {
     let o = run(args(false));
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("already holds a run") && err.contains("--force"), "{err}");
+    assert!(
+        err.contains("already holds a run") && err.contains("--force"),
+        "{err}"
+    );
     assert!(run(args(true)).status.success());
-    assert!(!out.join("traffic.csv").exists(), "--force cleared the old run's files");
+    assert!(
+        !out.join("traffic.csv").exists(),
+        "--force cleared the old run's files"
+    );
     assert!(out.join("summary.json").exists());
 }

@@ -27,7 +27,8 @@ use std::path::{Path, PathBuf};
 /// Why a scenario is refused.
 #[derive(Debug, thiserror::Error)]
 pub enum ScenarioError {
-    #[error("{file}: cannot read: {source}")]
+    // The source follows in the error's chain (`{:#}`), not in this message: said once.
+    #[error("{file}: cannot read")]
     Read {
         file: PathBuf,
         source: std::io::Error,
@@ -41,7 +42,7 @@ pub enum ScenarioError {
     /// A command-line override's value, refused (`--agents: ...`).
     #[error("{flag}: {message}")]
     Flag { flag: &'static str, message: String },
-    #[error("{file}: cannot write the effective scenario: {source}")]
+    #[error("{file}: cannot write the effective scenario")]
     Write {
         file: PathBuf,
         source: toml::ser::Error,
