@@ -13,12 +13,11 @@
 //! - `lost`: agent `agent` presumed `peer` dead (heard last step, silent now);
 //! - `rejoined`: agent `agent` heard the presumed-dead `peer` again.
 
-use anyhow::{Context, Result};
+use crate::csv_file::CsvFile;
+use anyhow::Result;
 use coverage_sim::faults::{Cause, SettleTime, settle_steps};
 use coverage_sim::membership::{Event, EventKind};
 use serde::Serialize;
-use std::fs::File;
-use std::io::BufWriter;
 use std::path::Path;
 
 /// One row of `events.csv`.
@@ -72,20 +71,16 @@ pub struct FaultSummary {
 
 /// The streaming writer, with every row kept for the summary.
 pub struct EventLog {
-    writer: csv::Writer<BufWriter<File>>,
+    writer: CsvFile,
     pub rows: Vec<EventRow>,
 }
 
 impl EventLog {
     pub fn create(dir: &Path) -> Result<EventLog> {
-        let path = dir.join("events.csv");
-        let file =
-            File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
-        let mut writer = csv::WriterBuilder::new()
-            .has_headers(false)
-            .from_writer(BufWriter::new(file));
-        writer
-            .write_record([
+        let writer = CsvFile::create(
+            dir,
+            "events.csv",
+            &[
                 "step",
                 "t",
                 "event",
@@ -94,9 +89,8 @@ impl EventLog {
                 "incarnation",
                 "cause",
                 "detail",
-            ])
-            .context("cannot write events.csv")?;
-        writer.flush().context("cannot write events.csv")?;
+            ],
+        )?;
         Ok(EventLog {
             writer,
             rows: Vec::new(),
@@ -105,10 +99,8 @@ impl EventLog {
 
     /// Writes and flushes one row.
     pub fn record(&mut self, row: EventRow) -> Result<()> {
-        self.writer
-            .serialize(&row)
-            .context("cannot write events.csv")?;
-        self.writer.flush().context("cannot write events.csv")?;
+        self.writer.serialize(&row)?;
+        self.writer.flush()?;
         self.rows.push(row);
         Ok(())
     }

@@ -3,6 +3,7 @@
 //! (`traffic`, `clean`), and inspects single configurations (`inspect`).
 
 mod compare;
+mod csv_file;
 mod events;
 mod fleet;
 mod inspect;

@@ -3,13 +3,12 @@
 //! completed before it; `summary.json` and the plot are written at the end, the
 //! summary through a temporary file and a rename so it is never half-written.
 
+use crate::csv_file::CsvFile;
 use anyhow::{Context, Result};
 use coverage_core::geom::Vec2;
 use coverage_link::proto::{BarrierOutcome, StepReport};
 use coverage_sim::engine::RunTotals;
 use serde::Serialize;
-use std::fs::File;
-use std::io::BufWriter;
 use std::path::Path;
 
 /// One row of `agents.csv`, in column order.
@@ -39,11 +38,11 @@ struct AgentCsv {
 
 /// The streaming CSV writers of one run.
 pub struct RunWriter {
-    costs: csv::Writer<BufWriter<File>>,
-    trajectories: csv::Writer<BufWriter<File>>,
-    agents: csv::Writer<BufWriter<File>>,
+    costs: CsvFile,
+    trajectories: CsvFile,
+    agents: CsvFile,
     /// `estimation.csv`, opened at the first step that has estimates.
-    estimation: Option<csv::Writer<BufWriter<File>>>,
+    estimation: Option<CsvFile>,
     dir: std::path::PathBuf,
     /// Sums of squared errors for the summary's RMSEs: (agents, central, count).
     squared_errors: (f64, f64, usize),
@@ -61,16 +60,8 @@ pub struct RunWriter {
     pub central_errors: Vec<(f64, f64)>,
 }
 
-fn writer(dir: &Path, name: &str, header: &[&str]) -> Result<csv::Writer<BufWriter<File>>> {
-    let path = dir.join(name);
-    let file = File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
-    // Headers are written here; rows are tuples or structs without a header of their own.
-    let mut w = csv::WriterBuilder::new()
-        .has_headers(false)
-        .from_writer(BufWriter::new(file));
-    w.write_record(header)
-        .with_context(|| format!("cannot write {}", path.display()))?;
-    Ok(w)
+fn writer(dir: &Path, name: &str, header: &[&str]) -> Result<CsvFile> {
+    CsvFile::create(dir, name, header)
 }
 
 impl RunWriter {
@@ -161,9 +152,8 @@ impl RunWriter {
             max,
             e.disagreement,
             e.central_error,
-        ))
-        .context("cannot write estimation.csv")?;
-        w.flush().context("cannot write estimation.csv")?;
+        ))?;
+        w.flush()?;
         self.estimate_errors.push((t, e.mean_error()));
         self.central_errors.push((t, e.central_error));
         let (a, c, n) = &mut self.squared_errors;
@@ -193,51 +183,45 @@ impl RunWriter {
         let points: Vec<Vec2> = positions.iter().map(|&(_, p)| p).collect();
         let closest = coverage_sim::physics::min_separation(&points);
         self.min_separation = self.min_separation.min(closest);
-        self.costs
-            .serialize((
-                step,
-                t,
-                // Undefined (no live agent): empty, never 0.
-                cost.is_finite().then_some(cost),
-                target.x,
-                target.y,
-                closest.is_finite().then_some(closest),
-            ))
-            .context("cannot write costs.csv")?;
+        self.costs.serialize((
+            step,
+            t,
+            // Undefined (no live agent): empty, never 0.
+            cost.is_finite().then_some(cost),
+            target.x,
+            target.y,
+            closest.is_finite().then_some(closest),
+        ))?;
         for &(id, p) in positions {
-            self.trajectories
-                .serialize((step, id, p.x, p.y))
-                .context("cannot write trajectories.csv")?;
+            self.trajectories.serialize((step, id, p.x, p.y))?;
         }
         for (id, r) in rows {
             let filtered = r.barrier == BarrierOutcome::Filtered;
             let fallback = r.barrier == BarrierOutcome::Fallback;
             self.barrier_interventions += usize::from(filtered);
             self.barrier_fallbacks += usize::from(fallback);
-            self.agents
-                .serialize(AgentCsv {
-                    step,
-                    agent: *id,
-                    mass: r.mass,
-                    centroid_x: r.centroid.x,
-                    centroid_y: r.centroid.y,
-                    cost: r.cost,
-                    mass_dot: r.mass_rate,
-                    centroid_dot_x: r.centroid_rate.x,
-                    centroid_dot_y: r.centroid_rate.y,
-                    u_x: r.u.x,
-                    u_y: r.u.y,
-                    command_x: r.command.x,
-                    command_y: r.command.y,
-                    neighbours: r.neighbours,
-                    heard: r.heard,
-                    cell_certain: r.cell_certain,
-                    quadrature_error: r.quadrature_error,
-                    barrier_filtered: filtered,
-                    barrier_fallback: fallback,
-                    estimate_error: r.estimate.map(|e| (e - target).norm()),
-                })
-                .context("cannot write agents.csv")?;
+            self.agents.serialize(AgentCsv {
+                step,
+                agent: *id,
+                mass: r.mass,
+                centroid_x: r.centroid.x,
+                centroid_y: r.centroid.y,
+                cost: r.cost,
+                mass_dot: r.mass_rate,
+                centroid_dot_x: r.centroid_rate.x,
+                centroid_dot_y: r.centroid_rate.y,
+                u_x: r.u.x,
+                u_y: r.u.y,
+                command_x: r.command.x,
+                command_y: r.command.y,
+                neighbours: r.neighbours,
+                heard: r.heard,
+                cell_certain: r.cell_certain,
+                quadrature_error: r.quadrature_error,
+                barrier_filtered: filtered,
+                barrier_fallback: fallback,
+                estimate_error: r.estimate.map(|e| (e - target).norm()),
+            })?;
         }
         if cost.is_finite() {
             self.series.push((t, cost));
@@ -257,12 +241,19 @@ impl RunWriter {
         self.write_step(step, t, cost, target, positions, &[])
     }
 
+    /// One step's batch into every file, or into none: when one file cannot take it,
+    /// those that already did are cut back, so the files always end on the same step.
     fn flush(&mut self) -> Result<()> {
-        self.costs.flush().context("cannot write costs.csv")?;
-        self.trajectories
-            .flush()
-            .context("cannot write trajectories.csv")?;
-        self.agents.flush().context("cannot write agents.csv")?;
+        self.costs.flush()?;
+        if let Err(e) = self.trajectories.flush() {
+            self.costs.undo_last();
+            return Err(e);
+        }
+        if let Err(e) = self.agents.flush() {
+            self.costs.undo_last();
+            self.trajectories.undo_last();
+            return Err(e);
+        }
         Ok(())
     }
 }
@@ -478,8 +469,13 @@ impl Summary {
 pub fn write_json_atomically<T: Serialize>(path: &Path, value: &T) -> Result<()> {
     let tmp = path.with_extension("json.tmp");
     let text = serde_json::to_string_pretty(value).context("cannot encode JSON")?;
-    std::fs::write(&tmp, text + "\n").with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))?;
+    // On failure (a full disk) the half-written temporary goes, and the error names
+    // the file meant, not the temporary.
+    let written = std::fs::write(&tmp, text + "\n").and_then(|()| std::fs::rename(&tmp, path));
+    if let Err(e) = written {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e).with_context(|| format!("cannot write {}", path.display()));
+    }
     Ok(())
 }
 

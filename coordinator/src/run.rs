@@ -163,12 +163,20 @@ fn drive(
     if let Err(e) = rec.record_events(&pending, None) {
         failure.get_or_insert(e);
     }
-    // Stop the agents first, whatever happened.
-    let killed = stepper.shut_down()?;
-    if !killed.is_empty() {
-        eprintln!("agent(s) {killed:?} did not stop within 2 s of the end and were killed");
+    // Stop the agents first, whatever happened; the first failure is the one told
+    // (after a full disk every later write fails too).
+    match stepper.shut_down() {
+        Ok(killed) if !killed.is_empty() => {
+            eprintln!("agent(s) {killed:?} did not stop within 2 s of the end and were killed")
+        }
+        Ok(_) => {}
+        Err(e) => {
+            failure.get_or_insert(e.into());
+        }
     }
-    rec.finish_traffic(stepper.link().stats())?;
+    if let Err(e) = rec.finish_traffic(stepper.link().stats()) {
+        failure.get_or_insert(e);
+    }
     if let Some(e) = failure {
         return Err(e);
     }

@@ -3,12 +3,11 @@
 //! own counts), rewritten atomically every [`JSON_EVERY`] steps and at the end, so a
 //! crash keeps a recent copy.
 
+use crate::csv_file::CsvFile;
 use crate::output::write_json_atomically;
-use anyhow::{Context, Result};
+use anyhow::Result;
 use coverage_link::traffic::{Count, DropReason, Kind, StepTraffic, TrafficTotals};
 use serde::{Deserialize, Serialize};
-use std::fs::File;
-use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 /// How often `traffic.json` is rewritten during a run.
@@ -50,21 +49,14 @@ pub const COLUMNS: [&str; 13] = [
 ];
 
 pub struct TrafficLog {
-    csv: csv::Writer<BufWriter<File>>,
+    csv: CsvFile,
     json: PathBuf,
     pub totals: TrafficTotals,
 }
 
 impl TrafficLog {
     pub fn create(dir: &Path) -> Result<TrafficLog> {
-        let path = dir.join("traffic.csv");
-        let file =
-            File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
-        let mut csv = csv::WriterBuilder::new()
-            .has_headers(false)
-            .from_writer(BufWriter::new(file));
-        csv.write_record(COLUMNS)
-            .context("cannot write traffic.csv")?;
+        let csv = CsvFile::create(dir, "traffic.csv", &COLUMNS)?;
         Ok(TrafficLog {
             csv,
             json: dir.join("traffic.json"),
@@ -106,30 +98,28 @@ impl TrafficLog {
     pub fn report(&mut self, t: &StepTraffic) -> Result<()> {
         let sent = t.sent_total(None);
         let received = t.received_total(None);
-        self.csv
-            .serialize(TrafficCsv {
-                step: t.step,
-                agent: t.agent,
-                incarnation: t.incarnation,
-                sent_messages: sent.messages,
-                sent_bytes: sent.bytes,
-                received_messages: received.messages,
-                received_bytes: received.bytes,
-                state_sent: t.sent_total(Some(Kind::State)).messages,
-                round_sent: t.sent_total(Some(Kind::Round)).messages,
-                state_received: t.received_total(Some(Kind::State)).messages,
-                round_received: t.received_total(Some(Kind::Round)).messages,
-                peers: t.peers_sent(),
-                dropped: t.dropped_total(),
-            })
-            .context("cannot write traffic.csv")?;
+        self.csv.serialize(TrafficCsv {
+            step: t.step,
+            agent: t.agent,
+            incarnation: t.incarnation,
+            sent_messages: sent.messages,
+            sent_bytes: sent.bytes,
+            received_messages: received.messages,
+            received_bytes: received.bytes,
+            state_sent: t.sent_total(Some(Kind::State)).messages,
+            round_sent: t.sent_total(Some(Kind::Round)).messages,
+            state_received: t.received_total(Some(Kind::State)).messages,
+            round_received: t.received_total(Some(Kind::Round)).messages,
+            peers: t.peers_sent(),
+            dropped: t.dropped_total(),
+        })?;
         self.totals.add(t);
         Ok(())
     }
 
     /// Flushes the step's rows; rewrites `traffic.json` every [`JSON_EVERY`] steps.
     pub fn end_step(&mut self, step: usize) -> Result<()> {
-        self.csv.flush().context("cannot write traffic.csv")?;
+        self.csv.flush()?;
         if step % JSON_EVERY == JSON_EVERY - 1 {
             self.write_json()?;
         }
