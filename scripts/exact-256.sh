@@ -12,10 +12,12 @@ cargo build --release --workspace -q
 bin=target/release/coordinator
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
-sed -e "s/^steps = 300/steps = $steps/" scenarios/swarm-64.toml > "$work/swarm.toml"
-"$bin" simulate "$work/swarm.toml" --agents "$agents" --out "$work/sim" > /dev/null
+# The file's own placement with more agents: `count` edited, not `--agents` (which
+# would switch to random starts).
+sed -e "s/^steps = 300/steps = $steps/" -e "s/^count = 64/count = $agents/" scenarios/swarm-64.toml > "$work/swarm.toml"
+"$bin" simulate "$work/swarm.toml" --out "$work/sim" > /dev/null
 start=$(date +%s.%N)
-"$bin" run "$work/swarm.toml" --agents "$agents" --out "$work/run" --strict
+"$bin" run "$work/swarm.toml" --out "$work/run" --strict
 end=$(date +%s.%N)
 python3 -c "import sys; print(f'wall time {float(sys.argv[2]) - float(sys.argv[1]):.1f} s')" "$start" "$end"
 for f in trajectories.csv costs.csv agents.csv; do

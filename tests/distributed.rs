@@ -333,13 +333,14 @@ fn one_hundred_and_twenty_eight_agent_processes_are_exact() {
     let tmp = tempfile::tempdir().unwrap();
     let text = std::fs::read_to_string(scenario("swarm-64.toml"))
         .unwrap()
-        .replace("steps = 300", "steps = 15");
+        .replace("steps = 300", "steps = 15")
+        .replace("count = 64", "count = 128");
     let s = tmp.path().join("swarm.toml");
     std::fs::write(&s, text).unwrap();
     let path = s.to_str().unwrap();
     let (run, sim) = (tmp.path().join("run"), tmp.path().join("sim"));
     for (sub, out) in [("run", &run), ("simulate", &sim)] {
-        let mut args = vec![sub, path, "--agents", "128", "--out", out.to_str().unwrap()];
+        let mut args = vec![sub, path, "--out", out.to_str().unwrap()];
         if sub == "run" {
             args.push("--strict");
         }
