@@ -350,3 +350,20 @@ fn one_hundred_and_twenty_eight_agent_processes_are_exact() {
     assert_eq!(first_difference(&sim, &run), None);
     assert!(leftovers(&run_name(&run)).is_empty());
 }
+
+#[test]
+fn clean_removes_every_object_named_under_the_run_and_says_how_many() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = scenario_copy(tmp.path(), "default.toml", 5, None);
+    let out = tmp.path().join("run");
+    coordinator_ok("run", &s, None, &out);
+    // What an agent killed mid-operation can leave, that iceoryx2's clean-up misses.
+    let junk = Path::new("/dev/shm").join(format!("cov_{}_stray.event_mgmt", run_name(&out)));
+    std::fs::write(&junk, b"x").unwrap();
+    let o = coordinator(&["clean", out.to_str().unwrap()], "", DEADLINE);
+    ok(&o);
+    let said = String::from_utf8_lossy(&o.stdout);
+    assert!(said.contains("removed 1 object(s)"), "{said}");
+    assert!(!junk.exists());
+    assert!(leftovers(&run_name(&out)).is_empty());
+}

@@ -108,8 +108,8 @@ fn gone(link: AgentBus, run: &RunBus) -> Exit {
     drop(link);
     for _ in 0..10 {
         match clean_up_run(run) {
-            Ok(0) | Err(_) => break,
-            Ok(_) => std::thread::sleep(Duration::from_millis(50)),
+            Ok(c) if c.alive > 0 => std::thread::sleep(Duration::from_millis(50)),
+            Ok(_) | Err(_) => break,
         }
     }
     Exit::CoordinatorGone

@@ -266,14 +266,18 @@ fn run(cli: Cli) -> Result<()> {
                 name: name.clone(),
                 agents: 0,
             };
-            let alive =
+            let done =
                 coverage_ipc::bus::clean_up_run(&bus).with_context(|| format!("run `{name}`"))?;
-            if alive > 0 {
+            if done.alive > 0 {
                 anyhow::bail!(
-                    "run `{name}` still has {alive} live process(es); stop it first (Ctrl-C or `kill`)"
+                    "run `{name}` still has {} live process(es); stop it first (Ctrl-C or `kill`)",
+                    done.alive
                 );
             }
-            println!("run `{name}`: nothing left in shared memory");
+            match done.removed {
+                0 => println!("run `{name}`: nothing of it was left in shared memory"),
+                n => println!("run `{name}`: removed {n} object(s); nothing of it is left"),
+            }
         }
         Command::Inspect => {
             let mut text = String::new();

@@ -303,16 +303,33 @@ fn max_report_len(agents: usize) -> usize {
     256 + 160 * (agents + 1)
 }
 
+/// What [`clean_up_run`] found and did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Cleanup {
+    /// Nodes of the run still alive (nothing global is removed while any is).
+    pub alive: usize,
+    /// Objects removed: dead nodes' resources, and files left under the run's prefix.
+    pub removed: usize,
+}
+
+/// Where iceoryx2 keeps a run's objects with the defaults every process of a run uses
+/// (see [`RunBus::config`]).
+const OBJECT_DIRS: [&str; 3] = ["/dev/shm", "/tmp/iceoryx2/services", "/tmp/iceoryx2/nodes"];
+
 /// Removes what iceoryx2 leaves of a run once no process of it is alive: stale
-/// resources of dead nodes and the per-prefix node counter. Returns the number of
-/// nodes still alive (nothing global is removed while any is).
-pub fn clean_up_run(run: &RunBus) -> Result<usize, BusError> {
+/// resources of dead nodes, the per-prefix node counter, and then every file still
+/// named under the run's prefix (an agent killed mid-operation can leave event
+/// segments iceoryx2's own clean-up does not know): one listing of each folder.
+pub fn clean_up_run(run: &RunBus) -> Result<Cleanup, BusError> {
     let cfg = run.config()?;
     let mut alive = 0;
+    let mut removed = 0;
     Node::<ipc::Service>::list(&cfg, |s| {
         match s {
             NodeState::Dead(view) => {
-                let _ = view.try_remove_stale_resources();
+                if view.try_remove_stale_resources().is_ok() {
+                    removed += 1;
+                }
             }
             _ => alive += 1,
         }
@@ -323,6 +340,30 @@ pub fn clean_up_run(run: &RunBus) -> Result<usize, BusError> {
         // Safety: no node of this run's prefix is alive, and the prefix is unique to it.
         unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(&cfg) }
             .map_err(ipc("remove node counter"))?;
+        removed += sweep(&run.prefix());
     }
-    Ok(alive)
+    Ok(Cleanup { alive, removed })
+}
+
+/// Removes every entry named `prefix...` in the run's object folders; how many.
+fn sweep(prefix: &str) -> usize {
+    let mut removed = 0;
+    for dir in OBJECT_DIRS {
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            continue;
+        };
+        for e in entries.flatten() {
+            if !e.file_name().to_string_lossy().starts_with(prefix) {
+                continue;
+            }
+            let path = e.path();
+            let gone = if path.is_dir() {
+                std::fs::remove_dir_all(&path)
+            } else {
+                std::fs::remove_file(&path)
+            };
+            removed += usize::from(gone.is_ok());
+        }
+    }
+    removed
 }
