@@ -333,6 +333,8 @@ pub struct Degraded {
     pub false_presumptions: u64,
     /// Waits broken because a message never came (`stalled` events).
     pub stalled_waits: u64,
+    /// Commands bounded to what the robot can do (`clamped` events).
+    pub clamped_commands: u64,
 }
 
 impl Degraded {
@@ -347,6 +349,7 @@ impl Degraded {
             (self.unplanned_deaths, "unplanned death"),
             (self.false_presumptions, "false presumption of death"),
             (self.stalled_waits, "stalled wait"),
+            (self.clamped_commands, "clamped command"),
             (self.late_messages, "late message"),
             (self.late_commands, "late command"),
         ];

@@ -90,6 +90,7 @@ impl Recorder {
                 EventKind::Hung => self.degraded.hung_agents += 1,
                 EventKind::Dead => self.degraded.unplanned_deaths += 1,
                 EventKind::Stalled => self.degraded.stalled_waits += 1,
+                EventKind::Clamped => self.degraded.clamped_commands += 1,
                 // A peer presumed dead that took part in this very step.
                 EventKind::Lost if e.peer.is_some_and(took_part) => {
                     self.degraded.false_presumptions += 1

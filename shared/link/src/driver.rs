@@ -295,6 +295,19 @@ impl AgentDriver {
             self.traffic.dropped(COORDINATOR, DropReason::StaleTick);
             return Ok(());
         }
+        // Lockstep moves by one step at a time, and the reading must be of the kind
+        // this agent's estimation takes: a tick that contradicts the run is dropped and
+        // counted, never obeyed.
+        let skips = self.last_step.is_some_and(|l| t.step != l + 1);
+        let consensus = matches!(
+            self.core.config().estimation,
+            coverage_core::agent::Estimation::Consensus(_)
+        );
+        let wrong_reading = matches!(t.reading, Reading::Sensor(_)) != consensus;
+        if skips || wrong_reading {
+            self.traffic.dropped(COORDINATOR, DropReason::Malformed);
+            return Ok(());
+        }
         self.last_step = Some(t.step);
         let mut linked: Vec<AgentId> = t
             .linked
@@ -895,6 +908,36 @@ mod tests {
             d.judge(&round(2, 10, 0, [0.1, 0.2], 3)),
             Verdict::Drop(Duplicate)
         );
+    }
+
+    #[test]
+    fn a_tick_that_contradicts_the_run_is_dropped_not_obeyed() {
+        let mut d = driver(0, Controller::Lloyd);
+        let mut link = Script::default();
+        let mut sensor = tick(0, 0, 0);
+        sensor.reading = Reading::Sensor(None);
+        let mut far = tick(1_000_000, 0, 0);
+        far.linked = vec![];
+        let mut next = tick(1, 0, 0);
+        next.linked = vec![];
+        let mut first = tick(0, 0, 0);
+        first.linked = vec![];
+        link.inbound.extend([
+            // A sensor reading for an agent that is told the target: dropped.
+            world(sensor),
+            world(first),
+            // A tick a million steps ahead: dropped; the next one is taken.
+            world(far),
+            world(next),
+        ]);
+        advance(&mut d, &mut link).unwrap();
+        assert_eq!(link.world.len(), 2, "steps 0 and 1 answered, nothing else");
+        let FromAgent::Output(out) = &link.world[1] else {
+            panic!("an output")
+        };
+        assert_eq!(out.step, 1);
+        let t = out.traffic.as_ref().unwrap();
+        assert_eq!(t.dropped_total(), 1, "the far tick, counted in step 1");
     }
 
     #[test]

@@ -30,6 +30,8 @@ pub enum EventKind {
     Lost,
     /// `agent` heard the presumed-dead `peer` again.
     Rejoined,
+    /// The agent asked for more than its robot can do: the command was bounded.
+    Clamped,
     /// No agent is alive from this step on (filed under the last to leave): the cost
     /// is undefined until one comes back.
     #[serde(rename = "no_live_agent")]
@@ -55,6 +57,7 @@ impl EventKind {
             EventKind::Hung => "hung",
             EventKind::Stalled => "stalled",
             EventKind::NoLiveAgent => "no_live_agent",
+            EventKind::Clamped => "clamped",
         }
     }
 

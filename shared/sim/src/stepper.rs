@@ -263,6 +263,34 @@ pub fn true_cost(
         .map_err(|source| StepperError::Cost { step, source })
 }
 
+/// `command` bounded to what the robot can do: a velocity of at most `v_max`, and for
+/// a unicycle `|v| <= v_max` and `|omega| <= v_max / l` (what any velocity within
+/// `v_max` maps to; the wheels' own limits are applied by the physics, as before).
+/// Whether it had to be bounded: an agent's own law never asks for more, so only a
+/// broken or forged command is.
+pub fn bound_command(command: Command, scenario: &Scenario) -> (Command, bool) {
+    let v_max = scenario.v_max;
+    let slack = 1.0 + 1e-9;
+    let mut out = command;
+    let speed = command.velocity.norm();
+    let mut clamped = false;
+    if speed > v_max * slack {
+        out.velocity = command.velocity * (v_max / speed);
+        clamped = true;
+    }
+    if let (Some((v, w)), crate::physics::Dynamics::Unicycle { projection, .. }) =
+        (command.unicycle, scenario.dynamics)
+    {
+        let w_max = v_max / projection;
+        let (bv, bw) = (v.clamp(-v_max, v_max), w.clamp(-w_max, w_max));
+        if v.abs() > v_max * slack || w.abs() > w_max * slack {
+            clamped = true;
+        }
+        out.unicycle = Some((bv, bw));
+    }
+    (out, clamped)
+}
+
 /// A run's world side over `link`, on `clock`.
 pub struct WorldStepper<L, C> {
     scenario: Scenario,
@@ -420,7 +448,25 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
                     .event(n, EventKind::Rejoined, id, Some(p), None, String::new());
             }
             traffic.extend(out.traffic);
-            commands[id] = Some(out.command);
+            let (command, clamped) = bound_command(out.command, &self.scenario);
+            if clamped {
+                self.members.event(
+                    n,
+                    EventKind::Clamped,
+                    id,
+                    None,
+                    None,
+                    format!(
+                        "asked for ({:.3}, {:.3}) m/s{}; bounded to what the robot can do",
+                        out.command.velocity.x,
+                        out.command.velocity.y,
+                        out.command.unicycle.map_or(String::new(), |(v, w)| format!(
+                            ", (v, omega) = ({v:.3}, {w:.3})"
+                        ))
+                    ),
+                );
+            }
+            commands[id] = Some(command);
             reports.push((id, out.report));
         }
         collected.missing.sort_by_key(|(id, _)| *id);
@@ -550,5 +596,38 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
             step: self.step,
             source,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    #[test]
+    fn a_command_beyond_the_robot_is_bounded_and_said_so() {
+        let s = Scenario::parse("[agents]\nstarts = [[0.0, 0.0]]\n", Path::new("s.toml")).unwrap();
+        let ask = |x: f64, y: f64| Command {
+            velocity: Vec2::new(x, y),
+            unicycle: None,
+        };
+        let (c, clamped) = bound_command(ask(1e6, 0.0), &s);
+        assert!(clamped);
+        assert!((c.velocity - Vec2::new(s.v_max, 0.0)).norm() < 1e-12);
+        let within = ask(0.1, -0.1);
+        assert_eq!(bound_command(within, &s), (within, false));
+        let u = Scenario::parse(
+            "[agents]\nstarts = [[0.0, 0.0]]\n[dynamics]\nmodel = \"unicycle\"\n",
+            Path::new("u.toml"),
+        )
+        .unwrap();
+        let wheels = Command {
+            velocity: Vec2::new(0.1, 0.0),
+            unicycle: Some((0.1, 1e6)),
+        };
+        let (c, clamped) = bound_command(wheels, &u);
+        assert!(clamped);
+        let (_, w) = c.unicycle.unwrap();
+        assert!(w <= u.v_max / 0.05 + 1e-12, "{w}");
     }
 }
