@@ -425,6 +425,15 @@ mod tests {
             ("density", "b = 0.0", "density.b"),
             ("density.spread", "gamma = 0.0", "density.spread.gamma"),
             ("density.spread", "sigma = -1.0", "density.spread.sigma"),
+            // Values that pass as numbers but poison the integrals.
+            ("density.spread", "gamma = 1e-300", "density.spread.gamma"),
+            ("density.spread", "gamma = 1e300", "density.spread.gamma"),
+            ("density.spread", "sigma = 1e-9", "density.spread.sigma"),
+            (
+                "arena",
+                "xmin = -1e300\nxmax = 1e300\nymin = -1.0\nymax = 1.0",
+                "arena.xmin",
+            ),
             (
                 "density.spread",
                 "gamma = 1.0\nsigma = 1.0",
@@ -455,6 +464,10 @@ mod tests {
         ];
         for (name, body, field) in cases {
             assert_eq!(table(name, body), field, "[{name}] {body}");
+        }
+        // A name is a plain name, never a path out of `runs/`.
+        for bad in ["../../x", "/abs", "a/b", ".hidden", ""] {
+            assert_eq!(field_of(&format!("name = {bad:?}\n{IDEAL}")), "name", "{bad}");
         }
         let sensed = |body: &str| {
             field_of(&format!(

@@ -51,6 +51,25 @@ impl Check<'_> {
         }
     }
 
+    /// `v` within `[lo, hi]` (the range in which every integral stays finite).
+    fn within(
+        &self,
+        field: &str,
+        v: f64,
+        lo: f64,
+        hi: f64,
+        unit: &str,
+    ) -> Result<f64, ScenarioError> {
+        if v.is_finite() && (lo..=hi).contains(&v) {
+            Ok(v)
+        } else {
+            Err(self.error(
+                field,
+                format!("must be within [{lo:e}, {hi:e}]{unit}, got {}", shown(v)),
+            ))
+        }
+    }
+
     fn non_negative(&self, field: &str, v: f64) -> Result<f64, ScenarioError> {
         let v = self.finite(field, v)?;
         if v < 0.0 {
@@ -135,7 +154,7 @@ impl ScenarioFile {
             Some(f) => f.validate(&check, starts.len(), steps, seed)?,
         };
         Ok(Scenario {
-            name: self.name.clone().unwrap_or_else(|| stem(file)),
+            name: plain_name(&check, self.name.clone().unwrap_or_else(|| stem(file)))?,
             description: self.description.clone().unwrap_or_default(),
             steps,
             dt,
@@ -169,8 +188,51 @@ fn stem(file: &Path) -> String {
         .unwrap_or_else(|| "scenario".into())
 }
 
+/// A number as a user reads it: plain when ordinary, in exponent form when huge or tiny.
+fn shown(v: f64) -> String {
+    if v != 0.0 && v.is_finite() && !(1e-4..1e6).contains(&v.abs()) {
+        format!("{v:e}")
+    } else {
+        v.to_string()
+    }
+}
+
+/// A scenario's name names its run folder under `runs/`: letters, digits, `-`, `_` and
+/// `.`, not starting with `.`, at most 64 characters (never a path).
+fn plain_name(check: &Check, name: String) -> Result<String, ScenarioError> {
+    let plain = !name.is_empty()
+        && name.len() <= 64
+        && !name.starts_with('.')
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'));
+    if plain {
+        Ok(name)
+    } else {
+        let shown: String = name.chars().take(64).collect();
+        Err(check.error(
+            "name",
+            format!("must be a plain name (letters, digits, - _ .; not a path), got {shown:?}"),
+        ))
+    }
+}
+
+/// The largest arena bound, in metres: beyond it the integrals lose every digit.
+const ARENA_LIMIT: f64 = 1e4;
+/// The density's spread (m): beyond these its moments over a cell underflow or
+/// overflow.
+const SIGMA_RANGE: (f64, f64) = (1e-3, 1e3);
+
 impl ArenaSection {
     fn validate(&self, check: &Check) -> Result<Arena, ScenarioError> {
+        for (field, v) in [
+            ("arena.xmin", self.xmin),
+            ("arena.xmax", self.xmax),
+            ("arena.ymin", self.ymin),
+            ("arena.ymax", self.ymax),
+        ] {
+            check.within(field, v, -ARENA_LIMIT, ARENA_LIMIT, " m")?;
+        }
         Arena::new(self.xmin, self.xmax, self.ymin, self.ymax)
             .map_err(|e| check.error("arena", e.to_string()))
     }
@@ -295,8 +357,25 @@ impl SpreadSection {
                         return Err(check
                             .error("density.spread", "give either `gamma` or `sigma`, not both"));
                     }
-                    (Some(g), None) => (0.5 / check.positive("density.spread.gamma", g)?).sqrt(),
-                    (None, Some(s)) => check.positive("density.spread.sigma", s)?,
+                    (Some(g), None) => {
+                        let (lo, hi) = SIGMA_RANGE;
+                        // sigma = sqrt(0.5 / gamma) within the range.
+                        let g = check.within(
+                            "density.spread.gamma",
+                            g,
+                            0.5 / (hi * hi),
+                            0.5 / (lo * lo),
+                            "",
+                        )?;
+                        (0.5 / g).sqrt()
+                    }
+                    (None, Some(s)) => check.within(
+                        "density.spread.sigma",
+                        s,
+                        SIGMA_RANGE.0,
+                        SIGMA_RANGE.1,
+                        " m",
+                    )?,
                     (None, None) => default_sigma(),
                 };
                 Ok(SpreadSchedule::Constant { sigma })
@@ -306,9 +385,16 @@ impl SpreadSection {
                 if over == 0 {
                     return Err(check.error("density.spread.over_steps", "must be positive"));
                 }
+                let (lo, hi) = SIGMA_RANGE;
                 Ok(SpreadSchedule::Linear {
-                    start: check.positive("density.spread.sigma_start", l.sigma_start)?,
-                    end: check.positive("density.spread.sigma_end", l.sigma_end)?,
+                    start: check.within(
+                        "density.spread.sigma_start",
+                        l.sigma_start,
+                        lo,
+                        hi,
+                        " m",
+                    )?,
+                    end: check.within("density.spread.sigma_end", l.sigma_end, lo, hi, " m")?,
                     duration: over as f64 * dt,
                 })
             }
