@@ -591,7 +591,7 @@ fn an_agent_paused_past_the_health_timeout_is_hung_killed_and_the_run_goes_on() 
     let tmp = tempfile::tempdir().unwrap();
     let (child, out, _) = background_run(
         tmp.path(),
-        600,
+        2000,
         &["--health-timeout-ms", "5000", "--strict"],
     );
     let pid = current_pid(&out, 2);
@@ -604,7 +604,7 @@ fn an_agent_paused_past_the_health_timeout_is_hung_killed_and_the_run_goes_on() 
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(stderr.contains("--strict: the run is degraded"), "{stderr}");
     let (_, costs) = read_csv(&out.join("costs.csv"));
-    assert_eq!(costs.len(), 601, "every step and the final state");
+    assert_eq!(costs.len(), 2001, "every step and the final state");
     let hung: Vec<_> = events(&out)
         .into_iter()
         .filter(|r| r[1] == "hung")

@@ -467,7 +467,11 @@ mod tests {
         }
         // A name is a plain name, never a path out of `runs/`.
         for bad in ["../../x", "/abs", "a/b", ".hidden", ""] {
-            assert_eq!(field_of(&format!("name = {bad:?}\n{IDEAL}")), "name", "{bad}");
+            assert_eq!(
+                field_of(&format!("name = {bad:?}\n{IDEAL}")),
+                "name",
+                "{bad}"
+            );
         }
         let sensed = |body: &str| {
             field_of(&format!(
