@@ -458,6 +458,7 @@ mod tests {
             ("sensing", "sigma0 = 0.0", "sensing"),
             ("sensing", "range = 0.0", "sensing.range"),
             ("sensing", "blackouts = [[5, 5]]", "sensing.blackouts[0]"),
+            ("sensing", "blackouts = [[1, 2, 3]]", "sensing.blackouts"),
             ("estimation", "source = \"consensus\"", "estimation.source"),
             ("communication", "radius = 0.0", "communication.radius"),
             ("faults", "settle_window = 3", "faults.settle_window"),

@@ -103,6 +103,7 @@ pub struct SensingSection {
     pub sigma0: Option<f64>,
     pub kappa: Option<f64>,
     pub range: Option<f64>,
+    #[serde(default, deserialize_with = "step_pairs")]
     pub blackouts: Option<Vec<[usize; 2]>>,
 }
 
@@ -345,4 +346,24 @@ pub struct ToldSection {
     pub velocity_scale: Option<f64>,
     pub velocity_rotation_deg: Option<f64>,
     pub spread_rate: Option<bool>,
+}
+
+/// `[[start, end], ...]`, each exactly two steps: read as lists and checked, because a
+/// fixed-size array read from TOML ignores numbers past its size.
+fn step_pairs<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<Vec<[usize; 2]>>, D::Error> {
+    let lists: Option<Vec<Vec<usize>>> = serde::Deserialize::deserialize(d)?;
+    lists
+        .map(|lists| {
+            lists
+                .into_iter()
+                .map(|l| match l.as_slice() {
+                    &[start, end] => Ok([start, end]),
+                    other => Err(serde::de::Error::custom(format!(
+                        "expected [start_step, end_step], got {} numbers",
+                        other.len()
+                    ))),
+                })
+                .collect()
+        })
+        .transpose()
 }
