@@ -226,13 +226,7 @@ impl AgentDriver {
                 self.traffic.dropped(from, reason);
                 Ok(())
             }
-            Inbound::Gone(peers) => {
-                if let Stage::Collecting(s) = &mut self.stage {
-                    s.waiting.retain(|j| !peers.contains(j));
-                    s.gone.extend(peers);
-                }
-                self.close_phase_if_done(link)
-            }
+            Inbound::Gone(peers) => self.peers_gone(None, peers, link),
             Inbound::Lost(m) => {
                 self.traffic.received(m.sender() as u32, m.kind(), 0);
                 self.take(Early { msg: m, lost: true });
@@ -252,15 +246,7 @@ impl AgentDriver {
                 Ok(())
             }
             (ToAgent::Tick(t), Stage::Idle) => self.tick(*t, link),
-            (ToAgent::Gone { step, peers }, _) => {
-                if let Stage::Collecting(s) = &mut self.stage
-                    && s.step == step
-                {
-                    s.waiting.retain(|j| !peers.contains(j));
-                    s.gone.extend(peers);
-                }
-                self.close_phase_if_done(link)
-            }
+            (ToAgent::Gone { step, peers }, _) => self.peers_gone(Some(step), peers, link),
             (ToAgent::Central(u), Stage::Central(_)) => {
                 let Stage::Central(s) = std::mem::replace(&mut self.stage, Stage::Idle) else {
                     unreachable!("matched above");
@@ -274,6 +260,23 @@ impl AgentDriver {
                 Ok(())
             }
         }
+    }
+
+    /// `peers` will not send in this step (`step`: the one the word is about, if it
+    /// says): not awaited now, nor in the step's later phases.
+    fn peers_gone<L: AgentLink + ?Sized>(
+        &mut self,
+        step: Option<u64>,
+        peers: Vec<AgentId>,
+        link: &mut L,
+    ) -> Result<(), DriverError> {
+        if let Stage::Collecting(s) = &mut self.stage
+            && step.is_none_or(|n| n == s.step)
+        {
+            s.waiting.retain(|j| !peers.contains(j));
+            s.gone.extend(peers);
+        }
+        self.close_phase_if_done(link)
     }
 
     fn tick<L: AgentLink + ?Sized>(&mut self, t: Tick, link: &mut L) -> Result<(), DriverError> {
