@@ -75,24 +75,16 @@ impl ProcessLink {
         loop {
             for m in self.bus.receive_commands()? {
                 match m {
-                    Received::Ready {
-                        agent,
-                        incarnation,
-                        pid,
-                    } => {
-                        let expected_pid = self.fleet.current(agent).map(|c| c.pid);
+                    Received::Ready(j) => {
+                        let expected_pid = self.fleet.current(j.agent).map(|c| c.pid);
                         let k = missing.iter().position(|&(a, inc)| {
-                            a == agent && inc == incarnation && expected_pid == Some(pid)
+                            a == j.agent && inc == j.incarnation && expected_pid == Some(j.pid)
                         });
                         match k {
                             Some(k) => {
                                 missing.swap_remove(k);
                             }
-                            None => self.joins.push(JoinRequest {
-                                agent,
-                                incarnation,
-                                pid,
-                            }),
+                            None => self.joins.push(j),
                         }
                     }
                     Received::Output { .. } | Received::Alive { .. } => self.stale += 1,
@@ -253,15 +245,7 @@ impl CoordinatorLink for ProcessLink {
             let now = Instant::now();
             for m in self.bus.receive_commands()? {
                 match m {
-                    Received::Ready {
-                        agent,
-                        incarnation,
-                        pid,
-                    } => self.joins.push(JoinRequest {
-                        agent,
-                        incarnation,
-                        pid,
-                    }),
+                    Received::Ready(j) => self.joins.push(j),
                     Received::Alive { agent, incarnation } => {
                         // Only the awaited incarnation's heartbeat keeps it from being hung.
                         if expected.contains(&(agent, incarnation)) {

@@ -4,18 +4,15 @@
 
 use super::*;
 use crate::codec::{COORDINATOR, CommandKind, ControlKind, Header, NO_RESTART};
-use coverage_link::link::LinkEvent;
+use coverage_link::link::{JoinRequest, LinkEvent};
 use coverage_link::proto::{StepOutput, Tick};
 
 /// A command-channel message, decoded.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Received {
-    /// An agent process is up: `(agent, incarnation, pid)`.
-    Ready {
-        agent: usize,
-        incarnation: u32,
-        pid: u32,
-    },
+    /// An agent process is up, as this incarnation and pid: either the one the
+    /// coordinator started, or one started by hand asking to join.
+    Ready(JoinRequest),
     /// A step's command and digest (without its traffic report, which comes apart).
     Output {
         agent: usize,
@@ -127,11 +124,11 @@ impl CoordinatorBus {
             let kind = CommandKind::try_from(m.kind);
             let ours = m.header.run == self.run.id() && agent < self.run.agents;
             match kind {
-                Ok(CommandKind::Ready) if ours => out.push(Received::Ready {
+                Ok(CommandKind::Ready) if ours => out.push(Received::Ready(JoinRequest {
                     agent,
                     incarnation: m.header.incarnation,
                     pid: m.pid,
-                }),
+                })),
                 Ok(CommandKind::Alive) if ours => out.push(Received::Alive {
                     agent,
                     incarnation: m.header.incarnation,
