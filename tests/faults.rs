@@ -29,20 +29,19 @@ fn events(dir: &Path) -> Vec<Vec<String>> {
 
 /// Runs `s` through `simulate` and `run` in `dir` and checks they wrote the same
 /// trajectories, costs, agent rows, estimation and events; returns the run's folder.
+/// The files a run and the reference must agree on bit for bit.
+const COMPARED: [&str; 4] = [
+    "trajectories.csv",
+    "costs.csv",
+    "agents.csv",
+    "estimation.csv",
+];
+
 fn run_matches_simulate(dir: &Path, s: &Path) -> PathBuf {
     let (sim, dist) = (dir.join("sim"), dir.join("run"));
     coordinator_ok("simulate", s, None, &sim);
     coordinator_ok("run", s, None, &dist);
-    same_files(
-        &sim,
-        &dist,
-        &[
-            "trajectories.csv",
-            "costs.csv",
-            "agents.csv",
-            "estimation.csv",
-        ],
-    );
+    same_files(&sim, &dist, &COMPARED);
     assert_eq!(events(&sim), events(&dist));
     dist
 }
@@ -573,16 +572,7 @@ fn an_agent_paused_for_less_than_the_health_timeout_changes_nothing() {
     // Everyone waited for the paused agent: the run is the reference, bit for bit.
     let sim = tmp.path().join("sim");
     coordinator_ok("simulate", &s, None, &sim);
-    same_files(
-        &sim,
-        &out,
-        &[
-            "trajectories.csv",
-            "costs.csv",
-            "agents.csv",
-            "estimation.csv",
-        ],
-    );
+    same_files(&sim, &out, &COMPARED);
     assert!(leftovers(&run_name(&out)).is_empty());
 }
 
@@ -692,16 +682,7 @@ fn a_soak_of_chaos_kills_restarts_and_pauses_on_twelve_agents_stays_exact() {
     args.extend(chaos);
     let o = coordinator(&args, "", Duration::from_secs(300));
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    same_files(
-        &sim,
-        &out,
-        &[
-            "trajectories.csv",
-            "costs.csv",
-            "agents.csv",
-            "estimation.csv",
-        ],
-    );
+    same_files(&sim, &out, &COMPARED);
     assert_eq!(events(&sim), events(&out));
     traffic_is_consistent(&out);
     let pids = agent_pids(&out);

@@ -622,7 +622,7 @@ pub fn advance<L: AgentLink + ?Sized>(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::link::{Delivery, Filtered, ReceiveFilter};
     use coverage_core::agent::{AgentConfig, Estimation, OwnPose};
@@ -632,7 +632,9 @@ mod tests {
     use coverage_core::target::TargetBelief;
     use std::collections::VecDeque;
 
-    fn config(controller: Controller) -> AgentConfig {
+    /// An agent in the Robotarium arena, told the target, under `controller` (the
+    /// in-memory link's tests use it too).
+    pub(crate) fn config(controller: Controller) -> AgentConfig {
         AgentConfig {
             arena: Arena::ROBOTARIUM,
             controller,

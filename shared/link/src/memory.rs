@@ -239,10 +239,9 @@ impl CoordinatorLink for Memory {
 mod tests {
     use super::*;
     use crate::proto::Tick;
-    use coverage_core::agent::{Estimation, OwnPose, Reading};
+    use coverage_core::agent::{OwnPose, Reading};
     use coverage_core::controller::Controller;
-    use coverage_core::geom::{Arena, Mat2, Vec2};
-    use coverage_core::quadrature::Tolerance;
+    use coverage_core::geom::{Mat2, Vec2};
     use coverage_core::target::TargetBelief;
     use std::time::Duration;
 
@@ -268,21 +267,7 @@ mod tests {
 
     #[test]
     fn drivers_waiting_for_an_agent_that_never_sends_are_told_it_is_gone() {
-        let config = AgentConfig {
-            arena: Arena::ROBOTARIUM,
-            controller: Controller::TvdD(1),
-            gain: 0.9,
-            v_max: 0.2,
-            density_height: 1.0,
-            density_floor: 1e-5,
-            tolerance: Tolerance::default(),
-            comm_radius: None,
-            estimation: Estimation::Told,
-            safety: None,
-            projection: None,
-            dt: 0.033,
-        };
-        let mut m = Memory::new(3, config);
+        let mut m = Memory::new(3, crate::driver::tests::config(Controller::TvdD(1)));
         m.start(&[(0, 0), (1, 0), (2, 0)], 0).unwrap();
         assert!(m.kill(2, 0).unwrap());
         // Both survivors are told agent 2 is linked (a stale view): they must not hang.

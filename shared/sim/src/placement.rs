@@ -205,18 +205,7 @@ fn random_points(count: usize, arena: &Arena, spacing: f64, seed: u64) -> Option
 
 #[cfg(test)]
 mod tests {
-    use crate::scenario::{Scenario, ScenarioError};
-    use std::path::Path;
-
-    fn parse(text: &str) -> Result<Scenario, ScenarioError> {
-        Scenario::parse(text, Path::new("test.toml"))
-    }
-
-    fn field_of(text: &str) -> String {
-        let e = parse(text).unwrap_err();
-        assert!(e.to_string().starts_with("test.toml"), "{e}");
-        e.field_name().unwrap().to_string()
-    }
+    use crate::scenario::tests::{field_of, parse};
 
     #[test]
     fn random_placements_are_seeded_and_spaced() {

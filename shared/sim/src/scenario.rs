@@ -181,7 +181,7 @@ impl Scenario {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use coverage_core::target::{SpreadSchedule, TargetPath};
 
@@ -198,11 +198,13 @@ mod tests {
         peak_speed = 0.1
     "#;
 
-    fn parse(text: &str) -> Result<Scenario, ScenarioError> {
+    /// `text` as the scenario file `test.toml` (placement's tests use these too).
+    pub(crate) fn parse(text: &str) -> Result<Scenario, ScenarioError> {
         Scenario::parse(text, Path::new("test.toml"))
     }
 
-    fn field_of(text: &str) -> String {
+    /// The field the error of `text` names (and that it names the file).
+    pub(crate) fn field_of(text: &str) -> String {
         let e = parse(text).unwrap_err();
         assert!(e.to_string().starts_with("test.toml"), "{e}");
         e.field_name().unwrap().to_string()
