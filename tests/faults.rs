@@ -6,7 +6,11 @@
 
 use coverage_e2e::*;
 use coverage_ipc::bus::{Injector, RunBus};
-use coverage_ipc::codec::{Header, PeerKind, PeerMsg};
+use coverage_ipc::codec::{
+    COORDINATOR, CommandKind, CommandMsg, ControlKind, ControlMsg, Header, PeerKind, PeerMsg,
+    Sealed, TickMsg,
+};
+use coverage_link::auth::RunKey;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -369,6 +373,7 @@ fn peer(run: u64, sender: u32, tick: u64, kind: u32, value: [f64; 2]) -> PeerMsg
             seq: 1,
             sender,
             incarnation: 0,
+            mac: [0; 32],
         },
         kind,
         round: 0,
@@ -377,11 +382,27 @@ fn peer(run: u64, sender: u32, tick: u64, kind: u32, value: [f64; 2]) -> PeerMsg
     }
 }
 
+/// `m` with a MAC of junk bytes.
+fn junk_mac(mut m: PeerMsg) -> PeerMsg {
+    for (k, b) in m.header.mac.iter_mut().enumerate() {
+        *b = (m.header.tick as u8).wrapping_mul(31).wrapping_add(k as u8);
+    }
+    m
+}
+
+/// The key of the run in `dir`.
+fn run_key(dir: &Path) -> RunKey {
+    RunKey::load(&dir.join(RunKey::FILE)).unwrap()
+}
+
 #[test]
-fn junk_injected_into_a_live_run_is_dropped_counted_and_changes_nothing() {
+fn junk_a_member_sends_into_a_live_run_is_dropped_counted_and_changes_nothing() {
     let tmp = tempfile::tempdir().unwrap();
-    // Agent 1 is restarted early, so its incarnation 0 is stale by the time of the junk.
-    let schedule = "[[faults.kill]]\nagent = 1\nstep = 5\nrestart = 10\n";
+    // Agent 1 is restarted early, so its incarnation 0 is stale by the time of the junk;
+    // agent 5 is dead, so junk in its name (sealed with numbers far ahead of its own)
+    // cannot shadow a live sender's messages.
+    let schedule = "[[faults.kill]]\nagent = 1\nstep = 5\nrestart = 10\n\
+                    [[faults.kill]]\nagent = 5\nstep = 5\n";
     let (child, out) = long_run(tmp.path(), schedule);
     let file = coverage_ipc::runfile::RunFile::load(&out).unwrap();
     let bus = RunBus {
@@ -389,26 +410,32 @@ fn junk_injected_into_a_live_run_is_dropped_counted_and_changes_nothing() {
         agents: file.agents,
     };
     let id = bus.id();
+    // Junk sealed under the run's key: what a member gone wrong could send.
+    let key = run_key(&out);
     let mut inject = Injector::open(&bus).unwrap();
     let now = rows_now(&out) as u64;
     let junk = [
-        peer(id ^ 1, 2, now + 5, PeerKind::State as u32, [0.0, 0.0]),
-        peer(id, 2, now + 5, PeerKind::State as u32, [f64::NAN, 0.0]),
-        peer(id, 2, now + 5, PeerKind::State as u32, [9.0, 0.0]),
-        peer(id, 2, 0, PeerKind::State as u32, [0.1, 0.1]),
+        peer(id ^ 1, 5, now + 5, PeerKind::State as u32, [0.0, 0.0]),
+        peer(id, 5, now + 5, PeerKind::State as u32, [f64::NAN, 0.0]),
+        peer(id, 5, now + 5, PeerKind::State as u32, [9.0, 0.0]),
+        peer(id, 5, 0, PeerKind::State as u32, [0.1, 0.1]),
         peer(id, 77, now + 5, PeerKind::State as u32, [0.1, 0.1]),
-        peer(id, 2, now + 5, 9, [0.1, 0.1]),
+        peer(id, 5, now + 5, 9, [0.1, 0.1]),
         PeerMsg {
             round: 5,
-            ..peer(id, 2, now + 5, PeerKind::Round as u32, [0.1, 0.1])
+            ..peer(id, 5, now + 5, PeerKind::Round as u32, [0.1, 0.1])
         },
         // From agent 1's first incarnation, killed at step 5.
         peer(id, 1, now + 5, PeerKind::State as u32, [0.1, 0.1]),
     ];
-    for m in junk {
-        inject.send_peer(0, m).unwrap();
+    for (k, mut m) in junk.into_iter().enumerate() {
+        m.header.seq = 1 << 40 | k as u64;
+        inject.send_peer(0, m.seal(&key)).unwrap();
     }
-    inject.send_report(&[0xff, 0x01, 0x02]).unwrap();
+    let garbage = [0xff, 0x01, 0x02];
+    inject
+        .send_report(&[&garbage[..], &key.tag(&garbage)].concat())
+        .unwrap();
     // A well-formed report for a step long past, claiming agent 0 lost agent 3.
     let forged = coverage_link::traffic::StepTraffic {
         step: 0,
@@ -417,7 +444,7 @@ fn junk_injected_into_a_live_run_is_dropped_counted_and_changes_nothing() {
         ..Default::default()
     };
     inject
-        .send_report(&coverage_ipc::codec::encode(&forged))
+        .send_report(&coverage_ipc::codec::encode(&forged, &key))
         .unwrap();
     let o = coordinator(
         &["kill", out.to_str().unwrap(), "--agent", "17"],
@@ -471,13 +498,164 @@ fn junk_injected_into_a_live_run_is_dropped_counted_and_changes_nothing() {
         "a forged report made an event"
     );
     // Nothing of it reached the control: the run equals the reference step for step.
+    same_trajectories_as_the_reference(tmp.path(), &out, &summary, schedule);
+}
+
+/// Checks that the (interrupted) long run in `out` moved its robots as `simulate`
+/// does over the steps it completed.
+fn same_trajectories_as_the_reference(
+    dir: &Path,
+    out: &Path,
+    summary: &serde_json::Value,
+    schedule: &str,
+) {
     let steps = summary["completed_steps"].as_u64().unwrap() as usize;
-    let s = with_schedule(tmp.path(), steps, schedule);
-    let sim = tmp.path().join("sim");
+    let s = with_schedule(dir, steps, schedule);
+    let sim = dir.join("sim");
     coordinator_ok("simulate", &s, None, &sim);
     let (_, a) = read_csv(&out.join("trajectories.csv"));
     let (_, b) = read_csv(&sim.join("trajectories.csv"));
     assert_eq!(a[..], b[..a.len()]);
+}
+
+/// The messages of the found attacks on a live run, as an outsider who can open its
+/// services but has no key sends them: unsealed, or under a real message's header
+/// (and MAC) with other content, or copies of real messages sent again.
+#[test]
+fn forged_stolen_and_replayed_messages_of_an_outsider_change_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let schedule = "[[faults.kill]]\nagent = 1\nstep = 5\nrestart = 10\n";
+    let (child, out) = long_run(tmp.path(), schedule);
+    let file = coverage_ipc::runfile::RunFile::load(&out).unwrap();
+    let bus = RunBus {
+        name: file.name.clone(),
+        agents: file.agents,
+    };
+    let id = bus.id();
+    let mut inject = Injector::open(&bus).unwrap();
+    let wait = Duration::from_secs(20);
+    // Copies of what members send, taken off the bus.
+    let ticks = inject.eavesdrop::<TickMsg>("tick.2").unwrap();
+    let peers = inject.eavesdrop::<PeerMsg>("peer").unwrap();
+    let commands = inject.eavesdrop::<CommandMsg>("cmd").unwrap();
+    let real_tick = ticks.next(wait).unwrap().expect("a tick to agent 2");
+    let real_peer = std::iter::repeat_with(|| peers.next(wait).unwrap().expect("a peer message"))
+        .find(|m| m.header.sender != 0)
+        .unwrap();
+    let real_command = std::iter::repeat_with(|| commands.next(wait).unwrap().expect("a command"))
+        .find(|m| m.kind == CommandKind::Command as u32)
+        .unwrap();
+    let now = rows_now(&out) as u64;
+    let header = |tick, sender, incarnation| Header {
+        run: id,
+        tick,
+        seq: u64::MAX - 1,
+        sender,
+        incarnation,
+        mac: [0; 32],
+    };
+    let mut unsealed = 0;
+    // 1. A peer message in agent 1's name, for the next steps, from an incarnation
+    //    0xFFFFFFFF (it made every real message of agent 1 stale).
+    for tick in now..now + 5 {
+        inject
+            .send_peer(
+                0,
+                junk_mac(peer(id, 1, tick, PeerKind::State as u32, [0.1, 0.1])),
+            )
+            .unwrap();
+        unsealed += 1;
+    }
+    let mut forged_peer = peer(id, 1, now + 1, PeerKind::State as u32, [0.1, 0.1]);
+    forged_peer.header.incarnation = u32::MAX;
+    inject.send_peer(0, forged_peer).unwrap();
+    unsealed += 1;
+    // 2. Commands at 1e6 m/s for agent 2's incarnation and the next steps.
+    for tick in now..now + 5 {
+        let mut c = real_command;
+        c.header = header(tick, 2, 0);
+        c.command = [1e6, 1e6];
+        inject.send_command(c).unwrap();
+    }
+    // 3. Ticks for agent 0: another incarnation; the right one, pid 0 and a tick a
+    //    million steps ahead.
+    let mut wrong_incarnation = real_tick;
+    wrong_incarnation.header = header(now + 1, COORDINATOR, 0);
+    wrong_incarnation.incarnation = 7;
+    inject.send_tick(0, wrong_incarnation).unwrap();
+    let mut far = real_tick;
+    far.header = header(now + 1_000_000, COORDINATOR, 0);
+    far.incarnation = 0;
+    far.pid = 0;
+    inject.send_tick(0, far).unwrap();
+    unsealed += 2;
+    // 4. A kill request for agent 3.
+    inject
+        .send_control(ControlMsg {
+            header: header(0, COORDINATOR - 1, 0),
+            kind: ControlKind::Kill as u32,
+            agent: 3,
+            restart_after: u32::MAX,
+            _pad: 0,
+        })
+        .unwrap();
+    // 5. Real headers and MACs on other content.
+    let mut stolen_peer = real_peer;
+    stolen_peer.value = [1.5, 0.9];
+    inject.send_peer(0, stolen_peer).unwrap();
+    let mut stolen_tick = real_tick;
+    stolen_tick.pose = [1.5, 0.9, 0.0];
+    inject.send_tick(2, stolen_tick).unwrap();
+    unsealed += 2;
+    let mut stolen_command = real_command;
+    stolen_command.command = [1e6, 0.0];
+    inject.send_command(stolen_command).unwrap();
+    // 6. The real messages again, as they were.
+    inject.send_peer(0, real_peer).unwrap();
+    inject.send_tick(2, real_tick).unwrap();
+    inject.send_command(real_command).unwrap();
+    let replayed = 3;
+    // 7. A report no member sealed.
+    let forged = coverage_link::traffic::StepTraffic {
+        step: now + 2,
+        agent: 0,
+        lost: vec![3],
+        ..Default::default()
+    };
+    let bytes = coverage_ipc::codec::encode(&forged, &RunKey::fresh().unwrap());
+    inject.send_report(&bytes).unwrap();
+
+    wait_for_rows(
+        &out.join("costs.csv"),
+        now as usize + 100,
+        Duration::from_secs(60),
+    );
+    drop((inject, ticks, peers, commands));
+    signal(child.id(), "INT", true);
+    child.wait_with_output().unwrap();
+
+    let summary = read_json(&out.join("summary.json"));
+    let by = &summary["rejected_by_reason"];
+    // At the agents: every unsealed or altered message; at the coordinator: the 5 + 1
+    // commands, the request and the report.
+    assert_eq!(
+        by["unauthenticated"].as_u64(),
+        Some(unsealed + 6 + 1 + 1),
+        "{by}"
+    );
+    assert_eq!(by["replayed"].as_u64(), Some(replayed), "{by}");
+    assert_eq!(summary["exact"], true, "{}", summary["degraded"]);
+    let (_, ev) = read_csv(&out.join("events.csv"));
+    assert!(
+        ev.iter().all(|r| r[2] != "kill" || r[3] != "3"),
+        "a forged request killed agent 3: {ev:?}"
+    );
+    assert!(
+        !ev.iter().any(|r| r[2] == "lost" && r[4] == "3"),
+        "a forged report made an event"
+    );
+    // Nothing of it reached the control or the physics.
+    same_trajectories_as_the_reference(tmp.path(), &out, &summary, schedule);
 }
 
 #[test]

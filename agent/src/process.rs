@@ -8,6 +8,7 @@ use coverage_core::agent::AgentCore;
 use coverage_core::controller::Controller;
 use coverage_ipc::bus::{AgentBus, AgentEndpoint, PeerRoute, RunBus, clean_up_run};
 use coverage_ipc::runfile::RunFile;
+use coverage_link::auth::RunKey;
 use coverage_link::driver::{AgentDriver, DriverConfig, DriverError, Progress, advance};
 use coverage_link::link::LinkError;
 use coverage_sim::scenario::Scenario;
@@ -31,6 +32,10 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
             file.agents
         );
     }
+    // Without the run's key nothing this process sends is taken, nor anything it
+    // receives believed: fail at the door.
+    let key = RunKey::load(&dir.join(RunKey::FILE))
+        .with_context(|| format!("agent {id}: cannot join run `{}`", file.name))?;
     let controller: Controller = file.controller.parse()?;
     let config = scenario.agent_config(controller);
     let run = RunBus {
@@ -56,6 +61,7 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
         coordinator_node,
         parent: spawned.then(std::os::unix::process::parent_id),
         route,
+        key,
     };
     let mut link = match AgentBus::open(&run, &endpoint) {
         Ok(b) => b,

@@ -94,6 +94,11 @@ enum Command {
         /// Replace the run in `--out` if it holds one (its files only).
         #[arg(long)]
         force: bool,
+        /// A base key (made by `coordinator key new FILE`): the run's key is derived
+        /// from it. Without one each run makes a fresh key. Either way the run's key is
+        /// in RUN/run.key, for agents started by hand and for tools.
+        #[arg(long, value_name = "FILE")]
+        key: Option<PathBuf>,
         #[command(flatten)]
         chaos: ChaosArgs,
     },
@@ -123,6 +128,18 @@ enum Command {
         #[arg(long)]
         once: bool,
     },
+    /// Run keys.
+    Key {
+        #[command(subcommand)]
+        action: KeyAction,
+    },
+}
+
+#[derive(Subcommand)]
+enum KeyAction {
+    /// Write a fresh base key to FILE (mode 0600; an existing file is not replaced),
+    /// for `coordinator run --key FILE`.
+    New { file: PathBuf },
 }
 
 /// Random kills on top of the scenario's faults (replacing its `[faults.chaos]`).
@@ -211,6 +228,7 @@ fn run(cli: Cli) -> Result<()> {
             health_timeout_ms,
             strict,
             force,
+            key,
             chaos,
         } => {
             let overrides = Overrides {
@@ -229,6 +247,7 @@ fn run(cli: Cli) -> Result<()> {
                 out,
                 force,
                 health_timeout: std::time::Duration::from_millis(health_timeout_ms),
+                base_key: key,
             };
             let (summary, dir) = run::run(&effective.scenario, &effective.text, &opts)?;
             println!("{}", simulate::one_line(&summary, &dir));
@@ -245,6 +264,18 @@ fn run(cli: Cli) -> Result<()> {
             agent,
             restart_after,
         } => tools::kill(&run, agent, restart_after)?,
+        Command::Key {
+            action: KeyAction::New { file },
+        } => {
+            if file.exists() {
+                anyhow::bail!(
+                    "{}: exists; remove it first to replace the key",
+                    file.display()
+                );
+            }
+            coverage_link::auth::RunKey::fresh()?.save(&file)?;
+            println!("{}: a fresh key (readable by you only)", file.display());
+        }
         Command::Traffic { run, peers } => print!("{}", tools::traffic(&run, peers)?),
         Command::Top {
             run,

@@ -313,9 +313,12 @@ pub struct Summary {
     pub exact: bool,
     /// What broke exactness (all zero when `exact`).
     pub degraded: Degraded,
-    /// Messages refused as not of the protocol (another run, unknown sender, malformed,
-    /// not finite, outside the arena, duplicate, unlinked): counted, never used.
+    /// Messages refused as not of the protocol (not sealed under the run's key,
+    /// another run, unknown sender, malformed, not finite, outside the arena, duplicate,
+    /// unlinked): counted, never used.
     pub rejected_messages: u64,
+    /// `rejected_messages` by reason.
+    pub rejected_by_reason: std::collections::BTreeMap<String, u64>,
 }
 
 /// What made a run differ from the protocol's promise.
@@ -464,6 +467,7 @@ impl Summary {
             exact: true,
             degraded: Degraded::default(),
             rejected_messages: 0,
+            rejected_by_reason: Default::default(),
         }
     }
 }

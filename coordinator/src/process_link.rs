@@ -342,6 +342,8 @@ impl CoordinatorLink for ProcessLink {
             stale_commands: self.stale + self.bus.dropped_commands.get(),
             malformed_reports: self.malformed_reports,
             stale_reports: self.stale_reports,
+            unauthenticated: self.bus.unauthenticated.get(),
+            replayed: self.bus.replayed.get(),
         }
     }
 

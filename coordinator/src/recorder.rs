@@ -22,6 +22,10 @@ pub struct Recorder {
     /// end).
     pub degraded: crate::output::Degraded,
     dt: f64,
+    /// Messages the world's end refused as not sealed under the run's key, and as
+    /// replayed.
+    unauthenticated: u64,
+    replayed: u64,
     /// Print membership changes on stderr as they happen.
     announce: bool,
 }
@@ -35,6 +39,8 @@ impl Recorder {
             traffic: with_traffic.then(|| TrafficLog::create(out)).transpose()?,
             totals: RunTotals::default(),
             degraded: Default::default(),
+            unauthenticated: 0,
+            replayed: 0,
             dt,
             announce,
         })
@@ -112,6 +118,8 @@ impl Recorder {
     /// `traffic.json` with the link's drop counts, when the run counts traffic; the
     /// late messages and commands into the degradation.
     pub fn finish_traffic(&mut self, stats: LinkStats) -> Result<()> {
+        self.unauthenticated = stats.unauthenticated as u64;
+        self.replayed = stats.replayed as u64;
         if let Some(t) = &mut self.traffic {
             t.totals.malformed_reports = stats.malformed_reports as u64;
             t.totals.stale_reports = stats.stale_reports as u64;
@@ -128,26 +136,36 @@ impl Recorder {
         Ok(())
     }
 
-    /// Messages the agents refused as not of the protocol (every drop but a late one).
-    pub fn rejected_messages(&self) -> u64 {
-        self.traffic.as_ref().map_or(0, |t| {
-            t.totals
-                .agents
-                .values()
-                .flat_map(|a| a.dropped.iter())
-                .filter(|(reason, _)| {
-                    **reason != DropReason::Late.name() && **reason != DropReason::Injected.name()
-                })
-                .map(|(_, n)| n)
-                .sum()
-        })
+    /// Messages refused as not of the protocol, by reason: what the agents dropped
+    /// (every drop but a late or an injected one) and what the world's end refused as
+    /// unauthenticated.
+    pub fn rejected_by_reason(&self) -> std::collections::BTreeMap<String, u64> {
+        let mut by = std::collections::BTreeMap::new();
+        if let Some(t) = &self.traffic {
+            let drops = t.totals.agents.values().flat_map(|a| a.dropped.iter());
+            for (reason, n) in drops {
+                if *reason != DropReason::Late.name() && *reason != DropReason::Injected.name() {
+                    *by.entry(reason.to_string()).or_default() += n;
+                }
+            }
+        }
+        for (reason, n) in [
+            (DropReason::Unauthenticated, self.unauthenticated),
+            (DropReason::Replayed, self.replayed),
+        ] {
+            if n > 0 {
+                *by.entry(reason.name().to_string()).or_default() += n;
+            }
+        }
+        by
     }
 
     /// Fills the summary's exactness from what was recorded.
     pub fn judge(&self, summary: &mut crate::output::Summary) {
         summary.degraded = self.degraded;
         summary.exact = self.degraded.is_exact();
-        summary.rejected_messages = self.rejected_messages();
+        summary.rejected_by_reason = self.rejected_by_reason();
+        summary.rejected_messages = summary.rejected_by_reason.values().sum();
     }
 }
 

@@ -19,6 +19,7 @@ use coverage_core::controller::Controller;
 use coverage_ipc::bus::{CoordinatorBus, RunBus, clean_up_run};
 use coverage_ipc::codec::MAX_BUS_AGENTS;
 use coverage_ipc::runfile::{RunFile, Transport};
+use coverage_link::auth::RunKey;
 use coverage_link::link::{CoordinatorLink, Lockstep};
 use coverage_sim::scenario::Scenario;
 use coverage_sim::stepper::WorldStepper;
@@ -34,6 +35,9 @@ pub struct RunOptions {
     /// How long an agent may show no sign of life within a step before it is taken
     /// as hung and killed (the bound on every wait; see [`MIN_HEALTH_TIMEOUT`]).
     pub health_timeout: Duration,
+    /// A base key (`--key FILE`): the run's key is derived from it, the run's name and
+    /// a fresh salt. Without one the run's key is fresh.
+    pub base_key: Option<PathBuf>,
 }
 
 /// The health timeout's floor: several heartbeats, so a waiting agent is never taken
@@ -79,14 +83,25 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
     let out = opts.out.clone().unwrap_or_else(|| {
         PathBuf::from("runs").join(format!("{}-{controller}-{name}", scenario.name))
     });
+    let (key, key_salt) = match &opts.base_key {
+        Some(path) => {
+            let base = RunKey::load(path).context("--key")?;
+            let salt = RunKey::fresh_salt()?;
+            (RunKey::derive(&base, &name, salt), Some(salt))
+        }
+        None => (RunKey::fresh()?, None),
+    };
     crate::run_dir::prepare(&out, opts.force)?;
     std::fs::write(out.join(RunFile::SCENARIO), text).context("cannot write scenario.toml")?;
+    key.save(&out.join(RunKey::FILE))?;
 
     let bus_id = RunBus {
         name: name.clone(),
         agents: n,
     };
-    let result = drive(scenario, controller, &out, &bus_id, deadline);
+    let result = drive(
+        scenario, controller, &out, &bus_id, &key, key_salt, deadline,
+    );
     // Whatever happened, nothing of the run may stay in shared memory.
     let _ = clean_up_run(&bus_id);
     result.map(|s| (s, out))
@@ -98,11 +113,13 @@ fn drive(
     controller: Controller,
     out: &Path,
     bus_id: &RunBus,
+    key: &RunKey,
+    key_salt: Option<u64>,
     health_timeout: Duration,
 ) -> Result<Summary> {
     let started = Instant::now();
     let n = bus_id.agents;
-    let bus = CoordinatorBus::create(bus_id).context("cannot create the run's services")?;
+    let bus = CoordinatorBus::create(bus_id, key).context("cannot create the run's services")?;
     write_json_atomically(
         &out.join(RunFile::NAME),
         &RunFile {
@@ -111,6 +128,7 @@ fn drive(
             controller: controller.to_string(),
             coordinator_pid: std::process::id(),
             health_timeout_ms: health_timeout.as_millis() as u64,
+            key_salt,
             transport: Transport::Iceoryx2 {
                 coordinator_node: bus.node_id().to_string(),
             },

@@ -198,11 +198,23 @@ pub fn plot_cost(
 /// The one-line summary printed after a run; it ends by saying whether the run is
 /// exact or how it is degraded.
 pub fn one_line(s: &Summary, out: &Path) -> String {
-    let verdict = if s.exact {
+    let mut verdict = if s.exact {
         "exact".to_string()
     } else {
         format!("DEGRADED: {}", s.degraded.describe())
     };
+    if s.rejected_messages > 0 {
+        let reasons: Vec<String> = s
+            .rejected_by_reason
+            .iter()
+            .map(|(r, n)| format!("{n} {r}"))
+            .collect();
+        verdict += &format!(
+            "; {} messages rejected ({})",
+            s.rejected_messages,
+            reasons.join(", ")
+        );
+    }
     format!(
         "{} / {}: {} agents, {} steps, H_tot = {:.6}, H_final = {:.6} ({:.2} s) -> {}; {verdict}",
         s.scenario,

@@ -9,6 +9,7 @@
 use anyhow::{Context, Result, bail};
 use coverage_ipc::bus::{ControlSender, RunBus, clean_up_run};
 use coverage_ipc::runfile::RunFile;
+use coverage_link::auth::RunKey;
 use coverage_link::traffic::Count;
 use coverage_sim::membership::EventKind;
 use serde::Deserialize;
@@ -61,7 +62,9 @@ pub fn kill(run: &str, agent: usize, restart_after: Option<u32>) -> Result<()> {
     };
     let before = count_kills(&dir, agent);
     let not_live = || format!("run `{}` is not live (its coordinator is gone)", file.name);
-    let sender = match ControlSender::open(&bus) {
+    let key = RunKey::load(&dir.join(RunKey::FILE))
+        .with_context(|| format!("run `{}`: a request needs the run's key", file.name))?;
+    let sender = match ControlSender::open(&bus, &key) {
         Ok(s) => s,
         Err(e) => {
             // Opening made a node under the run's prefix: leave nothing behind.

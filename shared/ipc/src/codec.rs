@@ -4,20 +4,25 @@
 //! once and nothing outside it sees a wire type's fields.
 //!
 //! Contract: every payload starts with a [`Header`] (run id, step, sequence number,
-//! sender, the sender's incarnation). Decoding checks what only the wire knows (the
-//! run id, the sender's kind, the message kind, the shape of the fields) and names what
-//! is wrong as a [`DropReason`]; everything else (staleness, membership, finiteness) is
-//! judged by the agent's driver on the domain value.
+//! sender, the sender's incarnation, and the MAC). Every message is sealed under the
+//! run's key ([`Sealed::seal`]: keyed BLAKE3 over all its bytes with the MAC zeroed;
+//! the payloads derive `bytemuck::Pod`, which proves they have no padding the MAC would
+//! leave loose). Decoding checks the MAC before anything else (what fails is
+//! [`DropReason::Unauthenticated`] and is never read further), then what only the wire
+//! knows (the run id, the sender's kind, the message kind, the shape of the fields),
+//! and names what is wrong as a [`DropReason`]; everything else (staleness, membership,
+//! finiteness) is judged by the agent's driver on the domain value.
 //!
 //! Step reports are bincode 2 (pinned `=2.0.1`: 3.0.0 on the registry is an empty
 //! release that does not build) with its standard configuration (variable-length
-//! integers, so a report of a few peers is a few dozen bytes).
+//! integers, so a report of a few peers is a few dozen bytes), followed by their MAC.
 
 use bitflags::bitflags;
 use coverage_core::agent::{Command, OwnPose, Reading, RoundMsg, StateMsg};
 use coverage_core::geom::{Mat2, Vec2};
 use coverage_core::kcf::{FilterInfo, Measurement};
 use coverage_core::target::TargetBelief;
+use coverage_link::auth::{RunKey, Tag};
 use coverage_link::proto::{
     AgentId, BarrierOutcome, PeerBody, PeerMessage, StepOutput, StepReport, Tick, ToAgent,
 };
@@ -30,7 +35,9 @@ pub const COORDINATOR: u32 = u32::MAX;
 pub const MAX_BUS_AGENTS: usize = 1024;
 
 /// What every message starts with.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable,
+)]
 #[repr(C)]
 #[type_name("coverage::bus::Header")]
 pub struct Header {
@@ -39,6 +46,43 @@ pub struct Header {
     pub seq: u64,
     pub sender: u32,
     pub incarnation: u32,
+    /// Keyed BLAKE3 of the whole message with this field zeroed (see [`Sealed`]).
+    pub mac: Tag,
+}
+
+/// A wire payload under the run's MAC.
+pub trait Sealed: bytemuck::Pod {
+    fn header(&self) -> &Header;
+    fn header_mut(&mut self) -> &mut Header;
+
+    /// The message with its MAC under `key` set.
+    fn seal(mut self, key: &RunKey) -> Self {
+        self.header_mut().mac = [0; 32];
+        let tag = key.tag(bytemuck::bytes_of(&self));
+        self.header_mut().mac = tag;
+        self
+    }
+
+    /// Whether its MAC is that of its bytes under `key`.
+    fn authentic(&self, key: &RunKey) -> bool {
+        let mut bare = *self;
+        let tag = bare.header().mac;
+        bare.header_mut().mac = [0; 32];
+        key.verify(bytemuck::bytes_of(&bare), &tag)
+    }
+}
+
+macro_rules! sealed {
+    ($($t:ty),+) => {$(
+        impl Sealed for $t {
+            fn header(&self) -> &Header {
+                &self.header
+            }
+            fn header_mut(&mut self) -> &mut Header {
+                &mut self.header
+            }
+        }
+    )+};
 }
 
 /// `TickMsg::kind`.
@@ -134,7 +178,7 @@ bitflags! {
 
 /// Coordinator to one agent: its own pose and reading, and which agents it is linked
 /// to this step.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 #[type_name("coverage::bus::TickMsg")]
 pub struct TickMsg {
@@ -156,14 +200,15 @@ pub struct TickMsg {
     /// The incarnation the coordinator expects of the recipient, and its process id.
     pub incarnation: u32,
     pub pid: u32,
-    pub _pad: u32,
+    /// The newest incarnation started of any agent.
+    pub newest_incarnation: u32,
     /// The measured target position and its noise covariance (row-major).
     pub z: [f64; 2],
     pub r: [f64; 4],
 }
 
 /// Agent to agents: its state, or a TVD-Dk round value.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 #[type_name("coverage::bus::PeerMsg")]
 pub struct PeerMsg {
@@ -194,7 +239,9 @@ impl Default for PeerMsg {
 }
 
 /// Agent to coordinator: the velocity command and what the agent computed, for logs.
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable,
+)]
 #[repr(C)]
 #[type_name("coverage::bus::CommandMsg")]
 pub struct CommandMsg {
@@ -221,11 +268,74 @@ pub struct CommandMsg {
     pub estimate: [f64; 2],
 }
 
+sealed!(TickMsg, PeerMsg, CommandMsg, ControlMsg);
+
+/// The door of one receiving end: a message passes only if it is sealed under the
+/// run's key, of this run, and newer (by its sequence number) than the last one that
+/// passed from the same sender and incarnation; so nothing unsealed is read, and a
+/// sealed message copied off the bus and sent again is refused as replayed. Messages
+/// of an older incarnation pass, for the receiver to judge stale.
+#[derive(Debug, Clone)]
+pub struct Gate {
+    run: u64,
+    key: RunKey,
+    /// Per sender: the incarnation and sequence number last let through.
+    last: std::collections::HashMap<u32, (u32, u64)>,
+}
+
+impl Gate {
+    pub fn new(run: u64, key: RunKey) -> Gate {
+        Gate {
+            run,
+            key,
+            last: Default::default(),
+        }
+    }
+
+    /// Whether `m` may be read, or why not.
+    pub fn admit<T: Sealed>(&mut self, m: &T) -> Result<(), DropReason> {
+        if !m.authentic(&self.key) {
+            return Err(DropReason::Unauthenticated);
+        }
+        let h = m.header();
+        if h.run != self.run {
+            return Err(DropReason::OtherRun);
+        }
+        match self.last.get_mut(&h.sender) {
+            Some((inc, seq)) if h.incarnation == *inc => {
+                if h.seq <= *seq {
+                    return Err(DropReason::Replayed);
+                }
+                *seq = h.seq;
+            }
+            Some((inc, _)) if h.incarnation < *inc => {}
+            _ => {
+                self.last.insert(h.sender, (h.incarnation, h.seq));
+            }
+        }
+        Ok(())
+    }
+
+    /// A tick through the door, decoded.
+    pub fn tick(&mut self, m: &TickMsg) -> Result<ToAgent, DropReason> {
+        self.admit(m)?;
+        m.decode_fields()
+    }
+
+    /// A peer message through the door, decoded.
+    pub fn peer(&mut self, m: &PeerMsg) -> Result<PeerMessage, DropReason> {
+        self.admit(m)?;
+        m.decode_fields()
+    }
+}
+
 /// `restart_after` when the killed agent is not to be restarted.
 pub const NO_RESTART: u32 = u32::MAX;
 
 /// Tool to coordinator: a request against the live run.
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable,
+)]
 #[repr(C)]
 #[type_name("coverage::bus::ControlMsg")]
 pub struct ControlMsg {
@@ -270,7 +380,7 @@ impl TickMsg {
             reading: ReadingKind::Told as u32,
             incarnation: 0,
             pid: 0,
-            _pad: 0,
+            newest_incarnation: 0,
             z: [0.0; 2],
             r: [0.0; 4],
         }
@@ -308,6 +418,7 @@ impl TickMsg {
         m.pose = [tick.pose.point.x, tick.pose.point.y, tick.pose.heading];
         m.incarnation = tick.incarnation;
         m.pid = tick.pid;
+        m.newest_incarnation = tick.newest_incarnation;
         match &tick.reading {
             Reading::Told(b) => {
                 m.reading = ReadingKind::Told as u32;
@@ -327,12 +438,9 @@ impl TickMsg {
         m
     }
 
-    /// The domain message, or why it cannot be one (another run, not from the
-    /// coordinator, an unknown kind).
-    pub fn decode(&self, run: u64) -> Result<ToAgent, DropReason> {
-        if self.header.run != run {
-            return Err(DropReason::OtherRun);
-        }
+    /// The domain message, or why it cannot be one (not from the coordinator, an
+    /// unknown kind), once it passed a [`Gate`].
+    fn decode_fields(&self) -> Result<ToAgent, DropReason> {
         if self.header.sender != COORDINATOR {
             return Err(DropReason::UnknownSender);
         }
@@ -371,6 +479,7 @@ impl TickMsg {
             linked,
             incarnation: self.incarnation,
             pid: self.pid,
+            newest_incarnation: self.newest_incarnation,
         })))
     }
 }
@@ -406,12 +515,9 @@ impl PeerMsg {
         }
     }
 
-    /// The domain message, or why it cannot be one.
-    pub fn decode(&self, run: u64) -> Result<PeerMessage, DropReason> {
+    /// The domain message, or why it cannot be one, once it passed a [`Gate`].
+    fn decode_fields(&self) -> Result<PeerMessage, DropReason> {
         let h = self.header;
-        if h.run != run {
-            return Err(DropReason::OtherRun);
-        }
         if h.sender == COORDINATOR {
             return Err(DropReason::UnknownSender);
         }
@@ -544,24 +650,41 @@ impl CommandMsg {
 
 /// Why a step report could not be decoded.
 #[derive(Debug, thiserror::Error)]
-#[error("malformed traffic report: {0}")]
-pub struct DecodeError(String);
-
-/// A step report's bytes (its traffic, and whom the agent lost and saw rejoin).
-pub fn encode(t: &StepTraffic) -> Vec<u8> {
-    bincode::serde::encode_to_vec(t, bincode::config::standard())
-        .expect("a StepTraffic always encodes")
+pub enum DecodeError {
+    #[error("traffic report not sealed under the run's key")]
+    Unauthenticated,
+    #[error("malformed traffic report: {0}")]
+    Malformed(String),
 }
 
-/// Decodes a report; trailing bytes or a truncated report are an error.
-pub fn decode(bytes: &[u8]) -> Result<StepTraffic, DecodeError> {
+/// A step report's bytes (its traffic, and whom the agent lost and saw rejoin), then
+/// their MAC under `key`.
+pub fn encode(t: &StepTraffic, key: &RunKey) -> Vec<u8> {
+    let mut bytes = bincode::serde::encode_to_vec(t, bincode::config::standard())
+        .expect("a StepTraffic always encodes");
+    let tag = key.tag(&bytes);
+    bytes.extend_from_slice(&tag);
+    bytes
+}
+
+/// Decodes a report after checking its MAC; trailing bytes or a truncated report are
+/// an error.
+pub fn decode(bytes: &[u8], key: &RunKey) -> Result<StepTraffic, DecodeError> {
+    let Some(split) = bytes.len().checked_sub(std::mem::size_of::<Tag>()) else {
+        return Err(DecodeError::Unauthenticated);
+    };
+    let (body, tag) = bytes.split_at(split);
+    let tag: &Tag = tag.try_into().expect("split at the tag's length");
+    if !key.verify(body, tag) {
+        return Err(DecodeError::Unauthenticated);
+    }
     let (t, used): (StepTraffic, usize) =
-        bincode::serde::decode_from_slice(bytes, bincode::config::standard())
-            .map_err(|e| DecodeError(e.to_string()))?;
-    if used != bytes.len() {
-        return Err(DecodeError(format!(
+        bincode::serde::decode_from_slice(body, bincode::config::standard())
+            .map_err(|e| DecodeError::Malformed(e.to_string()))?;
+    if used != body.len() {
+        return Err(DecodeError::Malformed(format!(
             "{} trailing bytes after the report",
-            bytes.len() - used
+            body.len() - used
         )));
     }
     Ok(t)
@@ -579,7 +702,21 @@ mod tests {
             seq: 1,
             sender,
             incarnation: 2,
+            mac: [0; 32],
         }
+    }
+
+    fn key() -> RunKey {
+        RunKey::derive(&RunKey::fresh().unwrap(), "codec-test", 0)
+    }
+
+    /// `m` through a new door of run 42 under `k`.
+    fn tick_through(k: &RunKey, m: TickMsg) -> Result<ToAgent, DropReason> {
+        Gate::new(42, k.clone()).tick(&m)
+    }
+
+    fn peer_through(k: &RunKey, m: PeerMsg) -> Result<PeerMessage, DropReason> {
+        Gate::new(42, k.clone()).peer(&m)
     }
 
     #[test]
@@ -592,13 +729,126 @@ mod tests {
         c.dropped(2, DropReason::Duplicate);
         let mut t = c.take(7, 0, 3);
         t.lost = vec![5];
-        let bytes = encode(&t);
-        assert_eq!(decode(&bytes).unwrap(), t);
-        assert!(decode(&bytes[..bytes.len() - 1]).is_err());
+        let k = key();
+        let bytes = encode(&t, &k);
+        assert_eq!(decode(&bytes, &k).unwrap(), t);
+        assert!(decode(&bytes[..bytes.len() - 1], &k).is_err());
         let mut longer = bytes.clone();
         longer.push(0);
-        assert!(decode(&longer).is_err());
-        assert!(decode(&[0xff; 5]).is_err());
+        assert!(decode(&longer, &k).is_err());
+        assert!(decode(&[0xff; 5], &k).is_err());
+        assert!(matches!(
+            decode(&bytes, &key()),
+            Err(DecodeError::Unauthenticated)
+        ));
+        // Well sealed but not a report.
+        let mut junk = vec![0xff; 5];
+        junk.extend_from_slice(&k.tag(&junk));
+        assert!(matches!(decode(&junk, &k), Err(DecodeError::Malformed(_))));
+    }
+
+    #[test]
+    fn a_message_is_authentic_only_whole_and_under_its_key() {
+        let k = key();
+        let round = PeerMessage {
+            step: 7,
+            incarnation: 2,
+            body: PeerBody::Round(RoundMsg {
+                sender: 5,
+                round: 1,
+                value: Vec2::new(0.3, 0.4),
+            }),
+        };
+        let sealed = PeerMsg::encode(header(5), &round).seal(&k);
+        assert!(sealed.authentic(&k));
+        assert_eq!(peer_through(&k, sealed), Ok(round.clone()));
+        assert_eq!(
+            peer_through(&key(), sealed),
+            Err(DropReason::Unauthenticated)
+        );
+        // Every byte counts, the header's and the padding fields' too.
+        let bytes = bytemuck::bytes_of(&sealed);
+        for i in 0..bytes.len() {
+            let mut b = bytes.to_vec();
+            b[i] ^= 0x10;
+            let altered: PeerMsg = bytemuck::pod_read_unaligned(&b);
+            assert!(!altered.authentic(&k), "byte {i} is not covered");
+        }
+        // A real header (and its MAC) on other content: the stolen-header forgery.
+        let mut forged = PeerMsg::encode(header(5), &round);
+        forged.value = [1e6, 1e6];
+        forged.header = sealed.header;
+        assert_eq!(peer_through(&k, forged), Err(DropReason::Unauthenticated));
+        // Unsealed (a zero MAC) is refused.
+        let bare = PeerMsg::encode(header(5), &round);
+        assert_eq!(peer_through(&k, bare), Err(DropReason::Unauthenticated));
+    }
+
+    #[test]
+    fn a_gate_refuses_copies_and_lets_newer_incarnations_through() {
+        let k = key();
+        let mut gate = Gate::new(42, k.clone());
+        let round = |h: Header| {
+            let m = PeerMessage {
+                step: h.tick,
+                incarnation: h.incarnation,
+                body: PeerBody::Round(RoundMsg {
+                    sender: 5,
+                    round: 0,
+                    value: Vec2::new(0.3, 0.4),
+                }),
+            };
+            PeerMsg::encode(h, &m).seal(&k)
+        };
+        let first = round(header(5));
+        assert!(gate.peer(&first).is_ok());
+        assert_eq!(gate.peer(&first), Err(DropReason::Replayed));
+        let next = round(Header {
+            seq: 2,
+            ..header(5)
+        });
+        assert!(gate.peer(&next).is_ok());
+        assert_eq!(gate.peer(&first), Err(DropReason::Replayed));
+        // A restarted sender counts from 1 again; its old incarnation's messages pass
+        // the door, for the driver to judge stale.
+        let reborn = round(Header {
+            seq: 1,
+            incarnation: 3,
+            ..header(5)
+        });
+        assert!(gate.peer(&reborn).is_ok());
+        assert!(gate.peer(&next).is_ok());
+        // Other senders are apart; another run is refused.
+        assert!(gate.peer(&round(header(6))).is_ok());
+        let other = round(Header {
+            run: 41,
+            ..header(7)
+        });
+        assert_eq!(gate.peer(&other), Err(DropReason::OtherRun));
+        // An unsealed message does not move the sequence on.
+        let bare = PeerMsg::encode(
+            Header {
+                seq: 99,
+                ..header(6)
+            },
+            &PeerMessage {
+                step: 7,
+                incarnation: 2,
+                body: PeerBody::Round(RoundMsg {
+                    sender: 6,
+                    round: 0,
+                    value: Vec2::new(0.0, 0.0),
+                }),
+            },
+        );
+        assert_eq!(gate.peer(&bare), Err(DropReason::Unauthenticated));
+        assert!(
+            gate.peer(&round(Header {
+                seq: 2,
+                ..header(6)
+            }))
+            .is_ok()
+        );
     }
 
     #[test]
@@ -617,16 +867,29 @@ mod tests {
             linked: vec![0, 3, 70, 1000],
             incarnation: 2,
             pid: 99,
+            newest_incarnation: 4,
         };
+        let k = key();
         let wire = TickMsg::encode(header(COORDINATOR), &tick, 1001);
-        assert_eq!(wire.decode(42), Ok(ToAgent::Tick(Box::new(tick))));
-        assert_eq!(wire.decode(41), Err(DropReason::OtherRun));
+        assert_eq!(
+            tick_through(&k, wire.seal(&k)),
+            Ok(ToAgent::Tick(Box::new(tick)))
+        );
+        let mut other_run = wire;
+        other_run.header.run = 41;
+        assert_eq!(
+            tick_through(&k, other_run.seal(&k)),
+            Err(DropReason::OtherRun)
+        );
         let mut bad = wire;
         bad.kind = 9;
-        assert_eq!(bad.decode(42), Err(DropReason::Malformed));
+        assert_eq!(tick_through(&k, bad.seal(&k)), Err(DropReason::Malformed));
         let mut forged = wire;
         forged.header.sender = 3;
-        assert_eq!(forged.decode(42), Err(DropReason::UnknownSender));
+        assert_eq!(
+            tick_through(&k, forged.seal(&k)),
+            Err(DropReason::UnknownSender)
+        );
 
         let round = PeerMessage {
             step: 7,
@@ -637,11 +900,14 @@ mod tests {
                 value: Vec2::new(0.3, 0.4),
             }),
         };
-        let wire = PeerMsg::encode(header(5), &round);
-        assert_eq!(wire.decode(42), Ok(round.clone()));
+        let wire = PeerMsg::encode(header(5), &round).seal(&k);
+        assert_eq!(peer_through(&k, wire), Ok(round.clone()));
         let mut state_with_round = PeerMsg::encode(header(5), &round);
         state_with_round.kind = PeerKind::State as u32;
-        assert_eq!(state_with_round.decode(42), Err(DropReason::Malformed));
+        assert_eq!(
+            peer_through(&k, state_with_round.seal(&k)),
+            Err(DropReason::Malformed)
+        );
     }
 
     #[test]

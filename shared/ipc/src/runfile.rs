@@ -18,6 +18,11 @@ pub struct RunFile {
     /// How long an agent may show no sign of life within a step before it is taken as
     /// hung, in milliseconds.
     pub health_timeout_ms: u64,
+    /// When the run's key (`run.key` beside this file) was derived from a base key:
+    /// the salt it was derived with, with the run's name. A machine holding the base
+    /// key computes the run's key from these (see `coverage_link::auth`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub key_salt: Option<u64>,
     pub transport: Transport,
 }
 

@@ -141,6 +141,8 @@ pub struct AgentDriver {
     rejudge: Vec<Early>,
     /// The newest incarnation heard from each agent.
     incarnations: Vec<u32>,
+    /// The newest incarnation the world has started of any agent (from the last tick).
+    newest_incarnation: u32,
     traffic: TrafficCounter,
     /// The report of the last finished step.
     last_report: Option<coverage_core::agent::AgentReport>,
@@ -155,6 +157,7 @@ impl AgentDriver {
         };
         AgentDriver {
             incarnations: vec![0; config.agents],
+            newest_incarnation: 0,
             config,
             core,
             stage: Stage::Idle,
@@ -312,6 +315,7 @@ impl AgentDriver {
             return Ok(());
         }
         self.last_step = Some(t.step);
+        self.newest_incarnation = t.newest_incarnation;
         let mut linked: Vec<AgentId> = t
             .linked
             .iter()
@@ -408,6 +412,10 @@ impl AgentDriver {
         }
         if m.step > s.step || theirs > s.phase {
             return Verdict::Later;
+        }
+        // Judged only for this step's messages: the next step's tick may raise it.
+        if m.incarnation > self.newest_incarnation {
+            return Verdict::Drop(DropReason::UnknownIncarnation);
         }
         // `linked` is ascending (the tick's order, filtered).
         if s.linked.binary_search(&j).is_err() {
@@ -682,6 +690,7 @@ pub(crate) mod tests {
             linked: (0..4).filter(|&j| j != me).collect(),
             incarnation,
             pid: 0,
+            newest_incarnation: 3,
         }
     }
 
@@ -902,6 +911,14 @@ pub(crate) mod tests {
             std::sync::Arc::make_mut(s).position = Vec2::new(5.0, 0.0);
         }
         assert_eq!(d.judge(&far), Verdict::Drop(OutsideArena));
+        // No incarnation newer than the world's newest is taken: a forged one cannot
+        // make the real sender's messages stale.
+        for forged in [4, u32::MAX] {
+            assert_eq!(
+                d.judge(&round(2, 10, 0, [0.1, 0.2], forged)),
+                Verdict::Drop(UnknownIncarnation)
+            );
+        }
         // A newer incarnation is taken and makes the older one stale.
         d.handle(Inbound::Peer(round(2, 10, 0, [0.1, 0.2], 3), 10), &mut link)
             .unwrap();

@@ -2,7 +2,9 @@
 //! messages), what a transport does for each end ([`link`]: the traits, a composable
 //! receive-side filter and the clock), the agent-side step driver written once for
 //! every transport ([`driver`]), the in-memory link the reference engine runs on
-//! ([`memory`]), and traffic counting ([`traffic`]).
+//! ([`memory`]), traffic counting ([`traffic`]), and membership by key ([`auth`]:
+//! the run key and the MAC every transport's codec seals messages with).
+pub mod auth;
 pub mod driver;
 pub mod link;
 pub mod memory;

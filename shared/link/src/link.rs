@@ -202,6 +202,10 @@ pub struct LinkStats {
     pub malformed_reports: usize,
     /// Step reports refused (dead agent, old incarnation, other step, repeat).
     pub stale_reports: usize,
+    /// Commands, reports and requests not sealed under the run's key (dropped unread).
+    pub unauthenticated: usize,
+    /// Sealed commands and requests refused as copies of ones already taken.
+    pub replayed: usize,
 }
 
 /// The world's end of a run.

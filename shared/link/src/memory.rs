@@ -262,6 +262,7 @@ mod tests {
             linked,
             incarnation: 0,
             pid: 0,
+            newest_incarnation: 0,
         }))
     }
 

@@ -31,6 +31,10 @@ pub struct Tick {
     /// any other process acting as this agent is not part of the run.
     pub incarnation: u32,
     pub pid: u32,
+    /// The newest incarnation the world has started of any agent: a peer's message
+    /// claiming a newer one is from no process of the run, and is dropped. So a peer's
+    /// incarnation moves forward only by the world's word.
+    pub newest_incarnation: u32,
 }
 
 /// What the world tells an agent.

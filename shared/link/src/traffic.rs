@@ -46,6 +46,12 @@ impl Kind {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum DropReason {
+    /// Its MAC under the run's key does not match its bytes: not from a member of the
+    /// run (or altered on the way). Checked before anything else is read.
+    Unauthenticated,
+    /// Sealed by a member, but not newer than the last message taken from its sender
+    /// and incarnation (by the sequence number under the MAC): a copy replayed.
+    Replayed,
     /// Its run id is not this run's.
     OtherRun,
     /// From a step long over (older than the one before the current), or more than a
@@ -56,6 +62,9 @@ pub enum DropReason {
     Late,
     /// From an incarnation older than one already heard from that sender.
     StaleIncarnation,
+    /// From an incarnation newer than any the world has started (the tick says which
+    /// is the newest): no process of the run can be it.
+    UnknownIncarnation,
     /// A value is NaN or infinite.
     NonFinite,
     /// A position outside the arena.
@@ -76,10 +85,13 @@ pub enum DropReason {
 impl DropReason {
     pub fn name(self) -> &'static str {
         match self {
+            DropReason::Unauthenticated => "unauthenticated",
+            DropReason::Replayed => "replayed",
             DropReason::OtherRun => "other_run",
             DropReason::StaleTick => "stale_tick",
             DropReason::Late => "late",
             DropReason::StaleIncarnation => "stale_incarnation",
+            DropReason::UnknownIncarnation => "unknown_incarnation",
             DropReason::NonFinite => "non_finite",
             DropReason::OutsideArena => "outside_arena",
             DropReason::UnknownSender => "unknown_sender",

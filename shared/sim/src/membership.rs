@@ -126,6 +126,16 @@ impl Membership {
         self.current[agent].map_or(0, |(i, _)| i)
     }
 
+    /// The newest incarnation started of any agent (0 before any was started).
+    pub fn newest_incarnation(&self) -> u32 {
+        self.current
+            .iter()
+            .flatten()
+            .map(|&(i, _)| i)
+            .max()
+            .unwrap_or(0)
+    }
+
     /// The process id of `agent`'s newest incarnation (0 when none or in memory).
     pub fn pid(&self, agent: AgentId) -> u32 {
         self.current[agent].map_or(0, |(_, p)| p)

@@ -529,6 +529,7 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
             linked,
             incarnation: self.members.incarnation(i),
             pid: self.members.pid(i),
+            newest_incarnation: self.members.newest_incarnation(),
         }
     }
 

@@ -11,7 +11,8 @@
 //! coordinator can tell it from an agent that hangs.
 
 use super::*;
-use crate::codec::{self, Header};
+use crate::codec::{self, Header, Sealed};
+use coverage_link::auth::RunKey;
 use coverage_link::link::{AgentLink, Inbound, Wait};
 use coverage_link::proto::{AgentId, FromAgent, PeerMessage};
 use coverage_link::traffic::{COORDINATOR_PEER, Kind};
@@ -48,6 +49,9 @@ pub struct AgentBus {
     run: RunBus,
     id: u32,
     incarnation: u32,
+    key: RunKey,
+    /// Where every message received is checked: MAC, run, replay.
+    gate: codec::Gate,
     node: Node<ipc::Service>,
     tick: Inbox<TickMsg>,
     inbox: Inbox<PeerMsg>,
@@ -86,6 +90,8 @@ pub struct AgentEndpoint {
     /// The coordinator's pid when it started this agent (checked every wait slice).
     pub parent: Option<u32>,
     pub route: PeerRoute,
+    /// The run's key: every message is sealed and checked under it.
+    pub key: RunKey,
 }
 
 impl AgentBus {
@@ -123,6 +129,8 @@ impl AgentBus {
             run: run.clone(),
             id: id as u32,
             incarnation: at.incarnation,
+            key: at.key.clone(),
+            gate: codec::Gate::new(run.id(), at.key.clone()),
             node,
             coordinator_node: at.coordinator_node,
             parent: at.parent,
@@ -148,12 +156,13 @@ impl AgentBus {
             seq: self.seq,
             sender: self.id,
             incarnation: self.incarnation,
+            mac: [0; 32],
         }
     }
 
     /// Tells the coordinator this process is up and takes ticks.
     pub fn announce(&mut self) -> Result<(), BusError> {
-        let msg = CommandMsg::ready(self.header(0), std::process::id());
+        let msg = CommandMsg::ready(self.header(0), std::process::id()).seal(&self.key);
         self.cmd.send(msg)
     }
 
@@ -218,9 +227,8 @@ impl AgentBus {
     fn drain_ticks(&mut self) -> Result<(), BusError> {
         self.buf_ticks.clear();
         self.tick.drain(&mut self.buf_ticks)?;
-        let run = self.run.id();
         for m in &self.buf_ticks {
-            self.pending.push_back(match m.decode(run) {
+            self.pending.push_back(match self.gate.tick(m) {
                 Ok(msg) => Inbound::World(msg, TICK_BYTES),
                 Err(reason) => Inbound::Rejected {
                     from: COORDINATOR_PEER,
@@ -245,9 +253,8 @@ impl AgentBus {
                 }
             }
         }
-        let run = self.run.id();
         for m in &self.buf_peers {
-            self.pending.push_back(match m.decode(run) {
+            self.pending.push_back(match self.gate.peer(m) {
                 Ok(msg) => Inbound::Peer(msg, PEER_BYTES),
                 Err(reason) => Inbound::Rejected {
                     from: m.header.sender,
@@ -288,7 +295,7 @@ impl AgentBus {
     /// Tells the coordinator this agent is alive, if a heartbeat is due.
     fn beat_if_due(&mut self) -> Result<(), BusError> {
         if self.last_beat.elapsed() >= HEARTBEAT {
-            let beat = CommandMsg::alive(self.header(self.step));
+            let beat = CommandMsg::alive(self.header(self.step)).seal(&self.key);
             self.cmd.send(beat)?;
             self.last_beat = Instant::now();
         }
@@ -323,7 +330,7 @@ impl AgentLink for AgentBus {
     fn send_peers(&mut self, to: &[AgentId], msg: &PeerMessage) -> Result<(), BusError> {
         self.step = msg.step;
         self.open_outboxes(to.iter().copied())?;
-        let wire = PeerMsg::encode(self.header(msg.step), msg);
+        let wire = PeerMsg::encode(self.header(msg.step), msg).seal(&self.key);
         match &self.multicast {
             Some(m) => {
                 if !to.is_empty() {
@@ -352,12 +359,12 @@ impl AgentLink for AgentBus {
             let mut report = t.clone();
             report.lost = out.lost.iter().map(|&j| j as u32).collect();
             report.rejoined = out.rejoined.iter().map(|&j| j as u32).collect();
-            send_bytes(&self.report, &codec::encode(&report))?;
+            send_bytes(&self.report, &codec::encode(&report, &self.key))?;
         }
         let header = self.header(out.step);
         self.last_beat = Instant::now();
         self.cmd
-            .send(CommandMsg::encode(header, out, std::process::id()))
+            .send(CommandMsg::encode(header, out, std::process::id()).seal(&self.key))
     }
 
     fn recv(&mut self, wait: Wait<'_>) -> Result<Option<Inbound>, BusError> {

@@ -3,9 +3,13 @@
 //! input.
 
 use super::*;
-use crate::codec::{COORDINATOR, CommandKind, ControlKind, Header, NO_RESTART};
+use crate::codec::{
+    COORDINATOR, CommandKind, ControlKind, DecodeError, Header, NO_RESTART, Sealed,
+};
+use coverage_link::auth::RunKey;
 use coverage_link::link::{JoinRequest, LinkEvent};
 use coverage_link::proto::{StepOutput, Tick};
+use coverage_link::traffic::DropReason;
 
 /// A command-channel message, decoded.
 #[derive(Debug, Clone, PartialEq)]
@@ -25,6 +29,9 @@ pub enum Received {
 /// The coordinator's end: creates every service of the run.
 pub struct CoordinatorBus {
     run: RunBus,
+    key: RunKey,
+    /// Where commands and control requests are checked: MAC, run, replay.
+    gate: std::cell::RefCell<crate::codec::Gate>,
     node: Node<ipc::Service>,
     ticks: Vec<Outbox<TickMsg>>,
     commands: Inbox<CommandMsg>,
@@ -36,10 +43,16 @@ pub struct CoordinatorBus {
     seq: std::cell::Cell<u64>,
     /// Command messages dropped: other run, unknown sender, not finite.
     pub dropped_commands: std::cell::Cell<usize>,
+    /// Commands, reports and control requests not sealed under the run's key:
+    /// dropped unread.
+    pub unauthenticated: std::cell::Cell<usize>,
+    /// Sealed commands and requests refused as copies of ones already taken.
+    pub replayed: std::cell::Cell<usize>,
 }
 
 impl CoordinatorBus {
-    pub fn create(run: &RunBus) -> Result<Self, BusError> {
+    /// Creates the run's services; every message is sealed and checked under `key`.
+    pub fn create(run: &RunBus, key: &RunKey) -> Result<Self, BusError> {
         let node = run.node("coordinator")?;
         let n = run.agents;
         let nodes = run.max_nodes();
@@ -65,6 +78,8 @@ impl CoordinatorBus {
             .map_err(ipc("control subscriber"))?;
         Ok(CoordinatorBus {
             run: run.clone(),
+            key: key.clone(),
+            gate: std::cell::RefCell::new(crate::codec::Gate::new(run.id(), key.clone())),
             node,
             ticks,
             commands,
@@ -74,6 +89,8 @@ impl CoordinatorBus {
             _multicast: multicast,
             seq: std::cell::Cell::new(0),
             dropped_commands: std::cell::Cell::new(0),
+            unauthenticated: std::cell::Cell::new(0),
+            replayed: std::cell::Cell::new(0),
         })
     }
 
@@ -91,38 +108,69 @@ impl CoordinatorBus {
             seq,
             sender: COORDINATOR,
             incarnation: 0,
+            mac: [0; 32],
+        }
+    }
+
+    fn count_unauthenticated(&self) {
+        self.unauthenticated.set(self.unauthenticated.get() + 1);
+    }
+
+    /// `m` through the gate; what is unsealed or replayed is counted here (`Err(None)`),
+    /// any other refusal is the caller's to count.
+    fn through_gate<T: Sealed>(&self, m: &T) -> Result<(), Option<DropReason>> {
+        match self.gate.borrow_mut().admit(m) {
+            Ok(()) => Ok(()),
+            Err(DropReason::Unauthenticated) => {
+                self.count_unauthenticated();
+                Err(None)
+            }
+            Err(DropReason::Replayed) => {
+                self.replayed.set(self.replayed.get() + 1);
+                Err(None)
+            }
+            Err(reason) => Err(Some(reason)),
         }
     }
 
     /// Sends agent `agent` its tick; returns its size on the wire.
     pub fn send_tick(&self, agent: usize, tick: &Tick) -> Result<usize, BusError> {
-        let msg = TickMsg::encode(self.header(tick.step), tick, self.run.agents);
+        let msg = TickMsg::encode(self.header(tick.step), tick, self.run.agents).seal(&self.key);
         self.ticks[agent].send(msg)?;
         Ok(std::mem::size_of::<TickMsg>())
     }
 
     /// Tells agent `agent`, within step `step`, that `peers` are out of the run.
     pub fn send_gone(&self, agent: usize, step: u64, peers: &[usize]) -> Result<(), BusError> {
-        let msg = TickMsg::gone(self.header(step), peers, self.run.agents);
+        let msg = TickMsg::gone(self.header(step), peers, self.run.agents).seal(&self.key);
         self.ticks[agent].send(msg)
     }
 
     /// Sends agent `agent` the stop tick.
     pub fn send_stop(&self, agent: usize) -> Result<(), BusError> {
-        self.ticks[agent].send(TickMsg::stop(self.header(u64::MAX), self.run.agents))
+        self.ticks[agent]
+            .send(TickMsg::stop(self.header(u64::MAX), self.run.agents).seal(&self.key))
     }
 
-    /// Every command message waiting that is of this run, from an agent of it, of a
-    /// known kind and finite, decoded; the rest is dropped and counted in
-    /// `dropped_commands`.
+    /// Every command message waiting that is sealed under the run's key, of this run,
+    /// from an agent of it, of a known kind and finite, decoded; the rest is dropped and
+    /// counted in `unauthenticated` or `dropped_commands`.
     pub fn receive_commands(&self) -> Result<Vec<Received>, BusError> {
         let mut buf = Vec::new();
         self.commands.drain(&mut buf)?;
         let mut out = Vec::with_capacity(buf.len());
         for m in &buf {
+            match self.through_gate(m) {
+                Ok(()) => {}
+                Err(None) => continue,
+                Err(Some(_)) => {
+                    self.dropped_commands.set(self.dropped_commands.get() + 1);
+                    continue;
+                }
+            }
             let agent = m.header.sender as usize;
             let kind = CommandKind::try_from(m.kind);
-            let ours = m.header.run == self.run.id() && agent < self.run.agents;
+            let ours = agent < self.run.agents;
             match kind {
                 Ok(CommandKind::Ready) if ours => out.push(Received::Ready(JoinRequest {
                     agent,
@@ -165,14 +213,17 @@ impl CoordinatorBus {
         check_termination(&self.node)
     }
 
-    /// Every step report waiting, decoded (or why not).
+    /// Every step report waiting and sealed under the run's key, decoded (or why not);
+    /// the unsealed ones are dropped and counted in `unauthenticated`.
     pub fn receive_reports(
         &self,
-    ) -> Result<Vec<Result<coverage_link::traffic::StepTraffic, crate::codec::DecodeError>>, BusError>
-    {
+    ) -> Result<Vec<Result<coverage_link::traffic::StepTraffic, DecodeError>>, BusError> {
         let mut out = Vec::new();
         while let Some(s) = self.reports.receive().map_err(ipc("receive report"))? {
-            out.push(crate::codec::decode(s.payload()));
+            match crate::codec::decode(s.payload(), &self.key) {
+                Err(DecodeError::Unauthenticated) => self.count_unauthenticated(),
+                r => out.push(r),
+            }
         }
         Ok(out)
     }
@@ -181,8 +232,16 @@ impl CoordinatorBus {
     pub fn receive_control(&self) -> Result<Vec<LinkEvent>, BusError> {
         let mut out = Vec::new();
         while let Some(s) = self.control.receive().map_err(ipc("receive control"))? {
-            if s.header.run != self.run.id() {
-                continue;
+            match self.through_gate(&*s) {
+                Ok(()) => {}
+                Err(None) => continue,
+                Err(Some(reason)) => {
+                    out.push(LinkEvent::BadRequest {
+                        agent: u64::from(s.agent),
+                        detail: format!("a request refused as {}", reason.name()),
+                    });
+                    continue;
+                }
             }
             out.push(match ControlKind::try_from(s.kind) {
                 Ok(ControlKind::Kill) => LinkEvent::KillRequest {
@@ -206,10 +265,12 @@ pub struct ControlSender {
     _node: Node<ipc::Service>,
     publisher: Pub<ControlMsg>,
     run: u64,
+    key: RunKey,
 }
 
 impl ControlSender {
-    pub fn open(run: &RunBus) -> Result<Self, BusError> {
+    /// Opens the run's control service; requests are sealed under `key`.
+    pub fn open(run: &RunBus, key: &RunKey) -> Result<Self, BusError> {
         let node = run.node("tool")?;
         let publisher = pubsub::<ControlMsg>(&node, "ctl", None)?
             .publisher_builder()
@@ -219,6 +280,7 @@ impl ControlSender {
             _node: node,
             publisher,
             run: run.id(),
+            key: key.clone(),
         })
     }
 
@@ -229,25 +291,55 @@ impl ControlSender {
             header: Header {
                 run: self.run,
                 sender: crate::codec::COORDINATOR - 1,
+                // Tools come and go: the clock keeps their requests' numbers rising,
+                // so a request copied off the bus and sent again is refused.
+                seq: std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map_or(0, |d| d.as_nanos() as u64),
                 ..Header::default()
             },
             kind: ControlKind::Kill as u32,
             agent,
             restart_after: restart_after.unwrap_or(NO_RESTART),
             _pad: 0,
-        };
+        }
+        .seal(&self.key);
         self.publisher.send_copy(msg).map_err(ipc("send control"))?;
         Ok(())
     }
 }
 
-/// A raw sender into a live run's agent inboxes and report channel, for tools and for
-/// tests that feed a run bad input: whatever it sends, the agents and the coordinator
-/// must drop and count, never trust.
+/// A raw sender into a live run's services, and an eavesdropper on them, for tools and
+/// for tests that feed a run bad input: whatever it sends (forged, unsealed, or copied
+/// off the bus), the agents and the coordinator must drop and count, never trust.
 pub struct Injector {
     node: Node<ipc::Service>,
     report: SlicePub,
     peers: std::collections::BTreeMap<usize, Outbox<PeerMsg>>,
+    ticks: std::collections::BTreeMap<usize, Outbox<TickMsg>>,
+    cmd: Outbox<CommandMsg>,
+    ctl: Pub<ControlMsg>,
+}
+
+/// A subscriber on one of a live run's services: copies of what its members send.
+pub struct Eavesdropper<T: std::fmt::Debug + ZeroCopySend + 'static> {
+    subscriber: Sub<T>,
+}
+
+impl<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> Eavesdropper<T> {
+    /// The next message sent on the service, waiting up to `timeout`.
+    pub fn next(&self, timeout: Duration) -> Result<Option<T>, BusError> {
+        let end = std::time::Instant::now() + timeout;
+        loop {
+            if let Some(s) = self.subscriber.receive().map_err(ipc("receive"))? {
+                return Ok(Some(*s));
+            }
+            if std::time::Instant::now() >= end {
+                return Ok(None);
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
 }
 
 impl Injector {
@@ -258,10 +350,18 @@ impl Injector {
             .initial_max_slice_len(4096)
             .create()
             .map_err(ipc("report publisher"))?;
+        let cmd = outbox::<CommandMsg>(&node, "cmd", None)?;
+        let ctl = pubsub::<ControlMsg>(&node, "ctl", None)?
+            .publisher_builder()
+            .create()
+            .map_err(ipc("control publisher"))?;
         Ok(Injector {
             node,
             report,
             peers: Default::default(),
+            ticks: Default::default(),
+            cmd,
+            ctl,
         })
     }
 
@@ -271,8 +371,39 @@ impl Injector {
         self.peers[&to].send(msg)
     }
 
+    /// Sends `msg` on agent `to`'s tick service as is.
+    pub fn send_tick(&mut self, to: usize, msg: TickMsg) -> Result<(), BusError> {
+        open_once(&mut self.ticks, to, || {
+            outbox::<TickMsg>(&self.node, &format!("tick.{to}"), None)
+        })?;
+        self.ticks[&to].send(msg)
+    }
+
+    /// Sends `msg` to the coordinator's command service as is.
+    pub fn send_command(&self, msg: CommandMsg) -> Result<(), BusError> {
+        self.cmd.send(msg)
+    }
+
+    /// Sends `msg` to the coordinator's control service as is.
+    pub fn send_control(&self, msg: ControlMsg) -> Result<(), BusError> {
+        self.ctl.send_copy(msg).map_err(ipc("send control"))?;
+        Ok(())
+    }
+
     /// Sends `bytes` as a step report.
     pub fn send_report(&self, bytes: &[u8]) -> Result<(), BusError> {
         send_bytes(&self.report, bytes)
+    }
+
+    /// Listens on service `name` (`tick.3`, `peer.0`, `cmd`, ...) of payload `T`.
+    pub fn eavesdrop<T: std::fmt::Debug + ZeroCopySend + 'static>(
+        &self,
+        name: &str,
+    ) -> Result<Eavesdropper<T>, BusError> {
+        let subscriber = pubsub::<T>(&self.node, name, None)?
+            .subscriber_builder()
+            .create()
+            .map_err(ipc("subscriber"))?;
+        Ok(Eavesdropper { subscriber })
     }
 }

@@ -38,7 +38,7 @@ mod coordinator;
 
 use crate::codec::{CommandMsg, ControlMsg, PeerMsg, TickMsg};
 pub use agent::{AgentBus, AgentEndpoint, HEARTBEAT, PeerRoute};
-pub use coordinator::{ControlSender, CoordinatorBus, Injector, Received};
+pub use coordinator::{ControlSender, CoordinatorBus, Eavesdropper, Injector, Received};
 
 /// How long one wait sleeps before checking for termination and liveness.
 pub const WAIT_SLICE: Duration = Duration::from_millis(100);
