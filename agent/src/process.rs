@@ -7,6 +7,7 @@ use anyhow::{Context, Result};
 use coverage_core::agent::AgentCore;
 use coverage_core::controller::Controller;
 use coverage_ipc::bus::{AgentBus, AgentEndpoint, PeerRoute, RunBus, clean_up_run};
+use coverage_ipc::guard;
 use coverage_ipc::runfile::RunFile;
 use coverage_link::auth::RunKey;
 use coverage_link::driver::{AgentDriver, DriverConfig, DriverError, Progress, advance};
@@ -14,6 +15,11 @@ use coverage_link::link::LinkError;
 use coverage_sim::scenario::Scenario;
 use std::path::Path;
 use std::time::Duration;
+
+/// How long an agent may take to end by itself once its coordinator is gone, or after
+/// SIGINT/SIGTERM, before its watchdog ends it (a wait inside the transport on a
+/// damaged segment never ends by itself).
+const ORPHAN_GRACE: Duration = Duration::from_secs(3);
 
 /// How the loop ended.
 pub enum Exit {
@@ -82,6 +88,19 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
             return Err(e).context(why);
         }
     };
+    // After the node: iceoryx2's termination handler exists, and ours chains to it.
+    guard::install(&format!("agent {id}"));
+    let coordinator_pid = file.coordinator_pid;
+    let parent = endpoint.parent;
+    guard::Watchdog {
+        grace: ORPHAN_GRACE,
+        stuck: None,
+        orphaned: Some(Box::new(move || match parent {
+            Some(p) => std::os::unix::process::parent_id() != p,
+            None => !crate::coordinator_pid_alive(coordinator_pid),
+        })),
+    }
+    .start();
     if route == PeerRoute::Multicast {
         link.open_outboxes(0..file.agents)?;
     }
@@ -114,7 +133,9 @@ fn gone(link: AgentBus, run: &RunBus) -> Exit {
     drop(link);
     for _ in 0..10 {
         match clean_up_run(run) {
-            Ok(c) if c.alive > 0 => std::thread::sleep(Duration::from_millis(50)),
+            Ok(c) if c.alive > 0 && c.gave_up.is_none() => {
+                std::thread::sleep(Duration::from_millis(50))
+            }
             Ok(_) | Err(_) => break,
         }
     }

@@ -86,6 +86,18 @@ pub fn is_agent_process(pid: u32, id: usize) -> bool {
             .any(|w| w[0] == b"--id" && w[1] == id.as_bytes())
 }
 
+/// Whether `pid` is a coordinator process (not this one).
+pub fn is_coordinator_process(pid: u32) -> bool {
+    if pid <= 1 || pid == std::process::id() || !process_exists(pid) {
+        return false;
+    }
+    std::fs::read(format!("/proc/{pid}/cmdline")).is_ok_and(|c| {
+        c.split(|&b| b == 0)
+            .next()
+            .is_some_and(|exe| exe.ends_with(b"coordinator"))
+    })
+}
+
 /// SIGKILL to a hand-started agent, if `pid` is still that agent's process.
 fn kill_hand_started(pid: u32, id: usize) -> bool {
     if !is_agent_process(pid, id) {
@@ -140,6 +152,8 @@ impl Fleet {
             .spawn()
             .with_context(|| format!("cannot start {} for agent {id}", self.agent_bin.display()))?;
         let pid = child.id();
+        // Killed with the coordinator if it must end abruptly.
+        coverage_ipc::guard::register_child(pid);
         self.members.push(Member {
             id,
             incarnation,
@@ -175,6 +189,7 @@ impl Fleet {
                 let was_running = matches!(c.try_wait(), Ok(None));
                 let _ = c.kill();
                 let _ = c.wait();
+                coverage_ipc::guard::unregister_child(m.pid);
                 was_running
             }
             None => kill_hand_started(m.pid, id),
@@ -186,7 +201,10 @@ impl Fleet {
         let m = self.current_mut(id)?;
         match &mut m.child {
             Some(c) => match c.try_wait() {
-                Ok(Some(status)) => Some(status.to_string()),
+                Ok(Some(status)) => {
+                    coverage_ipc::guard::unregister_child(m.pid);
+                    Some(status.to_string())
+                }
                 Ok(None) => None,
                 Err(e) => Some(format!("unknown ({e})")),
             },
@@ -239,6 +257,9 @@ impl Fleet {
                     }
                 }
             }
+        }
+        for m in &self.members {
+            coverage_ipc::guard::unregister_child(m.pid);
         }
         self.members.clear();
         killed

@@ -286,30 +286,7 @@ fn run(cli: Cli) -> Result<()> {
             std::time::Duration::from_millis(interval_ms.max(50)),
             once,
         )?,
-        Command::Clean { run } => {
-            let dir = Path::new(&run);
-            let name = if dir.join(coverage_ipc::runfile::RunFile::NAME).exists() {
-                coverage_ipc::runfile::RunFile::load(dir)?.name
-            } else {
-                run.clone()
-            };
-            let bus = coverage_ipc::bus::RunBus {
-                name: name.clone(),
-                agents: 0,
-            };
-            let done =
-                coverage_ipc::bus::clean_up_run(&bus).with_context(|| format!("run `{name}`"))?;
-            if done.alive > 0 {
-                anyhow::bail!(
-                    "run `{name}` still has {} live process(es); stop it first (Ctrl-C or `kill`)",
-                    done.alive
-                );
-            }
-            match done.removed {
-                0 => println!("run `{name}`: nothing of it was left in shared memory"),
-                n => println!("run `{name}`: removed {n} object(s); nothing of it is left"),
-            }
-        }
+        Command::Clean { run } => println!("{}", tools::clean(&run)?),
         Command::Inspect => {
             let mut text = String::new();
             std::io::stdin()

@@ -338,6 +338,9 @@ pub struct Degraded {
     pub stalled_waits: u64,
     /// Commands bounded to what the robot can do (`clamped` events).
     pub clamped_commands: u64,
+    /// Pages of the coordinator's shared memory found damaged (their file truncated)
+    /// and read as zeros from then on.
+    pub damaged_memory_pages: u64,
 }
 
 impl Degraded {
@@ -353,6 +356,7 @@ impl Degraded {
             (self.false_presumptions, "false presumption of death"),
             (self.stalled_waits, "stalled wait"),
             (self.clamped_commands, "clamped command"),
+            (self.damaged_memory_pages, "page of damaged shared memory"),
             (self.late_messages, "late message"),
             (self.late_commands, "late command"),
         ];

@@ -42,6 +42,9 @@ pub struct ProcessLink {
     malformed_reports: usize,
     stale_reports: usize,
     changed: bool,
+    /// Agents killed because their channel is damaged, with what the transport said,
+    /// until the collection reports them out.
+    damaged: Vec<(AgentId, String)>,
 }
 
 impl ProcessLink {
@@ -55,6 +58,7 @@ impl ProcessLink {
             malformed_reports: 0,
             stale_reports: 0,
             changed: true,
+            damaged: Vec::new(),
         }
     }
 
@@ -189,6 +193,10 @@ impl CoordinatorLink for ProcessLink {
     }
 
     fn events(&mut self, alive: &[bool]) -> Result<Vec<LinkEvent>, LinkError> {
+        // Once a step: the main loop is alive, and a SIGINT is seen even when no agent
+        // is left to wait for.
+        coverage_ipc::guard::pet();
+        self.bus.check_termination()?;
         let mut events = self.bus.receive_control()?;
         for j in std::mem::take(&mut self.joins) {
             if is_agent_process(j.pid, j.agent) {
@@ -208,12 +216,31 @@ impl CoordinatorLink for ProcessLink {
         Ok(events)
     }
 
+    /// A damaged channel to one agent ends that agent, not the run: it is killed, and
+    /// the step's collection reports it out with the damage as the cause.
     fn send(&mut self, agent: AgentId, msg: &ToAgent) -> Result<usize, LinkError> {
-        match msg {
+        let sent = match msg {
             ToAgent::Tick(t) => self.bus.send_tick(agent, t),
             ToAgent::Stop => self.bus.send_stop(agent).map(|()| 0),
             ToAgent::Gone { step, peers } => self.bus.send_gone(agent, *step, peers).map(|()| 0),
             ToAgent::Central(_) => Err(LinkError::Unsupported("the centralised law's velocities")),
+        };
+        match sent {
+            Err(LinkError::Damaged { agent, what }) => {
+                let step = match msg {
+                    ToAgent::Tick(t) => Some(t.step),
+                    ToAgent::Gone { step, .. } => Some(*step),
+                    _ => None,
+                };
+                if let Some(step) = step {
+                    eprintln!("agent {agent}: its tick channel is damaged ({what}); killing it");
+                    self.fleet.kill(agent, step as usize);
+                    self.changed = true;
+                    self.damaged.push((agent, what));
+                }
+                Ok(0)
+            }
+            other => other,
         }
     }
 
@@ -283,7 +310,12 @@ impl CoordinatorLink for ProcessLink {
                     .iter()
                     .find(|(b, _)| *b == a)
                     .map_or(Duration::ZERO, |(_, t)| now.saturating_duration_since(*t));
-                if let Some(status) = self.fleet.exit_status(a) {
+                if let Some(k) = self.damaged.iter().position(|(d, _)| *d == a) {
+                    let (_, what) = self.damaged.swap_remove(k);
+                    let why = format!("its channel is damaged ({what}); killed");
+                    out.missing.push((a, Missing::Exited(why)));
+                    gone.push(a);
+                } else if let Some(status) = self.fleet.exit_status(a) {
                     out.missing.push((a, Missing::Exited(status)));
                     gone.push(a);
                 } else if silent >= health {

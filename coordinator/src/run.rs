@@ -18,6 +18,7 @@ use anyhow::{Context, Result, bail};
 use coverage_core::controller::Controller;
 use coverage_ipc::bus::{CoordinatorBus, RunBus, clean_up_run};
 use coverage_ipc::codec::MAX_BUS_AGENTS;
+use coverage_ipc::guard;
 use coverage_ipc::runfile::{RunFile, Transport};
 use coverage_link::auth::RunKey;
 use coverage_link::link::{CoordinatorLink, Lockstep};
@@ -46,6 +47,15 @@ pub const MIN_HEALTH_TIMEOUT: Duration = Duration::from_secs(5);
 
 /// The health timeout by default.
 pub const HEALTH_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// How long the coordinator may take to end after SIGINT/SIGTERM before its watchdog
+/// ends it (and its agents): an orderly stop takes well under a second per hundred
+/// agents.
+const SIGNAL_GRACE: Duration = Duration::from_secs(8);
+
+/// How long the coordinator's step loop may make no progress before its watchdog
+/// ends it: far beyond any wait of the protocol, which sleeps in slices of 100 ms.
+const STUCK: Duration = Duration::from_secs(60);
 
 /// A short name unique to this run on this machine (pid and clock), used for the
 /// shared-memory prefix; short because iceoryx2 object names are long already.
@@ -99,11 +109,31 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
         name: name.clone(),
         agents: n,
     };
-    let result = drive(
-        scenario, controller, &out, &bus_id, &key, key_salt, deadline,
-    );
+    // A transport that panics (iceoryx2 asserts on damaged shared memory) ends the
+    // run like any failure: the agents are stopped as the link is dropped, the run's
+    // objects removed below, and the error says what the files hold.
+    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        drive(scenario, controller, &out, &bus_id, &key, key_salt, deadline)
+    }))
+    .unwrap_or_else(|panic| {
+        let what = guard::panic_text(&*panic);
+        let rows = std::fs::read_to_string(out.join("costs.csv"))
+            .map_or(0, |t| t.lines().count().saturating_sub(1));
+        Err(anyhow::anyhow!(
+            "the run's transport failed ({what}); is its shared memory damaged? {} holds every completed step ({rows} rows in costs.csv); the agents were stopped",
+            out.display()
+        ))
+    });
     // Whatever happened, nothing of the run may stay in shared memory.
-    let _ = clean_up_run(&bus_id);
+    match clean_up_run(&bus_id) {
+        Ok(c) if c.gave_up.is_some() => eprintln!(
+            "run `{name}`: {}; its {} files were removed by name",
+            c.gave_up.unwrap_or_default(),
+            c.removed
+        ),
+        Ok(_) => {}
+        Err(e) => eprintln!("run `{name}`: shared memory not cleaned: {e}"),
+    }
     result.map(|s| (s, out))
 }
 
@@ -120,6 +150,14 @@ fn drive(
     let started = Instant::now();
     let n = bus_id.agents;
     let bus = CoordinatorBus::create(bus_id, key).context("cannot create the run's services")?;
+    // After the node: iceoryx2's termination handler exists, and ours chains to it.
+    guard::install("coordinator");
+    guard::Watchdog {
+        grace: SIGNAL_GRACE,
+        stuck: Some(STUCK),
+        orphaned: None,
+    }
+    .start();
     write_json_atomically(
         &out.join(RunFile::NAME),
         &RunFile {
@@ -219,6 +257,7 @@ fn drive(
         .traffic
         .as_ref()
         .map(|t| crate::output::TrafficSummary::of(&t.totals));
+    rec.degraded.damaged_memory_pages = guard::damaged_pages();
     let stats = stepper.link().stats();
     summary.stale_commands = stats.stale_commands;
     summary.malformed_reports = stats.malformed_reports;

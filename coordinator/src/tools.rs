@@ -25,6 +25,15 @@ pub fn resolve_run(run: &str) -> Result<PathBuf> {
     if direct.join(RunFile::NAME).exists() {
         return Ok(direct.to_path_buf());
     }
+    if direct.is_dir() {
+        bail!(
+            "{run}: a folder, but not a run (it has no {})",
+            RunFile::NAME
+        );
+    }
+    if run.contains('/') {
+        bail!("{run}: no such folder");
+    }
     let runs = Path::new("runs");
     if let Ok(entries) = std::fs::read_dir(runs) {
         for e in entries.flatten() {
@@ -42,6 +51,92 @@ pub fn resolve_run(run: &str) -> Result<PathBuf> {
         RunFile::NAME,
         runs.display()
     )
+}
+
+/// `coordinator clean RUN`: removes every object a run that is over left (shared
+/// memory, iceoryx2's service and node files). RUN is a run folder, a run under
+/// `runs/` by folder or bus name, or the bus name of a run whose folder is gone but
+/// whose objects are not. Refuses a live run, a folder that is not a run, and a name
+/// nothing is known by. Never hangs (see `clean_up_run`).
+pub fn clean(run: &str) -> Result<String> {
+    let (name, dir) = match resolve_run(run) {
+        Ok(dir) => (RunFile::load(&dir)?.name, Some(dir)),
+        Err(e) => {
+            let path = Path::new(run);
+            if path.is_dir() {
+                bail!(
+                    "{run}: a folder, but not a run (it has no {}); nothing cleaned",
+                    RunFile::NAME
+                );
+            }
+            if run.contains('/') || coverage_ipc::bus::objects_of(run) == 0 {
+                return Err(e.context("nothing cleaned"));
+            }
+            // The folder is gone, but the run's objects are not.
+            (run.to_string(), None)
+        }
+    };
+    if let Some(dir) = &dir {
+        live_processes(dir, &name)?;
+    }
+    let bus = RunBus {
+        name: name.clone(),
+        agents: 0,
+    };
+    let done = clean_up_run(&bus).with_context(|| format!("run `{name}`"))?;
+    if done.alive > 0 {
+        bail!(
+            "run `{name}` still has {} live process(es); stop it first (Ctrl-C or `kill`)",
+            done.alive
+        );
+    }
+    let left = coverage_ipc::bus::objects_of(&name);
+    let how = done
+        .gave_up
+        .map(|why| format!(" ({why}; its files were removed by name)"))
+        .unwrap_or_default();
+    if left > 0 {
+        bail!(
+            "run `{name}`: removed {} object(s){how}, but {left} could not be removed",
+            done.removed
+        );
+    }
+    Ok(match done.removed {
+        0 => format!("run `{name}`: nothing of it was left{how}"),
+        n => format!("run `{name}`: removed {n} object(s){how}; nothing of it is left"),
+    })
+}
+
+/// Fails if the coordinator or an agent of the run in `dir` still runs.
+fn live_processes(dir: &Path, name: &str) -> Result<()> {
+    let file = RunFile::load(dir)?;
+    if crate::fleet::is_coordinator_process(file.coordinator_pid) {
+        bail!(
+            "run `{name}` is live (its coordinator, pid {}, runs); stop it first (Ctrl-C)",
+            file.coordinator_pid
+        );
+    }
+    #[derive(Deserialize)]
+    struct Member {
+        id: usize,
+        pid: u32,
+    }
+    let agents: Vec<Member> = std::fs::read_to_string(dir.join("agents.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or_default();
+    let live: Vec<String> = agents
+        .iter()
+        .filter(|m| crate::fleet::is_agent_process(m.pid, m.id))
+        .map(|m| format!("agent {} (pid {})", m.id, m.pid))
+        .collect();
+    if !live.is_empty() {
+        bail!(
+            "run `{name}` still has live agents: {}; stop them first",
+            live.join(", ")
+        );
+    }
+    Ok(())
 }
 
 /// `coordinator kill RUN --agent I [--restart-after S]`.

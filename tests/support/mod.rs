@@ -161,16 +161,24 @@ pub fn wait_gone(pids: &[u32], deadline: Duration) -> Duration {
     start.elapsed()
 }
 
-/// Files iceoryx2 left for the run named `name` in shared memory or its folder.
+/// Files iceoryx2 left for the run named `name` in shared memory, its service folder
+/// or a node folder.
 pub fn leftovers(name: &str) -> Vec<String> {
     let prefix = format!("cov_{name}_");
+    let mut dirs: Vec<PathBuf> = ["/dev/shm", "/tmp/iceoryx2/services"]
+        .iter()
+        .map(PathBuf::from)
+        .collect();
+    if let Ok(nodes) = std::fs::read_dir("/tmp/iceoryx2/nodes") {
+        dirs.extend(nodes.flatten().map(|n| n.path()));
+    }
     let mut found = Vec::new();
-    for dir in ["/dev/shm", "/tmp/iceoryx2/services", "/tmp/iceoryx2/nodes"] {
-        if let Ok(entries) = std::fs::read_dir(dir) {
+    for dir in dirs {
+        if let Ok(entries) = std::fs::read_dir(&dir) {
             for e in entries.flatten() {
                 let n = e.file_name().to_string_lossy().into_owned();
                 if n.starts_with(&prefix) {
-                    found.push(format!("{dir}/{n}"));
+                    found.push(format!("{}/{n}", dir.display()));
                 }
             }
         }

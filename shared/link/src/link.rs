@@ -33,6 +33,10 @@ pub enum LinkError {
         #[source]
         source: Box<dyn std::error::Error + Send + Sync>,
     },
+    /// The channel to one agent is damaged (its shared memory, say): that agent can no
+    /// longer be reached, the others can.
+    #[error("the channel to agent {agent} is damaged: {what}")]
+    Damaged { agent: AgentId, what: String },
     /// The transport cannot carry this message.
     #[error("this transport does not carry {0}")]
     Unsupported(&'static str),

@@ -49,12 +49,28 @@ pub enum ScenarioError {
     },
 }
 
+/// Characters of a field error's message, at most: a value it quotes (a long string,
+/// a huge array) is cut in the middle, so the error stays one short line.
+const MESSAGE_LIMIT: usize = 200;
+
+/// `message` on one line and within [`MESSAGE_LIMIT`], its start and end kept.
+fn brief(message: String) -> String {
+    let message = message.replace(char::is_control, " ");
+    let n = message.chars().count();
+    if n <= MESSAGE_LIMIT {
+        return message;
+    }
+    let head: String = message.chars().take(MESSAGE_LIMIT / 2).collect();
+    let tail: String = message.chars().skip(n - MESSAGE_LIMIT / 3).collect();
+    format!("{head} ... {tail}")
+}
+
 impl ScenarioError {
     fn field(file: &Path, field: impl Into<String>, message: impl Into<String>) -> Self {
         ScenarioError::Field {
             file: file.to_path_buf(),
             field: field.into(),
-            message: message.into(),
+            message: brief(message.into()),
         }
     }
 
@@ -294,6 +310,23 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn a_long_value_is_not_echoed_whole() {
+        let long = "y".repeat(5000);
+        for text in [
+            IDEAL.replace("dt = 0.033", &format!("dt = {long:?}")),
+            IDEAL.replace("\"lloyd\"", &format!("{long:?}")),
+            IDEAL.replace("\"lemniscate\"", &format!("{long:?}")),
+        ] {
+            let e = parse(&text).unwrap_err().to_string();
+            assert!(e.len() < 300 && !e.contains('\n'), "{e}");
+            assert!(e.contains("yyy ... "), "{e}");
+        }
+        // Its end is kept: what was expected.
+        let e = parse(&IDEAL.replace("dt = 0.033", &format!("dt = {long:?}"))).unwrap_err();
+        assert!(e.to_string().ends_with("expected f64"), "{e}");
+    }
+
+    #[test]
     fn unknown_fields_are_refused() {
         let e = parse(&format!("{IDEAL}\n[told]\nvelocty_scale = 0.5\n")).unwrap_err();
         assert!(e.to_string().contains("velocty_scale"), "{e}");
@@ -464,6 +497,32 @@ pub(crate) mod tests {
             ("estimation", "source = \"consensus\"", "estimation.source"),
             ("communication", "radius = 0.0", "communication.radius"),
             ("faults", "settle_window = 3", "faults.settle_window"),
+            // Finite values that overflow a step, the cost or the filter.
+            (
+                "dynamics",
+                "v_max = 1.7976931348623157e308",
+                "dynamics.v_max",
+            ),
+            (
+                "dynamics",
+                "model = \"unicycle\"\nprojection_distance = 1e19",
+                "dynamics.projection_distance",
+            ),
+            (
+                "dynamics",
+                "model = \"unicycle\"\nactuator_noise = 1.7976931348623157e308",
+                "dynamics.actuator_noise",
+            ),
+            ("density", "b = 1.7976931348623157e308", "density.b"),
+            ("density", "a = 1e300", "density.a"),
+            ("sensing", "sigma0 = 1e300", "sensing.sigma0"),
+            ("sensing", "sigma0 = 1e-300", "sensing.sigma0"),
+            ("sensing", "kappa = 1e300", "sensing.kappa"),
+            (
+                "told",
+                "velocity_scale = 1.7976931348623157e308",
+                "told.velocity_scale",
+            ),
         ];
         for (name, body, field) in cases {
             assert_eq!(table(name, body), field, "[{name}] {body}");
@@ -490,10 +549,44 @@ pub(crate) mod tests {
             sensed("prior_velocity_sigma = 0.0"),
             "estimation.prior_velocity_sigma"
         );
+        // Values a 4x4 covariance cannot carry, or that make the estimates diverge.
+        for (body, field) in [
+            ("prior_velocity_sigma = 4294967296", "prior_velocity_sigma"),
+            ("prior_position_sigma = 1e-300", "prior_position_sigma"),
+            ("prior_position_sigma = 1e300", "prior_position_sigma"),
+            ("prior_position = [1e300, 0.0]", "prior_position"),
+            ("accel_noise = 1e6", "accel_noise"),
+            ("consensus_gain = 1e3", "consensus_gain"),
+        ] {
+            assert_eq!(sensed(body), format!("estimation.{field}"), "{body}");
+        }
         assert_eq!(
             field_of(&IDEAL.replace("[target]", "[target]\ncentre = [inf, 0.0]")),
             "target.centre"
         );
+        // A target so far away or so fast that its density is not a number.
+        for (from, to, field) in [
+            (
+                "[target]",
+                "[target]\ncentre = [0.0, -1e300]",
+                "target.centre",
+            ),
+            ("amplitude = 1.2", "amplitude = 1e300", "target.amplitude"),
+            (
+                "peak_speed = 0.1",
+                "peak_speed = 1.7976931348623157e308",
+                "target.peak_speed",
+            ),
+            ("dt = 0.033", "dt = 1e-308", "dt"),
+        ] {
+            assert_eq!(field_of(&IDEAL.replace(from, to)), field, "{to}");
+        }
+        let fixed = IDEAL
+            .replace("path = \"lemniscate\"", "position = [1e300, 0.0]")
+            .replace("amplitude = 1.2", "")
+            .replace("peak_speed = 0.1", "");
+        assert_eq!(field_of(&fixed), "target.position");
+        assert_eq!(sensed("base_sigma = 1e300"), "estimation.base_sigma");
         assert_eq!(
             field_of(&IDEAL.replace("\"lloyd\"", "\"lloyd\"\nk = 0.0")),
             "controller.k"

@@ -135,21 +135,38 @@ impl CoordinatorBus {
 
     /// Sends agent `agent` its tick; returns its size on the wire.
     pub fn send_tick(&self, agent: usize, tick: &Tick) -> Result<usize, BusError> {
-        let msg = TickMsg::encode(self.header(tick.step), tick, self.run.agents).seal(&self.key);
-        self.ticks[agent].send(msg)?;
+        let msg = TickMsg::encode(self.header(tick.step), tick, self.run.agents);
+        self.send_to(agent, msg)?;
         Ok(std::mem::size_of::<TickMsg>())
     }
 
     /// Tells agent `agent`, within step `step`, that `peers` are out of the run.
     pub fn send_gone(&self, agent: usize, step: u64, peers: &[usize]) -> Result<(), BusError> {
-        let msg = TickMsg::gone(self.header(step), peers, self.run.agents).seal(&self.key);
-        self.ticks[agent].send(msg)
+        self.send_to(
+            agent,
+            TickMsg::gone(self.header(step), peers, self.run.agents),
+        )
     }
 
     /// Sends agent `agent` the stop tick.
     pub fn send_stop(&self, agent: usize) -> Result<(), BusError> {
-        self.ticks[agent]
-            .send(TickMsg::stop(self.header(u64::MAX), self.run.agents).seal(&self.key))
+        self.send_to(agent, TickMsg::stop(self.header(u64::MAX), self.run.agents))
+    }
+
+    /// Seals `msg` and sends it on agent `agent`'s tick channel. iceoryx2 asserts (it
+    /// panics) on a damaged connection segment: that is this agent's channel only, and
+    /// is [`BusError::Damaged`], so the world can declare the agent dead and go on.
+    fn send_to(&self, agent: usize, msg: TickMsg) -> Result<(), BusError> {
+        let msg = msg.seal(&self.key);
+        let outbox = &self.ticks[agent];
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| outbox.send(msg))).unwrap_or_else(
+            |panic| {
+                Err(BusError::Damaged {
+                    agent,
+                    what: crate::guard::panic_text(&*panic),
+                })
+            },
+        )
     }
 
     /// Every command message waiting that is sealed under the run's key, of this run,
@@ -204,12 +221,14 @@ impl CoordinatorBus {
 
     /// Sleeps until a command arrives or `slice` passes; fails on SIGINT/SIGTERM.
     pub fn wait_commands(&self, slice: Duration) -> Result<(), BusError> {
+        crate::guard::pet();
         check_termination(&self.node)?;
         self.commands.sleep(slice.min(WAIT_SLICE))
     }
 
     /// Fails on SIGINT/SIGTERM.
     pub fn check_termination(&self) -> Result<(), BusError> {
+        crate::guard::pet();
         check_termination(&self.node)
     }
 

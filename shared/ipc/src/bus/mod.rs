@@ -95,13 +95,18 @@ impl RunBus {
         2 * self.agents + 4
     }
 
+    /// A node of the run. iceoryx2 installs its SIGINT/SIGTERM handler lazily, at the
+    /// first termination check: it is made here, so that a handler installed later
+    /// ([`crate::guard`]) chains to it rather than being replaced by it.
     fn node(&self, name: &str) -> Result<Node<ipc::Service>, BusError> {
-        NodeBuilder::new()
+        let node = NodeBuilder::new()
             .name(&NodeName::new(name).map_err(ipc("node name"))?)
             .config(&self.config()?)
             .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
             .create::<ipc::Service>()
-            .map_err(ipc("node"))
+            .map_err(ipc("node"))?;
+        check_termination(&node)?;
+        Ok(node)
     }
 }
 
@@ -304,27 +309,63 @@ fn max_report_len(agents: usize) -> usize {
 }
 
 /// What [`clean_up_run`] found and did.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Cleanup {
     /// Nodes of the run still alive (nothing global is removed while any is).
     pub alive: usize,
     /// Objects removed: dead nodes' resources, and files left under the run's prefix.
     pub removed: usize,
+    /// Why iceoryx2's own clean-up was given up, when it was (it did not finish within
+    /// [`CLEANUP_LIMIT`], or failed, on damaged management data): the run's files were
+    /// then removed by name alone.
+    pub gave_up: Option<String>,
 }
 
+/// How long iceoryx2's clean-up of a run may take before it is given up for removing
+/// the run's files by name: its waits on a damaged segment never end.
+pub const CLEANUP_LIMIT: Duration = Duration::from_secs(3);
+
 /// Where iceoryx2 keeps a run's objects with the defaults every process of a run uses
-/// (see [`RunBus::config`]).
-const OBJECT_DIRS: [&str; 3] = ["/dev/shm", "/tmp/iceoryx2/services", "/tmp/iceoryx2/nodes"];
+/// (see [`RunBus::config`]); node folders (named by node id) hold files under the
+/// run's prefix.
+const OBJECT_DIRS: [&str; 2] = ["/dev/shm", "/tmp/iceoryx2/services"];
+const NODE_DIR: &str = "/tmp/iceoryx2/nodes";
 
 /// Removes what iceoryx2 leaves of a run once no process of it is alive: stale
 /// resources of dead nodes, the per-prefix node counter, and then every file still
 /// named under the run's prefix (an agent killed mid-operation can leave event
 /// segments iceoryx2's own clean-up does not know): one listing of each folder.
+/// iceoryx2's part is bounded by [`CLEANUP_LIMIT`]; if it does not finish, or fails,
+/// the files are removed by name (see [`Cleanup::gave_up`]). Never hangs.
 pub fn clean_up_run(run: &RunBus) -> Result<Cleanup, BusError> {
     let cfg = run.config()?;
+    let bounded = crate::guard::within(CLEANUP_LIMIT, move || remove_dead_nodes(&cfg));
+    let (alive, mut removed, gave_up) = match bounded {
+        Some(Ok((alive, removed))) => (alive, removed, None),
+        Some(Err(e)) => (0, 0, Some(format!("{e}"))),
+        None => (
+            0,
+            0,
+            Some(format!(
+                "iceoryx2's clean-up did not finish within {CLEANUP_LIMIT:?}"
+            )),
+        ),
+    };
+    if alive == 0 {
+        removed += sweep(&run.prefix());
+    }
+    Ok(Cleanup {
+        alive,
+        removed,
+        gave_up,
+    })
+}
+
+/// iceoryx2's part of [`clean_up_run`]: (nodes alive, objects removed).
+fn remove_dead_nodes(cfg: &Config) -> Result<(usize, usize), BusError> {
     let mut alive = 0;
     let mut removed = 0;
-    Node::<ipc::Service>::list(&cfg, |s| {
+    Node::<ipc::Service>::list(cfg, |s| {
         match s {
             NodeState::Dead(view) => {
                 if view.try_remove_stale_resources().is_ok() {
@@ -338,32 +379,73 @@ pub fn clean_up_run(run: &RunBus) -> Result<Cleanup, BusError> {
     .map_err(ipc("list nodes"))?;
     if alive == 0 {
         // Safety: no node of this run's prefix is alive, and the prefix is unique to it.
-        unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(&cfg) }
+        unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(cfg) }
             .map_err(ipc("remove node counter"))?;
-        removed += sweep(&run.prefix());
     }
-    Ok(Cleanup { alive, removed })
+    Ok((alive, removed))
 }
 
-/// Removes every entry named `prefix...` in the run's object folders; how many.
+/// Removes every entry named `prefix...` in the run's object folders, and in each node
+/// folder (then the folder, if that emptied it); how many.
 fn sweep(prefix: &str) -> usize {
-    let mut removed = 0;
-    for dir in OBJECT_DIRS {
-        let Ok(entries) = std::fs::read_dir(dir) else {
-            continue;
-        };
-        for e in entries.flatten() {
-            if !e.file_name().to_string_lossy().starts_with(prefix) {
-                continue;
+    let mut removed: usize = OBJECT_DIRS
+        .iter()
+        .map(|dir| remove_named(std::path::Path::new(dir), prefix))
+        .sum();
+    if let Ok(nodes) = std::fs::read_dir(NODE_DIR) {
+        for node in nodes.flatten() {
+            let dir = node.path();
+            let n = remove_named(&dir, prefix);
+            if n > 0 {
+                removed += n;
+                // Only if empty: another run's node is never touched.
+                let _ = std::fs::remove_dir(&dir);
             }
-            let path = e.path();
-            let gone = if path.is_dir() {
-                std::fs::remove_dir_all(&path)
-            } else {
-                std::fs::remove_file(&path)
-            };
-            removed += usize::from(gone.is_ok());
         }
+    }
+    removed
+}
+
+/// How many objects of run `name` exist (its files in the object and node folders).
+pub fn objects_of(name: &str) -> usize {
+    let prefix = RunBus {
+        name: name.to_string(),
+        agents: 0,
+    }
+    .prefix();
+    let count = |dir: &std::path::Path| {
+        std::fs::read_dir(dir).map_or(0, |es| {
+            es.flatten()
+                .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+                .count()
+        })
+    };
+    let nodes: usize =
+        std::fs::read_dir(NODE_DIR).map_or(0, |ns| ns.flatten().map(|n| count(&n.path())).sum());
+    OBJECT_DIRS
+        .iter()
+        .map(|d| count(std::path::Path::new(d)))
+        .sum::<usize>()
+        + nodes
+}
+
+/// Removes the entries of `dir` named `prefix...`; how many.
+fn remove_named(dir: &std::path::Path, prefix: &str) -> usize {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return 0;
+    };
+    let mut removed = 0;
+    for e in entries.flatten() {
+        if !e.file_name().to_string_lossy().starts_with(prefix) {
+            continue;
+        }
+        let path = e.path();
+        let gone = if path.is_dir() {
+            std::fs::remove_dir_all(&path)
+        } else {
+            std::fs::remove_file(&path)
+        };
+        removed += usize::from(gone.is_ok());
     }
     removed
 }

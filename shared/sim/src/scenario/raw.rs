@@ -42,9 +42,8 @@ pub struct ScenarioFile {
 impl ScenarioFile {
     /// Parses scenario text; `file` names it in errors.
     pub fn parse(text: &str, file: &Path) -> Result<ScenarioFile, ScenarioError> {
-        let de = toml::Deserializer::parse(text).map_err(|e| {
-            ScenarioError::field(file, "(syntax)", e.to_string().trim().replace('\n', " "))
-        })?;
+        let de = toml::Deserializer::parse(text)
+            .map_err(|e| ScenarioError::field(file, "(syntax)", syntax_error(text, &e)))?;
         serde_path_to_error::deserialize(de).map_err(|e| {
             let path = e.path().to_string();
             let (field, message) = located(&path, e.into_inner().message());
@@ -64,6 +63,24 @@ impl ScenarioFile {
             source,
         })
     }
+}
+
+/// A syntax error as one line: where it is, what is wrong, and the start of its line
+/// (which names the key), never the whole line, which may be kilobytes long.
+fn syntax_error(text: &str, e: &toml::de::Error) -> String {
+    let message = e.message().trim();
+    let Some(before) = e.span().and_then(|s| text.get(..s.start)) else {
+        return message.to_string();
+    };
+    let start = before.rfind('\n').map_or(0, |i| i + 1);
+    let line = before.matches('\n').count() + 1;
+    let column = before[start..].chars().count() + 1;
+    let source = text[start..].lines().next().unwrap_or("").trim();
+    let mut shown: String = source.chars().take(40).collect();
+    if shown.len() < source.len() {
+        shown.push_str("...");
+    }
+    format!("line {line}, column {column}: {message} (at `{shown}`)")
 }
 
 /// `[[faults.kill]]` entries (`agent`, `step`, optional `restart` step) and an
@@ -366,4 +383,29 @@ fn step_pairs<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<Vec<[usiz
                 .collect()
         })
         .transpose()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_syntax_error_is_one_short_line_that_shows_the_key() {
+        // Nested past the parser's depth limit, on one line of 6 kB.
+        let deep = format!(
+            "steps = 3\nstarts = {}0{}\n",
+            "[".repeat(3000),
+            "]".repeat(3000)
+        );
+        let e = ScenarioFile::parse(&deep, Path::new("deep.toml")).unwrap_err();
+        let e = e.to_string();
+        assert!(e.len() < 300 && !e.contains('\n'), "{e}");
+        assert!(
+            e.starts_with("deep.toml: field `(syntax)`: line 2, column ")
+                && e.ends_with(&format!("(at `starts = {}...`)", "[".repeat(31))),
+            "{e}"
+        );
+        let e = ScenarioFile::parse("[agents", Path::new("t.toml")).unwrap_err();
+        assert!(e.to_string().contains("line 1, column "), "{e}");
+    }
 }

@@ -70,6 +70,15 @@ impl Check<'_> {
         }
     }
 
+    /// `v` (already checked otherwise) at most `hi`.
+    fn at_most(&self, field: &str, v: f64, hi: f64) -> Result<f64, ScenarioError> {
+        if v <= hi {
+            Ok(v)
+        } else {
+            Err(self.error(field, format!("must be at most {hi:e}, got {}", shown(v))))
+        }
+    }
+
     fn non_negative(&self, field: &str, v: f64) -> Result<f64, ScenarioError> {
         let v = self.finite(field, v)?;
         if v < 0.0 {
@@ -78,11 +87,15 @@ impl Check<'_> {
         Ok(v)
     }
 
+    /// A point of the target's path: finite, within [`LARGE`] of the origin on each axis.
     fn point(&self, field: &str, [x, y]: [f64; 2]) -> Result<Vec2, ScenarioError> {
-        if x.is_finite() && y.is_finite() {
+        if [x, y].iter().all(|v| v.is_finite() && v.abs() <= LARGE) {
             Ok(Vec2::new(x, y))
         } else {
-            Err(self.error(field, "must be finite"))
+            Err(self.error(
+                field,
+                format!("must be finite and within [-{LARGE:e}, {LARGE:e}] m, got ({x}, {y})"),
+            ))
         }
     }
 }
@@ -99,6 +112,12 @@ impl ScenarioFile {
         let dt = check.positive("dt", self.dt.unwrap_or(0.033))?;
         if dt > 1.0 {
             return Err(check.error("dt", format!("must be at most 1 s, got {dt}")));
+        }
+        if dt < DT_MIN {
+            return Err(check.error(
+                "dt",
+                format!("must be at least {DT_MIN:e} s, got {}", shown(dt)),
+            ));
         }
         let seed = self.seed.unwrap_or(0);
         let arena = match &self.arena {
@@ -222,6 +241,20 @@ const ARENA_LIMIT: f64 = 1e4;
 /// The density's spread (m): beyond these its moments over a cell underflow or
 /// overflow.
 const SIGMA_RANGE: (f64, f64) = (1e-3, 1e3);
+/// The shortest step (s): shorter, a schedule's rate over the run overflows.
+const DT_MIN: f64 = 1e-6;
+/// The density's height and floor: beyond this the cost over a large arena overflows.
+const DENSITY_LIMIT: f64 = 1e100;
+/// Speeds (m/s), relative noises and scales, and the target's and the filter's
+/// positions (m): far beyond any robot or target, this keeps a step's arithmetic finite.
+const LARGE: f64 = 1e6;
+/// The filter's standard deviations, prior and sensed (m, m/s): beyond these its
+/// covariances underflow to singular, or lose every digit when inverted.
+const FILTER_SIGMA_RANGE: (f64, f64) = (1e-6, 1e6);
+/// The filter's process noise (m^2/s^3) and consensus gain: beyond these its
+/// estimates diverge within a run (the run stops on a non-finite covariance).
+const ACCEL_NOISE_LIMIT: f64 = 100.0;
+const CONSENSUS_GAIN_LIMIT: f64 = 10.0;
 
 impl ArenaSection {
     fn validate(&self, check: &Check) -> Result<Arena, ScenarioError> {
@@ -269,9 +302,10 @@ impl DynamicsSection {
                 ));
             }
         };
+        let v_max = check.positive("dynamics.v_max", v_max.unwrap_or(0.2))?;
         Ok(Motion {
             dynamics,
-            v_max: check.positive("dynamics.v_max", v_max.unwrap_or(0.2))?,
+            v_max: check.at_most("dynamics.v_max", v_max, LARGE)?,
             headings,
         })
     }
@@ -279,16 +313,18 @@ impl DynamicsSection {
 
 impl UnicycleModel {
     fn dynamics(&self, check: &Check) -> Result<Dynamics, ScenarioError> {
+        let projection = check.positive(
+            "dynamics.projection_distance",
+            self.projection_distance
+                .unwrap_or(coverage_core::unicycle::PROJECTION_DISTANCE),
+        )?;
+        let actuator_noise = check.non_negative(
+            "dynamics.actuator_noise",
+            self.actuator_noise.unwrap_or(0.0),
+        )?;
         Ok(Dynamics::Unicycle {
-            projection: check.positive(
-                "dynamics.projection_distance",
-                self.projection_distance
-                    .unwrap_or(coverage_core::unicycle::PROJECTION_DISTANCE),
-            )?,
-            actuator_noise: check.non_negative(
-                "dynamics.actuator_noise",
-                self.actuator_noise.unwrap_or(0.0),
-            )?,
+            projection: check.at_most("dynamics.projection_distance", projection, ARENA_LIMIT)?,
+            actuator_noise: check.at_most("dynamics.actuator_noise", actuator_noise, LARGE)?,
             localisation_noise: check.non_negative(
                 "dynamics.localisation_noise",
                 self.localisation_noise.unwrap_or(0.0),
@@ -330,9 +366,11 @@ struct Density {
 
 impl DensitySection {
     fn validate(&self, check: &Check, steps: usize, dt: f64) -> Result<Density, ScenarioError> {
+        let height = check.non_negative("density.a", self.a.unwrap_or(1.0))?;
+        let floor = check.positive("density.b", self.b.unwrap_or(1e-5))?;
         Ok(Density {
-            height: check.non_negative("density.a", self.a.unwrap_or(1.0))?,
-            floor: check.positive("density.b", self.b.unwrap_or(1e-5))?,
+            height: check.at_most("density.a", height, DENSITY_LIMIT)?,
+            floor: check.at_most("density.b", floor, DENSITY_LIMIT)?,
             spread: match &self.spread {
                 None => SpreadSchedule::Constant {
                     sigma: default_sigma(),
@@ -408,12 +446,17 @@ impl TargetSection {
             TargetSection::Static(s) => Ok(TargetPath::Static {
                 position: check.point("target.position", s.position.unwrap_or([1.2, 0.0]))?,
             }),
-            TargetSection::Lemniscate(l) => Ok(TargetPath::Lemniscate {
-                centre: check.point("target.centre", l.centre.unwrap_or([0.0, 0.0]))?,
-                amplitude: check.positive("target.amplitude", l.amplitude.unwrap_or(1.2))?,
-                peak_speed: check.non_negative("target.peak_speed", l.peak_speed.unwrap_or(0.0))?,
-                phase: check.finite("target.phase", l.phase.unwrap_or(0.0))?,
-            }),
+            TargetSection::Lemniscate(l) => {
+                let amplitude = check.positive("target.amplitude", l.amplitude.unwrap_or(1.2))?;
+                let peak_speed =
+                    check.non_negative("target.peak_speed", l.peak_speed.unwrap_or(0.0))?;
+                Ok(TargetPath::Lemniscate {
+                    centre: check.point("target.centre", l.centre.unwrap_or([0.0, 0.0]))?,
+                    amplitude: check.at_most("target.amplitude", amplitude, LARGE)?,
+                    peak_speed: check.at_most("target.peak_speed", peak_speed, LARGE)?,
+                    phase: check.finite("target.phase", l.phase.unwrap_or(0.0))?,
+                })
+            }
         }
     }
 }
@@ -422,8 +465,13 @@ impl ToldSection {
     fn validate(&self, check: &Check) -> Result<Told, ScenarioError> {
         let rotation = self.velocity_rotation_deg.unwrap_or(0.0);
         Ok(Told {
-            velocity_scale: check
-                .finite("told.velocity_scale", self.velocity_scale.unwrap_or(1.0))?,
+            velocity_scale: check.within(
+                "told.velocity_scale",
+                self.velocity_scale.unwrap_or(1.0),
+                -LARGE,
+                LARGE,
+                "",
+            )?,
             velocity_rotation: check
                 .finite("told.velocity_rotation_deg", rotation)?
                 .to_radians(),
@@ -455,9 +503,10 @@ impl SensingSection {
         if sigma0 <= 0.0 || kappa < 0.0 {
             return Err(check.error("sensing", "need sigma0 > 0 and kappa >= 0"));
         }
+        let (lo, hi) = FILTER_SIGMA_RANGE;
         Ok(SensorModel {
-            sigma0,
-            kappa,
+            sigma0: check.within("sensing.sigma0", sigma0, lo, hi, " m")?,
+            kappa: check.at_most("sensing.kappa", kappa, LARGE)?,
             range: self
                 .range
                 .map(|r| check.positive("sensing.range", r))
@@ -496,32 +545,43 @@ impl ConsensusSource {
         dt: f64,
     ) -> Result<Estimation, ScenarioError> {
         let [x, y] = self.prior_position.unwrap_or([0.0, 0.0]);
-        let ps = check.positive(
+        let (lo, hi) = FILTER_SIGMA_RANGE;
+        let ps = check.within(
             "estimation.prior_position_sigma",
             self.prior_position_sigma.unwrap_or(1.0),
+            lo,
+            hi,
+            " m",
         )?;
-        let vs = check.positive(
+        let vs = check.within(
             "estimation.prior_velocity_sigma",
             self.prior_velocity_sigma.unwrap_or(0.2),
+            lo,
+            hi,
+            " m/s",
         )?;
         let gain = check.finite(
             "estimation.consensus_gain",
             self.consensus_gain.unwrap_or(0.5),
         )?;
+        let gain = check.at_most("estimation.consensus_gain", gain, CONSENSUS_GAIN_LIMIT)?;
+        let accel_noise =
+            check.positive("estimation.accel_noise", self.accel_noise.unwrap_or(0.01))?;
+        let accel_noise =
+            check.at_most("estimation.accel_noise", accel_noise, ACCEL_NOISE_LIMIT)?;
         Ok(Estimation::Consensus(ConsensusConfig {
             gain: gain.max(0.0),
-            model: CvModel {
-                dt,
-                accel_noise: check
-                    .positive("estimation.accel_noise", self.accel_noise.unwrap_or(0.01))?,
-            },
-            base_sigma: check.positive(
+            model: CvModel { dt, accel_noise },
+            base_sigma: check.within(
                 "estimation.base_sigma",
                 self.base_sigma.unwrap_or(base_sigma),
+                SIGMA_RANGE.0,
+                SIGMA_RANGE.1,
+                " m",
             )?,
             prior_mean: Vec4::new(
-                check.finite("estimation.prior_position", x)?,
-                check.finite("estimation.prior_position", y)?,
+                check.within("estimation.prior_position", x, -LARGE, LARGE, " m")?,
+                check.within("estimation.prior_position", y, -LARGE, LARGE, " m")?,
                 0.0,
                 0.0,
             ),
