@@ -65,6 +65,11 @@ fn run_reproduces_simulate_bit_for_bit_for_every_controller() {
         );
         assert_eq!(a["H_tot"], b["H_tot"], "{controller}");
         assert_eq!(a["H_final"], b["H_final"], "{controller}");
+        // A distributed run names its three phases; the reference has only steps.
+        for phase in ["startup_seconds", "step_seconds", "shutdown_seconds"] {
+            assert!(b[phase].as_f64().is_some_and(|s| s > 0.0), "{phase}: {b}");
+        }
+        assert!(a.get("startup_seconds").is_none() && a.get("shutdown_seconds").is_none());
         // The per-agent quantities the agents reported match the engine's too.
         assert_eq!(
             read_csv(&sim.join("agents.csv")),

@@ -118,7 +118,14 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
         AgentCore::new(id, config),
     );
     match advance(&mut driver, &mut link) {
-        Ok(Progress::Stopped | Progress::Idle) => Ok(Exit::Stopped),
+        Ok(Progress::Stopped | Progress::Idle) => {
+            // The run is over and its coordinator removes every object of it by name
+            // once all agents are gone: leaving without iceoryx2's own tear-down of
+            // this node (a scan of every service it used, contended by every other
+            // agent doing the same) is what lets a large swarm stop in time.
+            std::mem::forget(link);
+            Ok(Exit::Stopped)
+        }
         Err(DriverError::Link(LinkError::Terminated)) => Ok(Exit::Terminated),
         Err(DriverError::Link(LinkError::CoordinatorGone(_))) => Ok(gone(link, &run)),
         // The agent's own errors name it already; a transport's does not.

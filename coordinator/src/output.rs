@@ -280,6 +280,14 @@ pub struct Summary {
     pub wall_seconds: f64,
     /// Time spent stepping (the step loop only: no start-up, no final plot).
     pub step_seconds: f64,
+    /// A distributed run: from its start to the first step (services created, every
+    /// agent process started and announced).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub startup_seconds: Option<f64>,
+    /// A distributed run: from the last step to every agent process gone and nothing
+    /// of the run left in shared memory.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub shutdown_seconds: Option<f64>,
     /// The smallest distance between two robots over the run (m).
     pub min_separation: f64,
     /// Commands the barrier certificates changed, over all agents and steps.
@@ -457,6 +465,8 @@ impl Summary {
             steps_without_agents: totals.steps_without_agents,
             wall_seconds: wall,
             step_seconds: wall,
+            startup_seconds: None,
+            shutdown_seconds: None,
             min_separation: f64::INFINITY,
             barrier_interventions: 0,
             barrier_fallbacks: 0,

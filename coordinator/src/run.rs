@@ -213,6 +213,8 @@ fn drive(
         }
     }
     let step_seconds = stepping.elapsed().as_secs_f64();
+    let startup_seconds = stepping.duration_since(started).as_secs_f64();
+    let stepped = Instant::now();
     bar.finish_and_clear();
     // What the unfinished step had already changed (kills, restarts, joins) is logged.
     let pending = stepper.take_pending_events();
@@ -230,13 +232,23 @@ fn drive(
             failure.get_or_insert(e.into());
         }
     }
-    if let Err(e) = rec.finish_traffic(stepper.link().stats()) {
+    let stats = stepper.link().stats();
+    if let Err(e) = rec.finish_traffic(stats) {
         failure.get_or_insert(e);
     }
     if let Some(e) = failure {
         return Err(e);
     }
     let f = stepper.final_state()?;
+    // Every agent process is gone (the fleet reaped or killed each one), and the run's
+    // objects go by name, in one pass over each folder. iceoryx2's own tear-down of the
+    // coordinator's node is skipped (the link is forgotten, not dropped): with the
+    // agents' nodes gone unannounced it would clean each dead node's ports from every
+    // service, minutes at 256 agents.
+    std::mem::forget(stepper);
+    let removed = coverage_ipc::bus::remove_run_objects(bus_id);
+    let shutdown_seconds = stepped.elapsed().as_secs_f64();
+    tracing::debug!(removed, shutdown_seconds, "run objects removed");
     if !interrupted {
         rec.write_final(&f)?;
     }
@@ -252,13 +264,14 @@ fn drive(
     );
     summary.completed_steps = steps_done;
     summary.step_seconds = step_seconds;
+    summary.startup_seconds = Some(startup_seconds);
+    summary.shutdown_seconds = Some(shutdown_seconds);
     summary.steps = scenario.steps;
     summary.traffic = rec
         .traffic
         .as_ref()
         .map(|t| crate::output::TrafficSummary::of(&t.totals));
     rec.degraded.damaged_memory_pages = guard::damaged_pages();
-    let stats = stepper.link().stats();
     summary.stale_commands = stats.stale_commands;
     summary.malformed_reports = stats.malformed_reports;
     summary.stale_reports = stats.stale_reports;

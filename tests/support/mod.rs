@@ -165,12 +165,12 @@ pub fn wait_gone(pids: &[u32], deadline: Duration) -> Duration {
 /// or a node folder.
 pub fn leftovers(name: &str) -> Vec<String> {
     let prefix = format!("cov_{name}_");
-    let mut dirs: Vec<PathBuf> = ["/dev/shm", "/tmp/iceoryx2/services"]
+    let mut dirs: Vec<PathBuf> = ["/dev/shm", "/tmp/iceoryx2/services", "/tmp/iceoryx2/nodes"]
         .iter()
         .map(PathBuf::from)
         .collect();
     if let Ok(nodes) = std::fs::read_dir("/tmp/iceoryx2/nodes") {
-        dirs.extend(nodes.flatten().map(|n| n.path()));
+        dirs.extend(nodes.flatten().map(|n| n.path()).filter(|p| p.is_dir()));
     }
     let mut found = Vec::new();
     for dir in dirs {

@@ -326,9 +326,9 @@ pub struct Cleanup {
 pub const CLEANUP_LIMIT: Duration = Duration::from_secs(3);
 
 /// Where iceoryx2 keeps a run's objects with the defaults every process of a run uses
-/// (see [`RunBus::config`]); node folders (named by node id) hold files under the
-/// run's prefix.
-const OBJECT_DIRS: [&str; 2] = ["/dev/shm", "/tmp/iceoryx2/services"];
+/// (see [`RunBus::config`]): files named under the run's prefix (in the node folder,
+/// its nodes' monitors), and node folders (named by node id) holding such files.
+const OBJECT_DIRS: [&str; 3] = ["/dev/shm", "/tmp/iceoryx2/services", NODE_DIR];
 const NODE_DIR: &str = "/tmp/iceoryx2/nodes";
 
 /// Removes what iceoryx2 leaves of a run once no process of it is alive: stale
@@ -359,6 +359,13 @@ pub fn clean_up_run(run: &RunBus) -> Result<Cleanup, BusError> {
         removed,
         gave_up,
     })
+}
+
+/// Removes every object of `run` by name, in one pass over each folder, without
+/// asking iceoryx2 which of its nodes are alive: for the end of a run whose every
+/// process is known gone (its coordinator's node dropped, its agents reaped). How many.
+pub fn remove_run_objects(run: &RunBus) -> usize {
+    sweep(&run.prefix())
 }
 
 /// iceoryx2's part of [`clean_up_run`]: (nodes alive, objects removed).
@@ -395,6 +402,9 @@ fn sweep(prefix: &str) -> usize {
     if let Ok(nodes) = std::fs::read_dir(NODE_DIR) {
         for node in nodes.flatten() {
             let dir = node.path();
+            if !dir.is_dir() {
+                continue;
+            }
             let n = remove_named(&dir, prefix);
             if n > 0 {
                 removed += n;
