@@ -98,7 +98,14 @@ impl AgentBus {
     /// Opens the run's services as agent `at.id`.
     pub fn open(run: &RunBus, at: &AgentEndpoint) -> Result<Self, BusError> {
         let id = at.id;
-        let node = run.node(&format!("agent-{id}"))?;
+        // The first incarnation of a spawned agent starts with the run: no dead node
+        // can be there before it.
+        let cleaning = if at.incarnation == 0 && at.parent.is_some() {
+            Cleaning::Nothing
+        } else {
+            Cleaning::DeadNodes
+        };
+        let node = run.node(&format!("agent-{id}"), cleaning)?;
         let multicast = match at.route {
             PeerRoute::Unicast => None,
             PeerRoute::Multicast => {

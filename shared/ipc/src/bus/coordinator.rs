@@ -53,7 +53,7 @@ pub struct CoordinatorBus {
 impl CoordinatorBus {
     /// Creates the run's services; every message is sealed and checked under `key`.
     pub fn create(run: &RunBus, key: &RunKey) -> Result<Self, BusError> {
-        let node = run.node("coordinator")?;
+        let node = run.node("coordinator", Cleaning::Nothing)?;
         let n = run.agents;
         let nodes = run.max_nodes();
         // Each agent may exist twice while a dead one awaits cleanup; tools add two.
@@ -290,7 +290,7 @@ pub struct ControlSender {
 impl ControlSender {
     /// Opens the run's control service; requests are sealed under `key`.
     pub fn open(run: &RunBus, key: &RunKey) -> Result<Self, BusError> {
-        let node = run.node("tool")?;
+        let node = run.node("tool", Cleaning::DeadNodes)?;
         let publisher = pubsub::<ControlMsg>(&node, "ctl", None)?
             .publisher_builder()
             .create()
@@ -363,7 +363,7 @@ impl<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> Eavesdropper<T> {
 
 impl Injector {
     pub fn open(run: &RunBus) -> Result<Self, BusError> {
-        let node = run.node("injector")?;
+        let node = run.node("injector", Cleaning::DeadNodes)?;
         let report = report_service(&node, None)?
             .publisher_builder()
             .initial_max_slice_len(4096)

@@ -98,16 +98,32 @@ impl RunBus {
     /// A node of the run. iceoryx2 installs its SIGINT/SIGTERM handler lazily, at the
     /// first termination check: it is made here, so that a handler installed later
     /// ([`crate::guard`]) chains to it rather than being replaced by it.
-    fn node(&self, name: &str) -> Result<Node<ipc::Service>, BusError> {
+    ///
+    /// Only a node that may follow dead ones (`Cleaning::DeadNodes`: a restarted or
+    /// hand-started agent, a tool) cleans up after them when it is created: that lists
+    /// every node of the run, and 256 agents starting at once would list each other,
+    /// N x N. No node cleans up when it goes: a run's end removes its objects by name,
+    /// and an agent whose coordinator died calls [`clean_up_run`].
+    fn node(&self, name: &str, cleaning: Cleaning) -> Result<Node<ipc::Service>, BusError> {
+        let mut cfg = self.config()?;
+        cfg.global.node.cleanup_dead_nodes_on_creation = cleaning == Cleaning::DeadNodes;
+        cfg.global.node.cleanup_dead_nodes_on_destruction = false;
         let node = NodeBuilder::new()
             .name(&NodeName::new(name).map_err(ipc("node name"))?)
-            .config(&self.config()?)
+            .config(&cfg)
             .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
             .create::<ipc::Service>()
             .map_err(ipc("node"))?;
         check_termination(&node)?;
         Ok(node)
     }
+}
+
+/// Whether a new node cleans up after the run's dead nodes (see [`RunBus::node`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Cleaning {
+    DeadNodes,
+    Nothing,
 }
 
 type Pub<T> = Publisher<ipc::Service, T, ()>;
