@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # The price of distribution: steps per second of `coordinator run` (one process per
 # agent over iceoryx2) against `coordinator simulate` (in process) on the same
-# scenario, N = 4, 16, 64, TVD-D1; and the latency of one message round, from the
+# scenario, N = 4, 16, 64 everyone hearing everyone and N = 64, 256 with a 0.6 m radius,
+# TVD-D1, with each agent's peer messages per step and the run's start-up and shut-down
+# (`startup_seconds`, `shutdown_seconds` in summary.json); and the latency of one message round, from the
 # difference per step between TVD-D3 and TVD-D1 (two extra neighbour rounds).
 # Usage: scripts/bench-distributed.sh   (builds release binaries; takes a few minutes)
 set -euo pipefail
@@ -17,25 +19,42 @@ scenario() { # N STEPS
   echo "$work/n$1.toml"
 }
 step_seconds() { python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['step_seconds'])" "$1/summary.json"; }
+# One table row from a simulate folder and a run folder: steps per second of each, their
+# ratio, the peer messages each agent sent per step, and the run's start-up and shut-down.
+row() { # LABEL SIM RUN
+  python3 - "$@" <<'PY'
+import json, sys
+label, sim, run = sys.argv[1:]
+a, b = (json.load(open(f"{d}/summary.json")) for d in (sim, run))
+steps = b["completed_steps"]
+per = b["traffic"]["peer_messages_sent"] / (b["agents"] * steps)
+print(f"{label:>14} {steps:6d} {steps / a['step_seconds']:11.1f} {steps / b['step_seconds']:9.1f} "
+      f"{b['step_seconds'] / a['step_seconds']:6.2f} {per:9.1f} {b['startup_seconds']:8.2f} {b['shutdown_seconds']:8.2f}")
+PY
+}
+header() { printf '%14s %6s %11s %9s %6s %9s %8s %8s\n' case steps "simulate/s" "run/s" ratio "msgs/a/s" "start s" "stop s"; }
 
 echo "machine: $(nproc) cores, $(uname -m); $(date -u +%F)"
-printf '%4s %6s %12s %12s %8s\n' N steps "simulate/s" "run/s" "ratio"
+echo "everyone hears everyone (TVD-D1; msgs/a/s: peer messages each agent sent per step):"
+header
 for spec in "4 600" "16 300" "64 60"; do
   set -- $spec
   s=$(scenario "$1" "$2")
   "$bin" simulate "$s" --controller tvd-d1 --out "$work/sim$1" > /dev/null
   "$bin" run "$s" --controller tvd-d1 --out "$work/run$1" > /dev/null
-  a=$(step_seconds "$work/sim$1"); b=$(step_seconds "$work/run$1")
-  python3 -c "import sys; n,st,a,b=int(sys.argv[1]),int(sys.argv[2]),float(sys.argv[3]),float(sys.argv[4]); print(f'{n:4d} {st:6d} {st/a:12.1f} {st/b:12.1f} {b/a:8.2f}')" "$1" "$2" "$a" "$b"
+  row "N = $1" "$work/sim$1" "$work/run$1"
 done
 
 echo
-echo "N = 64 with a 0.6 m communication radius (scenarios/swarm-64.toml, 100 steps):"
-sed -e 's/^steps = 300/steps = 100/' scenarios/swarm-64.toml > "$work/swarm.toml"
-"$bin" simulate "$work/swarm.toml" --out "$work/swsim" > /dev/null
-"$bin" run "$work/swarm.toml" --out "$work/swrun" > /dev/null
-python3 -c "import sys; st,a,b=100,float(sys.argv[1]),float(sys.argv[2]); print(f'  {st/a:12.1f} {st/b:12.1f} {b/a:8.2f}  (simulate/s, run/s, ratio)')" \
-  "$(step_seconds "$work/swsim")" "$(step_seconds "$work/swrun")"
+echo "0.6 m communication radius (scenarios/swarm-64.toml, its placement with more agents):"
+header
+for spec in "64 100" "256 50"; do
+  set -- $spec
+  sed -e "s/^steps = 300/steps = $2/" -e "s/^count = 64/count = $1/" scenarios/swarm-64.toml > "$work/swarm$1.toml"
+  "$bin" simulate "$work/swarm$1.toml" --out "$work/swsim$1" > /dev/null
+  "$bin" run "$work/swarm$1.toml" --out "$work/swrun$1" > /dev/null
+  row "swarm N = $1" "$work/swsim$1" "$work/swrun$1"
+done
 
 echo
 echo "one message round (per step, (TVD-D3 - TVD-D1) / 2, run minus simulate):"
