@@ -150,6 +150,10 @@ fn drive(
     let started = Instant::now();
     let n = bus_id.agents;
     let bus = CoordinatorBus::create(bus_id, key).context("cannot create the run's services")?;
+    tracing::info!(
+        seconds = started.elapsed().as_secs_f64(),
+        "services created"
+    );
     // After the node: iceoryx2's termination handler exists, and ours chains to it.
     guard::install("coordinator");
     guard::Watchdog {
@@ -186,6 +190,7 @@ fn drive(
         let _ = stepper.shut_down();
         return Err(e).context("the run could not start");
     }
+    tracing::info!(seconds = started.elapsed().as_secs_f64(), "agents up");
     let bar = progress(scenario.steps, &controller.to_string());
     let mut lines =
         ProgressLines::new(scenario.steps, &format!("{} / {controller}", scenario.name));
