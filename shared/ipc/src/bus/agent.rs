@@ -53,7 +53,8 @@ pub struct AgentBus {
     /// Where every message received is checked: MAC, run, replay.
     gate: codec::Gate,
     node: Node<ipc::Service>,
-    tick: Inbox<TickMsg>,
+    /// Ticks; they wake the agent on its inbox's event (see `tick_outbox`).
+    tick: Sub<TickMsg>,
     inbox: Inbox<PeerMsg>,
     /// Outboxes into other agents' inboxes, opened the first time they are needed
     /// (unicast).
@@ -127,7 +128,10 @@ impl AgentBus {
             .create()
             .map_err(ipc("report publisher"))?;
         Ok(AgentBus {
-            tick: inbox::<TickMsg>(&node, &format!("tick.{id}"), None)?,
+            tick: pubsub::<TickMsg>(&node, &format!("tick.{id}"), None)?
+                .subscriber_builder()
+                .create()
+                .map_err(ipc("tick subscriber"))?,
             inbox: inbox::<PeerMsg>(&node, &format!("peer.{id}"), None)?,
             outboxes: Default::default(),
             multicast,
@@ -233,7 +237,9 @@ impl AgentBus {
     /// Drains the tick inbox into `pending`, decoded.
     fn drain_ticks(&mut self) -> Result<(), BusError> {
         self.buf_ticks.clear();
-        self.tick.drain(&mut self.buf_ticks)?;
+        while let Some(s) = self.tick.receive().map_err(ipc("receive tick"))? {
+            self.buf_ticks.push(*s);
+        }
         for m in &self.buf_ticks {
             self.pending.push_back(match self.gate.tick(m) {
                 Ok(msg) => Inbound::World(msg, TICK_BYTES),
@@ -295,7 +301,7 @@ impl AgentBus {
                 }
                 quiet_since = Instant::now();
             }
-            self.tick.sleep(WAIT_SLICE.min(TICK_PATIENCE))?;
+            self.inbox.sleep(WAIT_SLICE.min(TICK_PATIENCE))?;
         }
     }
 

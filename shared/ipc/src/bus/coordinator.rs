@@ -58,13 +58,15 @@ impl CoordinatorBus {
         let nodes = run.max_nodes();
         // Each agent may exist twice while a dead one awaits cleanup; tools add two.
         let per_agent = (2, 2 + 2);
-        let ticks = (0..n)
-            .map(|i| outbox::<TickMsg>(&node, &format!("tick.{i}"), Some((per_agent, nodes))))
-            .collect::<Result<Vec<_>, _>>()?;
         // Every agent twice, plus tools, may publish into any inbox or to the coordinator.
         let many = 2 * n + 4;
         let peers = (0..n)
             .map(|i| channel::<PeerMsg>(&node, &format!("peer.{i}"), Some(((many, 4), nodes))))
+            .collect::<Result<Vec<_>, _>>()?;
+        // After the inboxes: a tick wakes its agent on the inbox's event.
+        let (publishers, subscribers) = per_agent;
+        let ticks = (0..n)
+            .map(|i| tick_outbox(&node, i, Some((publishers, subscribers, nodes))))
             .collect::<Result<Vec<_>, _>>()?;
         let multicast = pubsub::<PeerMsg>(&node, "peer", Some((many, many, nodes)))?;
         let commands = inbox::<CommandMsg>(&node, "cmd", Some(((many, 4), nodes)))?;
@@ -392,9 +394,7 @@ impl Injector {
 
     /// Sends `msg` on agent `to`'s tick service as is.
     pub fn send_tick(&mut self, to: usize, msg: TickMsg) -> Result<(), BusError> {
-        open_once(&mut self.ticks, to, || {
-            outbox::<TickMsg>(&self.node, &format!("tick.{to}"), None)
-        })?;
+        open_once(&mut self.ticks, to, || tick_outbox(&self.node, to, None))?;
         self.ticks[&to].send(msg)
     }
 

@@ -1,7 +1,8 @@
 //! The transport of a distributed run: fixed-size messages over iceoryx2 shared
 //! memory, each publish-subscribe service paired with an event service so waits
 //! sleep until something arrives (no busy polling, which starves a 2-core machine
-//! running many processes). Every wait has a deadline.
+//! running many processes); an agent's ticks and inbox share its one event service,
+//! `peer.i.ev`. Every wait has a deadline.
 //!
 //! Contract:
 //! - Every message starts with a [`Header`]: run id, tick, sequence number, sender and
@@ -254,6 +255,25 @@ fn inbox<T: std::fmt::Debug + ZeroCopySend + 'static>(
             .create()
             .map_err(ipc("subscriber"))?,
         listener: ev.listener_builder().create().map_err(ipc("listener"))?,
+    })
+}
+
+/// Agent `to`'s tick channel, to send into: the service `tick.<to>`, whose messages
+/// wake the agent on its inbox's event `peer.<to>.ev` (which must exist), so an agent
+/// has one source of wake-ups, whatever it waits for, and a run one event service per
+/// agent fewer. `limits` creates the service (publishers, subscribers, nodes).
+fn tick_outbox(
+    node: &Node<ipc::Service>,
+    to: usize,
+    limits: Option<(usize, usize, usize)>,
+) -> Result<Outbox<TickMsg>, BusError> {
+    let svc = pubsub::<TickMsg>(node, &format!("tick.{to}"), limits)?;
+    Ok(Outbox {
+        publisher: svc.publisher_builder().create().map_err(ipc("publisher"))?,
+        notifier: event(node, &format!("peer.{to}.ev"), None)?
+            .notifier_builder()
+            .create()
+            .map_err(ipc("notifier"))?,
     })
 }
 
