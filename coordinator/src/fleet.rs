@@ -68,14 +68,20 @@ fn process_exists(pid: u32) -> bool {
     p > 1 && unsafe { libc::kill(p, 0) == 0 }
 }
 
+/// The command line (NUL-separated) of process `pid`, if it exists and is not this
+/// process.
+fn command_line(pid: u32) -> Option<Vec<u8>> {
+    if pid == std::process::id() || !process_exists(pid) {
+        return None;
+    }
+    std::fs::read(format!("/proc/{pid}/cmdline")).ok()
+}
+
 /// Whether `pid` is an agent process for agent `id` (its command line has `--run` and
 /// `--id <id>`), and not this process: the only pids a hand-started agent may report
 /// and the coordinator will ever signal.
 pub fn is_agent_process(pid: u32, id: usize) -> bool {
-    if pid <= 1 || pid == std::process::id() || !process_exists(pid) {
-        return false;
-    }
-    let Ok(cmdline) = std::fs::read(format!("/proc/{pid}/cmdline")) else {
+    let Some(cmdline) = command_line(pid) else {
         return false;
     };
     let args: Vec<&[u8]> = cmdline.split(|&b| b == 0).collect();
@@ -88,10 +94,7 @@ pub fn is_agent_process(pid: u32, id: usize) -> bool {
 
 /// Whether `pid` is a coordinator process (not this one).
 pub fn is_coordinator_process(pid: u32) -> bool {
-    if pid <= 1 || pid == std::process::id() || !process_exists(pid) {
-        return false;
-    }
-    std::fs::read(format!("/proc/{pid}/cmdline")).is_ok_and(|c| {
+    command_line(pid).is_some_and(|c| {
         c.split(|&b| b == 0)
             .next()
             .is_some_and(|exe| exe.ends_with(b"coordinator"))

@@ -59,26 +59,24 @@ pub fn resolve_run(run: &str) -> Result<PathBuf> {
 /// whose objects are not. Refuses a live run, a folder that is not a run, and a name
 /// nothing is known by. Never hangs (see `clean_up_run`).
 pub fn clean(run: &str) -> Result<String> {
-    let (name, dir) = match resolve_run(run) {
-        Ok(dir) => (RunFile::load(&dir)?.name, Some(dir)),
-        Err(e) => {
-            let path = Path::new(run);
-            if path.is_dir() {
-                bail!(
-                    "{run}: a folder, but not a run (it has no {}); nothing cleaned",
-                    RunFile::NAME
-                );
-            }
-            if run.contains('/') || coverage_ipc::bus::objects_of(run) == 0 {
-                return Err(e.context("nothing cleaned"));
-            }
-            // The folder is gone, but the run's objects are not.
-            (run.to_string(), None)
+    let name = match resolve_run(run) {
+        Ok(dir) => {
+            let file = RunFile::load(&dir)?;
+            live_processes(&dir, &file)?;
+            file.name
         }
+        // A folder that is not a run, or a path to none (`resolve_run` said which), or
+        // a name nothing is known by.
+        Err(e)
+            if Path::new(run).exists()
+                || run.contains('/')
+                || coverage_ipc::bus::objects_of(run) == 0 =>
+        {
+            return Err(e.context("nothing cleaned"));
+        }
+        // The folder is gone, but the run's objects are not.
+        Err(_) => run.to_string(),
     };
-    if let Some(dir) = &dir {
-        live_processes(dir, &name)?;
-    }
     let bus = RunBus {
         name: name.clone(),
         agents: 0,
@@ -107,9 +105,10 @@ pub fn clean(run: &str) -> Result<String> {
     })
 }
 
-/// Fails if the coordinator or an agent of the run in `dir` still runs.
-fn live_processes(dir: &Path, name: &str) -> Result<()> {
-    let file = RunFile::load(dir)?;
+/// Fails if the coordinator or an agent of the run in `dir` (whose `run.json` is
+/// `file`) still runs.
+fn live_processes(dir: &Path, file: &RunFile) -> Result<()> {
+    let name = &file.name;
     if crate::fleet::is_coordinator_process(file.coordinator_pid) {
         bail!(
             "run `{name}` is live (its coordinator, pid {}, runs); stop it first (Ctrl-C)",

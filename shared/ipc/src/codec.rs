@@ -710,6 +710,19 @@ mod tests {
         RunKey::derive(&RunKey::fresh().unwrap(), "codec-test", 0)
     }
 
+    /// A TVD-Dk round value of `sender`, step 7, incarnation 2.
+    fn round_msg(sender: AgentId, round: u32, value: [f64; 2]) -> PeerMessage {
+        PeerMessage {
+            step: 7,
+            incarnation: 2,
+            body: PeerBody::Round(RoundMsg {
+                sender,
+                round,
+                value: Vec2::new(value[0], value[1]),
+            }),
+        }
+    }
+
     /// `m` through a new door of run 42 under `k`.
     fn tick_through(k: &RunKey, m: TickMsg) -> Result<ToAgent, DropReason> {
         Gate::new(42, k.clone()).tick(&m)
@@ -750,15 +763,7 @@ mod tests {
     #[test]
     fn a_message_is_authentic_only_whole_and_under_its_key() {
         let k = key();
-        let round = PeerMessage {
-            step: 7,
-            incarnation: 2,
-            body: PeerBody::Round(RoundMsg {
-                sender: 5,
-                round: 1,
-                value: Vec2::new(0.3, 0.4),
-            }),
-        };
+        let round = round_msg(5, 1, [0.3, 0.4]);
         let sealed = PeerMsg::encode(header(5), &round).seal(&k);
         assert!(sealed.authentic(&k));
         assert_eq!(peer_through(&k, sealed), Ok(round.clone()));
@@ -788,18 +793,7 @@ mod tests {
     fn a_gate_refuses_copies_and_lets_newer_incarnations_through() {
         let k = key();
         let mut gate = Gate::new(42, k.clone());
-        let round = |h: Header| {
-            let m = PeerMessage {
-                step: h.tick,
-                incarnation: h.incarnation,
-                body: PeerBody::Round(RoundMsg {
-                    sender: 5,
-                    round: 0,
-                    value: Vec2::new(0.3, 0.4),
-                }),
-            };
-            PeerMsg::encode(h, &m).seal(&k)
-        };
+        let round = |h: Header| PeerMsg::encode(h, &round_msg(5, 0, [0.3, 0.4])).seal(&k);
         let first = round(header(5));
         assert!(gate.peer(&first).is_ok());
         assert_eq!(gate.peer(&first), Err(DropReason::Replayed));
@@ -831,15 +825,7 @@ mod tests {
                 seq: 99,
                 ..header(6)
             },
-            &PeerMessage {
-                step: 7,
-                incarnation: 2,
-                body: PeerBody::Round(RoundMsg {
-                    sender: 6,
-                    round: 0,
-                    value: Vec2::new(0.0, 0.0),
-                }),
-            },
+            &round_msg(6, 0, [0.0, 0.0]),
         );
         assert_eq!(gate.peer(&bare), Err(DropReason::Unauthenticated));
         assert!(
@@ -891,15 +877,7 @@ mod tests {
             Err(DropReason::UnknownSender)
         );
 
-        let round = PeerMessage {
-            step: 7,
-            incarnation: 2,
-            body: PeerBody::Round(RoundMsg {
-                sender: 5,
-                round: 1,
-                value: Vec2::new(0.3, 0.4),
-            }),
-        };
+        let round = round_msg(5, 1, [0.3, 0.4]);
         let wire = PeerMsg::encode(header(5), &round).seal(&k);
         assert_eq!(peer_through(&k, wire), Ok(round.clone()));
         let mut state_with_round = PeerMsg::encode(header(5), &round);

@@ -56,17 +56,16 @@ impl CoordinatorBus {
         let node = run.node("coordinator", Cleaning::Nothing)?;
         let n = run.agents;
         let nodes = run.max_nodes();
-        // Each agent may exist twice while a dead one awaits cleanup; tools add two.
-        let per_agent = (2, 2 + 2);
         // Every agent twice, plus tools, may publish into any inbox or to the coordinator.
         let many = 2 * n + 4;
         let peers = (0..n)
             .map(|i| channel::<PeerMsg>(&node, &format!("peer.{i}"), Some(((many, 4), nodes))))
             .collect::<Result<Vec<_>, _>>()?;
-        // After the inboxes: a tick wakes its agent on the inbox's event.
-        let (publishers, subscribers) = per_agent;
+        // After the inboxes: a tick wakes its agent on the inbox's event. Publishers:
+        // the coordinator and a tool; subscribers: the agent twice while a dead one
+        // awaits cleanup, and two tools.
         let ticks = (0..n)
-            .map(|i| tick_outbox(&node, i, Some((publishers, subscribers, nodes))))
+            .map(|i| tick_outbox(&node, i, Some((2, 2 + 2, nodes))))
             .collect::<Result<Vec<_>, _>>()?;
         let multicast = pubsub::<PeerMsg>(&node, "peer", Some((many, many, nodes)))?;
         let commands = inbox::<CommandMsg>(&node, "cmd", Some(((many, 4), nodes)))?;

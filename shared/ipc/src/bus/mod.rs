@@ -32,6 +32,7 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 mod agent;
@@ -428,26 +429,52 @@ fn remove_dead_nodes(cfg: &Config) -> Result<(usize, usize), BusError> {
     Ok((alive, removed))
 }
 
-/// Removes every entry named `prefix...` in the run's object folders, and in each node
-/// folder (then the folder, if that emptied it); how many.
-fn sweep(prefix: &str) -> usize {
-    let mut removed: usize = OBJECT_DIRS
+/// Every object named `prefix...`: in the run's object folders, and in each node
+/// folder (with that folder). One listing of each folder.
+fn objects_named(prefix: &str) -> Vec<(PathBuf, Option<PathBuf>)> {
+    let named = |dir: &Path| -> Vec<PathBuf> {
+        std::fs::read_dir(dir).map_or_else(
+            |_| Vec::new(),
+            |es| {
+                es.flatten()
+                    .filter(|e| e.file_name().to_string_lossy().starts_with(prefix))
+                    .map(|e| e.path())
+                    .collect()
+            },
+        )
+    };
+    let mut found: Vec<(PathBuf, Option<PathBuf>)> = OBJECT_DIRS
         .iter()
-        .map(|dir| remove_named(std::path::Path::new(dir), prefix))
-        .sum();
+        .flat_map(|dir| named(Path::new(dir)))
+        .map(|p| (p, None))
+        .collect();
     if let Ok(nodes) = std::fs::read_dir(NODE_DIR) {
-        for node in nodes.flatten() {
-            let dir = node.path();
-            if !dir.is_dir() {
-                continue;
-            }
-            let n = remove_named(&dir, prefix);
-            if n > 0 {
-                removed += n;
-                // Only if empty: another run's node is never touched.
-                let _ = std::fs::remove_dir(&dir);
-            }
+        for dir in nodes.flatten().map(|n| n.path()).filter(|p| p.is_dir()) {
+            found.extend(named(&dir).into_iter().map(|p| (p, Some(dir.clone()))));
         }
+    }
+    found
+}
+
+/// Removes every object named `prefix...` (see [`objects_named`]), then each node
+/// folder that held one, if that emptied it; how many objects.
+fn sweep(prefix: &str) -> usize {
+    let mut removed = 0;
+    let mut node_dirs = std::collections::BTreeSet::new();
+    for (path, node) in objects_named(prefix) {
+        let gone = if path.is_dir() {
+            std::fs::remove_dir_all(&path)
+        } else {
+            std::fs::remove_file(&path)
+        };
+        if gone.is_ok() {
+            removed += 1;
+            node_dirs.extend(node);
+        }
+    }
+    for dir in node_dirs {
+        // Only if empty: another run's node is never touched.
+        let _ = std::fs::remove_dir(&dir);
     }
     removed
 }
@@ -459,39 +486,5 @@ pub fn objects_of(name: &str) -> usize {
         agents: 0,
     }
     .prefix();
-    let count = |dir: &std::path::Path| {
-        std::fs::read_dir(dir).map_or(0, |es| {
-            es.flatten()
-                .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
-                .count()
-        })
-    };
-    let nodes: usize =
-        std::fs::read_dir(NODE_DIR).map_or(0, |ns| ns.flatten().map(|n| count(&n.path())).sum());
-    OBJECT_DIRS
-        .iter()
-        .map(|d| count(std::path::Path::new(d)))
-        .sum::<usize>()
-        + nodes
-}
-
-/// Removes the entries of `dir` named `prefix...`; how many.
-fn remove_named(dir: &std::path::Path, prefix: &str) -> usize {
-    let Ok(entries) = std::fs::read_dir(dir) else {
-        return 0;
-    };
-    let mut removed = 0;
-    for e in entries.flatten() {
-        if !e.file_name().to_string_lossy().starts_with(prefix) {
-            continue;
-        }
-        let path = e.path();
-        let gone = if path.is_dir() {
-            std::fs::remove_dir_all(&path)
-        } else {
-            std::fs::remove_file(&path)
-        };
-        removed += usize::from(gone.is_ok());
-    }
-    removed
+    objects_named(&prefix).len()
 }
