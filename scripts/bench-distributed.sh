@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The price of distribution: steps per second of `coordinator run` (one process per
 # agent over iceoryx2) against `coordinator simulate` (in process) on the same
-# scenario, N = 4, 16, 64 everyone hearing everyone and N = 64, 256 with a 0.6 m radius,
-# TVD-D1, with each agent's peer messages per step and the run's start-up and shut-down
+# scenario, N = 4, 16, 64 everyone hearing everyone, N = 64, 256 with a 0.6 m radius and
+# N = 16, 64, 256 with adaptive discovery, TVD-D1, with each agent's peer messages per step and the run's start-up and shut-down
 # (`startup_seconds`, `shutdown_seconds` in summary.json); and the latency of one message round, from the
 # difference per step between TVD-D3 and TVD-D1 (two extra neighbour rounds).
 # Usage: scripts/bench-distributed.sh   (builds release binaries; takes a few minutes)
@@ -28,11 +28,11 @@ label, sim, run = sys.argv[1:]
 a, b = (json.load(open(f"{d}/summary.json")) for d in (sim, run))
 steps = b["completed_steps"]
 per = b["traffic"]["peer_messages_sent"] / (b["agents"] * steps)
-print(f"{label:>14} {steps:6d} {steps / a['step_seconds']:11.1f} {steps / b['step_seconds']:9.1f} "
+print(f"{label:>17} {steps:6d} {steps / a['step_seconds']:11.1f} {steps / b['step_seconds']:9.1f} "
       f"{b['step_seconds'] / a['step_seconds']:6.2f} {per:9.1f} {b['startup_seconds']:8.2f} {b['shutdown_seconds']:8.2f}")
 PY
 }
-header() { printf '%14s %6s %11s %9s %6s %9s %8s %8s\n' case steps "simulate/s" "run/s" ratio "msgs/a/s" "start s" "stop s"; }
+header() { printf '%17s %6s %11s %9s %6s %9s %8s %8s\n' case steps "simulate/s" "run/s" ratio "msgs/a/s" "start s" "stop s"; }
 
 echo "machine: $(nproc) cores, $(uname -m); $(date -u +%F)"
 echo "everyone hears everyone (TVD-D1; msgs/a/s: peer messages each agent sent per step):"
@@ -54,6 +54,17 @@ for spec in "64 100" "256 50"; do
   "$bin" simulate "$work/swarm$1.toml" --out "$work/swsim$1" > /dev/null
   "$bin" run "$work/swarm$1.toml" --out "$work/swrun$1" > /dev/null
   row "swarm N = $1" "$work/swsim$1" "$work/swrun$1"
+done
+
+echo
+echo "adaptive discovery (scenarios/swarm-64-adaptive.toml with more or fewer agents; exact cells):"
+header
+for spec in "16 300" "64 100" "256 50"; do
+  set -- $spec
+  sed -e "s/^steps = 300/steps = $2/" -e "s/^count = 64/count = $1/" scenarios/swarm-64-adaptive.toml > "$work/adaptive$1.toml"
+  "$bin" simulate "$work/adaptive$1.toml" --out "$work/adsim$1" > /dev/null
+  "$bin" run "$work/adaptive$1.toml" --out "$work/adrun$1" > /dev/null
+  row "adaptive N = $1" "$work/adsim$1" "$work/adrun$1"
 done
 
 echo

@@ -356,6 +356,73 @@ fn one_hundred_and_twenty_eight_agent_processes_are_exact() {
     assert!(leftovers(&run_name(&run)).is_empty());
 }
 
+/// The largest coordinate difference between two runs' trajectories.
+fn largest_gap(a: &Path, b: &Path) -> f64 {
+    let (_, ra) = read_csv(&a.join("trajectories.csv"));
+    let (_, rb) = read_csv(&b.join("trajectories.csv"));
+    assert_eq!(ra.len(), rb.len());
+    ra.iter()
+        .zip(&rb)
+        .flat_map(|(x, y)| x.iter().zip(y).skip(2))
+        .map(|(p, q)| (p.parse::<f64>().unwrap() - q.parse::<f64>().unwrap()).abs())
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn adaptive_discovery_runs_exact_cells_over_a_few_links_through_a_kill() {
+    let tmp = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(scenario("swarm-64-adaptive.toml"))
+        .unwrap()
+        .replace("steps = 300", "steps = 24")
+        + "\n[[faults.kill]]\nagent = 27\nstep = 8\nrestart = 16\n";
+    let adaptive = tmp.path().join("adaptive.toml");
+    std::fs::write(&adaptive, &text).unwrap();
+    let start = text.find("[communication]").unwrap();
+    let end = start + text[start..].find("\n[[").unwrap();
+    let everyone = tmp.path().join("everyone.toml");
+    std::fs::write(&everyone, [&text[..start], &text[end..]].concat()).unwrap();
+    let (run, sim, all) = (
+        tmp.path().join("run"),
+        tmp.path().join("sim"),
+        tmp.path().join("all"),
+    );
+    let p = |s: &Path| s.to_str().unwrap().to_string();
+    ok(&coordinator(
+        &["run", &p(&adaptive), "--out", &p(&run), "--strict"],
+        "",
+        DEADLINE,
+    ));
+    ok(&coordinator(
+        &["simulate", &p(&adaptive), "--out", &p(&sim)],
+        "",
+        DEADLINE,
+    ));
+    ok(&coordinator(
+        &["simulate", &p(&everyone), "--out", &p(&all)],
+        "",
+        DEADLINE,
+    ));
+    assert_eq!(first_difference(&sim, &run), None, "run against simulate");
+    let gap = largest_gap(&all, &run);
+    assert!(gap <= 1e-12, "adaptive against everyone: {gap:e}");
+    let summary = read_json(&run.join("summary.json"));
+    assert_eq!(summary["exact"], true, "{summary}");
+    assert_eq!(summary["degraded"]["uncertain_cells"], 0);
+    // Every cell certain, and after step 0 each agent hears a fraction of the swarm.
+    let (header, rows) = read_csv(&run.join("agents.csv"));
+    let col = |name: &str| header.iter().position(|h| h == name).unwrap();
+    let (step, heard, certain) = (col("step"), col("heard"), col("cell_certain"));
+    assert!(rows.iter().all(|r| r[certain] == "true"));
+    let later: Vec<f64> = rows
+        .iter()
+        .filter(|r| r[step] != "0")
+        .map(|r| r[heard].parse().unwrap())
+        .collect();
+    let mean = later.iter().sum::<f64>() / later.len() as f64;
+    assert!(mean < 16.0, "an agent heard {mean} of 63 on average");
+    assert!(leftovers(&run_name(&run)).is_empty());
+}
+
 #[test]
 fn clean_removes_every_object_named_under_the_run_and_says_how_many() {
     let tmp = tempfile::tempdir().unwrap();

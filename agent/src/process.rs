@@ -6,6 +6,7 @@
 use anyhow::{Context, Result};
 use coverage_core::agent::AgentCore;
 use coverage_core::controller::Controller;
+use coverage_core::discovery::Discovery;
 use coverage_ipc::bus::{AgentBus, AgentEndpoint, PeerRoute, RunBus, clean_up_run};
 use coverage_ipc::guard;
 use coverage_ipc::runfile::RunFile;
@@ -54,12 +55,12 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
             dir.join(RunFile::NAME).display(),
         );
     };
-    // Without a radius every agent talks to every other: multicast, and connect to all
-    // of them before the first step. With one, unicast to the linked agents, connecting
-    // as neighbours appear.
-    let route = match scenario.comm_radius {
-        None => PeerRoute::Multicast,
-        Some(_) => PeerRoute::Unicast,
+    // When everyone hears everyone: multicast, and connect to all of them before the
+    // first step. With a radius or adaptive discovery, unicast to the linked agents,
+    // connecting as neighbours appear.
+    let route = match scenario.discovery {
+        Discovery::Everyone => PeerRoute::Multicast,
+        Discovery::Radius(_) | Discovery::Adaptive { .. } => PeerRoute::Unicast,
     };
     let endpoint = AgentEndpoint {
         id,

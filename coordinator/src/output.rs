@@ -30,6 +30,8 @@ struct AgentCsv {
     neighbours: usize,
     heard: usize,
     cell_certain: bool,
+    range: Option<f64>,
+    next_range: Option<f64>,
     quadrature_error: f64,
     barrier_filtered: bool,
     barrier_fallback: bool,
@@ -103,6 +105,8 @@ impl RunWriter {
                     "neighbours",
                     "heard",
                     "cell_certain",
+                    "range",
+                    "next_range",
                     "quadrature_error",
                     "barrier_filtered",
                     "barrier_fallback",
@@ -217,6 +221,8 @@ impl RunWriter {
                 neighbours: r.neighbours,
                 heard: r.heard,
                 cell_certain: r.cell_certain,
+                range: r.range,
+                next_range: r.next_range,
                 quadrature_error: r.quadrature_error,
                 barrier_filtered: filtered,
                 barrier_fallback: fallback,
@@ -349,6 +355,9 @@ pub struct Degraded {
     /// Pages of the coordinator's shared memory found damaged (their file truncated)
     /// and read as zeros from then on.
     pub damaged_memory_pages: u64,
+    /// Agent-steps whose cell was not certain under adaptive discovery (a neighbour
+    /// was not heard: the range asked for fell short).
+    pub uncertain_cells: u64,
 }
 
 impl Degraded {
@@ -365,6 +374,7 @@ impl Degraded {
             (self.stalled_waits, "stalled wait"),
             (self.clamped_commands, "clamped command"),
             (self.damaged_memory_pages, "page of damaged shared memory"),
+            (self.uncertain_cells, "uncertain cell"),
             (self.late_messages, "late message"),
             (self.late_commands, "late command"),
         ];

@@ -10,6 +10,7 @@ use coverage_link::link::LinkStats;
 use coverage_link::traffic::{DropReason, TrafficTotals};
 use coverage_sim::engine::RunTotals;
 use coverage_sim::membership::{Event, EventKind};
+use coverage_sim::scenario::Scenario;
 use coverage_sim::stepper::{FinalState, StepRecord};
 use std::path::Path;
 
@@ -22,6 +23,9 @@ pub struct Recorder {
     /// end).
     pub degraded: crate::output::Degraded,
     dt: f64,
+    /// Whether the scenario promises certain cells (adaptive discovery): an uncertain
+    /// one then breaks exactness.
+    promises_certain_cells: bool,
     /// Messages the world's end refused as not sealed under the run's key, and as
     /// replayed.
     unauthenticated: u64,
@@ -31,8 +35,13 @@ pub struct Recorder {
 }
 
 impl Recorder {
-    /// Opens the run's files in `out`; `traffic.csv` only `with_traffic`.
-    pub fn create(out: &Path, dt: f64, with_traffic: bool, announce: bool) -> Result<Recorder> {
+    /// Opens the run's files of `scenario` in `out`; `traffic.csv` only `with_traffic`.
+    pub fn create(
+        out: &Path,
+        scenario: &Scenario,
+        with_traffic: bool,
+        announce: bool,
+    ) -> Result<Recorder> {
         Ok(Recorder {
             writer: RunWriter::create(out)?,
             events: EventLog::create(out)?,
@@ -41,7 +50,8 @@ impl Recorder {
             degraded: Default::default(),
             unauthenticated: 0,
             replayed: 0,
-            dt,
+            dt: scenario.dt,
+            promises_certain_cells: scenario.discovery.is_adaptive(),
             announce,
         })
     }
@@ -63,6 +73,14 @@ impl Recorder {
                 t.report(st)?;
             }
             t.end_step(r.step)?;
+        }
+        if self.promises_certain_cells {
+            let uncertain = r
+                .reports
+                .iter()
+                .filter(|(_, rep)| !rep.cell_certain)
+                .count();
+            self.degraded.uncertain_cells += uncertain as u64;
         }
         let positions: Vec<_> = r.positions.iter().copied().enumerate().collect();
         self.writer

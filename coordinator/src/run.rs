@@ -185,7 +185,7 @@ fn drive(
             deadline: health_timeout,
         },
     );
-    let mut rec = Recorder::create(out, scenario.dt, true, true)?;
+    let mut rec = Recorder::create(out, scenario, true, true)?;
     if let Err(e) = stepper.start() {
         let _ = stepper.shut_down();
         return Err(e).context("the run could not start");

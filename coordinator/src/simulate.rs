@@ -75,7 +75,7 @@ pub fn simulate(
     bar: &ProgressBar,
 ) -> Result<Summary> {
     let started = Instant::now();
-    let mut rec = Recorder::create(out, scenario.dt, false, false)?;
+    let mut rec = Recorder::create(out, scenario, false, false)?;
     let mut engine = Engine::new(scenario, controller);
     let mut lines =
         ProgressLines::new(scenario.steps, &format!("{} / {controller}", scenario.name));

@@ -14,7 +14,7 @@
 //! round is dropped and counted, never trusted.
 //!
 //! Membership: an agent heard last step and silent now, whose last position was well
-//! inside the communication radius (it cannot have moved out of range), is presumed
+//! inside the range it hears within (it cannot have moved out of range), is presumed
 //! dead. It drops out of the cell and the filter by not being heard; its last position
 //! stays an obstacle for the safety filter (a dead robot stops where it is) until it
 //! is heard again (restarted, with a new incarnation), which is reported as a rejoin.
@@ -23,6 +23,7 @@ use crate::barrier::{self, BarrierParams, Safety};
 use crate::cell::{Cell, CellError};
 use crate::controller::{self, Controller};
 use crate::density::{Density, DensityError};
+use crate::discovery::{self, Discovery};
 use crate::geom::{Arena, Mat2, Vec2};
 use crate::integrals::{CellIntegrals, integrate_cell};
 use crate::kcf::{CvModel, FilterError, FilterInfo, KcfState, Mat4, Measurement, Posterior, Vec4};
@@ -85,8 +86,9 @@ pub struct AgentConfig {
     pub density_height: f64,
     pub density_floor: f64,
     pub tolerance: Tolerance,
-    /// Only agents within this distance are heard (`None`: everyone, as in the paper).
-    pub comm_radius: Option<f64>,
+    /// Whom the agent hears: everyone (as in the paper), a fixed radio range, or the
+    /// range that makes its cell certain.
+    pub discovery: Discovery,
     pub estimation: Estimation,
     /// Barrier certificates on the command (`None`: off).
     pub safety: Option<BarrierParams>,
@@ -161,11 +163,16 @@ pub struct AgentReport {
     /// [`AgentCore::command`] is called, the unfiltered `v_max g(u)`).
     pub command: Vec2,
     /// Whether the cell is certainly the true Voronoi cell: every agent that could
-    /// cut it is within the communication radius (radius >= twice the farthest
-    /// vertex distance; Cortes, Martinez and Bullo 2005). Always true without a radius.
+    /// cut it is within the range heard (range >= twice the farthest vertex distance;
+    /// see [`crate::discovery`]). Always true when everyone is heard.
     pub cell_certain: bool,
     /// Agents whose state was used this step.
     pub heard: usize,
+    /// The range it heard within this step (`None`: everyone).
+    pub range: Option<f64>,
+    /// The range it asks for at the next step (adaptive discovery only; `None`:
+    /// everyone, or not adaptive).
+    pub next_range: Option<f64>,
     /// The filter's posterior this step (consensus estimation only).
     pub estimate: Option<Posterior>,
     /// What the safety filter did to the command (`None` without barriers).
@@ -203,6 +210,10 @@ pub struct AgentCore {
     w: Vec2,
     u: Vec2,
     heard: usize,
+    /// The range heard within this step (the radio's word), and the one asked for
+    /// the next.
+    range: Option<f64>,
+    next_range: Option<f64>,
     dropped: Dropped,
     filter: Option<KcfState>,
     own_info: Option<FilterInfo>,
@@ -252,6 +263,8 @@ impl AgentCore {
             w: Vec2::zeros(),
             u: Vec2::zeros(),
             heard: 0,
+            range: None,
+            next_range: None,
             dropped: Dropped::default(),
         }
     }
@@ -279,7 +292,15 @@ impl AgentCore {
     }
 
     /// Step 1: take the own position and reading; returns the state message.
-    pub fn begin_step(&mut self, own: OwnPose, reading: &Reading) -> Result<StateMsg, AgentError> {
+    /// `range` is what the radio says the agent hears within this step (adaptive
+    /// discovery; under a fixed radius the configured one is used, and everyone
+    /// without).
+    pub fn begin_step(
+        &mut self,
+        own: OwnPose,
+        reading: &Reading,
+        range: Option<f64>,
+    ) -> Result<StateMsg, AgentError> {
         let position = own.point;
         self.heading = own.heading;
         self.safety = None;
@@ -299,6 +320,7 @@ impl AgentCore {
             (Reading::Sensor(_), None) => return Err(self.wrong_reading("sensor", "told")),
         };
         self.position = position;
+        self.range = self.config.discovery.range(range);
         self.density = density;
         self.own_info = filter;
         self.estimate = None;
@@ -391,7 +413,9 @@ impl AgentCore {
                 self.dropped.non_finite += 1;
                 continue;
             }
-            if let Some(r) = self.config.comm_radius
+            // A fixed radio drops what is beyond it; adaptive links are symmetric (the
+            // larger range of the two), so a farther state is a true one, and kept.
+            if let Discovery::Radius(r) = self.config.discovery
                 && (s.position - self.position).norm() > r
             {
                 self.dropped.out_of_range += 1;
@@ -406,7 +430,12 @@ impl AgentCore {
         self.heard = known.len();
         self.heard_positions = known.iter().map(|&(_, p)| p).collect();
         self.update_membership(&known);
-        let cell = Cell::build(self.id, self.position, &known, &self.config.arena)?;
+        let cell = self.build_cell(&known)?;
+        if let Discovery::Adaptive { margin } = self.config.discovery {
+            let reach = self.config.v_max * self.config.dt;
+            self.next_range =
+                discovery::next_range(&cell, margin, reach, self.config.arena.diameter());
+        }
         if self.filter.is_some() {
             let heard: Vec<StateMsg> = states
                 .iter()
@@ -444,14 +473,28 @@ impl AgentCore {
         }
     }
 
+    /// The cell from the agents heard, then again from its neighbours alone: the same
+    /// polygon, but its vertices no longer depend on which non-neighbours were heard
+    /// (each clip rounds a little differently), so a cell built from the agents within
+    /// a range equals, bit for bit, the one built from everyone when both are certain.
+    fn build_cell(&self, known: &[(usize, Vec2)]) -> Result<Cell, AgentError> {
+        let arena = &self.config.arena;
+        let first = Cell::build(self.id, self.position, known, arena)?;
+        Ok(Cell::build(
+            self.id,
+            self.position,
+            &first.neighbour_sites,
+            arena,
+        )?)
+    }
+
     /// Compares who is heard now with who was heard last step (see the module doc).
     fn update_membership(&mut self, known: &[(usize, Vec2)]) {
         self.lost.clear();
         self.rejoined.clear();
         // A live neighbour moves at most v_max dt per step, and so does this agent.
         let reach = self
-            .config
-            .comm_radius
+            .range
             .map(|r| r - 2.0 * self.config.v_max * self.config.dt);
         for &(j, p) in &self.last_heard {
             let heard = known.iter().any(|&(k, _)| k == j);
@@ -571,6 +614,8 @@ impl AgentCore {
             ),
             cell_certain: self.cell_certain(),
             heard: self.heard,
+            range: self.range,
+            next_range: self.next_range,
             estimate: self.estimate,
             safety: self.safety,
             lost: self.lost.clone(),
@@ -581,11 +626,9 @@ impl AgentCore {
 
     /// See [`AgentReport::cell_certain`]; false before the cell is built.
     pub fn cell_certain(&self) -> bool {
-        match (&self.cell, self.config.comm_radius) {
-            (None, _) => false,
-            (Some(_), None) => true,
-            (Some(c), Some(r)) => r >= 2.0 * c.max_vertex_distance(),
-        }
+        self.cell
+            .as_ref()
+            .is_some_and(|c| discovery::certain(c, self.range))
     }
 
     fn out_of_order(&self, call: &'static str) -> AgentError {
@@ -614,7 +657,7 @@ mod tests {
             density_height: 1.0,
             density_floor: 1e-5,
             tolerance: Tolerance::default(),
-            comm_radius: Some(radius),
+            discovery: Discovery::Radius(radius),
             estimation: Estimation::Told,
             safety: Some(BarrierParams::default()),
             projection: None,
@@ -634,7 +677,7 @@ mod tests {
             point: Vec2::new(-0.5, 0.0),
             heading: 0.0,
         };
-        a.begin_step(own, r).unwrap();
+        a.begin_step(own, r, None).unwrap();
         let states: Vec<StateMsg> = heard
             .iter()
             .map(|&(sender, [x, y])| StateMsg {

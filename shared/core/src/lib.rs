@@ -9,6 +9,7 @@ pub mod central;
 pub mod controller;
 pub mod cost;
 pub mod density;
+pub mod discovery;
 pub mod gaussian;
 pub mod geom;
 pub mod integrals;

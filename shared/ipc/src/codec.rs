@@ -205,6 +205,9 @@ pub struct TickMsg {
     /// The measured target position and its noise covariance (row-major).
     pub z: [f64; 2],
     pub r: [f64; 4],
+    /// The range the recipient hears within this step (m; anything but a positive
+    /// number: everyone).
+    pub range: f64,
 }
 
 /// Agent to agents: its state, or a TVD-Dk round value.
@@ -266,6 +269,10 @@ pub struct CommandMsg {
     pub quadrature_error: f64,
     /// The consensus filter's position estimate (see [`CommandFlags::ESTIMATE`]).
     pub estimate: [f64; 2],
+    /// The range heard within, and the one asked for the next step (m; anything but
+    /// a positive number: everyone).
+    pub range: f64,
+    pub next_range: f64,
 }
 
 sealed!(TickMsg, PeerMsg, CommandMsg, ControlMsg);
@@ -383,6 +390,7 @@ impl TickMsg {
             newest_incarnation: 0,
             z: [0.0; 2],
             r: [0.0; 4],
+            range: 0.0,
         }
     }
 
@@ -419,6 +427,7 @@ impl TickMsg {
         m.incarnation = tick.incarnation;
         m.pid = tick.pid;
         m.newest_incarnation = tick.newest_incarnation;
+        m.range = tick.range.unwrap_or(0.0);
         match &tick.reading {
             Reading::Told(b) => {
                 m.reading = ReadingKind::Told as u32;
@@ -477,6 +486,7 @@ impl TickMsg {
             },
             reading,
             linked,
+            range: (self.range > 0.0).then_some(self.range),
             incarnation: self.incarnation,
             pid: self.pid,
             newest_incarnation: self.newest_incarnation,
@@ -596,6 +606,8 @@ impl CommandMsg {
             centroid_rate: a2(r.centroid_rate),
             quadrature_error: r.quadrature_error,
             estimate: r.estimate.map_or([0.0; 2], a2),
+            range: r.range.unwrap_or(0.0),
+            next_range: r.next_range.unwrap_or(0.0),
         }
     }
 
@@ -638,6 +650,8 @@ impl CommandMsg {
             neighbours: self.neighbours as usize,
             heard: self.heard as usize,
             cell_certain: flags.contains(CommandFlags::CELL_CERTAIN),
+            range: (self.range > 0.0).then_some(self.range),
+            next_range: (self.next_range > 0.0).then_some(self.next_range),
             quadrature_error: self.quadrature_error,
             barrier,
             estimate: flags
@@ -851,6 +865,7 @@ mod tests {
                 r: Mat2::new(0.1, 0.01, 0.01, 0.2),
             })),
             linked: vec![0, 3, 70, 1000],
+            range: Some(0.8),
             incarnation: 2,
             pid: 99,
             newest_incarnation: 4,
@@ -901,6 +916,8 @@ mod tests {
             neighbours: 3,
             heard: 4,
             cell_certain: true,
+            range: Some(0.75),
+            next_range: None,
             quadrature_error: 1e-12,
             barrier: BarrierOutcome::Filtered,
             estimate: Some(Vec2::new(1.1, 0.0)),

@@ -324,7 +324,7 @@ impl AgentDriver {
             .collect();
         linked.sort_unstable();
         linked.dedup();
-        let state = self.core.begin_step(t.pose, &t.reading)?;
+        let state = self.core.begin_step(t.pose, &t.reading, t.range)?;
         let msg = PeerMessage {
             step: t.step,
             incarnation: c.incarnation,
@@ -651,7 +651,7 @@ pub(crate) mod tests {
             density_height: 1.0,
             density_floor: 1e-5,
             tolerance: Tolerance::default(),
-            comm_radius: None,
+            discovery: coverage_core::discovery::Discovery::Everyone,
             estimation: Estimation::Told,
             safety: None,
             projection: None,
@@ -688,6 +688,7 @@ pub(crate) mod tests {
                 cov_rate: Mat2::zeros(),
             }),
             linked: (0..4).filter(|&j| j != me).collect(),
+            range: None,
             incarnation,
             pid: 0,
             newest_incarnation: 3,

@@ -260,6 +260,7 @@ mod tests {
                 cov_rate: Mat2::zeros(),
             }),
             linked,
+            range: None,
             incarnation: 0,
             pid: 0,
             newest_incarnation: 0,

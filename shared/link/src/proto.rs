@@ -27,6 +27,9 @@ pub struct Tick {
     pub reading: Reading,
     /// Linked agents, ascending, without the recipient.
     pub linked: Vec<AgentId>,
+    /// The range the recipient hears within this step, so that it can tell whether
+    /// its cell is certain (`None`: everyone; see [`coverage_core::discovery`]).
+    pub range: Option<f64>,
     /// The incarnation the world expects of the recipient, and its process id (0: any):
     /// any other process acting as this agent is not part of the run.
     pub incarnation: u32,
@@ -119,6 +122,10 @@ pub struct StepReport {
     /// Agents whose state it used.
     pub heard: usize,
     pub cell_certain: bool,
+    /// The range it heard within (`None`: everyone).
+    pub range: Option<f64>,
+    /// The range it asks for at the next step (adaptive discovery; `None`: everyone).
+    pub next_range: Option<f64>,
     /// The larger of the area and edge quadrature error estimates.
     pub quadrature_error: f64,
     pub barrier: BarrierOutcome,
@@ -141,6 +148,8 @@ impl StepReport {
             neighbours: r.cell.neighbours().len(),
             heard: r.heard,
             cell_certain: r.cell_certain,
+            range: r.range,
+            next_range: r.next_range,
             quadrature_error: i.area_error.max(i.edge_error),
             barrier: match r.safety {
                 Some(Safety::Filtered(_)) => BarrierOutcome::Filtered,

@@ -228,6 +228,52 @@ mod tests {
         );
     }
 
+    /// The largest distance between the two runs' robots over every step.
+    fn largest_gap(a: &[Rec], b: &[Rec]) -> f64 {
+        assert_eq!(a.len(), b.len());
+        a.iter()
+            .zip(b)
+            .flat_map(|(x, y)| x.positions.iter().zip(&y.positions))
+            .map(|(p, q)| (p - q).norm())
+            .fold(0.0, f64::max)
+    }
+
+    #[test]
+    fn adaptive_discovery_gives_everyones_cells_while_hearing_a_few() {
+        // 40 random agents, a kill and a restart: the neighbours of the dead agent
+        // hear everyone for a step, the restarted one hears everyone at its first.
+        let body = "steps = 60\nseed = 11\n[agents]\ncount = 40\nplacement = \"random\"\n\
+                    [[faults.kill]]\nagent = 7\nstep = 20\nrestart = 40\n";
+        let all = Scenario::parse(body, Path::new("all.toml")).unwrap();
+        let text = format!("{body}[communication]\ndiscovery = \"adaptive\"\n");
+        let adaptive = Scenario::parse(&text, Path::new("adaptive.toml")).unwrap();
+        for c in [Controller::Lloyd, Controller::TvdD(1)] {
+            let (ta, ra) = run(&all, c);
+            let (tb, rb) = run(&adaptive, c);
+            let gap = largest_gap(&ra, &rb);
+            assert!(gap <= 1e-12, "{c:?}: trajectories differ by {gap:e}");
+            assert!((ta.h_tot - tb.h_tot).abs() <= 1e-12 * ta.h_tot, "{c:?}");
+            let reports = rb.iter().flat_map(|r| &r.reports);
+            assert!(reports.clone().all(|r| r.cell_certain), "{c:?}");
+            // Everyone at step 0; a fraction of the swarm from then on.
+            assert!(
+                rb[0]
+                    .reports
+                    .iter()
+                    .all(|r| r.heard == 39 && r.range.is_none())
+            );
+            let later: Vec<_> = rb[1..].iter().flat_map(|r| &r.reports).collect();
+            let mean = later.iter().map(|r| r.heard as f64).sum::<f64>() / later.len() as f64;
+            assert!(
+                mean < 16.0,
+                "{c:?}: an agent heard {mean} agents on average"
+            );
+            // The restarted agent hears everyone at its first step back.
+            let back = rb[40].reports.iter().find(|r| r.id == 7).unwrap();
+            assert_eq!((back.heard, back.range), (39, None));
+        }
+    }
+
     #[test]
     fn state_order_does_not_matter() {
         let s = ideal(0.1, 1);
@@ -251,8 +297,8 @@ mod tests {
             point: s.starts[1],
             heading: 0.0,
         };
-        a.begin_step(own, &Reading::Told(belief)).unwrap();
-        b.begin_step(own, &Reading::Told(belief)).unwrap();
+        a.begin_step(own, &Reading::Told(belief), None).unwrap();
+        b.begin_step(own, &Reading::Told(belief), None).unwrap();
         assert_eq!(
             a.receive_states(&states).unwrap(),
             b.receive_states(&reversed).unwrap()

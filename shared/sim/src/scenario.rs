@@ -103,8 +103,8 @@ pub struct Scenario {
     pub density_floor: f64,
     pub target: Target,
     pub told: Told,
-    /// Agents hear only agents within this distance (`None`: everyone).
-    pub comm_radius: Option<f64>,
+    /// Whom agents hear: everyone, a fixed radio range, or adaptive discovery.
+    pub discovery: coverage_core::discovery::Discovery,
     /// Each robot's target sensor (required by consensus estimation).
     pub sensing: Option<SensorModel>,
     /// Initial headings (radians), one per agent.
@@ -174,7 +174,7 @@ impl Scenario {
             density_height: self.density_height,
             density_floor: self.density_floor,
             tolerance: coverage_core::quadrature::Tolerance::default(),
-            comm_radius: self.comm_radius,
+            discovery: self.discovery,
             estimation: self.estimation.clone(),
             safety: self.safety,
             projection: match self.dynamics {
@@ -496,6 +496,27 @@ pub(crate) mod tests {
             ("sensing", "blackouts = [[1, 2, 3]]", "sensing.blackouts"),
             ("estimation", "source = \"consensus\"", "estimation.source"),
             ("communication", "radius = 0.0", "communication.radius"),
+            (
+                "communication",
+                "discovery = \"adaptive\"\nradius = 0.5",
+                "communication.radius",
+            ),
+            (
+                "communication",
+                "discovery = \"radius\"",
+                "communication.radius",
+            ),
+            (
+                "communication",
+                "discovery = \"gossip\"",
+                "communication.discovery",
+            ),
+            ("communication", "margin = 0.2", "communication.margin"),
+            (
+                "communication",
+                "discovery = \"adaptive\"\nmargin = -1.0",
+                "communication.margin",
+            ),
             ("faults", "settle_window = 3", "faults.settle_window"),
             // Finite values that overflow a step, the cost or the filter.
             (

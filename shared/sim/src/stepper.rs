@@ -4,8 +4,8 @@
 //!
 //! Contract: step `n` is (1) membership ([`Membership::start_step`]), (2) the true cost
 //! `H(p_n, t_n)` over the live agents with the true density, (3) each live agent's tick
-//! (its own pose and reading, and the live agents within the communication radius by
-//! the poses handed out), (4) under `tvd-central` only, the centralised law solved from
+//! (its own pose and reading, and the live agents within range by the poses handed
+//! out: the scenario's radius, or the ranges the agents asked for), (4) under `tvd-central` only, the centralised law solved from
 //! the agents' requests, (5) the outputs collected until the clock says stop, an agent
 //! that sent nothing declared out (`dead`, or `hung`), (6) physics to `p_{n+1}`. A killed agent's robot
 //! stops where it is; the centralised filter fuses only live agents' readings.
@@ -20,6 +20,7 @@ use coverage_core::central::{self, CentralError};
 use coverage_core::controller::Controller;
 use coverage_core::cost::coverage_cost;
 use coverage_core::density::DensityError;
+use coverage_core::discovery;
 use coverage_core::geom::Vec2;
 use coverage_core::kcf::{CentralKf, FilterError};
 use coverage_core::quadrature::Tolerance;
@@ -291,6 +292,48 @@ pub fn bound_command(command: Command, scenario: &Scenario) -> (Command, bool) {
     (out, clamped)
 }
 
+/// One step's radio: who is where, alive, and hearing within what range.
+struct Radio<'a> {
+    own: Vec<OwnPose>,
+    alive: &'a [bool],
+    ranges: Vec<Option<f64>>,
+}
+
+impl Radio<'_> {
+    /// The live agents linked to `i`, ascending: those within the larger of the two
+    /// agents' ranges by the poses handed out (the agents apply the same test to what
+    /// they hear).
+    fn linked(&self, i: AgentId) -> Vec<AgentId> {
+        let (p, r) = (self.own[i].point, self.ranges[i]);
+        (0..self.alive.len())
+            .filter(|&j| j != i && self.alive[j])
+            .filter(|&j| discovery::linked(p, r, self.own[j].point, self.ranges[j]))
+            .collect()
+    }
+
+    /// Adaptive discovery: an agent gone since the last tick (`ticked`) leaves its
+    /// cell to its neighbours, whose cells then outgrow the ranges they asked for. So
+    /// every live agent that would have been linked to it (where its robot stopped,
+    /// by its own last range) hears everyone for this step, and its cell stays certain.
+    fn rescan_around(&mut self, ticked: &[bool]) {
+        let gone: Vec<AgentId> = (0..self.alive.len())
+            .filter(|&k| ticked[k] && !self.alive[k])
+            .collect();
+        let rescan: Vec<AgentId> = (0..self.alive.len())
+            .filter(|&j| self.alive[j])
+            .filter(|&j| {
+                gone.iter().any(|&k| {
+                    let (pj, pk) = (self.own[j].point, self.own[k].point);
+                    discovery::linked(pj, self.ranges[j], pk, self.ranges[k])
+                })
+            })
+            .collect();
+        for j in rescan {
+            self.ranges[j] = None;
+        }
+    }
+}
+
 /// A run's world side over `link`, on `clock`.
 pub struct WorldStepper<L, C> {
     scenario: Scenario,
@@ -300,6 +343,11 @@ pub struct WorldStepper<L, C> {
     world: World,
     members: Membership,
     central: Option<CentralReference>,
+    /// Per agent, the range its incarnation asked for at its last step (adaptive
+    /// discovery).
+    asked: Vec<Option<(u32, Option<f64>)>>,
+    /// Who was ticked at the last step.
+    ticked: Vec<bool>,
     step: usize,
     started: bool,
     /// Whether the last step had a live agent (to log when the swarm empties).
@@ -319,6 +367,8 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
             world: scenario.world(),
             members: Membership::new(FaultPlan::new(&scenario.faults, scenario.agents())),
             central: CentralReference::for_scenario(scenario),
+            asked: vec![None; scenario.agents()],
+            ticked: vec![false; scenario.agents()],
             step: 0,
             started: false,
             had_agents: true,
@@ -396,9 +446,18 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
         let own: Vec<OwnPose> = (0..alive.len())
             .map(|i| self.world.own_pose(n, i))
             .collect();
+        let mut radio = Radio {
+            ranges: (0..alive.len()).map(|i| self.range(i)).collect(),
+            own,
+            alive: &alive,
+        };
+        if self.scenario.discovery.is_adaptive() {
+            radio.rescan_around(&self.ticked);
+        }
+        self.ticked.clone_from(&alive);
         for (i, reading) in readings.into_iter().enumerate() {
             if alive[i] {
-                let tick = self.tick(n, t, i, reading, &own, &alive);
+                let tick = self.tick(n, t, i, reading, &radio);
                 let bytes = self
                     .link
                     .send(i, &ToAgent::Tick(Box::new(tick)))
@@ -467,6 +526,9 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
                 );
             }
             commands[id] = Some(command);
+            // A range that is not a positive number is no range: everyone.
+            let next = out.report.next_range.filter(|r| r.is_finite() && *r > 0.0);
+            self.asked[id] = Some((out.incarnation, next));
             reports.push((id, out.report));
         }
         collected.missing.sort_by_key(|(id, _)| *id);
@@ -500,33 +562,25 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
         Ok(record)
     }
 
-    /// Agent `i`'s tick: its own pose and reading, and whom it is linked to (the live
-    /// agents within the radius by the poses handed out: the radio; the agents apply
-    /// the same test to what they hear).
-    fn tick(
-        &self,
-        n: usize,
-        t: f64,
-        i: AgentId,
-        reading: Reading,
-        own: &[OwnPose],
-        alive: &[bool],
-    ) -> Tick {
-        let me = own[i];
-        let linked = (0..alive.len())
-            .filter(|&j| j != i && alive[j])
-            .filter(|&j| {
-                self.scenario
-                    .comm_radius
-                    .is_none_or(|r| (own[j].point - me.point).norm() <= r)
-            })
-            .collect();
+    /// The range agent `i` hears within this step: the scenario's radius, or under
+    /// adaptive discovery what its current incarnation asked for at its last step
+    /// (`None`, everyone, at its first; see [`coverage_core::discovery`]).
+    fn range(&self, i: AgentId) -> Option<f64> {
+        let asked = self.asked[i]
+            .filter(|&(incarnation, _)| incarnation == self.members.incarnation(i))
+            .and_then(|(_, r)| r);
+        self.scenario.discovery.range(asked)
+    }
+
+    /// Agent `i`'s tick: its own pose and reading, and whom the radio links it to.
+    fn tick(&self, n: usize, t: f64, i: AgentId, reading: Reading, radio: &Radio) -> Tick {
         Tick {
             step: n as u64,
             t,
-            pose: me,
+            pose: radio.own[i],
             reading,
-            linked,
+            linked: radio.linked(i),
+            range: radio.ranges[i],
             incarnation: self.members.incarnation(i),
             pid: self.members.pid(i),
             newest_incarnation: self.members.newest_incarnation(),

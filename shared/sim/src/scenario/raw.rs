@@ -171,11 +171,16 @@ impl<'de> Deserialize<'de> for EstimationSection {
     }
 }
 
-/// `radius`: agents hear only agents within it, in metres (default: unlimited).
+/// Whom agents hear. `discovery`: `"everyone"` (the default without a radius),
+/// `"radius"` (the default with one: agents hear only agents within `radius` m) or
+/// `"adaptive"` (each agent asks for the range that makes its cell certain, widened
+/// by the relative `margin`, default 0.1).
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct CommunicationSection {
+    pub discovery: Option<String>,
     pub radius: Option<f64>,
+    pub margin: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]

@@ -11,6 +11,7 @@ use crate::sensing::{Blackout, SensorModel};
 use coverage_core::agent::{ConsensusConfig, Estimation};
 use coverage_core::barrier::BarrierParams;
 use coverage_core::controller::{Controller, UnknownController};
+use coverage_core::discovery::Discovery;
 use coverage_core::geom::{Arena, Vec2};
 use coverage_core::kcf::{CvModel, Mat4, Vec4};
 use coverage_core::target::{SpreadSchedule, Target, TargetPath, Told};
@@ -164,9 +165,9 @@ impl ScenarioFile {
             None => Estimation::Told,
             Some(e) => e.validate(&check, sensing.is_some(), density.spread.sigma(0.0).0, dt)?,
         };
-        let comm_radius = match self.communication.as_ref().and_then(|c| c.radius) {
-            None => None,
-            Some(r) => Some(check.positive("communication.radius", r)?),
+        let discovery = match &self.communication {
+            None => Discovery::Everyone,
+            Some(c) => c.validate(&check)?,
         };
         let faults = match &self.faults {
             None => FaultSchedule::default(),
@@ -191,7 +192,7 @@ impl ScenarioFile {
                 spread: density.spread,
             },
             told,
-            comm_radius,
+            discovery,
             sensing,
             start_headings: motion.headings,
             safety,
@@ -330,6 +331,52 @@ impl UnicycleModel {
                 self.localisation_noise.unwrap_or(0.0),
             )?,
         })
+    }
+}
+
+impl CommunicationSection {
+    /// Default relative widening of an adaptive range.
+    const DEFAULT_MARGIN: f64 = 0.1;
+
+    fn validate(&self, check: &Check) -> Result<Discovery, ScenarioError> {
+        let radius = self
+            .radius
+            .map(|r| check.positive("communication.radius", r))
+            .transpose()?;
+        let mode = self.discovery.as_deref().unwrap_or(if radius.is_some() {
+            "radius"
+        } else {
+            "everyone"
+        });
+        if self.margin.is_some() && mode != "adaptive" {
+            return Err(check.error(
+                "communication.margin",
+                format!("applies to discovery = \"adaptive\" only, not \"{mode}\""),
+            ));
+        }
+        match (mode, radius) {
+            ("everyone", None) => Ok(Discovery::Everyone),
+            ("radius", Some(r)) => Ok(Discovery::Radius(r)),
+            ("radius", None) => Err(check.error(
+                "communication.radius",
+                "discovery = \"radius\" needs a radius (m)",
+            )),
+            ("everyone" | "adaptive", Some(_)) => Err(check.error(
+                "communication.radius",
+                format!("a fixed radius contradicts discovery = \"{mode}\""),
+            )),
+            ("adaptive", None) => {
+                let margin = self.margin.unwrap_or(Self::DEFAULT_MARGIN);
+                let margin = check.non_negative("communication.margin", margin)?;
+                Ok(Discovery::Adaptive {
+                    margin: check.at_most("communication.margin", margin, 10.0)?,
+                })
+            }
+            (other, _) => Err(check.error(
+                "communication.discovery",
+                format!("unknown mode `{other}`: expected everyone, radius or adaptive"),
+            )),
+        }
     }
 }
 
