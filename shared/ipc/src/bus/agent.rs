@@ -10,6 +10,7 @@
 //! it waits it tells the coordinator, every [`HEARTBEAT`], that it is alive, so the
 //! coordinator can tell it from an agent that hangs.
 
+use super::doorbell::Doorbells;
 use super::*;
 use crate::codec::{self, Header, Sealed};
 use coverage_link::auth::RunKey;
@@ -60,6 +61,9 @@ pub struct AgentBus {
     /// (unicast).
     outboxes: std::collections::BTreeMap<usize, Outbox<PeerMsg>>,
     multicast: Option<Multicast>,
+    /// Every agent's wake-up counters: a peer is notified once per wait of its, not
+    /// once per message (see [`super::doorbell`]).
+    bells: Doorbells,
     cmd: Outbox<CommandMsg>,
     report: SlicePub,
     coordinator_node: u128,
@@ -135,6 +139,7 @@ impl AgentBus {
             inbox: inbox::<PeerMsg>(&node, &format!("peer.{id}"), None)?,
             outboxes: Default::default(),
             multicast,
+            bells: Doorbells::open(&run.prefix(), run.agents)?,
             cmd: outbox::<CommandMsg>(&node, "cmd", None)?,
             report,
             run: run.clone(),
@@ -316,13 +321,17 @@ impl AgentBus {
     }
 
     /// Waits for a peer message, or the coordinator's word (a peer gone, the run
-    /// stopped), within step `step`; tells the coordinator it is alive every
-    /// [`HEARTBEAT`] meanwhile.
-    fn wait_peers(&mut self, step: u64) -> Result<Inbound, BusError> {
+    /// stopped), within step `step`, while `missing` messages are awaited; sleeps until
+    /// the last of them lands (see [`super::doorbell`]); tells the coordinator it is
+    /// alive every [`HEARTBEAT`] meanwhile.
+    fn wait_peers(&mut self, step: u64, missing: usize) -> Result<Inbound, BusError> {
+        let me = self.id as usize;
         loop {
             if let Some(m) = self.pending.pop_front() {
                 return Ok(m);
             }
+            // Before the drain: whatever is missing after it lands after this count.
+            let seen = self.bells.arrivals(me);
             self.drain_ticks()?;
             self.drain_peers()?;
             if let Some(m) = self.pending.pop_front() {
@@ -334,7 +343,9 @@ impl AgentBus {
                 return Err(BusError::CoordinatorGone(self.run.name.clone()));
             }
             self.beat_if_due()?;
-            self.inbox.sleep(WAIT_SLICE)?;
+            if self.bells.wake_at(me, seen + missing.max(1) as u64) {
+                self.inbox.sleep(WAIT_SLICE)?;
+            }
         }
     }
 }
@@ -349,13 +360,18 @@ impl AgentLink for AgentBus {
                 if !to.is_empty() {
                     m.publisher.send_copy(wire).map_err(ipc("send"))?;
                 }
-                for j in to {
-                    m.notifiers[j].notify().map_err(ipc("notify"))?;
+                for &j in to {
+                    if self.bells.ring(j) {
+                        m.notifiers[&j].notify().map_err(ipc("notify"))?;
+                    }
                 }
             }
             None => {
-                for j in to {
-                    self.outboxes[j].send(wire)?;
+                for &j in to {
+                    self.outboxes[&j].publish(wire)?;
+                    if self.bells.ring(j) {
+                        self.outboxes[&j].notify()?;
+                    }
                 }
             }
         }
@@ -383,7 +399,7 @@ impl AgentLink for AgentBus {
     fn recv(&mut self, wait: Wait<'_>) -> Result<Option<Inbound>, BusError> {
         match wait {
             Wait::Tick => self.wait_tick().map(Some),
-            Wait::Peers { step, .. } => self.wait_peers(step).map(Some),
+            Wait::Peers { step, expected, .. } => self.wait_peers(step, expected.len()).map(Some),
             Wait::World => Err(BusError::Unsupported("the centralised law's velocities")),
         }
     }

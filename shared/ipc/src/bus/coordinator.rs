@@ -2,6 +2,7 @@
 //! [`ControlSender`] for requests against a live run, [`Injector`] for feeding it bad
 //! input.
 
+use super::doorbell::Doorbells;
 use super::*;
 use crate::codec::{
     COORDINATOR, CommandKind, ControlKind, DecodeError, Header, NO_RESTART, Sealed,
@@ -40,6 +41,9 @@ pub struct CoordinatorBus {
     // Kept so the agents' inboxes and the multicast service exist for the whole run.
     _peers: Vec<(PubSubFactory<PeerMsg>, EventFactory)>,
     _multicast: PubSubFactory<PeerMsg>,
+    /// The agents' wake-up counters, mapped for the run's length (the file is removed
+    /// with the run's other objects).
+    _bells: Doorbells,
     seq: std::cell::Cell<u64>,
     /// Command messages dropped: other run, unknown sender, not finite.
     pub dropped_commands: std::cell::Cell<usize>,
@@ -54,6 +58,7 @@ impl CoordinatorBus {
     /// Creates the run's services; every message is sealed and checked under `key`.
     pub fn create(run: &RunBus, key: &RunKey) -> Result<Self, BusError> {
         let node = run.node("coordinator", Cleaning::Nothing)?;
+        let bells = Doorbells::create(&run.prefix(), run.agents)?;
         let n = run.agents;
         let nodes = run.max_nodes();
         // Every agent twice, plus tools, may publish into any inbox or to the coordinator.
@@ -88,6 +93,7 @@ impl CoordinatorBus {
             control,
             _peers: peers,
             _multicast: multicast,
+            _bells: bells,
             seq: std::cell::Cell::new(0),
             dropped_commands: std::cell::Cell::new(0),
             unauthenticated: std::cell::Cell::new(0),

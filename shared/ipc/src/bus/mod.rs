@@ -2,7 +2,8 @@
 //! memory, each publish-subscribe service paired with an event service so waits
 //! sleep until something arrives (no busy polling, which starves a 2-core machine
 //! running many processes); an agent's ticks and inbox share its one event service,
-//! `peer.i.ev`. Every wait has a deadline.
+//! `peer.i.ev`, and peers notify it only when the last message it waits for lands
+//! (see [`doorbell`]). Every wait has a deadline.
 //!
 //! Contract:
 //! - Every message starts with a [`Header`]: run id, tick, sequence number, sender and
@@ -37,6 +38,7 @@ use std::time::Duration;
 
 mod agent;
 mod coordinator;
+mod doorbell;
 
 use crate::codec::{CommandMsg, ControlMsg, PeerMsg, TickMsg};
 pub use agent::{AgentBus, AgentEndpoint, HEARTBEAT, PeerRoute};
@@ -144,7 +146,17 @@ struct Outbox<T: std::fmt::Debug + ZeroCopySend + 'static> {
 
 impl<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> Outbox<T> {
     fn send(&self, msg: T) -> Result<(), BusError> {
+        self.publish(msg)?;
+        self.notify()
+    }
+
+    /// Into the recipient's queue, without waking it.
+    fn publish(&self, msg: T) -> Result<(), BusError> {
         self.publisher.send_copy(msg).map_err(ipc("send"))?;
+        Ok(())
+    }
+
+    fn notify(&self) -> Result<(), BusError> {
         self.notifier.notify().map_err(ipc("notify"))?;
         Ok(())
     }

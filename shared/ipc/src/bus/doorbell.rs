@@ -1,0 +1,244 @@
+//! Doorbells: a waiting agent is woken once, when the last message it waits for has
+//! landed, not once per message.
+//!
+//! Every agent has a slot of two counters in one shared-memory file of the run
+//! (`/dev/shm/<prefix>doorbells`, created by the coordinator, removed with the run's
+//! other objects): `arrivals`, counted up by every sender after each message it puts
+//! into the agent's inbox, and `target`, the count at which the agent asks to be
+//! woken. A sender notifies the agent's event only when its own count hits the target
+//! exactly ([`Doorbells::ring`]), so each wait costs one notification and one wake-up
+//! however many peers the agent hears.
+//!
+//! Contract (why no wake-up is lost, all operations sequentially consistent): the
+//! recipient reads `arrivals` as `seen` *before* draining its inbox; any message it
+//! still misses after the drain was counted after that read. It then stores
+//! `target = seen + missing` and reads `arrivals` again, sleeping only if it is still
+//! below the target ([`Doorbells::wake_at`]). A sender that brings the count to the
+//! target either counted before that second read (the recipient does not sleep) or
+//! after the store (it sees the target and notifies). Counts from messages the
+//! recipient does not wait for (a later phase) only make it wake early; a wake is
+//! never late. The event's own notifications (ticks, the world's word) are untouched,
+//! and every sleep still ends after a slice, so a damaged counter costs time, never a
+//! hang.
+
+use super::BusError;
+use std::sync::atomic::{AtomicU64, Ordering::SeqCst};
+
+/// One agent's counters, a cache line each so that agents do not contend.
+#[repr(C, align(64))]
+struct Slot {
+    arrivals: AtomicU64,
+    target: AtomicU64,
+}
+
+const SLOT: usize = std::mem::size_of::<Slot>();
+
+/// The run's doorbells, mapped into this process.
+pub struct Doorbells {
+    slots: *const Slot,
+    agents: usize,
+    bytes: usize,
+}
+
+// The mapping is shared memory used only through atomics.
+unsafe impl Send for Doorbells {}
+
+/// The shared-memory object's name for a run's `prefix`.
+pub fn object_name(prefix: &str) -> String {
+    format!("/{prefix}doorbells")
+}
+
+impl Doorbells {
+    /// Creates the run's doorbells for `agents` agents (the coordinator). A file left
+    /// by an earlier run of the same name is taken over: stale counts can only cause
+    /// early wake-ups.
+    pub fn create(prefix: &str, agents: usize) -> Result<Self, BusError> {
+        let flags = libc::O_RDWR | libc::O_CREAT;
+        let fd = shm_open(prefix, flags)?;
+        let bytes = agents.max(1) * SLOT;
+        // Safety: `fd` is a file descriptor this function owns.
+        let sized = unsafe { libc::ftruncate(fd, bytes as libc::off_t) };
+        if sized != 0 {
+            let e = std::io::Error::last_os_error();
+            unsafe { libc::close(fd) };
+            return Err(os_error("size the doorbells", e));
+        }
+        Self::map(fd, agents, bytes)
+    }
+
+    /// Opens the run's doorbells (an agent), checking they hold `agents` slots.
+    pub fn open(prefix: &str, agents: usize) -> Result<Self, BusError> {
+        let fd = shm_open(prefix, libc::O_RDWR)?;
+        let bytes = agents.max(1) * SLOT;
+        // Safety: `st` is written by fstat for a descriptor this function owns.
+        let mut st: libc::stat = unsafe { std::mem::zeroed() };
+        if unsafe { libc::fstat(fd, &mut st) } != 0 || (st.st_size as usize) < bytes {
+            unsafe { libc::close(fd) };
+            return Err(BusError::Transport {
+                what: format!("doorbells of the run: fewer than the {agents} agents' slots"),
+                source: "the shared-memory file is too small".into(),
+            });
+        }
+        Self::map(fd, agents, bytes)
+    }
+
+    fn map(fd: libc::c_int, agents: usize, bytes: usize) -> Result<Self, BusError> {
+        // Safety: a fresh shared mapping of `bytes` of the file; the descriptor is not
+        // needed once mapped.
+        let ptr = unsafe {
+            libc::mmap(
+                std::ptr::null_mut(),
+                bytes,
+                libc::PROT_READ | libc::PROT_WRITE,
+                libc::MAP_SHARED,
+                fd,
+                0,
+            )
+        };
+        let e = std::io::Error::last_os_error();
+        unsafe { libc::close(fd) };
+        if ptr == libc::MAP_FAILED {
+            return Err(os_error("map the doorbells", e));
+        }
+        Ok(Doorbells {
+            slots: ptr.cast(),
+            agents,
+            bytes,
+        })
+    }
+
+    fn slot(&self, agent: usize) -> Option<&Slot> {
+        // Safety: the mapping holds `agents` slots, page-aligned, for as long as self.
+        (agent < self.agents).then(|| unsafe { &*self.slots.add(agent) })
+    }
+
+    /// A sender, after putting a message into `agent`'s inbox: counts it, and says
+    /// whether this is the message the agent asked to be woken at (then notify it).
+    /// An agent without a slot is always notified.
+    pub fn ring(&self, agent: usize) -> bool {
+        self.slot(agent).is_none_or(|s| {
+            let count = s.arrivals.fetch_add(1, SeqCst) + 1;
+            count == s.target.load(SeqCst)
+        })
+    }
+
+    /// The recipient: messages counted into its inbox so far (read before draining).
+    pub fn arrivals(&self, agent: usize) -> u64 {
+        self.slot(agent).map_or(0, |s| s.arrivals.load(SeqCst))
+    }
+
+    /// The recipient: asks to be woken when the count reaches `count`; whether it
+    /// should sleep (false: it has been reached already, drain again).
+    pub fn wake_at(&self, agent: usize, count: u64) -> bool {
+        self.slot(agent).is_none_or(|s| {
+            s.target.store(count, SeqCst);
+            s.arrivals.load(SeqCst) < count
+        })
+    }
+}
+
+impl Drop for Doorbells {
+    fn drop(&mut self) {
+        // Safety: the mapping made in `map`, unmapped once.
+        unsafe { libc::munmap(self.slots as *mut libc::c_void, self.bytes) };
+    }
+}
+
+fn shm_open(prefix: &str, flags: libc::c_int) -> Result<libc::c_int, BusError> {
+    let name = std::ffi::CString::new(object_name(prefix)).map_err(|e| BusError::Transport {
+        what: "doorbells' name".into(),
+        source: Box::new(e),
+    })?;
+    // Safety: a valid C string; the descriptor is returned to the caller.
+    let fd = unsafe { libc::shm_open(name.as_ptr(), flags, 0o600) };
+    if fd < 0 {
+        return Err(os_error(
+            "open the doorbells",
+            std::io::Error::last_os_error(),
+        ));
+    }
+    Ok(fd)
+}
+
+fn os_error(what: &str, e: std::io::Error) -> BusError {
+    BusError::Transport {
+        what: what.to_string(),
+        source: Box::new(e),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    struct Unlink(String);
+    impl Drop for Unlink {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_file(format!("/dev/shm{}", object_name(&self.0)));
+        }
+    }
+
+    fn prefix(tag: &str) -> (String, Unlink) {
+        let p = format!("cov_test_{tag}_{}_", std::process::id());
+        (p.clone(), Unlink(p))
+    }
+
+    #[test]
+    fn a_recipient_is_rung_once_when_its_last_awaited_message_lands() {
+        let (p, _u) = prefix("once");
+        let world = Doorbells::create(&p, 3).unwrap();
+        let (me, peer) = (world, Doorbells::open(&p, 3).unwrap());
+        let seen = me.arrivals(1);
+        assert!(me.wake_at(1, seen + 3), "nothing has come yet: sleep");
+        let rings: Vec<bool> = (0..5).map(|_| peer.ring(1)).collect();
+        assert_eq!(rings, [false, false, true, false, false]);
+        assert_eq!(me.arrivals(1), 5);
+        // Other agents' slots are their own.
+        assert_eq!(me.arrivals(0), 0);
+        peer.ring(0);
+        assert_eq!((me.arrivals(0), me.arrivals(1)), (1, 5));
+    }
+
+    #[test]
+    fn a_target_already_reached_means_do_not_sleep() {
+        let (p, _u) = prefix("reached");
+        let bells = Doorbells::create(&p, 2).unwrap();
+        let seen = bells.arrivals(0);
+        bells.ring(0);
+        bells.ring(0);
+        assert!(!bells.wake_at(0, seen + 2));
+        assert!(bells.wake_at(0, seen + 3));
+        // An agent beyond the slots is always rung, and never sleeps on a count.
+        assert!(bells.ring(7));
+        assert!(bells.wake_at(7, 1));
+    }
+
+    #[test]
+    fn concurrent_senders_ring_exactly_once_at_the_target() {
+        let (p, _u) = prefix("race");
+        let bells = Doorbells::create(&p, 1).unwrap();
+        for round in 0..200u64 {
+            let seen = bells.arrivals(0);
+            let senders = 4;
+            bells.wake_at(0, seen + senders);
+            let rung: u32 = std::thread::scope(|s| {
+                let handles: Vec<_> = (0..senders)
+                    .map(|_| {
+                        let b = Doorbells::open(&p, 1).unwrap();
+                        s.spawn(move || u32::from(b.ring(0)))
+                    })
+                    .collect();
+                handles.into_iter().map(|h| h.join().unwrap()).sum()
+            });
+            assert_eq!(rung, 1, "round {round}");
+        }
+    }
+
+    #[test]
+    fn a_short_file_and_a_missing_one_are_refused() {
+        let (p, _u) = prefix("short");
+        let _bells = Doorbells::create(&p, 2).unwrap();
+        assert!(Doorbells::open(&p, 64).is_err());
+        assert!(Doorbells::open("cov_no_such_run_", 1).is_err());
+    }
+}
