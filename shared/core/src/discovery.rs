@@ -11,13 +11,15 @@
 //! `margin` and by the distance two robots can close in a step (`2 v_max dt` each way,
 //! `4 v_max dt` on the diameter). The radio (the world side) then links two agents
 //! when they are within the larger of their two ranges, so each hears at least
-//! everyone within its own. Step 0, and a restarted agent's first step, use no range
-//! (everyone), so every run starts with exact cells. A cell that is uncertain anyway
-//! (a neighbour died, or a vertex moved faster than the margin allowed) is reported;
-//! its own too-large polygon then bounds the next range, so the next step is certain.
+//! everyone within its own. Step 0 uses the ranges of the deployment plan
+//! ([`deployment_ranges`]); a restarted agent's first step uses none (everyone hears
+//! it, and it hears everyone); an agent whose neighbour left widens to take in the
+//! departed cell ([`range_after_departure`]). A cell that is uncertain anyway (a vertex
+//! moved faster than the margin allowed) is reported; its own too-large polygon then
+//! bounds the next range, so the next step is certain.
 
 use crate::cell::Cell;
-use crate::geom::Vec2;
+use crate::geom::{Arena, Vec2};
 
 /// How agents find whom to hear.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -72,6 +74,39 @@ pub fn next_range(cell: &Cell, margin: f64, step_reach: f64, diameter: f64) -> O
     (r.is_finite() && r < diameter).then_some(r)
 }
 
+/// The ranges of the first step under adaptive discovery, from the deployment plan
+/// (every robot's starting point, as the scenario places them): what each agent would
+/// ask for had it heard everyone at a step before. Computed by the radio, like tuning
+/// radios before a deployment; the agents still build their cells from what they hear,
+/// and check them. `None` for a site the cell cannot be built for.
+pub fn deployment_ranges(
+    sites: &[Vec2],
+    arena: &Arena,
+    margin: f64,
+    step_reach: f64,
+) -> Vec<Option<f64>> {
+    let known: Vec<(usize, Vec2)> = sites.iter().copied().enumerate().collect();
+    known
+        .iter()
+        .map(|&(i, p)| {
+            let cell = Cell::build(i, p, &known, arena).ok()?;
+            next_range(&cell, margin, step_reach, arena.diameter())
+        })
+        .collect()
+}
+
+/// The range an agent needs once agent `k` (at `p_k`, which heard within `range_k`)
+/// has left: its cell may now take in `k`'s, which lay within `range_k / 2` of `p_k`,
+/// so twice the distance to there (`None`, everyone, if either range is).
+pub fn range_after_departure(
+    p: Vec2,
+    range: Option<f64>,
+    p_k: Vec2,
+    range_k: Option<f64>,
+) -> Option<f64> {
+    Some(range?.max(2.0 * (p - p_k).norm() + range_k?))
+}
+
 /// Whether two agents at `a` and `b` are linked when they hear within `range_a` and
 /// `range_b` (`None`: everyone): each hears at least everyone within its own range.
 pub fn linked(a: Vec2, range_a: Option<f64>, b: Vec2, range_b: Option<f64>) -> bool {
@@ -84,7 +119,6 @@ pub fn linked(a: Vec2, range_a: Option<f64>, b: Vec2, range_b: Option<f64>) -> b
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geom::Arena;
 
     fn arena() -> Arena {
         Arena::new(-1.6, 1.6, -1.0, 1.0).unwrap()
@@ -111,9 +145,8 @@ mod tests {
         v
     }
 
-    /// Agent `i`'s cell built from the agents within `r` of it.
-    fn cell_within(all: &[(usize, Vec2)], i: usize, r: f64, arena: &Arena) -> Cell {
-        let p = all[i].1;
+    /// The cell of agent `i` at `p` built from the agents of `all` within `r` of it.
+    fn cell_within(all: &[(usize, Vec2)], (i, p): (usize, Vec2), r: f64, arena: &Arena) -> Cell {
         let near: Vec<_> = all
             .iter()
             .copied()
@@ -129,7 +162,7 @@ mod tests {
             let truth = Cell::build(i, p, &all, &arena).unwrap();
             // A hair over the bound: the cell built from fewer agents rounds apart.
             let r = 2.0 * truth.max_vertex_distance() * (1.0 + 1e-12);
-            let cell = cell_within(&all, i, r, &arena);
+            let cell = cell_within(&all, (i, p), r, &arena);
             assert!(certain(&cell, Some(r)), "agent {i}");
             assert_eq!(
                 sorted(cell.neighbours()),
@@ -155,7 +188,7 @@ mod tests {
         for &(i, p) in &all {
             let truth = Cell::build(i, p, &all, &arena).unwrap();
             for r in [0.3, 0.45, 0.6, 0.9] {
-                let cell = cell_within(&all, i, r, &arena);
+                let cell = cell_within(&all, (i, p), r, &arena);
                 if sorted(cell.neighbours()) != sorted(truth.neighbours()) {
                     wrong += 1;
                     assert!(!certain(&cell, Some(r)), "agent {i}, range {r}");
@@ -178,6 +211,33 @@ mod tests {
         assert_eq!(next_range(&cell, 100.0, 0.01, arena.diameter()), None);
         let lone = Cell::build(0, Vec2::zeros(), &[], &arena).unwrap();
         assert_eq!(next_range(&lone, 0.0, 0.0, arena.diameter()), None);
+    }
+
+    #[test]
+    fn deployment_ranges_make_the_first_cells_certain_and_a_departure_is_covered() {
+        let (all, arena) = (sites(), arena());
+        let points: Vec<Vec2> = all.iter().map(|&(_, p)| p).collect();
+        let ranges = deployment_ranges(&points, &arena, 0.0, 0.0);
+        for &(i, p) in &all {
+            let r = ranges[i].expect("35 agents: no cell spans the arena");
+            let cell = cell_within(&all, (i, p), r * (1.0 + 1e-12), &arena);
+            assert!(certain(&cell, Some(r * (1.0 + 1e-12))), "agent {i}");
+        }
+        // Agent 17 leaves: every agent that was linked to it, widened, is certain again.
+        let rest: Vec<(usize, Vec2)> = all.iter().copied().filter(|&(k, _)| k != 17).collect();
+        for &(j, p) in &rest {
+            let (pk, rk) = (all[17].1, ranges[17]);
+            if !linked(p, ranges[j], pk, rk) {
+                continue;
+            }
+            let r = range_after_departure(p, ranges[j], pk, rk).unwrap() * (1.0 + 1e-12);
+            let cell = cell_within(&rest, (j, p), r, &arena);
+            assert!(certain(&cell, Some(r)), "agent {j} after 17 left");
+        }
+        assert_eq!(
+            range_after_departure(Vec2::zeros(), None, Vec2::zeros(), Some(1.0)),
+            None
+        );
     }
 
     #[test]

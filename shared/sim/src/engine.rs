@@ -241,7 +241,7 @@ mod tests {
     #[test]
     fn adaptive_discovery_gives_everyones_cells_while_hearing_a_few() {
         // 40 random agents, a kill and a restart: the neighbours of the dead agent
-        // hear everyone for a step, the restarted one hears everyone at its first.
+        // widen for a step, the restarted one hears everyone at its first.
         let body = "steps = 60\nseed = 11\n[agents]\ncount = 40\nplacement = \"random\"\n\
                     [[faults.kill]]\nagent = 7\nstep = 20\nrestart = 40\n";
         let all = Scenario::parse(body, Path::new("all.toml")).unwrap();
@@ -255,15 +255,10 @@ mod tests {
             assert!((ta.h_tot - tb.h_tot).abs() <= 1e-12 * ta.h_tot, "{c:?}");
             let reports = rb.iter().flat_map(|r| &r.reports);
             assert!(reports.clone().all(|r| r.cell_certain), "{c:?}");
-            // Everyone at step 0; a fraction of the swarm from then on.
-            assert!(
-                rb[0]
-                    .reports
-                    .iter()
-                    .all(|r| r.heard == 39 && r.range.is_none())
-            );
-            let later: Vec<_> = rb[1..].iter().flat_map(|r| &r.reports).collect();
-            let mean = later.iter().map(|r| r.heard as f64).sum::<f64>() / later.len() as f64;
+            // A fraction of the swarm from step 0 on (the deployment plan's ranges).
+            assert!(rb[0].reports.iter().all(|r| r.range.is_some()));
+            let all: Vec<_> = rb.iter().flat_map(|r| &r.reports).collect();
+            let mean = all.iter().map(|r| r.heard as f64).sum::<f64>() / all.len() as f64;
             assert!(
                 mean < 16.0,
                 "{c:?}: an agent heard {mean} agents on average"

@@ -292,6 +292,20 @@ pub fn bound_command(command: Command, scenario: &Scenario) -> (Command, bool) {
     (out, clamped)
 }
 
+/// What the radio uses at step 0 under adaptive discovery: the deployment plan's
+/// ranges for the first incarnations (see [`discovery::deployment_ranges`]).
+fn first_ranges(scenario: &Scenario) -> Vec<Option<(u32, Option<f64>)>> {
+    let coverage_core::discovery::Discovery::Adaptive { margin } = scenario.discovery else {
+        return vec![None; scenario.agents()];
+    };
+    let reach = scenario.v_max * scenario.dt;
+    let points = scenario.world().points();
+    discovery::deployment_ranges(&points, &scenario.arena, margin, reach)
+        .into_iter()
+        .map(|r| Some((0, r)))
+        .collect()
+}
+
 /// One step's radio: who is where, alive, and hearing within what range.
 struct Radio<'a> {
     own: Vec<OwnPose>,
@@ -313,23 +327,30 @@ impl Radio<'_> {
 
     /// Adaptive discovery: an agent gone since the last tick (`ticked`) leaves its
     /// cell to its neighbours, whose cells then outgrow the ranges they asked for. So
-    /// every live agent that would have been linked to it (where its robot stopped,
-    /// by its own last range) hears everyone for this step, and its cell stays certain.
+    /// every live agent that would have been linked to it (where its robot stopped, by
+    /// its own last range) widens for this step to take the departed cell in (see
+    /// [`discovery::range_after_departure`]), and its cell stays certain.
     fn rescan_around(&mut self, ticked: &[bool]) {
         let gone: Vec<AgentId> = (0..self.alive.len())
             .filter(|&k| ticked[k] && !self.alive[k])
             .collect();
-        let rescan: Vec<AgentId> = (0..self.alive.len())
+        let widened: Vec<(AgentId, Option<f64>)> = (0..self.alive.len())
             .filter(|&j| self.alive[j])
-            .filter(|&j| {
-                gone.iter().any(|&k| {
-                    let (pj, pk) = (self.own[j].point, self.own[k].point);
-                    discovery::linked(pj, self.ranges[j], pk, self.ranges[k])
-                })
+            .map(|j| {
+                let pj = self.own[j].point;
+                let range = gone.iter().fold(self.ranges[j], |r, &k| {
+                    let (pk, rk) = (self.own[k].point, self.ranges[k]);
+                    if discovery::linked(pj, self.ranges[j], pk, rk) {
+                        discovery::range_after_departure(pj, r, pk, rk)
+                    } else {
+                        r
+                    }
+                });
+                (j, range)
             })
             .collect();
-        for j in rescan {
-            self.ranges[j] = None;
+        for (j, range) in widened {
+            self.ranges[j] = range;
         }
     }
 }
@@ -367,7 +388,7 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
             world: scenario.world(),
             members: Membership::new(FaultPlan::new(&scenario.faults, scenario.agents())),
             central: CentralReference::for_scenario(scenario),
-            asked: vec![None; scenario.agents()],
+            asked: first_ranges(scenario),
             ticked: vec![false; scenario.agents()],
             step: 0,
             started: false,
@@ -566,6 +587,8 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
     /// adaptive discovery what its current incarnation asked for at its last step
     /// (`None`, everyone, at its first; see [`coverage_core::discovery`]).
     fn range(&self, i: AgentId) -> Option<f64> {
+        // A departed agent's incarnation stays the world's word until it restarts: its
+        // range is then the one it last asked for (where its cell reached).
         let asked = self.asked[i]
             .filter(|&(incarnation, _)| incarnation == self.members.incarnation(i))
             .and_then(|(_, r)| r);
