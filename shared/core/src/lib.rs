@@ -13,6 +13,7 @@ pub mod gaussian;
 pub mod geom;
 pub mod integrals;
 pub mod kcf;
+pub mod normal;
 pub mod quadrature;
 pub mod target;
 pub mod unicycle;

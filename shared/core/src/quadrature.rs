@@ -17,10 +17,12 @@ use std::sync::OnceLock;
 
 /// Default relative tolerance of the error estimate.
 ///
-/// Over the integral tests' cells and densities (gamma 10 and 40), 1e-9 on the
-/// estimate gave a largest true error of 8e-14 against the brute-force reference
-/// (1e-8 gave 1.3e-13, 1e-7 gave 1.8e-10) at about 540 integrand evaluations per cell
-/// for the Gaussian moments and edges together; see `integrals::tests`.
+/// The cell integrals take their closed forms when the closed form's error bound is
+/// within it (about 1e-12 on the integral tests' cells) and fall back to these
+/// adaptive rules only beyond. For the rules themselves, over the integral tests'
+/// cells and densities (gamma 10 and 40), 1e-9 on the estimate gave a largest true
+/// error of 8e-14 against the brute-force reference (1e-8 gave 1.3e-13, 1e-7 gave
+/// 1.8e-10); see `integrals::tests`.
 pub const DEFAULT_RTOL: f64 = 1e-9;
 /// Default region budget for one integral.
 pub const DEFAULT_MAX_REGIONS: usize = 4096;
@@ -75,7 +77,7 @@ struct Rules {
     seg_lo: UnitRule,
 }
 
-fn gauss_legendre_unit(n: usize) -> Vec<(f64, f64)> {
+pub(crate) fn gauss_legendre_unit(n: usize) -> Vec<(f64, f64)> {
     let rule = GaussLegendre::new(std::num::NonZeroUsize::new(n).expect("order is positive"));
     rule.as_node_weight_pairs()
         .iter()
@@ -299,24 +301,12 @@ pub fn integrate_interval<const K: usize>(
     mut f: impl FnMut(f64) -> [f64; K],
     scales: impl Fn(&[f64; K]) -> [f64; K],
 ) -> Estimate<K> {
-    integrate_pieces(&[((), a, b)], tol, |_, s| f(s), scales)
-}
-
-/// Integrates `f(piece, s)` over every `(piece, a, b)` and sums: one refinement for
-/// all pieces, so the error budget goes where the sum needs it rather than being
-/// spent resolving a negligible piece to its own relative precision.
-pub fn integrate_pieces<P: Copy, const K: usize>(
-    pieces: &[(P, f64, f64)],
-    tol: Tolerance,
-    mut f: impl FnMut(&P, f64) -> [f64; K],
-    scales: impl Fn(&[f64; K]) -> [f64; K],
-) -> Estimate<K> {
     let rules = rules();
-    let mut eval_rule = |s: &(P, f64, f64), rule: &UnitRule| {
-        let len = s.2 - s.1;
+    let mut eval_rule = |&(lo, hi): &(f64, f64), rule: &UnitRule| {
+        let len = hi - lo;
         let mut acc = [0.0; K];
         for (&(x, _), &w) in rule.points.iter().zip(&rule.weights) {
-            let v = f(&s.0, s.1 + x * len);
+            let v = f(lo + x * len);
             for (a, v) in acc.iter_mut().zip(v) {
                 *a += w * v;
             }
@@ -324,7 +314,7 @@ pub fn integrate_pieces<P: Copy, const K: usize>(
         acc.map(|a| a * len)
     };
     adapt(
-        pieces,
+        &[(a, b)],
         tol,
         |s| {
             let hi = eval_rule(s, &rules.seg_hi);
@@ -335,9 +325,9 @@ pub fn integrate_pieces<P: Copy, const K: usize>(
                 rules.seg_hi.weights.len() + rules.seg_lo.weights.len(),
             )
         },
-        |s| {
-            let m = 0.5 * (s.1 + s.2);
-            vec![(s.0, s.1, m), (s.0, m, s.2)]
+        |&(lo, hi)| {
+            let m = 0.5 * (lo + hi);
+            vec![(lo, m), (m, hi)]
         },
         scales,
     )

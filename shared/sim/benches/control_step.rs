@@ -1,8 +1,9 @@
 //! Cost of the per-agent control step and of a whole reference run.
 //!
 //! - `step::one_agent`: one agent's step (cell, integrals, control law, normalisation)
-//!   for `N` = 4, 16, 64 agents, taking the agent whose cell needs the most density
-//!   evaluations. For TVD-D1 the neighbours' `w_j` (the round-0 messages it hears)
+//!   for `N` = 4, 16, 64 agents, taking the agent whose cell needs the most
+//!   evaluations (`CellIntegrals::evaluations`: the closed forms' special-function
+//!   evaluations). For TVD-D1 the neighbours' `w_j` (the round-0 messages it hears)
 //!   are computed beforehand.
 //! - `step::all_agents`: the same step for every agent of the swarm, TVD-D1's round
 //!   included.
@@ -95,8 +96,8 @@ mod step {
         let swarm = Swarm::new(N);
         let all: Vec<_> = (0..N).map(|j| swarm.integrals(j)).collect();
         let w = swarm.round_zero(&all);
-        // The costliest cell. At N = 16 and 64 this is not the cell holding the peak,
-        // which needs 2-3 times fewer evaluations.
+        // The costliest cell. At N = 16 and 64 this is not the cell holding the peak:
+        // cells in the bump's tail take two of Owen's T complements per edge.
         let i = (0..N).max_by_key(|&j| all[j].evaluations).unwrap();
         bencher.bench(|| {
             let swarm = black_box(&swarm);
