@@ -60,6 +60,12 @@ impl Discovery {
     }
 }
 
+/// A range as a number read from elsewhere (a message, a report): a positive finite
+/// number is that range, anything else means everyone.
+pub fn range_from(value: f64) -> Option<f64> {
+    (value.is_finite() && value > 0.0).then_some(value)
+}
+
 /// Whether `cell`, built from everyone within `range` of its site, is the true Voronoi
 /// cell (no range: everyone was heard).
 pub fn certain(cell: &Cell, range: Option<f64>) -> bool {
@@ -253,5 +259,9 @@ mod tests {
         );
         assert_eq!(Discovery::Radius(0.6).range(Some(0.7)), Some(0.6));
         assert_eq!(Discovery::Everyone.range(Some(0.7)), None);
+        assert_eq!(range_from(0.7), Some(0.7));
+        for v in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            assert_eq!(range_from(v), None, "{v}");
+        }
     }
 }

@@ -268,6 +268,20 @@ fn area_integrals(cell: &Cell, density: &Density, tol: Tolerance) -> AreaIntegra
     }
 }
 
+/// What the edge integrals integrate at `q`: `phi [1, x, y, xx, xy, yy]`, `x = q - p`.
+pub(crate) fn edge_integrand(density: &Density, p: Vec2, q: Vec2) -> [f64; 6] {
+    let phi = density.value(q);
+    let x = q - p;
+    [
+        phi,
+        phi * x.x,
+        phi * x.y,
+        phi * x.x * x.x,
+        phi * x.x * x.y,
+        phi * x.y * x.y,
+    ]
+}
+
 /// `int_edge phi [1, x, y, xx, xy, yy] ds` with `x = q - p`, measured against
 /// `[m, m d, m d, m d^2, m d^2, m d^2]` (`m = |int phi|`, `d` the cell's size): in
 /// closed form, or by adaptive Gauss-Legendre where the closed form's bound exceeds
@@ -288,18 +302,7 @@ fn edge_integrals(
         a,
         b,
         tol,
-        |q| {
-            let phi = density.value(q);
-            let x = q - p;
-            [
-                phi,
-                phi * x.x,
-                phi * x.y,
-                phi * x.x * x.x,
-                phi * x.x * x.y,
-                phi * x.y * x.y,
-            ]
-        },
+        |q| edge_integrand(density, p, q),
         |t| {
             let m = t[0].abs();
             [m, m * d, m * d, m * d * d, m * d * d, m * d * d]

@@ -16,5 +16,7 @@ pub mod integrals;
 pub mod kcf;
 pub mod normal;
 pub mod quadrature;
+#[cfg(test)]
+mod reference;
 pub mod target;
 pub mod unicycle;

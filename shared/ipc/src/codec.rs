@@ -19,6 +19,7 @@
 
 use bitflags::bitflags;
 use coverage_core::agent::{Command, OwnPose, Reading, RoundMsg, StateMsg};
+use coverage_core::discovery;
 use coverage_core::geom::{Mat2, Vec2};
 use coverage_core::kcf::{FilterInfo, Measurement};
 use coverage_core::target::TargetBelief;
@@ -486,7 +487,7 @@ impl TickMsg {
             },
             reading,
             linked,
-            range: (self.range > 0.0).then_some(self.range),
+            range: discovery::range_from(self.range),
             incarnation: self.incarnation,
             pid: self.pid,
             newest_incarnation: self.newest_incarnation,
@@ -650,8 +651,8 @@ impl CommandMsg {
             neighbours: self.neighbours as usize,
             heard: self.heard as usize,
             cell_certain: flags.contains(CommandFlags::CELL_CERTAIN),
-            range: (self.range > 0.0).then_some(self.range),
-            next_range: (self.next_range > 0.0).then_some(self.next_range),
+            range: discovery::range_from(self.range),
+            next_range: discovery::range_from(self.next_range),
             quadrature_error: self.quadrature_error,
             barrier,
             estimate: flags

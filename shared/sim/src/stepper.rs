@@ -293,14 +293,14 @@ pub fn bound_command(command: Command, scenario: &Scenario) -> (Command, bool) {
 }
 
 /// What the radio uses at step 0 under adaptive discovery: the deployment plan's
-/// ranges for the first incarnations (see [`discovery::deployment_ranges`]).
-fn first_ranges(scenario: &Scenario) -> Vec<Option<(u32, Option<f64>)>> {
-    let coverage_core::discovery::Discovery::Adaptive { margin } = scenario.discovery else {
+/// ranges (the robots where `world` starts them) for the first incarnations (see
+/// [`discovery::deployment_ranges`]).
+fn first_ranges(scenario: &Scenario, world: &World) -> Vec<Option<(u32, Option<f64>)>> {
+    let discovery::Discovery::Adaptive { margin } = scenario.discovery else {
         return vec![None; scenario.agents()];
     };
     let reach = scenario.v_max * scenario.dt;
-    let points = scenario.world().points();
-    discovery::deployment_ranges(&points, &scenario.arena, margin, reach)
+    discovery::deployment_ranges(&world.points(), &scenario.arena, margin, reach)
         .into_iter()
         .map(|r| Some((0, r)))
         .collect()
@@ -380,15 +380,16 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
     /// file's); no agent is started before the first [`step`](Self::step) or
     /// [`start`](Self::start).
     pub fn new(scenario: &Scenario, controller: Controller, link: L, clock: C) -> Self {
+        let world = scenario.world();
         WorldStepper {
             scenario: scenario.clone(),
             controller,
             link,
             clock,
-            world: scenario.world(),
+            asked: first_ranges(scenario, &world),
+            world,
             members: Membership::new(FaultPlan::new(&scenario.faults, scenario.agents())),
             central: CentralReference::for_scenario(scenario),
-            asked: first_ranges(scenario),
             ticked: vec![false; scenario.agents()],
             step: 0,
             started: false,
@@ -548,7 +549,7 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
             }
             commands[id] = Some(command);
             // A range that is not a positive number is no range: everyone.
-            let next = out.report.next_range.filter(|r| r.is_finite() && *r > 0.0);
+            let next = out.report.next_range.and_then(discovery::range_from);
             self.asked[id] = Some((out.incarnation, next));
             reports.push((id, out.report));
         }

@@ -5,48 +5,19 @@
 //! check also asserts that the reported error bound covers the true error.
 
 use super::*;
-use gauss_quad::legendre::GaussLegendre;
+use crate::reference::gl;
 use proptest::prelude::*;
 
 const TARGET: f64 = 1e-9;
 
-fn gl(n: usize) -> Vec<(f64, f64)> {
-    GaussLegendre::new(n.try_into().unwrap())
-        .as_node_weight_pairs()
-        .to_vec()
-}
-
-/// Composite Gauss-Legendre of `f` over `[a, b]` in `panels` equal panels.
+/// Composite 10-point Gauss-Legendre of `f` over `[a, b]` in `panels` equal panels.
 fn composite_vec<const K: usize>(
     a: f64,
     b: f64,
     panels: usize,
-    mut f: impl FnMut(f64) -> [f64; K],
+    f: impl FnMut(f64) -> [f64; K],
 ) -> [f64; K] {
-    let rule = gl(10);
-    let h = (b - a) / panels as f64;
-    // Neumaier's compensated sum over the panels.
-    let (mut acc, mut carry) = ([0.0; K], [0.0; K]);
-    for p in 0..panels {
-        let (lo, hi) = (a + h * p as f64, a + h * (p + 1) as f64);
-        let mut panel = [0.0; K];
-        for &(x, w) in &rule {
-            let v = f(0.5 * (hi - lo) * x + 0.5 * (hi + lo));
-            for k in 0..K {
-                panel[k] += 0.5 * (hi - lo) * w * v[k];
-            }
-        }
-        for k in 0..K {
-            let t = acc[k] + panel[k];
-            carry[k] += if acc[k].abs() >= panel[k].abs() {
-                (acc[k] - t) + panel[k]
-            } else {
-                (panel[k] - t) + acc[k]
-            };
-            acc[k] = t;
-        }
-    }
-    std::array::from_fn(|k| acc[k] + carry[k])
+    crate::reference::composite(a, b, panels, &gl(10), f)
 }
 
 fn composite(a: f64, b: f64, panels: usize, f: impl Fn(f64) -> f64) -> f64 {

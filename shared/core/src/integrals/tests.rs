@@ -5,37 +5,9 @@
 use super::*;
 use crate::geom::Arena;
 use crate::quadrature::Tolerance;
-use gauss_quad::legendre::GaussLegendre;
+use crate::reference::{composite, gl};
 
 const TARGET: f64 = 1e-9;
-
-fn gl(n: usize) -> Vec<(f64, f64)> {
-    GaussLegendre::new(n.try_into().unwrap())
-        .as_node_weight_pairs()
-        .to_vec()
-}
-
-/// Composite Gauss-Legendre of `f` on `[a, b]` with `panels` panels of `rule`.
-fn composite<const K: usize>(
-    a: f64,
-    b: f64,
-    panels: usize,
-    rule: &[(f64, f64)],
-    mut f: impl FnMut(f64) -> [f64; K],
-) -> [f64; K] {
-    let mut acc = [0.0; K];
-    let h = (b - a) / panels as f64;
-    for p in 0..panels {
-        let (lo, hi) = (a + h * p as f64, a + h * (p + 1) as f64);
-        for &(x, w) in rule {
-            let v = f(0.5 * (hi - lo) * x + 0.5 * (hi + lo));
-            for k in 0..K {
-                acc[k] += 0.5 * (hi - lo) * w * v[k];
-            }
-        }
-    }
-    acc
-}
 
 /// The interval `[ylo, yhi]` of the convex polygon on the vertical line at `x`.
 fn vertical_span(vertices: &[Vec2], x: f64) -> Option<(f64, f64)> {
@@ -330,17 +302,7 @@ fn edge_reference(a: Vec2, b: Vec2, p: Vec2, density: &Density) -> [f64; 6] {
     let len = (b - a).norm();
     let panels = ((len / 0.002).ceil() as usize).max(1);
     composite(0.0, len, panels, &gl(10), |s| {
-        let q = a + (b - a) * (s / len);
-        let phi = density.value(q);
-        let x = q - p;
-        [
-            phi,
-            phi * x.x,
-            phi * x.y,
-            phi * x.x * x.x,
-            phi * x.x * x.y,
-            phi * x.y * x.y,
-        ]
+        edge_integrand(density, p, a + (b - a) * (s / len))
     })
 }
 
