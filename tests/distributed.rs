@@ -133,6 +133,9 @@ fn the_consensus_filter_runs_the_same_distributed() {
     );
     assert_eq!(a["estimate_rmse"], b["estimate_rmse"]);
     assert_eq!(a["central_rmse"], b["central_rmse"]);
+    // The picture is drawn from the files: the same run, the same picture.
+    let svg = |d: &Path| std::fs::read(d.join("arena.svg")).unwrap();
+    assert_eq!(svg(&sim), svg(&dist), "arena.svg differs");
 }
 
 #[test]

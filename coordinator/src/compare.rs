@@ -7,15 +7,16 @@ use crate::plot::{Series, line_plot};
 use crate::simulate::{progress, simulate};
 use anyhow::{Context, Result};
 use coverage_core::controller::Controller;
-use coverage_sim::scenario::Scenario;
+use coverage_sim::scenario::{Effective, Scenario};
 use std::path::Path;
 
 /// Runs every controller and writes `compare.csv`, `compare.md`, `compare.svg`.
 pub fn compare(
-    scenario: &Scenario,
+    effective: &Effective,
     controllers: &[Controller],
     out: &Path,
 ) -> Result<Vec<Summary>> {
+    let scenario = &effective.scenario;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let workers = std::thread::available_parallelism().map_or(1, |n| n.get());
     let multi = indicatif::MultiProgress::new();
@@ -27,7 +28,7 @@ pub fn compare(
                 .map(|&k| {
                     let c = controllers[k];
                     let bar = multi.add(progress(scenario.steps, &c.to_string()));
-                    s.spawn(move || (k, simulate(scenario, c, &out.join(c.to_string()), &bar)))
+                    s.spawn(move || (k, simulate(effective, c, &out.join(c.to_string()), &bar)))
                 })
                 .collect();
             handles

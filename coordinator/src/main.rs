@@ -1,11 +1,15 @@
 //! The coordinator: runs scenarios in process (`simulate`, `compare`) or with one
 //! process per agent (`run`), acts on live runs (`kill`, `top`), reads finished ones
-//! (`traffic`, `clean`), and inspects single configurations (`inspect`).
+//! (`traffic`, `clean`), draws and exports them (`view`, `export`), and inspects single
+//! configurations (`inspect`).
 
+mod arena_svg;
 mod compare;
 mod csv_file;
 mod events;
+mod export_mcap;
 mod fleet;
+mod history;
 mod inspect;
 mod output;
 mod plot;
@@ -16,6 +20,7 @@ mod run_dir;
 mod simulate;
 mod tools;
 mod traffic_log;
+mod view;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
@@ -128,6 +133,21 @@ enum Command {
         #[arg(long)]
         once: bool,
     },
+    /// Draw a run (RUN: its folder or name): `RUN/view.html`, a page that plays it, or
+    /// with `--at` the arena at those steps as `RUN/arena-<step>.svg`.
+    View {
+        run: String,
+        /// Comma-separated steps to draw as SVG pictures instead of the page.
+        #[arg(long, value_delimiter = ',')]
+        at: Vec<usize>,
+    },
+    /// Export a run (RUN: its folder or name) for other tools.
+    Export {
+        run: String,
+        /// Write a Foxglove-ready MCAP recording to FILE.
+        #[arg(long, value_name = "FILE")]
+        mcap: PathBuf,
+    },
     /// Run keys.
     Key {
         #[command(subcommand)]
@@ -181,10 +201,6 @@ fn load_with(path: &Path, overrides: &Overrides) -> Result<Effective> {
     Ok(Scenario::parse_with(&text, path, overrides)?)
 }
 
-fn load(path: &Path) -> Result<Scenario> {
-    Ok(Scenario::load(path)?)
-}
-
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Simulate {
@@ -200,12 +216,13 @@ fn run(cli: Cli) -> Result<()> {
                 controller,
                 chaos: chaos.table(),
             };
-            let s = load_with(&scenario, &overrides)?.scenario;
+            let effective = load_with(&scenario, &overrides)?;
+            let s = &effective.scenario;
             let c = controller.unwrap_or(s.controller);
             let out = out.unwrap_or_else(|| run_dir::default_dir(&format!("{}-{c}", s.name)));
             run_dir::prepare(&out, force)?;
             let bar = simulate::progress(s.steps, &c.to_string());
-            let summary = simulate::simulate(&s, c, &out, &bar)?;
+            let summary = simulate::simulate(&effective, c, &out, &bar)?;
             println!("{}", simulate::one_line(&summary, &out));
         }
         Command::Compare {
@@ -213,11 +230,12 @@ fn run(cli: Cli) -> Result<()> {
             controllers,
             out,
         } => {
-            let s = load(&scenario)?;
+            let effective = load_with(&scenario, &Overrides::default())?;
+            let s = &effective.scenario;
             let out =
                 out.unwrap_or_else(|| PathBuf::from("runs").join(format!("{}-compare", s.name)));
-            let summaries = compare::compare(&s, &controllers, &out)?;
-            print!("{}", compare::markdown_table(&s, &summaries));
+            let summaries = compare::compare(&effective, &controllers, &out)?;
+            print!("{}", compare::markdown_table(s, &summaries));
             println!("-> {}", out.display());
         }
         Command::Run {
@@ -286,6 +304,16 @@ fn run(cli: Cli) -> Result<()> {
             std::time::Duration::from_millis(interval_ms.max(50)),
             once,
         )?,
+        Command::View { run, at } => {
+            let dir = history::RunHistory::resolve(&run)?;
+            for path in view::view(&dir, &at)? {
+                println!("{}", path.display());
+            }
+        }
+        Command::Export { run, mcap } => {
+            let dir = history::RunHistory::resolve(&run)?;
+            println!("{}", export_mcap::export(&dir, &mcap)?);
+        }
         Command::Clean { run } => println!("{}", tools::clean(&run)?),
         Command::Inspect => {
             let mut text = String::new();

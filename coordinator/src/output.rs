@@ -36,6 +36,11 @@ struct AgentCsv {
     barrier_filtered: bool,
     barrier_fallback: bool,
     estimate_error: Option<f64>,
+    estimate_x: Option<f64>,
+    estimate_y: Option<f64>,
+    estimate_cov_xx: Option<f64>,
+    estimate_cov_xy: Option<f64>,
+    estimate_cov_yy: Option<f64>,
 }
 
 /// The streaming CSV writers of one run.
@@ -111,6 +116,11 @@ impl RunWriter {
                     "barrier_filtered",
                     "barrier_fallback",
                     "estimate_error",
+                    "estimate_x",
+                    "estimate_y",
+                    "estimate_cov_xx",
+                    "estimate_cov_xy",
+                    "estimate_cov_yy",
                 ],
             )?,
             series: Vec::new(),
@@ -226,7 +236,12 @@ impl RunWriter {
                 quadrature_error: r.quadrature_error,
                 barrier_filtered: filtered,
                 barrier_fallback: fallback,
-                estimate_error: r.estimate.map(|e| (e - target).norm()),
+                estimate_error: r.estimate.map(|e| (e.position - target).norm()),
+                estimate_x: r.estimate.map(|e| e.position.x),
+                estimate_y: r.estimate.map(|e| e.position.y),
+                estimate_cov_xx: r.estimate.map(|e| e.covariance[0]),
+                estimate_cov_xy: r.estimate.map(|e| e.covariance[1]),
+                estimate_cov_yy: r.estimate.map(|e| e.covariance[2]),
             })?;
         }
         if cost.is_finite() {

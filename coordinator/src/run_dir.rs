@@ -17,6 +17,8 @@ const RUN_FILES: &[&str] = &[
     "summary.json",
     "cost.svg",
     "estimation.svg",
+    "arena.svg",
+    "view.html",
     "agents.json",
     "run.json",
     "scenario.toml",
@@ -37,7 +39,8 @@ pub fn default_dir(stem: &str) -> PathBuf {
 }
 
 /// Makes `dir` ready for a run: created if new; refused if it holds another run's files
-/// (naming them and `--force`), unless `force`, which removes them (and stale `*.tmp`).
+/// (naming them and `--force`), unless `force`, which removes them (and stale `*.tmp`,
+/// and the `arena-<step>.svg` pictures `coordinator view` drew of the old run).
 pub fn prepare(dir: &Path, force: bool) -> Result<()> {
     let found: Vec<&str> = RUN_FILES
         .iter()
@@ -62,7 +65,9 @@ pub fn prepare(dir: &Path, force: bool) -> Result<()> {
     }
     if let Ok(entries) = std::fs::read_dir(dir) {
         for e in entries.flatten() {
-            if e.file_name().to_string_lossy().ends_with(".tmp") {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let drawn = force && name.starts_with("arena-") && name.ends_with(".svg");
+            if name.ends_with(".tmp") || drawn {
                 let _ = std::fs::remove_file(e.path());
             }
         }

@@ -2,12 +2,12 @@
 //! the run's files as it goes.
 
 use crate::output::{RunWriter, Summary, write_json_atomically};
-use crate::plot::{Mark, Series, line_plot, marked_plot};
+use crate::plot::{Mark, Series, Shade, marked_plot};
 use crate::recorder::Recorder;
 use anyhow::{Context, Result};
 use coverage_core::controller::Controller;
 use coverage_sim::engine::Engine;
-use coverage_sim::scenario::Scenario;
+use coverage_sim::scenario::{Effective, Scenario};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::Path;
 use std::time::Instant;
@@ -67,14 +67,19 @@ impl ProgressLines {
     }
 }
 
-/// Runs `scenario` with `controller`, writes into `out`, returns the summary.
+/// Runs the scenario with `controller`, writes into `out` (with its `scenario.toml`,
+/// for the tools that read the run back), returns the summary.
 pub fn simulate(
-    scenario: &Scenario,
+    effective: &Effective,
     controller: Controller,
     out: &Path,
     bar: &ProgressBar,
 ) -> Result<Summary> {
     let started = Instant::now();
+    let scenario = &effective.scenario;
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    std::fs::write(out.join("scenario.toml"), &effective.text)
+        .with_context(|| format!("cannot write {}", out.join("scenario.toml").display()))?;
     let mut rec = Recorder::create(out, scenario, false, false)?;
     let mut engine = Engine::new(scenario, controller);
     let mut lines =
@@ -108,7 +113,7 @@ pub fn simulate(
 
 /// The end of every run, in process or distributed: the safety and estimation
 /// figures the writer tallied, the estimation plot (when there were estimates),
-/// `summary.json` (atomically), and `cost.svg`.
+/// `summary.json` (atomically), `cost.svg` and `arena.svg`.
 pub fn finish_run(
     out: &Path,
     scenario: &Scenario,
@@ -117,6 +122,7 @@ pub fn finish_run(
     summary: &mut Summary,
 ) -> Result<()> {
     let (writer, events) = (&rec.writer, &rec.events);
+    let scenario_in_full = scenario;
     let window = scenario.faults.settle_window;
     let scenario = scenario.name.as_str();
     summary.min_separation = writer.min_separation;
@@ -131,20 +137,31 @@ pub fn finish_run(
     for r in events.rows.iter().filter(|r| r.event.is_membership()) {
         marks.push((r.t, format!("{} {}", r.event.name(), r.agent)));
     }
-    finish_estimation(out, scenario, controller, writer, summary)?;
+    finish_estimation(out, scenario_in_full, controller, writer, summary)?;
     write_json_atomically(&out.join("summary.json"), summary)?;
     let marks: Vec<Mark> = marks
         .iter()
         .map(|(x, l)| Mark { x: *x, label: l })
         .collect();
-    plot_cost(out, scenario, controller, &writer.series, &marks)
+    plot_cost(out, scenario, controller, &writer.series, &marks)?;
+    draw_final_arena(out, scenario_in_full, controller)
+}
+
+/// `arena.svg`: the arena at the run's last step, drawn from the files just written.
+fn draw_final_arena(out: &Path, scenario: &Scenario, controller: &str) -> Result<()> {
+    let h = crate::history::RunHistory::load_with(out, scenario.clone(), Some(controller))?;
+    match h.steps.len() {
+        0 => Ok(()),
+        k => crate::arena_svg::draw(&h, k - 1, &out.join("arena.svg")),
+    }
 }
 
 /// `estimation.svg`: the consensus filter's mean error and the centralised filter's
-/// over time, when the run had estimates; and the summary's RMSEs.
+/// over time, when the run had estimates, with the sensor blackouts shaded; and the
+/// summary's RMSEs.
 fn finish_estimation(
     out: &Path,
-    scenario: &str,
+    scenario: &Scenario,
     controller: &str,
     writer: &RunWriter,
     summary: &mut Summary,
@@ -156,9 +173,19 @@ fn finish_estimation(
     if writer.estimate_errors.is_empty() {
         return Ok(());
     }
-    line_plot(
+    let blackouts: Vec<Shade> = scenario
+        .sensing
+        .iter()
+        .flat_map(|s| &s.blackouts)
+        .map(|b| Shade {
+            x0: b.start as f64 * scenario.dt,
+            x1: b.end as f64 * scenario.dt,
+            label: "sensor blackout",
+        })
+        .collect();
+    marked_plot(
         &out.join("estimation.svg"),
-        &format!("{scenario}: target position error, {controller}"),
+        &format!("{}: target position error, {controller}", scenario.name),
         "t [s]",
         "error [m]",
         &[
@@ -171,6 +198,8 @@ fn finish_estimation(
                 points: &writer.central_errors,
             },
         ],
+        &[],
+        &blackouts,
     )
 }
 
@@ -192,6 +221,7 @@ pub fn plot_cost(
             points: series,
         }],
         marks,
+        &[],
     )
 }
 

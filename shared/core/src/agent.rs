@@ -478,13 +478,11 @@ impl AgentCore {
     /// (each clip rounds a little differently), so a cell built from the agents within
     /// a range equals, bit for bit, the one built from everyone when both are certain.
     fn build_cell(&self, known: &[(usize, Vec2)]) -> Result<Cell, AgentError> {
-        let arena = &self.config.arena;
-        let first = Cell::build(self.id, self.position, known, arena)?;
-        Ok(Cell::build(
+        Ok(Cell::build_canonical(
             self.id,
             self.position,
-            &first.neighbour_sites,
-            arena,
+            known,
+            &self.config.arena,
         )?)
     }
 

@@ -146,6 +146,20 @@ impl Cell {
         })
     }
 
+    /// [`Cell::build`], then built again from its own Voronoi neighbours only: the same
+    /// polygon, but its vertices no longer depend on which non-neighbours were known,
+    /// so two agents that know different supersets of the neighbours get the same
+    /// cell to the bit. The cell every agent uses, and every tool that redraws one.
+    pub fn build_canonical(
+        owner: usize,
+        site: Vec2,
+        known: &[(usize, Vec2)],
+        arena: &Arena,
+    ) -> Result<Cell, CellError> {
+        let first = Cell::build(owner, site, known, arena)?;
+        Cell::build(owner, site, &first.neighbour_sites, arena)
+    }
+
     /// The edges in counter-clockwise order.
     pub fn edges(&self) -> impl Iterator<Item = Edge> + '_ {
         let n = self.vertices.len();

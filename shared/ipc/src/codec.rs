@@ -25,7 +25,7 @@ use coverage_core::kcf::{FilterInfo, Measurement};
 use coverage_core::target::TargetBelief;
 use coverage_link::auth::{RunKey, Tag};
 use coverage_link::proto::{
-    AgentId, BarrierOutcome, PeerBody, PeerMessage, StepOutput, StepReport, Tick, ToAgent,
+    AgentId, BarrierOutcome, Estimate, PeerBody, PeerMessage, StepOutput, StepReport, Tick, ToAgent,
 };
 use coverage_link::traffic::{DropReason, StepTraffic};
 use iceoryx2::prelude::*;
@@ -270,6 +270,8 @@ pub struct CommandMsg {
     pub quadrature_error: f64,
     /// The consensus filter's position estimate (see [`CommandFlags::ESTIMATE`]).
     pub estimate: [f64; 2],
+    /// Its position covariance `(xx, xy, yy)`.
+    pub estimate_covariance: [f64; 3],
     /// The range heard within, and the one asked for the next step (m; anything but
     /// a positive number: everyone).
     pub range: f64,
@@ -606,7 +608,8 @@ impl CommandMsg {
             mass_rate: r.mass_rate,
             centroid_rate: a2(r.centroid_rate),
             quadrature_error: r.quadrature_error,
-            estimate: r.estimate.map_or([0.0; 2], a2),
+            estimate: r.estimate.map_or([0.0; 2], |e| a2(e.position)),
+            estimate_covariance: r.estimate.map_or([0.0; 3], |e| e.covariance),
             range: r.range.unwrap_or(0.0),
             next_range: r.next_range.unwrap_or(0.0),
         }
@@ -621,6 +624,7 @@ impl CommandMsg {
             .chain(&self.wheels)
             .chain(&self.u)
             .chain(&self.estimate)
+            .chain(&self.estimate_covariance)
             .all(|v| v.is_finite())
     }
 
@@ -655,9 +659,10 @@ impl CommandMsg {
             next_range: discovery::range_from(self.next_range),
             quadrature_error: self.quadrature_error,
             barrier,
-            estimate: flags
-                .contains(CommandFlags::ESTIMATE)
-                .then(|| v2(self.estimate)),
+            estimate: flags.contains(CommandFlags::ESTIMATE).then(|| Estimate {
+                position: v2(self.estimate),
+                covariance: self.estimate_covariance,
+            }),
         };
         (command, report)
     }
@@ -921,7 +926,10 @@ mod tests {
             next_range: None,
             quadrature_error: 1e-12,
             barrier: BarrierOutcome::Filtered,
-            estimate: Some(Vec2::new(1.1, 0.0)),
+            estimate: Some(Estimate {
+                position: Vec2::new(1.1, 0.0),
+                covariance: [0.01, -0.002, 0.02],
+            }),
         };
         let out = StepOutput {
             step: 7,

@@ -129,8 +129,28 @@ pub struct StepReport {
     /// The larger of the area and edge quadrature error estimates.
     pub quadrature_error: f64,
     pub barrier: BarrierOutcome,
-    /// The consensus filter's position estimate, if it runs one.
-    pub estimate: Option<Vec2>,
+    /// The consensus filter's position estimate and its covariance, if it runs one.
+    pub estimate: Option<Estimate>,
+}
+
+/// The consensus filter's belief about the target's position, as logged: the mean and
+/// the position block of the posterior covariance.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Estimate {
+    pub position: Vec2,
+    /// `(xx, xy, yy)` of the symmetric 2x2 covariance, in m^2.
+    pub covariance: [f64; 3],
+}
+
+impl Estimate {
+    /// The mean and position covariance of a posterior.
+    pub fn of(p: &coverage_core::kcf::Posterior) -> Estimate {
+        let c = p.position_cov();
+        Estimate {
+            position: p.position(),
+            covariance: [c[(0, 0)], 0.5 * (c[(0, 1)] + c[(1, 0)]), c[(1, 1)]],
+        }
+    }
 }
 
 impl StepReport {
@@ -156,7 +176,7 @@ impl StepReport {
                 Some(Safety::Fallback) => BarrierOutcome::Fallback,
                 _ => BarrierOutcome::Unchanged,
             },
-            estimate: r.estimate.map(|e| e.position()),
+            estimate: r.estimate.as_ref().map(Estimate::of),
         }
     }
 }

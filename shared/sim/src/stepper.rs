@@ -563,7 +563,10 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
         self.link.flush().map_err(link_err)?;
         let target = self.scenario.target.truth(t).position;
         let estimation = central.map(|c| {
-            let estimates: Vec<Vec2> = reports.iter().filter_map(|(_, r)| r.estimate).collect();
+            let estimates: Vec<Vec2> = reports
+                .iter()
+                .filter_map(|(_, r)| r.estimate.map(|e| e.position))
+                .collect();
             EstimationRecord::from_estimates(target, &estimates, c)
         });
         let record = StepRecord {
