@@ -96,6 +96,42 @@ fn arena_pictures_hold_one_cell_per_live_robot_before_and_after_a_kill() {
     let o = coordinator(&["view", tmp.path().to_str().unwrap()], "", DEADLINE);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("not a run"), "{err}");
+
+    // A run cut off while writing a step: the step without all its positions, and
+    // all after it, is not read.
+    let traj = out.join("trajectories.csv");
+    let text = std::fs::read_to_string(&traj).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    std::fs::write(&traj, lines[..lines.len() - 2].join("\n") + "\n").unwrap();
+    let o = coordinator(
+        &["view", out.to_str().unwrap(), "--at", "720"],
+        "",
+        DEADLINE,
+    );
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("steps 0 to 719"),
+        "{err}"
+    );
+    ok(&["view", out.to_str().unwrap(), "--at", "719"]);
+
+    // A row naming a robot the run does not have is an error naming the file and row.
+    let agents = out.join("agents.csv");
+    let (header, rows) = read_csv(&agents);
+    let col = header.iter().position(|c| c == "agent").unwrap();
+    let mut bad = rows[0].clone();
+    bad[col] = "99".into();
+    let mut text = std::fs::read_to_string(&agents).unwrap();
+    text.push_str(&(bad.join(",") + "\n"));
+    std::fs::write(&agents, text).unwrap();
+    let o = coordinator(&["view", out.to_str().unwrap()], "", DEADLINE);
+    let err = String::from_utf8_lossy(&o.stderr);
+    let row = rows.len() + 2;
+    assert!(
+        !o.status.success()
+            && err.contains(&format!("agents.csv: row {row}: agent 99 of a run of 6")),
+        "{err}"
+    );
 }
 
 /// Debian's Chromium, or a failure that says how to get it.
@@ -217,6 +253,37 @@ fn the_view_page_plays_in_headless_chromium_without_errors() {
     let (dom, _) = headless(&format!("{url}#frame=40&paused"), 1500, "--dump-dom");
     assert_eq!(status_attr(&dom, "frame"), "40");
     assert_eq!(status_attr(&dom, "playing"), "false");
+    // Frame 40 (step 60): six robots, six cells drawn; frame 350 (step 526, between
+    // the kill at 400 and the restart at 700): five of each.
+    assert_eq!(status_attr(&dom, "cells"), "6");
+    assert_eq!(status_attr(&dom, "robots"), "6");
+    let (dom, log) = headless(&format!("{url}#frame=350&paused"), 1500, "--dump-dom");
+    assert_eq!(status_attr(&dom, "frame"), "350");
+    assert_eq!(status_attr(&dom, "cells"), "5");
+    assert_eq!(status_attr(&dom, "robots"), "5");
+    assert!(console_lines(&log).is_empty(), "{:?}", console_lines(&log));
+    // Without a radius there are no radio links to draw.
+    assert_eq!(status_attr(&dom, "links"), "0");
+}
+
+#[test]
+fn the_view_page_draws_radio_links_and_every_cell_of_a_64_robot_swarm() {
+    chromium();
+    let tmp = tempfile::tempdir().unwrap();
+    let s = short_copy(tmp.path(), "swarm-64.toml", "steps = 300", "steps = 20");
+    let out = tmp.path().join("run");
+    coordinator_ok("simulate", &s, None, &out);
+    ok(&["view", out.to_str().unwrap()]);
+    let url = format!("file://{}", out.join("view.html").display());
+    let (dom, log) = headless(&format!("{url}#frame=10&paused"), 1500, "--dump-dom");
+    assert_eq!(status_attr(&dom, "frame"), "10");
+    assert_eq!(status_attr(&dom, "errors"), "0");
+    assert_eq!(status_attr(&dom, "cells"), "64");
+    assert_eq!(status_attr(&dom, "robots"), "64");
+    let links: usize = status_attr(&dom, "links").parse().unwrap();
+    // A grid of 64 within 0.6 m of its neighbours: links, but far fewer than all pairs.
+    assert!(links > 64 && links < 64 * 63 / 2, "{links} links drawn");
+    assert!(console_lines(&log).is_empty(), "{:?}", console_lines(&log));
 }
 
 #[test]

@@ -11,6 +11,7 @@
 use crate::history::RunHistory;
 use anyhow::{Result, anyhow};
 use coverage_core::geom::Vec2;
+use plotters::coord::Shift;
 use plotters::element::DashedPathElement;
 use plotters::prelude::*;
 use std::path::Path;
@@ -81,13 +82,23 @@ fn near(a: &coverage_core::geom::Arena, (x, y): (f64, f64)) -> (f64, f64) {
 /// Draws step index `k` of `h` into `path`.
 pub fn draw(h: &RunHistory, k: usize, path: &Path) -> Result<()> {
     let err = |e: &dyn std::fmt::Display| anyhow!("cannot draw {}: {e}", path.display());
-    let s = &h.steps[k];
     let a = &h.scenario.arena;
-    let n = h.scenario.agents();
     let width = 900u32;
     let plot_w = f64::from(width - 110);
     let height = (plot_w * a.height() / a.width()) as u32 + 110;
-    let root = SVGBackend::new(path, (width, height)).into_drawing_area();
+    crate::plot::svg_file(path, (width, height), |root| draw_on(h, k, root, &err))
+}
+
+/// The picture of step index `k` of `h` on `root`.
+fn draw_on(
+    h: &RunHistory,
+    k: usize,
+    root: &DrawingArea<SVGBackend, Shift>,
+    err: &dyn Fn(&dyn std::fmt::Display) -> anyhow::Error,
+) -> Result<()> {
+    let s = &h.steps[k];
+    let a = &h.scenario.arena;
+    let n = h.scenario.agents();
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let live_ids: Vec<usize> = s.live.iter().map(|a| a.id).collect();
     let title = format!(
@@ -98,7 +109,7 @@ pub fn draw(h: &RunHistory, k: usize, path: &Path) -> Result<()> {
         s.t,
         live_ids.len()
     );
-    let mut chart = ChartBuilder::on(&root)
+    let mut chart = ChartBuilder::on(root)
         .caption(title, ("sans-serif", 18))
         .margin(10)
         .x_label_area_size(36)
@@ -118,7 +129,7 @@ pub fn draw(h: &RunHistory, k: usize, path: &Path) -> Result<()> {
     let cells = h.cells_at(k);
     for (c, cell) in cells.iter().enumerate() {
         let colour = robot_colour(cell.owner);
-        let points: Vec<(f64, f64)> = cell.vertices.iter().map(|v| (v.x, v.y)).collect();
+        let points: Vec<(f64, f64)> = cell.vertices.iter().map(|v| near(a, (v.x, v.y))).collect();
         let mut outline = points.clone();
         outline.extend(points.first().copied());
         chart
@@ -128,11 +139,19 @@ pub fn draw(h: &RunHistory, k: usize, path: &Path) -> Result<()> {
             .draw_series([PathElement::new(outline, colour.stroke_width(1))])
             .map_err(|e| err(&e))?;
         if c == 0 {
-            drawn
-                .label(format!("cells of the {} live robots", cells.len()))
-                .legend(move |(x, y)| {
-                    Rectangle::new([(x, y - 5), (x + 16, y + 5)], colour.mix(0.4).filled())
-                });
+            let live = live_ids.len();
+            let label = if cells.len() == live {
+                format!("cells of the {live} live robots")
+            } else {
+                // A site outside the arena (an edited file): said, not hidden.
+                format!(
+                    "cells of {} of the {live} live robots (the rest cannot be built)",
+                    cells.len()
+                )
+            };
+            drawn.label(label).legend(move |(x, y)| {
+                Rectangle::new([(x, y - 5), (x + 16, y + 5)], colour.mix(0.4).filled())
+            });
         }
     }
 
@@ -142,7 +161,7 @@ pub fn draw(h: &RunHistory, k: usize, path: &Path) -> Result<()> {
             .iter()
             .map(|st| st.positions[id])
             .filter(|p| p.x.is_finite() && p.y.is_finite())
-            .map(|p| (p.x, p.y))
+            .map(|p| near(a, (p.x, p.y)))
             .collect();
         let Some(&start) = trail.first() else {
             continue;
@@ -167,27 +186,24 @@ pub fn draw(h: &RunHistory, k: usize, path: &Path) -> Result<()> {
         if !(p.x.is_finite() && p.y.is_finite()) {
             continue;
         }
+        let p = near(a, (p.x, p.y));
         if live_ids.contains(&id) {
             let colour = robot_colour(id);
             chart
-                .draw_series([Circle::new((p.x, p.y), 4, colour.filled())])
+                .draw_series([Circle::new(p, 4, colour.filled())])
                 .map_err(|e| err(&e))?;
             if n <= LABELLED_ROBOTS {
                 chart
                     .draw_series([Text::new(
                         id.to_string(),
-                        (p.x, p.y),
+                        p,
                         ("sans-serif", 11).into_font().color(&BLACK),
                     )])
                     .map_err(|e| err(&e))?;
             }
         } else {
             chart
-                .draw_series([Cross::new(
-                    (p.x, p.y),
-                    5,
-                    RGBColor(120, 120, 120).stroke_width(2),
-                )])
+                .draw_series([Cross::new(p, 5, RGBColor(120, 120, 120).stroke_width(2))])
                 .map_err(|e| err(&e))?;
         }
     }
@@ -209,7 +225,7 @@ pub fn draw(h: &RunHistory, k: usize, path: &Path) -> Result<()> {
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLACK));
     chart
         .draw_series([Cross::new(
-            (s.target.x, s.target.y),
+            near(a, (s.target.x, s.target.y)),
             7,
             BLACK.stroke_width(3),
         )])
@@ -256,8 +272,9 @@ pub fn draw(h: &RunHistory, k: usize, path: &Path) -> Result<()> {
         else {
             continue;
         };
+        let p = near(a, (p.x, p.y));
         let drawn = chart
-            .draw_series([Cross::new((p.x, p.y), 6, red.stroke_width(2))])
+            .draw_series([Cross::new(p, 6, red.stroke_width(2))])
             .map_err(|e| err(&e))?;
         if m == 0 {
             drawn
@@ -268,7 +285,7 @@ pub fn draw(h: &RunHistory, k: usize, path: &Path) -> Result<()> {
             chart
                 .draw_series([Text::new(
                     format!("{} {} @{}", e.event, e.agent, e.step),
-                    (p.x, p.y),
+                    p,
                     ("sans-serif", 12).into_font().color(&red),
                 )])
                 .map_err(|e| err(&e))?;
@@ -283,7 +300,6 @@ pub fn draw(h: &RunHistory, k: usize, path: &Path) -> Result<()> {
         .position(SeriesLabelPosition::UpperLeft)
         .draw()
         .map_err(|e| err(&e))?;
-    root.present().map_err(|e| err(&e))?;
     Ok(())
 }
 

@@ -216,18 +216,23 @@ fn scene(h: &RunHistory, k: usize) -> Value {
         })
         .collect();
     entities.push(entity("cells", json!({"lines": cells})));
-    let d = 0.06;
-    let robots: Vec<Value> = s
+    // Sizes follow the arena, so a large one shows its robots.
+    let d = 0.02 * a.diameter();
+    let placed: Vec<usize> = s
         .live
         .iter()
-        .map(|r| json!({"pose": pose_at(s.positions[r.id]), "size": {"x": d, "y": d, "z": d}, "color": colour(r.id, 1.0)}))
+        .map(|r| r.id)
+        .filter(|&id| s.positions[id].x.is_finite() && s.positions[id].y.is_finite())
         .collect();
-    let labels: Vec<Value> = s
-        .live
+    let robots: Vec<Value> = placed
         .iter()
-        .map(|r| {
-            json!({"pose": pose_at(s.positions[r.id] + Vec2::new(0.0, d)), "billboard": true,
-            "font_size": 12.0, "scale_invariant": true, "color": black, "text": r.id.to_string()})
+        .map(|id| json!({"pose": pose_at(s.positions[*id]), "size": {"x": d, "y": d, "z": d}, "color": colour(*id, 1.0)}))
+        .collect();
+    let labels: Vec<Value> = placed
+        .iter()
+        .map(|id| {
+            json!({"pose": pose_at(s.positions[*id] + Vec2::new(0.0, d)), "billboard": true,
+            "font_size": 12.0, "scale_invariant": true, "color": black, "text": id.to_string()})
         })
         .collect();
     entities.push(entity(
@@ -236,8 +241,9 @@ fn scene(h: &RunHistory, k: usize) -> Value {
     ));
     entities.push(entity(
         "target",
-        json!({"spheres": [{"pose": pose_at(s.target), "size": {"x": 0.08, "y": 0.08, "z": 0.08}, "color": black}]}),
+        json!({"spheres": [{"pose": pose_at(s.target), "size": {"x": 1.3 * d, "y": 1.3 * d, "z": 1.3 * d}, "color": black}]}),
     ));
+    let mut deletions = Vec::new();
     if let Some(e) = h.mean_estimate(k) {
         let magenta = json!({"r": 0.78, "g": 0.0, "b": 0.63, "a": 1.0});
         let ring: Vec<Value> = crate::arena_svg::ellipse(e.position, e.covariance, 48)
@@ -246,11 +252,14 @@ fn scene(h: &RunHistory, k: usize) -> Value {
             .collect();
         entities.push(entity(
             "estimate",
-            json!({"spheres": [{"pose": pose_at(e.position), "size": {"x": 0.04, "y": 0.04, "z": 0.04}, "color": magenta}],
+            json!({"spheres": [{"pose": pose_at(e.position), "size": {"x": 0.6 * d, "y": 0.6 * d, "z": 0.6 * d}, "color": magenta}],
                 "lines": [line(0, ring, 2.0, magenta.clone())]}),
         ));
+    } else {
+        // No estimate now (no live agent estimates): the last one goes.
+        deletions.push(json!({"timestamp": stamp, "type": 0, "id": "estimate"}));
     }
-    json!({"deletions": [], "entities": entities})
+    json!({"deletions": deletions, "entities": entities})
 }
 
 /// Writes the recording of the run in `dir` to `file`; returns a one-line account.
@@ -271,12 +280,47 @@ pub fn export(dir: &Path, file: &Path) -> Result<String> {
     let tmp = file.with_extension("mcap.tmp");
     let out =
         std::fs::File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
+    let mut buf = std::io::BufWriter::new(out);
+    // Whole or not at all: a failed write or flush (a full disk) removes the temporary.
+    let written = record(&h, &tables, &mut buf, file).and_then(|m| {
+        use std::io::Write;
+        buf.flush()
+            .and_then(|()| buf.get_ref().sync_all())
+            .and_then(|()| std::fs::rename(&tmp, file))
+            .with_context(|| format!("cannot write {}", file.display()))?;
+        Ok(m)
+    });
+    let (messages, channels) = match written {
+        Ok(m) => m,
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(e);
+        }
+    };
+    let bytes = std::fs::metadata(file).map_or(0, |m| m.len());
+    Ok(format!(
+        "{}: {messages} messages on {} channels, {steps} steps, {:.1} MB",
+        file.display(),
+        channels,
+        bytes as f64 / 1e6
+    ))
+}
+
+/// The recording of `h` with the per-row `tables` into `out`; returns the messages
+/// and channels written. `file` names the recording in errors.
+fn record(
+    h: &RunHistory,
+    tables: &[(&str, &str, &str, Option<StepRows>)],
+    out: &mut std::io::BufWriter<std::fs::File>,
+    file: &Path,
+) -> Result<(usize, usize)> {
+    let steps = h.steps.len();
     let fail = |e: mcap::McapError| anyhow::anyhow!("{}: {e}", file.display());
     let mut w = mcap::WriteOptions::new()
         .compression(None)
         .profile("")
         .library(concat!("coverage-coordinator ", env!("CARGO_PKG_VERSION")))
-        .create(std::io::BufWriter::new(out))
+        .create(out)
         .map_err(fail)?;
     let no_metadata = BTreeMap::new();
     let scene_schema_id = w
@@ -290,7 +334,7 @@ pub fn export(dir: &Path, file: &Path) -> Result<String> {
         .add_channel(scene_schema_id, "/scene", "json", &no_metadata)
         .map_err(fail)?;
     let mut channels = Vec::new();
-    for (topic, schema, name, rows) in &tables {
+    for (topic, schema, name, rows) in tables {
         if let Some(rows) = rows {
             let source = BTreeMap::from([("source".to_string(), name.to_string())]);
             let id = w
@@ -325,7 +369,7 @@ pub fn export(dir: &Path, file: &Path) -> Result<String> {
         let (ns, _) = time_of(h.steps[k].t);
         if frames.peek() == Some(&&k) {
             frames.next();
-            write(&mut w, scene_channel, ns, &scene(&h, k)).map_err(fail)?;
+            write(&mut w, scene_channel, ns, &scene(h, k)).map_err(fail)?;
             messages += 1;
         }
         for (id, rows) in &channels {
@@ -336,15 +380,7 @@ pub fn export(dir: &Path, file: &Path) -> Result<String> {
         }
     }
     w.finish().map_err(fail)?;
-    drop(w);
-    std::fs::rename(&tmp, file).with_context(|| format!("cannot write {}", file.display()))?;
-    let bytes = std::fs::metadata(file).map_or(0, |m| m.len());
-    Ok(format!(
-        "{}: {messages} messages on {} channels, {steps} steps, {:.1} MB",
-        file.display(),
-        channels.len() + 1,
-        bytes as f64 / 1e6
-    ))
+    Ok((messages, channels.len() + 1))
 }
 
 #[cfg(test)]

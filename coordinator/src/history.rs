@@ -5,7 +5,10 @@
 //! events (`events.csv`).
 //!
 //! Contract: it reads only what a run writes as it goes, so it works on a finished
-//! run, on one still going, and on one that crashed (up to its last complete step).
+//! run, on one still going, and on one that crashed: up to its last step whose rows
+//! are whole in every file (a line being written, or a step whose later files did not
+//! get their rows, is not read). Rows naming an agent the run does not have are an
+//! error naming the file and row.
 //! A robot is live at a step when it reported that step (it has an `agents.csv`
 //! row); the final state (after the last step, with no reports) keeps the last
 //! step's live robots. Cells are rebuilt with the agents' own code
@@ -132,6 +135,19 @@ pub fn csv_reader(path: &Path) -> Result<csv::Reader<std::io::Cursor<Vec<u8>>>> 
     Ok(csv::Reader::from_reader(std::io::Cursor::new(bytes)))
 }
 
+/// An error naming `file` and its row (`k`-th record, after the header) when
+/// `agent` is not one of the run's `n`.
+fn known_agent(dir: &Path, file: &str, k: usize, agent: usize, n: usize) -> Result<()> {
+    if agent >= n {
+        bail!(
+            "{}: row {}: agent {agent} of a run of {n}",
+            dir.join(file).display(),
+            k + 2
+        );
+    }
+    Ok(())
+}
+
 /// Every row of the CSV file `dir/name`, each deserialised; the error names the file
 /// and the line.
 fn rows<T: serde::de::DeserializeOwned>(dir: &Path, name: &str) -> Result<Vec<T>> {
@@ -220,38 +236,51 @@ impl RunHistory {
                 // A step whose cost row did not make it (a crash between the files).
                 continue;
             };
-            if r.agent >= n {
-                bail!(
-                    "{}: row {}: agent {} of a run of {n}",
-                    dir.join("trajectories.csv").display(),
-                    k + 2,
-                    r.agent
-                );
-            }
+            known_agent(dir, "trajectories.csv", k, r.agent, n)?;
             s.positions[r.agent] = Vec2::new(r.x, r.y);
         }
         let agents: Vec<AgentRow> = rows(dir, "agents.csv")?;
-        for a in &agents {
-            if let Some(s) = steps.get_mut(a.step)
-                && a.agent < n
-            {
+        for (k, a) in agents.iter().enumerate() {
+            known_agent(dir, "agents.csv", k, a.agent, n)?;
+            if let Some(s) = steps.get_mut(a.step) {
                 s.live.push(a.state());
             }
         }
         for s in &mut steps {
             s.live.sort_by_key(|a| a.id);
         }
-        // The final state has no reports: its live robots are the last step's.
+        // The files of one step are written one after the other (costs, trajectories,
+        // agents): a run that died between them left a step with a cost but without
+        // every position, or with a cost but no reports. Such a step, and anything
+        // after it, is not read. The final state (step `steps`) has no reports.
+        let final_step = scenario.steps;
+        let whole = steps
+            .iter()
+            .position(|s| {
+                let placed = s
+                    .positions
+                    .iter()
+                    .all(|p| p.x.is_finite() && p.y.is_finite());
+                let reported = !s.live.is_empty() || s.cost.is_none() || s.step == final_step;
+                !(placed && reported)
+            })
+            .unwrap_or(steps.len());
+        steps.truncate(whole);
+        // The final state's live robots are the last step's.
         if let [.., before, last] = steps.as_mut_slice()
+            && last.step == final_step
             && last.live.is_empty()
         {
             last.live = before.live.clone();
         }
-        let events = if dir.join("events.csv").exists() {
+        let events: Vec<LoggedEvent> = if dir.join("events.csv").exists() {
             rows(dir, "events.csv")?
         } else {
             Vec::new()
         };
+        for (k, e) in events.iter().enumerate() {
+            known_agent(dir, "events.csv", k, e.agent, n)?;
+        }
         Ok(RunHistory {
             dir: dir.to_path_buf(),
             scenario,

@@ -513,11 +513,18 @@ impl Summary {
 
 /// Writes `value` as pretty JSON to `path` through a temporary file and a rename.
 pub fn write_json_atomically<T: Serialize>(path: &Path, value: &T) -> Result<()> {
-    let tmp = path.with_extension("json.tmp");
     let text = serde_json::to_string_pretty(value).context("cannot encode JSON")?;
-    // On failure (a full disk) the half-written temporary goes, and the error names
-    // the file meant, not the temporary.
-    let written = std::fs::write(&tmp, text + "\n").and_then(|()| std::fs::rename(&tmp, path));
+    write_atomically(path, (text + "\n").as_bytes())
+}
+
+/// Writes `bytes` to `path` through a temporary file and a rename, so the file is
+/// never half-written. On failure (a full disk) the half-written temporary goes, and
+/// the error names the file meant, not the temporary.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = std::path::PathBuf::from(tmp);
+    let written = std::fs::write(&tmp, bytes).and_then(|()| std::fs::rename(&tmp, path));
     if let Err(e) = written {
         let _ = std::fs::remove_file(&tmp);
         return Err(e).with_context(|| format!("cannot write {}", path.display()));

@@ -4,7 +4,9 @@
 //! for the first [`LABELLED_MARKS`] that do not crowd each other (the legend counts
 //! them all); a series spanning more than [`LOG_SPAN`] (max over min of its positive
 //! values) is drawn on a log scale, said in the axis label, so one spike does not
-//! flatten the rest; windows (a sensor blackout) are shaded and named in the legend.
+//! flatten the rest (any value at or below zero keeps the linear scale); windows (a
+//! sensor blackout) are shaded and named in the legend. Files are written whole or
+//! not at all ([`svg_file`]).
 
 use anyhow::{Result, anyhow};
 use plotters::coord::Shift;
@@ -128,8 +130,6 @@ pub fn marked_plot(
     if x1 - x0 <= 0.0 {
         x1 = x0 + 1.0;
     }
-    let root = SVGBackend::new(path, (WIDTH, HEIGHT)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(&e))?;
     let plot = Plot {
         title,
         x_label,
@@ -138,22 +138,36 @@ pub fn marked_plot(
         shades,
         x: (x0, x1),
     };
-    if wants_log_scale(all().map(|p| p.1)) {
-        let (lo, hi) = (y0 / 1.5, y1 * 1.5);
-        plot.draw(
-            &root,
-            (lo..hi).log_scale(),
-            &format!("{y_label} (log scale)"),
-            (lo, hi),
-        )
-    } else {
-        let pad = ((y1 - y0) * 0.05).max(1e-12);
-        let (lo, hi) = ((y0 - pad).min(0.0f64.max(y0 - pad)), y1 + pad);
-        plot.draw(&root, lo..hi, y_label, (lo, hi))
+    let log = wants_log_scale(all().map(|p| p.1));
+    svg_file(path, (WIDTH, HEIGHT), |root| {
+        root.fill(&WHITE).map_err(|e| err(&e))?;
+        if log {
+            let (lo, hi) = (y0 / 1.5, y1 * 1.5);
+            let y_label = format!("{y_label} (log scale)");
+            plot.draw(root, (lo..hi).log_scale(), &y_label, (lo, hi))
+        } else {
+            let pad = ((y1 - y0) * 0.05).max(1e-12);
+            let (lo, hi) = ((y0 - pad).min(0.0f64.max(y0 - pad)), y1 + pad);
+            plot.draw(root, lo..hi, y_label, (lo, hi))
+        }
+        .map_err(|e| err(&e))
+    })
+}
+
+/// An SVG picture of `size` drawn by `draw`, written to `path` whole or not at all.
+pub fn svg_file(
+    path: &Path,
+    size: (u32, u32),
+    draw: impl FnOnce(&DrawingArea<SVGBackend, Shift>) -> Result<()>,
+) -> Result<()> {
+    let mut text = String::new();
+    {
+        let root = SVGBackend::with_string(&mut text, size).into_drawing_area();
+        draw(&root)?;
+        root.present()
+            .map_err(|e| anyhow!("cannot draw {}: {e}", path.display()))?;
     }
-    .map_err(|e| err(&e))?;
-    root.present().map_err(|e| err(&e))?;
-    Ok(())
+    crate::output::write_atomically(path, text.as_bytes())
 }
 
 struct Plot<'a> {

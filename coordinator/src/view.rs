@@ -8,7 +8,9 @@
 //! `/*RUN_DATA*/null`): at most [`MAX_FRAMES`] frames, evenly spaced steps from the
 //! first to the last; positions, cells and the target in integer millimetres
 //! (`scale` = 1000); the cells rebuilt with the agents' own code
-//! ([`RunHistory::cells_at`]); the cost curve at every step up to [`MAX_COST_POINTS`].
+//! ([`RunHistory::cells_at`]), one per live robot (empty when it cannot be built);
+//! the cost curve at every step up to [`MAX_COST_POINTS`] (evenly spread beyond); no
+//! `<` anywhere in the data, so nothing in it can end or confuse the script.
 
 use crate::history::RunHistory;
 use anyhow::{Context, Result};
@@ -127,9 +129,18 @@ fn page_data(h: &RunHistory) -> PageData<'_> {
                 })
                 .collect();
             let built = h.cells_at(k);
-            let cells = built
+            // One polygon per live robot, empty for a cell that cannot be built.
+            let cells = s
+                .live
                 .iter()
-                .map(|c| c.vertices.iter().flat_map(|v| [mm(v.x), mm(v.y)]).collect())
+                .map(|a| {
+                    built
+                        .iter()
+                        .find(|c| c.owner == a.id)
+                        .map_or_else(Vec::new, |c| {
+                            c.vertices.iter().flat_map(|v| [mm(v.x), mm(v.y)]).collect()
+                        })
+                })
                 .collect();
             Frame {
                 step: s.step,
@@ -137,8 +148,7 @@ fn page_data(h: &RunHistory) -> PageData<'_> {
                 cost: s.cost,
                 target: [mm(s.target.x), mm(s.target.y)],
                 positions,
-                // The robots whose cells are drawn, in the same order.
-                alive: built.iter().map(|c| c.owner).collect(),
+                alive: s.live.iter().map(|a| a.id).collect(),
                 cells,
                 estimate: h.mean_estimate(k).map(|e| PageEstimate {
                     mean: [e.position.x, e.position.y],
@@ -181,12 +191,11 @@ fn page_data(h: &RunHistory) -> PageData<'_> {
 /// The page for `h` at `path`.
 fn write_page(h: &RunHistory, path: &Path) -> Result<()> {
     let json = serde_json::to_string(&page_data(h)).context("cannot encode the run")?;
-    // Inside a <script>, "</" could end it: JSON allows "<\/".
-    let json = json.replace("</", "<\\/");
+    // Inside a <script>, no `<` at all (`</script`, `<!--`): JSON strings may spell it
+    // `\u003c`, and JSON has no `<` outside strings.
+    let json = json.replace('<', "\\u003c");
     let page = TEMPLATE.replacen(PLACEHOLDER, &json, 1);
-    let tmp = path.with_extension("html.tmp");
-    std::fs::write(&tmp, page).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
+    crate::output::write_atomically(path, page.as_bytes())
 }
 
 #[cfg(test)]

@@ -624,7 +624,6 @@ impl CommandMsg {
             .chain(&self.wheels)
             .chain(&self.u)
             .chain(&self.estimate)
-            .chain(&self.estimate_covariance)
             .all(|v| v.is_finite())
     }
 
