@@ -115,6 +115,7 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
             agents: file.agents,
             arena: config.arena,
             count_traffic: true,
+            network: std::sync::Arc::new(scenario.faults.network.clone()),
         },
         AgentCore::new(id, config),
     );

@@ -76,13 +76,7 @@ pub fn compare(
                 .map(|p| (s.controller.clone(), p))
         })
         .collect::<Result<_>>()?;
-    let lines: Vec<Series> = series
-        .iter()
-        .map(|(l, p)| Series {
-            label: l,
-            points: p,
-        })
-        .collect();
+    let lines = Series::of(&series);
     line_plot(
         &out.join("compare.svg"),
         &format!("{}: H(t)", scenario.name),

@@ -18,6 +18,7 @@ mod recorder;
 mod run;
 mod run_dir;
 mod simulate;
+mod study;
 mod tools;
 mod traffic_log;
 mod view;
@@ -68,6 +69,21 @@ enum Command {
         #[arg(long, value_delimiter = ',', default_value = "lloyd,tvd-cortes,tvd-d1")]
         controllers: Vec<Controller>,
         /// Output folder (default: runs/<scenario>-compare).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// The robustness study under network faults: every controller on each base
+    /// scenario with no fault, a delay of 1, 2, 5 and 10 steps, a loss of 10, 30 and
+    /// 50%, the swarm cut in two halves for 300 steps and one agent paused for 100
+    /// steps (in process; writes study.csv, study.md and plots).
+    Study {
+        /// Base scenarios.
+        #[arg(default_values = ["scenarios/ideal-medium.toml", "scenarios/kcf-tracking.toml"])]
+        scenarios: Vec<PathBuf>,
+        /// Comma-separated controllers.
+        #[arg(long, value_delimiter = ',', default_value = "lloyd,tvd-cortes,tvd-d1")]
+        controllers: Vec<Controller>,
+        /// Output folder (default: runs/study).
         #[arg(long)]
         out: Option<PathBuf>,
     },
@@ -215,6 +231,7 @@ fn run(cli: Cli) -> Result<()> {
                 agents,
                 controller,
                 chaos: chaos.table(),
+                network: None,
             };
             let effective = load_with(&scenario, &overrides)?;
             let s = &effective.scenario;
@@ -238,6 +255,26 @@ fn run(cli: Cli) -> Result<()> {
             print!("{}", compare::markdown_table(s, &summaries));
             println!("-> {}", out.display());
         }
+        Command::Study {
+            scenarios,
+            controllers,
+            out,
+        } => {
+            let out = out.unwrap_or_else(|| PathBuf::from("runs").join("study"));
+            let rows = study::study(&scenarios, &controllers, &out)?;
+            print!("{}", std::fs::read_to_string(out.join("study.md"))?);
+            let degraded = rows.iter().filter(|r| !r.exact).count();
+            println!(
+                "{} runs -> {}{}",
+                rows.len(),
+                out.display(),
+                if degraded > 0 {
+                    format!("; {degraded} NOT exact (see their summary.json)")
+                } else {
+                    String::new()
+                }
+            );
+        }
         Command::Run {
             scenario,
             agents,
@@ -253,6 +290,7 @@ fn run(cli: Cli) -> Result<()> {
                 agents,
                 controller,
                 chaos: chaos.table(),
+                network: None,
             };
             let effective = match &scenario {
                 Some(p) => load_with(p, &overrides)?,

@@ -41,6 +41,9 @@ struct AgentCsv {
     estimate_cov_xx: Option<f64>,
     estimate_cov_xy: Option<f64>,
     estimate_cov_yy: Option<f64>,
+    state_age_max: u32,
+    state_age_mean: f64,
+    paused: bool,
 }
 
 /// The streaming CSV writers of one run.
@@ -121,6 +124,9 @@ impl RunWriter {
                     "estimate_cov_xx",
                     "estimate_cov_xy",
                     "estimate_cov_yy",
+                    "state_age_max",
+                    "state_age_mean",
+                    "paused",
                 ],
             )?,
             series: Vec::new(),
@@ -242,6 +248,9 @@ impl RunWriter {
                 estimate_cov_xx: r.estimate.map(|e| e.covariance[0]),
                 estimate_cov_xy: r.estimate.map(|e| e.covariance[1]),
                 estimate_cov_yy: r.estimate.map(|e| e.covariance[2]),
+                state_age_max: r.state_age_max,
+                state_age_mean: r.state_age_mean,
+                paused: r.paused,
             })?;
         }
         if cost.is_finite() {
@@ -348,6 +357,13 @@ pub struct Summary {
     pub rejected_messages: u64,
     /// `rejected_messages` by reason.
     pub rejected_by_reason: std::collections::BTreeMap<String, u64>,
+    /// The scenario's `[[faults.network]]` windows (their effects are the scenario's,
+    /// not a degradation).
+    pub network_faults: usize,
+    /// Peer messages the agents dropped because of those faults (lost, a fault's copy,
+    /// or held and overtaken); counted in a distributed run only.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub injected_messages: Option<u64>,
 }
 
 /// What made a run differ from the protocol's promise.
@@ -507,6 +523,8 @@ impl Summary {
             degraded: Degraded::default(),
             rejected_messages: 0,
             rejected_by_reason: Default::default(),
+            network_faults: 0,
+            injected_messages: None,
         }
     }
 }

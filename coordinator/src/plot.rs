@@ -20,6 +20,19 @@ pub struct Series<'a> {
     pub points: &'a [(f64, f64)],
 }
 
+impl<'a> Series<'a> {
+    /// The series of named point lists, borrowed.
+    pub fn of(lines: &'a [(String, Vec<(f64, f64)>)]) -> Vec<Series<'a>> {
+        lines
+            .iter()
+            .map(|(l, p)| Series {
+                label: l,
+                points: p,
+            })
+            .collect()
+    }
+}
+
 const PALETTE: [RGBColor; 8] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),

@@ -51,7 +51,9 @@ impl Recorder {
             unauthenticated: 0,
             replayed: 0,
             dt: scenario.dt,
-            promises_certain_cells: scenario.discovery.is_adaptive(),
+            // Network faults make cells stale by design (reported per agent-step).
+            promises_certain_cells: scenario.discovery.is_adaptive()
+                && scenario.faults.network.is_empty(),
             announce,
         })
     }
@@ -184,6 +186,10 @@ impl Recorder {
         summary.exact = self.degraded.is_exact();
         summary.rejected_by_reason = self.rejected_by_reason();
         summary.rejected_messages = summary.rejected_by_reason.values().sum();
+        summary.injected_messages = self
+            .traffic
+            .as_ref()
+            .map(|t| count_dropped(&t.totals, DropReason::Injected));
     }
 }
 

@@ -134,6 +134,7 @@ pub fn finish_run(
     let steps = summary.completed_steps.min(costs.len());
     summary.faults = events.fault_summary(&costs[..steps], window);
     summary.events = events.rows.len();
+    summary.network_faults = scenario_in_full.faults.network.faults.len();
     for r in events.rows.iter().filter(|r| r.event.is_membership()) {
         marks.push((r.t, format!("{} {}", r.event.name(), r.agent)));
     }
@@ -244,6 +245,16 @@ pub fn one_line(s: &Summary, out: &Path) -> String {
             s.rejected_messages,
             reasons.join(", ")
         );
+    }
+    if s.network_faults > 0 {
+        let windows = match s.network_faults {
+            1 => "1 network fault window".to_string(),
+            n => format!("{n} network fault windows"),
+        };
+        verdict += &match s.injected_messages {
+            Some(n) => format!("; under {windows} ({n} messages dropped by them)"),
+            None => format!("; under {windows}"),
+        };
     }
     format!(
         "{} / {}: {} agents, {} steps, H_tot = {:.6}, H_final = {:.6} ({:.2} s) -> {}; {verdict}",

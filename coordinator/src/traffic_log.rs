@@ -29,10 +29,13 @@ pub struct TrafficCsv {
     pub round_received: u64,
     pub peers: usize,
     pub dropped: u64,
+    /// Of those, dropped because of a network fault the scenario injects.
+    #[serde(default)]
+    pub injected: u64,
 }
 
 /// The columns of `traffic.csv`.
-pub const COLUMNS: [&str; 13] = [
+pub const COLUMNS: [&str; 14] = [
     "step",
     "agent",
     "incarnation",
@@ -46,6 +49,7 @@ pub const COLUMNS: [&str; 13] = [
     "round_received",
     "peers",
     "dropped",
+    "injected",
 ];
 
 pub struct TrafficLog {
@@ -112,6 +116,7 @@ impl TrafficLog {
             round_received: t.received_total(Some(Kind::Round)).messages,
             peers: t.peers_sent(),
             dropped: t.dropped_total(),
+            injected: t.dropped_by(DropReason::Injected),
         })?;
         self.totals.add(t);
         Ok(())

@@ -18,5 +18,6 @@ pub mod normal;
 pub mod quadrature;
 #[cfg(test)]
 mod reference;
+pub mod seed;
 pub mod target;
 pub mod unicycle;

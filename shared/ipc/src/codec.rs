@@ -174,6 +174,8 @@ bitflags! {
         const BARRIER_FALLBACK = 16;
         /// `estimate` holds the consensus filter's position estimate.
         const ESTIMATE = 32;
+        /// Paused by a network fault: it did not step.
+        const PAUSED = 64;
     }
 }
 
@@ -257,7 +259,8 @@ pub struct CommandMsg {
     /// [`CommandFlags`] bits.
     pub flags: u32,
     pub pid: u32,
-    pub _pad: u32,
+    /// The age (steps) of the oldest neighbour state used (network faults).
+    pub state_age_max: u32,
     pub command: [f64; 2],
     /// `(v, omega)` for a unicycle (see [`CommandFlags::UNICYCLE`]).
     pub wheels: [f64; 2],
@@ -276,6 +279,8 @@ pub struct CommandMsg {
     /// a positive number: everyone).
     pub range: f64,
     pub next_range: f64,
+    /// The mean age of the neighbour states used.
+    pub state_age_mean: f64,
 }
 
 sealed!(TickMsg, PeerMsg, CommandMsg, ControlMsg);
@@ -591,6 +596,7 @@ impl CommandMsg {
             r.barrier == BarrierOutcome::Fallback,
         );
         flags.set(CommandFlags::ESTIMATE, r.estimate.is_some());
+        flags.set(CommandFlags::PAUSED, r.paused);
         CommandMsg {
             header,
             kind: CommandKind::Command as u32,
@@ -598,7 +604,7 @@ impl CommandMsg {
             heard: r.heard as u32,
             flags: flags.bits(),
             pid,
-            _pad: 0,
+            state_age_max: r.state_age_max,
             command: a2(out.command.velocity),
             wheels: out.command.unicycle.map_or([0.0; 2], |(v, w)| [v, w]),
             u: a2(r.u),
@@ -612,6 +618,7 @@ impl CommandMsg {
             estimate_covariance: r.estimate.map_or([0.0; 3], |e| e.covariance),
             range: r.range.unwrap_or(0.0),
             next_range: r.next_range.unwrap_or(0.0),
+            state_age_mean: r.state_age_mean,
         }
     }
 
@@ -662,6 +669,9 @@ impl CommandMsg {
                 position: v2(self.estimate),
                 covariance: self.estimate_covariance,
             }),
+            state_age_max: self.state_age_max,
+            state_age_mean: self.state_age_mean,
+            paused: flags.contains(CommandFlags::PAUSED),
         };
         (command, report)
     }
@@ -929,6 +939,9 @@ mod tests {
                 position: Vec2::new(1.1, 0.0),
                 covariance: [0.01, -0.002, 0.02],
             }),
+            state_age_max: 3,
+            state_age_mean: 1.25,
+            paused: true,
         };
         let out = StepOutput {
             step: 7,

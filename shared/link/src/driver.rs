@@ -10,11 +10,22 @@
 //! rules in [`judge`](AgentDriver::judge)); what is dropped is counted by reason, never
 //! used. Messages for a later phase are kept for it.
 //!
+//! Network faults ([`crate::netfault`]) are applied here, at the receiving end, to each
+//! message the phase would use: a lost one is counted `injected` and not waited for; a
+//! held one is not waited for either, and becomes usable at the tick of the step it is
+//! due (or, overtaken by a later one of its sender, is dropped `injected`); a fault's
+//! copy of a message is dropped `injected`. Under network faults a receiver keeps, per sender, the freshest state and round
+//! value it has had (with the step it was sent at); when a linked peer's message of a
+//! phase is lost or held, it uses that one, and reports the ages of the states it used
+//! (a cell built on a stale state is not certain). A lost message is never a death:
+//! only the link's or the world's word is.
+//!
 //! [`advance`] runs a driver on a link until the link has nothing more for it: a
 //! blocking link (a process) returns only when the run ends; the in-memory link returns
 //! whenever its queues are empty, so the reference engine interleaves many drivers.
 
 use crate::link::{AgentLink, Inbound, LinkError, Wait};
+use crate::netfault::{Fate, NetFaults};
 use crate::proto::{
     AgentId, COORDINATOR, CentralRequest, FromAgent, PeerBody, PeerMessage, StepOutput, StepReport,
     Tick, ToAgent,
@@ -67,6 +78,8 @@ pub struct DriverConfig {
     /// Whether to count traffic and report it each step (off for a link without a
     /// wire, whose counts would mean nothing).
     pub count_traffic: bool,
+    /// The run's network faults (none: every message is delivered as it comes).
+    pub network: std::sync::Arc<NetFaults>,
 }
 
 /// What a received peer message is for.
@@ -106,17 +119,79 @@ struct StepState {
     gone: Vec<AgentId>,
     /// Heard in this phase, by agent id (a mask: judged once per message).
     heard: Vec<bool>,
+    /// Paused by a network fault: it computes nothing and sends nothing, and takes
+    /// (and drops) what its peers send it, phase by phase, so nothing piles up.
+    paused: bool,
     /// Shared with the sender's other recipients (see [`PeerBody::State`]).
     states: Vec<std::sync::Arc<StateMsg>>,
     rounds: Vec<RoundMsg>,
 }
 
-/// A message kept for its phase: delivered, or known lost on the way (then its phase
-/// does not wait for its sender, and nothing of it is used).
+/// The freshest message had from one sender (under network faults).
 #[derive(Debug, Clone, PartialEq)]
-struct Early {
-    msg: PeerMessage,
-    lost: bool,
+struct Fresh<T> {
+    /// The step it was sent at.
+    step: u64,
+    incarnation: u32,
+    msg: T,
+}
+
+/// What a receiver has had from its peers, for when a fault keeps the current message
+/// from it (kept only under network faults).
+#[derive(Debug, Clone, Default)]
+struct Memory {
+    /// Per sender.
+    states: Vec<Option<Fresh<std::sync::Arc<StateMsg>>>>,
+    /// Per sender and round (`sender * rounds + round`).
+    rounds: Vec<Option<Fresh<RoundMsg>>>,
+    /// Messages a fault holds, with the step from which they are usable.
+    held: Vec<(u64, PeerMessage)>,
+    /// The ages (steps) of the states used this step.
+    ages: Vec<u64>,
+}
+
+impl Memory {
+    fn state_slot(&mut self, sender: AgentId) -> &mut Option<Fresh<std::sync::Arc<StateMsg>>> {
+        if self.states.len() <= sender {
+            self.states.resize(sender + 1, None);
+        }
+        &mut self.states[sender]
+    }
+
+    fn round_slot(
+        &mut self,
+        sender: AgentId,
+        round: usize,
+        rounds: usize,
+    ) -> &mut Option<Fresh<RoundMsg>> {
+        let k = sender * rounds + round;
+        if self.rounds.len() <= k {
+            self.rounds.resize(k + 1, None);
+        }
+        &mut self.rounds[k]
+    }
+}
+
+impl<T> Fresh<T> {
+    /// Whether `(step, incarnation)` is newer than this.
+    fn older_than(&self, step: u64, incarnation: u32) -> bool {
+        (self.incarnation, self.step) < (incarnation, step)
+    }
+}
+
+/// Files `msg` of `step` in `slot` if it is fresher than what is there.
+fn keep_fresher<T>(slot: &mut Option<Fresh<T>>, step: u64, incarnation: u32, msg: T) -> bool {
+    let fresher = slot
+        .as_ref()
+        .is_none_or(|f| f.older_than(step, incarnation));
+    if fresher {
+        *slot = Some(Fresh {
+            step,
+            incarnation,
+            msg,
+        });
+    }
+    fresher
 }
 
 /// How [`advance`] returned.
@@ -136,9 +211,11 @@ pub struct AgentDriver {
     stage: Stage,
     last_step: Option<u64>,
     /// Messages for a later phase, counted when they arrived.
-    early: Vec<Early>,
+    early: Vec<PeerMessage>,
     /// The buffer `early` is swapped with while it is re-judged (keeps both allocations).
-    rejudge: Vec<Early>,
+    rejudge: Vec<PeerMessage>,
+    /// What it had from its peers (under network faults only).
+    memory: Memory,
     /// The newest incarnation heard from each agent.
     incarnations: Vec<u32>,
     /// The newest incarnation the world has started of any agent (from the last tick).
@@ -146,6 +223,8 @@ pub struct AgentDriver {
     traffic: TrafficCounter,
     /// The report of the last finished step.
     last_report: Option<coverage_core::agent::AgentReport>,
+    /// Its digest as sent (what a paused step repeats).
+    last_digest: Option<StepReport>,
 }
 
 impl AgentDriver {
@@ -164,8 +243,10 @@ impl AgentDriver {
             last_step: None,
             early: Vec::new(),
             rejudge: Vec::new(),
+            memory: Memory::default(),
             traffic,
             last_report: None,
+            last_digest: None,
         }
     }
 
@@ -230,11 +311,6 @@ impl AgentDriver {
                 Ok(())
             }
             Inbound::Gone(peers) => self.peers_gone(None, peers, link),
-            Inbound::Lost(m) => {
-                self.traffic.received(m.sender() as u32, m.kind(), 0);
-                self.take(Early { msg: m, lost: true });
-                self.close_phase_if_done(link)
-            }
         }
     }
 
@@ -316,6 +392,47 @@ impl AgentDriver {
         }
         self.last_step = Some(t.step);
         self.newest_incarnation = t.newest_incarnation;
+        if self.config.network.paused(c.id, t.step) {
+            let linked = self.linked_of(&t);
+            self.stage = Stage::Collecting(StepState {
+                step: t.step,
+                phase: 0,
+                waiting: self.awaited(&linked, &[], t.step),
+                gone: Vec::new(),
+                heard: vec![false; self.config.agents],
+                paused: true,
+                states: Vec::new(),
+                rounds: Vec::new(),
+                linked,
+            });
+            return self.take_early(link);
+        }
+        let linked = self.linked_of(&t);
+        let state = self.core.begin_step(t.pose, &t.reading, t.range)?;
+        let msg = PeerMessage {
+            step: t.step,
+            incarnation: c.incarnation,
+            body: PeerBody::State(std::sync::Arc::new(state)),
+        };
+        self.release_held(t.step);
+        self.send_peers(&linked, &msg, link)?;
+        self.stage = Stage::Collecting(StepState {
+            step: t.step,
+            phase: 0,
+            waiting: self.awaited(&linked, &[], t.step),
+            paused: false,
+            gone: Vec::new(),
+            heard: vec![false; self.config.agents],
+            states: Vec::with_capacity(linked.len()),
+            rounds: Vec::with_capacity(linked.len()),
+            linked,
+        });
+        self.take_early(link)
+    }
+
+    /// The tick's linked agents: others of the run, ascending, once each.
+    fn linked_of(&self, t: &Tick) -> Vec<AgentId> {
+        let c = &self.config;
         let mut linked: Vec<AgentId> = t
             .linked
             .iter()
@@ -324,24 +441,18 @@ impl AgentDriver {
             .collect();
         linked.sort_unstable();
         linked.dedup();
-        let state = self.core.begin_step(t.pose, &t.reading, t.range)?;
-        let msg = PeerMessage {
-            step: t.step,
-            incarnation: c.incarnation,
-            body: PeerBody::State(std::sync::Arc::new(state)),
-        };
-        self.send_peers(&linked, &msg, link)?;
-        self.stage = Stage::Collecting(StepState {
-            step: t.step,
-            phase: 0,
-            waiting: linked.clone(),
-            gone: Vec::new(),
-            heard: vec![false; self.config.agents],
-            states: Vec::with_capacity(linked.len()),
-            rounds: Vec::with_capacity(linked.len()),
-            linked,
-        });
-        self.take_early(link)
+        linked
+    }
+
+    /// Whom a phase of `step` awaits: every linked peer not gone and not paused (a
+    /// paused peer sends nothing).
+    fn awaited(&self, linked: &[AgentId], gone: &[AgentId], step: u64) -> Vec<AgentId> {
+        let network = &self.config.network;
+        linked
+            .iter()
+            .copied()
+            .filter(|&j| !gone.contains(&j) && !network.paused(j, step))
+            .collect()
     }
 
     fn send_peers<L: AgentLink + ?Sized>(
@@ -439,19 +550,16 @@ impl AgentDriver {
         m: PeerMessage,
         link: &mut L,
     ) -> Result<(), DriverError> {
-        self.take(Early {
-            msg: m,
-            lost: false,
-        });
+        self.take(m);
         self.close_phase_if_done(link)
     }
 
-    /// Judges and files one message.
-    fn take(&mut self, e: Early) {
-        let j = e.msg.sender();
-        match self.judge(&e.msg) {
-            Verdict::Use if e.lost => {
-                // Known lost: not awaited, not heard (so not awaited later either).
+    /// Judges and files one message; one the phase would use meets its network fate.
+    fn take(&mut self, m: PeerMessage) {
+        let j = m.sender();
+        match self.judge(&m) {
+            Verdict::Use if matches!(&self.stage, Stage::Collecting(s) if s.paused) => {
+                // Sent to it while a fault paused it: taken off the queue, dropped.
                 self.traffic.dropped(j as u32, DropReason::Injected);
                 if let Stage::Collecting(s) = &mut self.stage
                     && let Ok(k) = s.waiting.binary_search(&j)
@@ -460,31 +568,131 @@ impl AgentDriver {
                 }
             }
             Verdict::Use => {
-                self.incarnations[j] = e.msg.incarnation;
+                let fate = if self.config.network.is_empty() {
+                    Fate::Deliver
+                } else {
+                    self.config
+                        .network
+                        .fate(j, self.config.id, m.step, m.phase())
+                };
                 let Stage::Collecting(s) = &mut self.stage else {
                     unreachable!("judge uses only while collecting");
                 };
-                s.heard[j] = true;
+                // Heard, lost or held: not awaited any more in this phase.
                 if let Ok(k) = s.waiting.binary_search(&j) {
                     s.waiting.remove(k);
                 }
-                match e.msg.body {
-                    PeerBody::State(st) => s.states.push(st),
-                    PeerBody::Round(r) => s.rounds.push(r),
+                match fate {
+                    Fate::Lose => self.traffic.dropped(j as u32, DropReason::Injected),
+                    Fate::Hold { until } => self.memory.held.push((until, m)),
+                    Fate::Deliver | Fate::Duplicate => {
+                        self.incarnations[j] = m.incarnation;
+                        s.heard[j] = true;
+                        let copy = (fate == Fate::Duplicate).then(|| m.clone());
+                        match m.body {
+                            PeerBody::State(st) => s.states.push(st),
+                            PeerBody::Round(r) => s.rounds.push(r),
+                        }
+                        if let Some(copy) = copy {
+                            // The copy arrives after it: a repeat the fault made.
+                            self.traffic.received(j as u32, copy.kind(), 0);
+                            self.traffic.dropped(j as u32, DropReason::Injected);
+                        }
+                    }
                 }
             }
             Verdict::Later => {
-                let kept = self.early.iter().filter(|k| k.msg.sender() == j).count();
+                let kept = self.early.iter().filter(|k| k.sender() == j).count();
                 if kept < self.early_cap() {
-                    self.early.push(e);
+                    self.early.push(m);
                 } else {
                     self.traffic.dropped(j as u32, DropReason::Malformed);
                 }
             }
             Verdict::Drop(reason) => {
                 tracing::debug!(from = j, reason = reason.name(), "dropped a peer message");
-                let reason = if e.lost { DropReason::Injected } else { reason };
                 self.traffic.dropped(j as u32, reason)
+            }
+        }
+    }
+
+    /// At the tick of `step`: what a fault held until now becomes what the receiver
+    /// has from its sender, unless it already has something fresher (then it is late).
+    fn release_held(&mut self, step: u64) {
+        if self.memory.held.is_empty() {
+            return;
+        }
+        let rounds = self.core.config().controller.rounds() as usize;
+        let held = std::mem::take(&mut self.memory.held);
+        for (until, m) in held {
+            if until > step {
+                self.memory.held.push((until, m));
+                continue;
+            }
+            let j = m.sender();
+            if m.incarnation < self.incarnations[j] {
+                self.traffic.dropped(j as u32, DropReason::StaleIncarnation);
+                continue;
+            }
+            let fresher = match m.body {
+                PeerBody::State(st) => {
+                    keep_fresher(self.memory.state_slot(j), m.step, m.incarnation, st)
+                }
+                PeerBody::Round(r) => {
+                    let slot = self.memory.round_slot(j, r.round as usize, rounds);
+                    keep_fresher(slot, m.step, m.incarnation, r)
+                }
+            };
+            if !fresher {
+                // Overtaken by a later message of its sender (reordered).
+                self.traffic.dropped(j as u32, DropReason::Injected);
+            }
+        }
+    }
+
+    /// Under network faults, at the close of a phase of `s`: files what was heard as
+    /// the freshest from its sender, and adds, for every linked peer not heard and not
+    /// gone, the freshest it has (with its age, for states).
+    fn fill_from_memory(&mut self, s: &mut StepState) {
+        if self.config.network.is_empty() {
+            return;
+        }
+        let rounds = self.core.config().controller.rounds() as usize;
+        let missing: Vec<AgentId> = s
+            .linked
+            .iter()
+            .copied()
+            .filter(|&j| !s.heard[j] && !s.gone.contains(&j))
+            .collect();
+        let (memory, incarnations) = (&mut self.memory, &self.incarnations);
+        if s.phase == 0 {
+            memory.ages.clear();
+            for st in &s.states {
+                let j = st.sender;
+                keep_fresher(memory.state_slot(j), s.step, incarnations[j], st.clone());
+                memory.ages.push(0);
+            }
+            for j in missing {
+                if let Some(f) = memory.state_slot(j)
+                    && f.incarnation >= incarnations[j]
+                {
+                    s.states.push(f.msg.clone());
+                    let age = s.step - f.step;
+                    memory.ages.push(age);
+                }
+            }
+        } else {
+            let r = (s.phase - 1) as usize;
+            for m in &s.rounds {
+                let j = m.sender;
+                keep_fresher(memory.round_slot(j, r, rounds), s.step, incarnations[j], *m);
+            }
+            for j in missing {
+                if let Some(f) = memory.round_slot(j, r, rounds)
+                    && f.incarnation >= incarnations[j]
+                {
+                    s.rounds.push(f.msg);
+                }
             }
         }
     }
@@ -493,8 +701,8 @@ impl AgentDriver {
     fn take_early<L: AgentLink + ?Sized>(&mut self, link: &mut L) -> Result<(), DriverError> {
         std::mem::swap(&mut self.early, &mut self.rejudge);
         let mut kept = std::mem::take(&mut self.rejudge);
-        for e in kept.drain(..) {
-            self.take(e);
+        for m in kept.drain(..) {
+            self.take(m);
         }
         self.rejudge = kept;
         self.close_phase_if_done(link)
@@ -511,6 +719,16 @@ impl AgentDriver {
         let Stage::Collecting(mut s) = std::mem::replace(&mut self.stage, Stage::Idle) else {
             unreachable!("checked above");
         };
+        if s.paused {
+            if s.phase < self.core.config().controller.rounds() {
+                s.phase += 1;
+                s.waiting = self.awaited(&s.linked, &s.gone, s.step);
+                self.stage = Stage::Collecting(s);
+                return self.take_early(link);
+            }
+            return self.sit_out(s.step, link);
+        }
+        self.fill_from_memory(&mut s);
         let next = if s.phase == 0 {
             let states = std::mem::take(&mut s.states);
             self.core.receive_states(&states)?
@@ -540,11 +758,9 @@ impl AgentDriver {
                     body: PeerBody::Round(round),
                 };
                 self.send_peers(&s.linked.clone(), &msg, link)?;
-                // Only peers heard in the phase before, and not gone since, are waited
-                // for.
-                s.waiting = (0..s.heard.len())
-                    .filter(|&j| s.heard[j] && !s.gone.contains(&j))
-                    .collect();
+                // Every linked peer not gone sends every round (a fault may keep one
+                // from here, but the receiver learns that).
+                s.waiting = self.awaited(&s.linked, &s.gone, s.step);
                 s.heard.iter_mut().for_each(|h| *h = false);
                 s.phase += 1;
                 self.stage = Stage::Collecting(s);
@@ -576,17 +792,59 @@ impl AgentDriver {
         for &p in &report.rejoined {
             tracing::info!(step = s.step, peer = p, "peer {p} is back");
         }
+        let mut digest = StepReport::of(&report);
+        let ages = &self.memory.ages;
+        if !self.config.network.is_empty() && !ages.is_empty() {
+            let max = ages.iter().copied().max().unwrap_or(0);
+            digest.state_age_max = u32::try_from(max).unwrap_or(u32::MAX);
+            digest.state_age_mean = ages.iter().sum::<u64>() as f64 / ages.len() as f64;
+            // Built on where a neighbour was, not where it is.
+            digest.cell_certain &= max == 0;
+        }
+        self.last_digest = Some(digest);
         let output = StepOutput {
             step: s.step,
             incarnation: self.config.incarnation,
             command,
-            report: StepReport::of(&report),
+            report: digest,
             lost: report.lost.clone(),
             rejoined: report.rejoined.clone(),
             traffic,
         };
         self.last_report = Some(report);
         self.stage = Stage::Idle;
+        link.send_world(&FromAgent::Output(Box::new(output)))?;
+        Ok(())
+    }
+}
+
+impl AgentDriver {
+    /// The end of a step a network fault pauses this agent for (its peers' messages
+    /// taken and dropped): it computed nothing and sent no peer anything; its robot is
+    /// told to stand still, and the world hears it as ever (so a pause never looks like
+    /// a hang).
+    fn sit_out<L: AgentLink + ?Sized>(
+        &mut self,
+        step: u64,
+        link: &mut L,
+    ) -> Result<(), DriverError> {
+        let command = coverage_core::agent::Command {
+            velocity: coverage_core::geom::Vec2::zeros(),
+            unicycle: self.core.config().projection.map(|_| (0.0, 0.0)),
+        };
+        self.traffic
+            .sent(COORDINATOR, Kind::Command, link.wire_size(Kind::Command));
+        let (id, incarnation) = (self.config.id as u32, self.config.incarnation);
+        let traffic = (!self.traffic.is_off()).then(|| self.traffic.take(step, id, incarnation));
+        let output = StepOutput {
+            step,
+            incarnation,
+            command,
+            report: StepReport::paused(self.last_digest.as_ref()),
+            lost: Vec::new(),
+            rejoined: Vec::new(),
+            traffic,
+        };
         link.send_world(&FromAgent::Output(Box::new(output)))?;
         Ok(())
     }
@@ -632,7 +890,7 @@ pub fn advance<L: AgentLink + ?Sized>(
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::link::{Delivery, Filtered, ReceiveFilter};
+    use crate::netfault::{FaultKind, NetFault};
     use coverage_core::agent::{AgentConfig, Estimation, OwnPose};
     use coverage_core::controller::Controller;
     use coverage_core::geom::{Mat2, Vec2};
@@ -660,6 +918,10 @@ pub(crate) mod tests {
     }
 
     fn driver(id: AgentId, controller: Controller) -> AgentDriver {
+        faulty_driver(id, controller, NetFaults::default())
+    }
+
+    fn faulty_driver(id: AgentId, controller: Controller, network: NetFaults) -> AgentDriver {
         AgentDriver::new(
             DriverConfig {
                 id,
@@ -668,9 +930,27 @@ pub(crate) mod tests {
                 agents: 4,
                 arena: Arena::ROBOTARIUM,
                 count_traffic: true,
+                network: std::sync::Arc::new(network),
             },
             AgentCore::new(id, config(controller)),
         )
+    }
+
+    /// `kind` on every message from `from` to agent 0 in steps `steps`.
+    fn from_to_0(kind: FaultKind, from: AgentId, steps: [u64; 2], ticks: u32) -> NetFaults {
+        NetFaults {
+            seed: 1,
+            faults: vec![NetFault {
+                kind,
+                from: Some(vec![from]),
+                to: Some(vec![0]),
+                steps,
+                ticks,
+                jitter: 0,
+                probability: 1.0,
+                symmetric: false,
+            }],
+        }
     }
 
     fn tick(step: u64, me: AgentId, incarnation: u32) -> Tick {
@@ -795,38 +1075,68 @@ pub(crate) mod tests {
         );
     }
 
-    /// Loses every message from agent 2.
-    struct LoseFrom2;
-    impl ReceiveFilter for LoseFrom2 {
-        fn judge(&mut self, _receiver: AgentId, msg: &PeerMessage) -> Delivery {
-            if msg.sender() == 2 {
-                Delivery::Lose
-            } else {
-                Delivery::Deliver
-            }
-        }
+    /// The output of the one step `link` closed.
+    fn output(link: &Script) -> &StepOutput {
+        let Some(FromAgent::Output(out)) = link.world.last() else {
+            panic!("the step closed: {:?}", link.world);
+        };
+        out
     }
 
     #[test]
-    fn a_message_lost_by_a_receive_side_fault_is_known_lost_not_waited_for() {
-        let mut d = driver(0, Controller::Lloyd);
-        let mut script = Script::default();
-        script.inbound.extend([
+    fn a_message_lost_by_a_network_fault_is_known_lost_not_waited_for() {
+        let mut d = faulty_driver(
+            0,
+            Controller::Lloyd,
+            from_to_0(FaultKind::Partition, 2, [0, 5], 0),
+        );
+        let mut link = Script::default();
+        link.inbound.extend([
             world(tick(0, 0, 0)),
             Inbound::Peer(state(1, 0), 10),
             Inbound::Peer(state(2, 0), 10),
             Inbound::Peer(state(3, 0), 10),
         ]);
-        let mut link = Filtered {
-            inner: script,
-            filter: LoseFrom2,
-            receiver: 0,
-        };
         advance(&mut d, &mut link).unwrap();
-        let [FromAgent::Output(out)] = link.inner.world.as_slice() else {
-            panic!("the step closed: {:?}", link.inner.world);
-        };
+        let out = output(&link);
         assert_eq!(out.report.heard, 2, "agent 2's state never arrived");
+        let traffic = out.traffic.as_ref().unwrap();
+        assert_eq!(traffic.dropped_by(DropReason::Injected), 1);
+        assert!(out.lost.is_empty(), "a lost message is not a death");
+    }
+
+    #[test]
+    fn a_delayed_state_is_used_at_the_step_it_is_due_and_the_freshest_otherwise() {
+        // Agent 1's states to agent 0 are 2 steps late from step 1 on.
+        let mut d = faulty_driver(
+            0,
+            Controller::Lloyd,
+            from_to_0(FaultKind::Delay, 1, [1, 10], 2),
+        );
+        let mut link = Script::default();
+        let mut ages = Vec::new();
+        for step in 0..5 {
+            link.inbound.extend([
+                world(tick(step, 0, 0)),
+                Inbound::Peer(state(1, step), 10),
+                Inbound::Peer(state(2, step), 10),
+                Inbound::Peer(state(3, step), 10),
+            ]);
+            advance(&mut d, &mut link).unwrap();
+            let out = output(&link);
+            assert_eq!(out.step, step);
+            assert_eq!(
+                out.report.heard, 3,
+                "step {step}: agent 1 is used, stale or not"
+            );
+            ages.push((out.report.state_age_max, out.report.cell_certain));
+        }
+        // Step 0 on time; steps 1 and 2 use step 0's state (ages 1, 2); from step 3 on
+        // the state sent 2 steps before is due (age 2).
+        assert_eq!(
+            ages,
+            vec![(0, true), (1, false), (2, false), (2, false), (2, false)]
+        );
     }
 
     #[test]

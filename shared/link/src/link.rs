@@ -9,9 +9,8 @@
 //! peer will not send; the world's link reports exits, hung agents and broken waits
 //! with a reason ([`Missing`], [`Collected::stalled`]).
 //!
-//! Links compose: [`Filtered`] wraps any agent link with a receive-side filter that
-//! may lose messages (network faults are applied at the receiving end, so the receiver
-//! knows the message is lost and does not wait for it).
+//! Network faults are not a link's business: the receiving driver decides each peer
+//! message's fate ([`crate::netfault`]), so every transport carries them the same way.
 
 use crate::proto::{AgentId, FromAgent, PeerMessage, ToAgent};
 use crate::traffic::{DropReason, Kind};
@@ -101,9 +100,6 @@ pub enum Inbound {
     },
     /// These awaited peers will not send in the phase waited for.
     Gone(Vec<AgentId>),
-    /// This message was lost on the way by a fault the receiver knows of: its phase
-    /// does not wait for it.
-    Lost(PeerMessage),
 }
 
 /// An agent's end of a run.
@@ -247,50 +243,6 @@ pub trait CoordinatorLink {
     }
     /// Stops every agent; returns those that had to be killed.
     fn shut_down(&mut self) -> Result<Vec<AgentId>, LinkError>;
-}
-
-/// Whether a peer message reaches its receiver: decided at the receiving end.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Delivery {
-    Deliver,
-    /// Lost on the way: the receiver learns it was lost (and does not wait for it).
-    Lose,
-}
-
-/// A receive-side filter over peer messages (network faults).
-pub trait ReceiveFilter {
-    fn judge(&mut self, receiver: AgentId, msg: &PeerMessage) -> Delivery;
-}
-
-/// Any agent link with a [`ReceiveFilter`] applied to what it receives from peers.
-pub struct Filtered<L, F> {
-    pub inner: L,
-    pub filter: F,
-    pub receiver: AgentId,
-}
-
-impl<L: AgentLink, F: ReceiveFilter> AgentLink for Filtered<L, F> {
-    fn send_peers(&mut self, to: &[AgentId], msg: &PeerMessage) -> Result<(), LinkError> {
-        self.inner.send_peers(to, msg)
-    }
-
-    fn send_world(&mut self, msg: &FromAgent) -> Result<(), LinkError> {
-        self.inner.send_world(msg)
-    }
-
-    fn recv(&mut self, wait: Wait<'_>) -> Result<Option<Inbound>, LinkError> {
-        Ok(match self.inner.recv(wait)? {
-            Some(Inbound::Peer(m, bytes)) => match self.filter.judge(self.receiver, &m) {
-                Delivery::Deliver => Some(Inbound::Peer(m, bytes)),
-                Delivery::Lose => Some(Inbound::Lost(m)),
-            },
-            other => other,
-        })
-    }
-
-    fn wire_size(&self, kind: Kind) -> usize {
-        self.inner.wire_size(kind)
-    }
 }
 
 /// When the world stops collecting a step: the stepper takes one, so lockstep and

@@ -87,10 +87,12 @@ pub struct Memory {
     hub: Hub,
     drivers: Vec<Option<AgentDriver>>,
     config: AgentConfig,
+    network: std::sync::Arc<crate::netfault::NetFaults>,
 }
 
 impl Memory {
-    pub fn new(agents: usize, config: AgentConfig) -> Memory {
+    /// `agents` agents of `config`, their messages subject to `network`'s faults.
+    pub fn new(agents: usize, config: AgentConfig, network: crate::netfault::NetFaults) -> Memory {
         Memory {
             hub: Hub {
                 to_agent: vec![VecDeque::new(); agents],
@@ -100,6 +102,7 @@ impl Memory {
             },
             drivers: (0..agents).map(|_| None).collect(),
             config,
+            network: std::sync::Arc::new(network),
         }
     }
 
@@ -148,6 +151,7 @@ impl CoordinatorLink for Memory {
                 agents: self.drivers.len(),
                 arena: self.config.arena,
                 count_traffic: false,
+                network: self.network.clone(),
             };
             self.clear(agent);
             self.hub.live[agent] = true;
@@ -269,7 +273,11 @@ mod tests {
 
     #[test]
     fn drivers_waiting_for_an_agent_that_never_sends_are_told_it_is_gone() {
-        let mut m = Memory::new(3, crate::driver::tests::config(Controller::TvdD(1)));
+        let mut m = Memory::new(
+            3,
+            crate::driver::tests::config(Controller::TvdD(1)),
+            Default::default(),
+        );
         m.start(&[(0, 0), (1, 0), (2, 0)], 0).unwrap();
         assert!(m.kill(2, 0).unwrap());
         // Both survivors are told agent 2 is linked (a stale view): they must not hang.

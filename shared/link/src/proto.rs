@@ -83,6 +83,14 @@ impl PeerMessage {
         }
     }
 
+    /// Its phase within the step: 0 for a state, `1 + r` for round `r`.
+    pub fn phase(&self) -> u32 {
+        match &self.body {
+            PeerBody::State(_) => 0,
+            PeerBody::Round(r) => 1 + r.round,
+        }
+    }
+
     /// The traffic kind it is counted as.
     pub fn kind(&self) -> crate::traffic::Kind {
         match self.body {
@@ -131,6 +139,15 @@ pub struct StepReport {
     pub barrier: BarrierOutcome,
     /// The consensus filter's position estimate and its covariance, if it runs one.
     pub estimate: Option<Estimate>,
+    /// How old (in steps) the oldest neighbour state it used was: above 0 only under
+    /// network faults, when it used what it had last heard (then the cell is not
+    /// certain).
+    pub state_age_max: u32,
+    /// The mean age of the states it used.
+    pub state_age_mean: f64,
+    /// Paused by a network fault this step: it did not step, and the rest is what it
+    /// last computed (zero before it computed anything).
+    pub paused: bool,
 }
 
 /// The consensus filter's belief about the target's position, as logged: the mean and
@@ -154,6 +171,42 @@ impl Estimate {
 }
 
 impl StepReport {
+    /// What a paused agent reports: `last` (its last step's digest, if any) with the
+    /// robot standing still and nothing heard.
+    pub fn paused(last: Option<&StepReport>) -> StepReport {
+        let zero = Vec2::zeros();
+        let base = last.copied().unwrap_or(StepReport {
+            mass: 0.0,
+            centroid: zero,
+            cost: 0.0,
+            mass_rate: 0.0,
+            centroid_rate: zero,
+            u: zero,
+            command: zero,
+            neighbours: 0,
+            heard: 0,
+            cell_certain: false,
+            range: None,
+            next_range: None,
+            quadrature_error: 0.0,
+            barrier: BarrierOutcome::Unchanged,
+            estimate: None,
+            state_age_max: 0,
+            state_age_mean: 0.0,
+            paused: true,
+        });
+        StepReport {
+            u: zero,
+            command: zero,
+            heard: 0,
+            barrier: BarrierOutcome::Unchanged,
+            state_age_max: 0,
+            state_age_mean: 0.0,
+            paused: true,
+            ..base
+        }
+    }
+
     /// The digest of `r`: the one mapping from an agent's report to what is logged.
     pub fn of(r: &AgentReport) -> StepReport {
         let i = &r.integrals;
@@ -177,6 +230,9 @@ impl StepReport {
                 _ => BarrierOutcome::Unchanged,
             },
             estimate: r.estimate.as_ref().map(Estimate::of),
+            state_age_max: 0,
+            state_age_mean: 0.0,
+            paused: false,
         }
     }
 }

@@ -77,8 +77,9 @@ pub enum DropReason {
     Duplicate,
     /// An unknown kind, or a round the controller does not have.
     Malformed,
-    /// Lost by a fault the scenario injects at the receiving end (not a degradation:
-    /// the scenario says so).
+    /// Dropped because of a network fault the scenario injects at the receiving end:
+    /// lost, a fault's copy, or held and overtaken by a later message of its sender
+    /// (not a degradation: the scenario says so).
     Injected,
 }
 
@@ -168,6 +169,15 @@ impl StepTraffic {
 
     pub fn dropped_total(&self) -> u64 {
         self.dropped.iter().map(|d| d.messages).sum()
+    }
+
+    /// Messages dropped for `reason`, from any peer.
+    pub fn dropped_by(&self, reason: DropReason) -> u64 {
+        self.dropped
+            .iter()
+            .filter(|d| d.reason == reason)
+            .map(|d| d.messages)
+            .sum()
     }
 
     /// Distinct agent peers (not the coordinator) sent to.

@@ -22,7 +22,11 @@ pub struct Engine {
 impl Engine {
     /// Starts `scenario` with `controller` (which may differ from the file's).
     pub fn new(scenario: &Scenario, controller: Controller) -> Engine {
-        let link = Memory::new(scenario.agents(), scenario.agent_config(controller));
+        let link = Memory::new(
+            scenario.agents(),
+            scenario.agent_config(controller),
+            scenario.faults.network.clone(),
+        );
         // In memory every output is in once the drivers are idle: no deadline needed.
         let clock = Lockstep {
             deadline: std::time::Duration::ZERO,

@@ -48,6 +48,9 @@ pub struct FaultSchedule {
     /// (fewer when another fault comes first): with a moving target the cost keeps
     /// changing long after the swarm has recovered.
     pub settle_window: usize,
+    /// Faults on the messages between agents (`[[faults.network]]`), applied by every
+    /// receiving agent.
+    pub network: coverage_link::netfault::NetFaults,
 }
 
 /// The default [`FaultSchedule::settle_window`]: 300 steps (about 10 s at dt = 0.033).
@@ -59,6 +62,7 @@ impl Default for FaultSchedule {
             kills: Vec::new(),
             chaos: None,
             settle_window: SETTLE_WINDOW,
+            network: Default::default(),
         }
     }
 }
@@ -317,6 +321,7 @@ mod tests {
                 min_alive: 3,
                 seed: 9,
             }),
+            ..FaultSchedule::default()
         };
         let play = || {
             let mut p = FaultPlan::new(&s, 6);

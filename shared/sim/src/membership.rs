@@ -42,6 +42,11 @@ pub enum EventKind {
     /// The agent waited, alive, past the health timeout for messages that never came
     /// (lost on the way): told to go on without them.
     Stalled,
+    /// A `[[faults.network]]` window starts or ends (filed under its first sender, or
+    /// agent 0 when it covers every sender; the detail names it). A window that lasts
+    /// to the end of the run has no end row.
+    #[serde(rename = "network_fault")]
+    NetworkFault,
 }
 
 impl EventKind {
@@ -58,6 +63,7 @@ impl EventKind {
             EventKind::Stalled => "stalled",
             EventKind::NoLiveAgent => "no_live_agent",
             EventKind::Clamped => "clamped",
+            EventKind::NetworkFault => "network_fault",
         }
     }
 

@@ -662,6 +662,16 @@ pub(crate) mod tests {
                     min_alive: Some(2),
                     seed: Some(u64::MAX),
                 }),
+                network: Some(vec![NetworkEntry {
+                    kind: "partition".into(),
+                    from: Some(vec![0, 1]),
+                    to: Some(vec![2]),
+                    steps: [10, 40],
+                    ticks: None,
+                    jitter: None,
+                    probability: None,
+                    symmetric: Some(true),
+                }]),
             },
         ];
         for (path, text) in shipped() {

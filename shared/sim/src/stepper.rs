@@ -457,6 +457,17 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
             );
         }
         self.had_agents = !cost.is_nan();
+        for (k, f, starts) in self.scenario.faults.network.edges(n as u64) {
+            let agent = f
+                .from
+                .as_ref()
+                .and_then(|v| v.first().copied())
+                .unwrap_or(0);
+            let edge = if starts { "starts" } else { "ends" };
+            let detail = format!("faults.network[{k}] {edge}: {}", f.describe());
+            self.members
+                .event(n, EventKind::NetworkFault, agent, None, None, detail);
+        }
         let readings = readings(&self.scenario, n, &positions);
         let central = self
             .central

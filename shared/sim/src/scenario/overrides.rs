@@ -1,4 +1,5 @@
-//! Command-line overrides (`--agents`, `--controller`, `--chaos-*`), applied to the
+//! Command-line overrides (`--agents`, `--controller`, `--chaos-*`, and the network
+//! faults of a study's case), applied to the
 //! parsed file before it is validated, never to its text.
 //!
 //! Contract: an override replaces whole tables or fields of [`ScenarioFile`] whatever
@@ -6,7 +7,7 @@
 
 use super::{Scenario, ScenarioError, ScenarioFile};
 use crate::placement::AgentsSection;
-use crate::scenario::raw::{ChaosSection, DynamicsSection};
+use crate::scenario::raw::{ChaosSection, DynamicsSection, NetworkEntry};
 use coverage_core::controller::Controller;
 use std::fmt;
 use std::path::Path;
@@ -20,6 +21,8 @@ pub struct Overrides {
     pub controller: Option<Controller>,
     /// `--chaos-kill-rate` and the other `--chaos-*` flags: the whole `[faults.chaos]`.
     pub chaos: Option<ChaosSection>,
+    /// Every `[[faults.network]]` entry (a study's case).
+    pub network: Option<Vec<NetworkEntry>>,
 }
 
 /// A scenario after its overrides, and the TOML stating it (comments aside).
@@ -50,6 +53,9 @@ impl Overrides {
         }
         if let Some(chaos) = &self.chaos {
             raw.faults.get_or_insert_default().chaos = Some(chaos.clone());
+        }
+        if let Some(network) = &self.network {
+            raw.faults.get_or_insert_default().network = Some(network.clone());
         }
     }
 
@@ -128,6 +134,10 @@ impl fmt::Display for Overrides {
             if let Some(s) = c.seed {
                 flags.push(format!("--chaos-seed {s}"));
             }
+        }
+        if let Some(n) = &self.network {
+            let kinds: Vec<&str> = n.iter().map(|e| e.kind.as_str()).collect();
+            flags.push(format!("the network faults [{}]", kinds.join(", ")));
         }
         f.write_str(&flags.join(" "))
     }
@@ -283,6 +293,7 @@ mod tests {
                 seed: Some(4),
                 ..chaos(0.002)
             }),
+            network: None,
         };
         assert_eq!(
             o.to_string(),

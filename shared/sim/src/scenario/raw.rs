@@ -86,13 +86,33 @@ fn syntax_error(text: &str, e: &toml::de::Error) -> String {
 /// `[[faults.kill]]` entries (`agent`, `step`, optional `restart` step) and an
 /// optional `[faults.chaos]` table (`kill_rate` per live agent and step,
 /// `restart_after` steps, `min_alive` default 1, `seed` default the scenario's), and
-/// `settle_window` (steps after a kill used to measure settling, default 300).
+/// `settle_window` (steps after a kill used to measure settling, default 300), and
+/// `[[faults.network]]` entries (faults on the messages between agents).
 #[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct FaultsSection {
     pub kill: Option<Vec<KillEntry>>,
     pub chaos: Option<ChaosSection>,
     pub settle_window: Option<usize>,
+    pub network: Option<Vec<NetworkEntry>>,
+}
+
+/// One network fault: `kind` ("delay", "loss", "duplicate", "reorder", "partition",
+/// "pause"), `from` and `to` (agent ids; default all; for a pause, `from` is the agents
+/// paused and `to` is not taken), `steps = [start, end)`, `ticks` (delay in
+/// steps, or the reorder window, default 1), `jitter` (extra seeded delay `0..=jitter`),
+/// `probability` (loss, duplicate, reorder), `symmetric` (partition both ways).
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct NetworkEntry {
+    pub kind: String,
+    pub from: Option<Vec<usize>>,
+    pub to: Option<Vec<usize>>,
+    pub steps: [usize; 2],
+    pub ticks: Option<u32>,
+    pub jitter: Option<u32>,
+    pub probability: Option<f64>,
+    pub symmetric: Option<bool>,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]

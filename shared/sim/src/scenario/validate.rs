@@ -669,6 +669,10 @@ impl FaultsSection {
                 format!("must be at least 10 steps, got {settle_window}"),
             ));
         }
+        let mut network = Vec::new();
+        for (i, n) in self.network.iter().flatten().enumerate() {
+            network.push(n.validate(check, i, agents, steps)?);
+        }
         Ok(FaultSchedule {
             kills,
             chaos: self
@@ -677,6 +681,10 @@ impl FaultsSection {
                 .map(|c| c.validate(check, agents, seed))
                 .transpose()?,
             settle_window,
+            network: coverage_link::netfault::NetFaults {
+                seed,
+                faults: network,
+            },
         })
     }
 }
@@ -732,6 +740,139 @@ impl KillEntry {
             agent: self.agent,
             step: self.step,
             restart: self.restart,
+        })
+    }
+}
+
+impl NetworkEntry {
+    /// The `i`th `[[faults.network]]` entry.
+    fn validate(
+        &self,
+        check: &Check,
+        i: usize,
+        agents: usize,
+        steps: usize,
+    ) -> Result<coverage_link::netfault::NetFault, ScenarioError> {
+        use coverage_link::netfault::{FaultKind, NetFault};
+        let field = |f: &str| format!("faults.network[{i}].{f}");
+        let kind = match self.kind.as_str() {
+            "delay" => FaultKind::Delay,
+            "loss" => FaultKind::Loss,
+            "duplicate" => FaultKind::Duplicate,
+            "reorder" => FaultKind::Reorder,
+            "partition" => FaultKind::Partition,
+            "pause" => FaultKind::Pause,
+            other => {
+                return Err(check.error(
+                    field("kind"),
+                    format!(
+                        "unknown kind `{other}`: one of delay, loss, duplicate, reorder, partition, pause"
+                    ),
+                ));
+            }
+        };
+        if kind == FaultKind::Pause {
+            if self.from.is_none() {
+                return Err(check.error(field("from"), "a pause names the agents it pauses"));
+            }
+            if self.to.is_some() {
+                return Err(check.error(
+                    field("to"),
+                    "does not apply to a pause (the agents paused are `from`)",
+                ));
+            }
+        }
+        let ids = |name: &str, set: &Option<Vec<usize>>| -> Result<_, ScenarioError> {
+            let Some(set) = set else { return Ok(None) };
+            if let Some(bad) = set.iter().find(|&&a| a >= agents) {
+                return Err(check.error(
+                    field(name),
+                    format!(
+                        "agent {bad} does not exist: the scenario has {agents} (ids 0..{agents})"
+                    ),
+                ));
+            }
+            if set.is_empty() {
+                return Err(check.error(
+                    field(name),
+                    "must name at least one agent (leave it out for all)",
+                ));
+            }
+            Ok(Some(set.clone()))
+        };
+        let [start, end] = self.steps;
+        if start >= end || end > steps {
+            return Err(check.error(
+                field("steps"),
+                format!("must be [start, end) with start < end <= {steps}, got [{start}, {end}]"),
+            ));
+        }
+        let uses = |name: &str, used: bool| -> Result<(), ScenarioError> {
+            if used {
+                Ok(())
+            } else {
+                Err(check.error(
+                    field(name),
+                    format!("does not apply to a {} fault", self.kind),
+                ))
+            }
+        };
+        let delays = matches!(kind, FaultKind::Delay | FaultKind::Reorder);
+        let random = matches!(
+            kind,
+            FaultKind::Loss | FaultKind::Duplicate | FaultKind::Reorder
+        );
+        if self.ticks.is_some() {
+            uses("ticks", delays)?;
+        }
+        if self.jitter.is_some() {
+            uses("jitter", kind == FaultKind::Delay)?;
+        }
+        if self.symmetric.is_some() {
+            uses("symmetric", kind == FaultKind::Partition)?;
+        }
+        let probability = match self.probability {
+            Some(p) => {
+                uses("probability", random)?;
+                if !(0.0..=1.0).contains(&p) {
+                    return Err(check.error(
+                        field("probability"),
+                        format!("must be a probability in [0, 1], got {p}"),
+                    ));
+                }
+                p
+            }
+            None if random => {
+                return Err(check.error(
+                    field("probability"),
+                    format!("a {} fault needs one", self.kind),
+                ));
+            }
+            None => 0.0,
+        };
+        let ticks = self.ticks.unwrap_or(1);
+        if delays && (ticks == 0 || ticks as usize > steps) {
+            return Err(check.error(
+                field("ticks"),
+                format!("must be in 1..={steps} steps, got {ticks}"),
+            ));
+        }
+        let jitter = self.jitter.unwrap_or(0);
+        if jitter as usize > steps {
+            return Err(check.error(
+                field("jitter"),
+                format!("must be at most {steps} steps, got {jitter}"),
+            ));
+        }
+        Ok(NetFault {
+            kind,
+            from: ids("from", &self.from)?,
+            to: ids("to", &self.to)?,
+            steps: [start as u64, end as u64],
+            ticks,
+            jitter,
+            probability,
+            symmetric: self.symmetric.unwrap_or(false),
         })
     }
 }
