@@ -3,8 +3,9 @@
 # agent over iceoryx2) against `coordinator simulate` (in process) on the same
 # scenario, N = 4, 16, 64 everyone hearing everyone, N = 64, 256 with a 0.6 m radius and
 # N = 16, 64, 256 with adaptive discovery, TVD-D1, with each agent's peer messages per step and the run's start-up and shut-down
-# (`startup_seconds`, `shutdown_seconds` in summary.json); and the latency of one message round, from the
-# difference per step between TVD-D3 and TVD-D1 (two extra neighbour rounds).
+# (`startup_seconds`, `shutdown_seconds` in summary.json); the latency of one message round, from the
+# difference per step between TVD-D3 and TVD-D1 (two extra neighbour rounds); and the wall clock
+# (`--clock wall`): the physics rate achieved against 1/dt, and H_tot against lockstep.
 # Usage: scripts/bench-distributed.sh   (builds release binaries; takes a few minutes)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -83,5 +84,23 @@ n, steps = int(sys.argv[1]), int(sys.argv[2])
 r1, r3, s1, s3 = map(float, sys.argv[3:])
 round_us = ((r3 - r1) - (s3 - s1)) / 2 / steps * 1e6
 print(f"  N = {n:3d}: {round_us:8.1f} us per round")
+PY
+done
+
+echo
+echo "the wall clock (--clock wall, agents at 1x dt; physics rate against 1/dt, H_tot against lockstep):"
+printf '%17s %6s %10s %10s %7s %9s %9s %7s\n' case steps "target Hz" "physics Hz" ratio "H wall" "H lock" ratio
+for spec in "ideal-medium scenarios/ideal-medium.toml" "swarm-64 scenarios/swarm-64.toml"; do
+  set -- $spec
+  "$bin" run "$2" --clock wall --out "$work/wall-$1" > /dev/null
+  "$bin" run "$2" --out "$work/lock-$1" > /dev/null
+  python3 - "$1" "$work/wall-$1" "$work/lock-$1" <<'PY'
+import json, sys
+label, wall, lock = sys.argv[1:]
+w, l = (json.load(open(f"{d}/summary.json")) for d in (wall, lock))
+r = w["wall"]
+print(f"{label:>17} {r['steps']:6d} {r['rate_hz_target']:10.2f} {r['physics_rate_hz']:10.2f} "
+      f"{r['physics_rate_hz'] / r['rate_hz_target']:7.4f} {w['H_tot']:9.5f} {l['H_tot']:9.5f} {w['H_tot'] / l['H_tot']:7.4f}"
+      f"  (late steps {r['late_steps']}, stale commands {100 * r['stale_command_fraction']:.1f}%)")
 PY
 done

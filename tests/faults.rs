@@ -596,7 +596,7 @@ fn forged_stolen_and_replayed_messages_of_an_outsider_change_nothing() {
             kind: ControlKind::Kill as u32,
             agent: 3,
             restart_after: u32::MAX,
-            _pad: 0,
+            ..ControlMsg::default()
         })
         .unwrap();
     // 5. Real headers and MACs on other content.

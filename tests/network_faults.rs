@@ -405,3 +405,101 @@ fn the_study_runs_every_case_and_controller_and_each_folder_runs_again_alone() {
         read_csv(&again.join("trajectories.csv"))
     );
 }
+
+#[test]
+fn a_fault_added_to_a_live_run_is_played_logged_and_replayed_by_simulate() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = with_faults(tmp.path(), "live", "ideal-medium.toml", "")
+        .to_str()
+        .unwrap()
+        .to_string();
+    let text = std::fs::read_to_string(&s)
+        .unwrap()
+        .replace("steps = 120", "steps = 20000");
+    std::fs::write(&s, text).unwrap();
+    let out = tmp.path().join("run");
+    let o = out.to_str().unwrap();
+    let child = spawn_coordinator(&["run", &s, "--out", o]);
+    wait_for_rows(
+        &out.join("costs.csv"),
+        30,
+        std::time::Duration::from_secs(60),
+    );
+    let net = |args: &[&str]| {
+        let mut all = vec!["net", o];
+        all.extend(args);
+        coordinator(&all, "", std::time::Duration::from_secs(60))
+    };
+    // Refused before anything is sent, naming the flag.
+    let bad = net(&["--kind", "delay", "--ticks", "0"]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--ticks: must be in 1.."));
+    let bad = net(&["--kind", "loss", "--probability", "0.5", "--to", "7"]);
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--to: agent 7 does not exist"));
+    // A partition of the two halves, both ways, for 200 steps from the next step.
+    let said = net(&[
+        "--kind",
+        "partition",
+        "--from",
+        "0,1",
+        "--to",
+        "2,3",
+        "--symmetric",
+        "--steps",
+        "200",
+    ]);
+    let stdout = String::from_utf8_lossy(&said.stdout);
+    assert!(
+        said.status.success(),
+        "{}",
+        String::from_utf8_lossy(&said.stderr)
+    );
+    let from: usize = stdout
+        .split("from step ")
+        .nth(1)
+        .and_then(|t| t.split(',').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("{stdout}"));
+    let done = child.wait_with_output().unwrap();
+    assert!(
+        done.status.success(),
+        "{}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+    let last = String::from_utf8_lossy(&done.stdout);
+    assert!(
+        last.contains("exact; under 1 network fault window (3200 messages dropped by them)"),
+        "{last}"
+    );
+
+    let (h, rows) = read_csv(&out.join("events.csv"));
+    let (step, kind) = (
+        h.iter().position(|c| c == "step").unwrap(),
+        h.iter().position(|c| c == "event").unwrap(),
+    );
+    let windows: Vec<usize> = rows
+        .iter()
+        .filter(|r| r[kind] == "network_fault")
+        .map(|r| r[step].parse().unwrap())
+        .collect();
+    assert_eq!(windows, [from, from + 200]);
+    // Nothing but the partition's drops: 8 one-way pairs, a state and a round each,
+    // for 200 steps; nobody presumed dead.
+    assert!(!rows.iter().any(|r| r[kind] == "lost"), "{rows:?}");
+
+    // The run's scenario.toml states the fault where it was played: simulate replays
+    // the run bit for bit.
+    let sim = tmp.path().join("sim");
+    coordinator_ok("simulate", &out.join("scenario.toml"), None, &sim);
+    for file in ["trajectories.csv", "agents.csv"] {
+        assert_eq!(
+            read_csv(&sim.join(file)),
+            read_csv(&out.join(file)),
+            "{file}"
+        );
+    }
+    assert!(leftovers(&run_name(&out)).is_empty());
+    // Against a finished run, refused.
+    let late = net(&["--kind", "loss", "--probability", "0.1"]);
+    assert!(String::from_utf8_lossy(&late.stderr).contains("is not live"));
+}

@@ -1,6 +1,7 @@
 //! One agent process in a distributed run: the agent-side step driver
 //! (`coverage_link::driver`, the same one the reference engine runs) on this agent's
-//! iceoryx2 link. The loop ends on a stop tick, on SIGINT/SIGTERM, when the coordinator
+//! iceoryx2 link; on the wall clock, the wall-clock driver (`coverage_link::wall`) at
+//! the agent's own period. The loop ends on a stop tick, on SIGINT/SIGTERM, when the coordinator
 //! is gone, or when the run addresses a newer incarnation of this agent.
 
 use anyhow::{Context, Result};
@@ -9,10 +10,11 @@ use coverage_core::controller::Controller;
 use coverage_core::discovery::Discovery;
 use coverage_ipc::bus::{AgentBus, AgentEndpoint, PeerRoute, RunBus, clean_up_run};
 use coverage_ipc::guard;
-use coverage_ipc::runfile::RunFile;
+use coverage_ipc::runfile::{RunClock, RunFile};
 use coverage_link::auth::RunKey;
-use coverage_link::driver::{AgentDriver, DriverConfig, DriverError, Progress, advance};
+use coverage_link::driver::{AgentDriver, DriverConfig, DriverError, advance};
 use coverage_link::link::LinkError;
+use coverage_link::wall::{Pacer, WallDriver, run_on_wall_clock};
 use coverage_sim::scenario::Scenario;
 use std::path::Path;
 use std::time::Duration;
@@ -69,6 +71,7 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
         parent: spawned.then(std::os::unix::process::parent_id),
         route,
         key,
+        network_file: Some(dir.join(RunFile::NETWORK)),
     };
     let mut link = match AgentBus::open(&run, &endpoint) {
         Ok(b) => b,
@@ -107,20 +110,49 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
     }
     link.announce()?;
     tracing::info!(agent = id, incarnation, run = %file.name, "joined");
-    let mut driver = AgentDriver::new(
-        DriverConfig {
-            id,
-            incarnation,
-            pid: std::process::id(),
-            agents: file.agents,
-            arena: config.arena,
-            count_traffic: true,
-            network: std::sync::Arc::new(scenario.faults.network.clone()),
-        },
-        AgentCore::new(id, config),
-    );
-    match advance(&mut driver, &mut link) {
-        Ok(Progress::Stopped | Progress::Idle) => {
+    let driver_config = DriverConfig {
+        id,
+        incarnation,
+        pid: std::process::id(),
+        agents: file.agents,
+        arena: config.arena,
+        count_traffic: true,
+        network: std::sync::Arc::new(scenario.faults.network.clone()),
+    };
+    let ended = match file.clock {
+        RunClock::Lockstep => {
+            let mut driver = AgentDriver::new(driver_config, AgentCore::new(id, config));
+            advance(&mut driver, &mut link).map(|_| ())
+        }
+        RunClock::Wall { .. } => {
+            let timing = scenario.timing.agents[id];
+            let mut driver = WallDriver::new(
+                driver_config,
+                AgentCore::new(id, config),
+                scenario.dt,
+                scenario.timing.silence,
+            );
+            let mut pacer = Pacer::new(timing, scenario.seed, id, std::time::Instant::now());
+            tracing::info!(
+                agent = id,
+                period_ms = timing.period * 1e3,
+                jitter_ms = timing.jitter * 1e3,
+                skew = timing.skew,
+                "on the wall clock"
+            );
+            let ended = run_on_wall_clock(&mut driver, &mut link, &mut pacer);
+            if pacer.overruns > 0 {
+                tracing::warn!(
+                    agent = id,
+                    overruns = pacer.overruns,
+                    "turns skipped: the agent was still busy when they came"
+                );
+            }
+            ended
+        }
+    };
+    match ended {
+        Ok(()) => {
             // The run is over and its coordinator removes every object of it by name
             // once all agents are gone: leaving without iceoryx2's own tear-down of
             // this node (a scan of every service it used, contended by every other

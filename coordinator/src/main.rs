@@ -30,6 +30,13 @@ use coverage_sim::scenario::{ChaosSection, Effective, Overrides, Scenario};
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
+/// `coordinator run --clock`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum ClockArg {
+    Lockstep,
+    Wall,
+}
+
 #[derive(Parser)]
 #[command(
     name = "coordinator",
@@ -86,6 +93,40 @@ enum Command {
         /// Output folder (default: runs/study).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Also the wall-clock cases: agents at 1, 2 and 5 times dt, with real agent
+        /// processes in real time (each run takes steps x dt seconds).
+        #[arg(long)]
+        wall: bool,
+    },
+    /// Add a network fault to a live run, from its next step on (the same fields as a
+    /// scenario's [[faults.network]] entry).
+    Net {
+        /// The run: its folder, or its name under runs/.
+        run: String,
+        /// delay, loss, duplicate, reorder, partition or pause.
+        #[arg(long)]
+        kind: String,
+        /// Senders (comma-separated ids; default all); for a pause, the agents paused.
+        #[arg(long, value_delimiter = ',')]
+        from: Option<Vec<usize>>,
+        /// Receivers (comma-separated ids; default all).
+        #[arg(long, value_delimiter = ',')]
+        to: Option<Vec<usize>>,
+        /// How many steps it lasts (default: to the end of the run).
+        #[arg(long)]
+        steps: Option<usize>,
+        /// Delay in steps (delay), or the window (reorder).
+        #[arg(long)]
+        ticks: Option<u32>,
+        /// Delay only: a seeded extra 0..=J steps.
+        #[arg(long)]
+        jitter: Option<u32>,
+        /// Per message (loss, duplicate, reorder).
+        #[arg(long)]
+        probability: Option<f64>,
+        /// Partition only: both ways.
+        #[arg(long)]
+        symmetric: bool,
     },
     /// Read one configuration as JSON on stdin; print per-agent quantities as JSON.
     Inspect,
@@ -120,6 +161,14 @@ enum Command {
         /// in RUN/run.key, for agents started by hand and for tools.
         #[arg(long, value_name = "FILE")]
         key: Option<PathBuf>,
+        /// lockstep (every step waits for every live agent; exact) or wall (the physics
+        /// on the wall clock, each agent at its own period from `[timing]`, no barrier;
+        /// not reproducible).
+        #[arg(long, value_enum, default_value_t = ClockArg::Lockstep)]
+        clock: ClockArg,
+        /// With --clock wall: physics steps per second (default 1 / dt).
+        #[arg(long, value_name = "HZ")]
+        rate: Option<f64>,
         #[command(flatten)]
         chaos: ChaosArgs,
     },
@@ -232,6 +281,7 @@ fn run(cli: Cli) -> Result<()> {
                 controller,
                 chaos: chaos.table(),
                 network: None,
+                period_ms: None,
             };
             let effective = load_with(&scenario, &overrides)?;
             let s = &effective.scenario;
@@ -255,15 +305,39 @@ fn run(cli: Cli) -> Result<()> {
             print!("{}", compare::markdown_table(s, &summaries));
             println!("-> {}", out.display());
         }
+        Command::Net {
+            run,
+            kind,
+            from,
+            to,
+            steps,
+            ticks,
+            jitter,
+            probability,
+            symmetric,
+        } => {
+            let entry = coverage_sim::scenario::NetworkEntry {
+                kind,
+                from,
+                to,
+                steps: [0, 0],
+                ticks,
+                jitter,
+                probability,
+                symmetric: symmetric.then_some(true),
+            };
+            tools::net(&run, &entry, steps)?;
+        }
         Command::Study {
             scenarios,
             controllers,
             out,
+            wall,
         } => {
             let out = out.unwrap_or_else(|| PathBuf::from("runs").join("study"));
-            let rows = study::study(&scenarios, &controllers, &out)?;
+            let rows = study::study(&scenarios, &controllers, &out, wall)?;
             print!("{}", std::fs::read_to_string(out.join("study.md"))?);
-            let degraded = rows.iter().filter(|r| !r.exact).count();
+            let degraded = rows.iter().filter(|r| r.exact == Some(false)).count();
             println!(
                 "{} runs -> {}{}",
                 rows.len(),
@@ -284,13 +358,26 @@ fn run(cli: Cli) -> Result<()> {
             strict,
             force,
             key,
+            clock,
+            rate,
             chaos,
         } => {
+            if clock == ClockArg::Wall && strict {
+                anyhow::bail!(
+                    "--strict with --clock wall: a wall-clock run is not reproducible, so it cannot be exact; drop one of them"
+                );
+            }
+            if clock == ClockArg::Lockstep && rate.is_some() {
+                anyhow::bail!(
+                    "--rate: only with --clock wall (lockstep steps as fast as the agents answer)"
+                );
+            }
             let overrides = Overrides {
                 agents,
                 controller,
                 chaos: chaos.table(),
                 network: None,
+                period_ms: None,
             };
             let effective = match &scenario {
                 Some(p) => load_with(p, &overrides)?,
@@ -304,10 +391,12 @@ fn run(cli: Cli) -> Result<()> {
                 force,
                 health_timeout: std::time::Duration::from_millis(health_timeout_ms),
                 base_key: key,
+                wall_rate: (clock == ClockArg::Wall)
+                    .then(|| rate.unwrap_or(1.0 / effective.scenario.dt)),
             };
             let (summary, dir) = run::run(&effective.scenario, &effective.text, &opts)?;
             println!("{}", simulate::one_line(&summary, &dir));
-            if strict && !summary.exact {
+            if strict && summary.exact != Some(true) {
                 anyhow::bail!(
                     "--strict: the run is degraded ({}); see {}",
                     summary.degraded.describe(),

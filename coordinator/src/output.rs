@@ -347,8 +347,15 @@ pub struct Summary {
     pub stale_reports: usize,
     /// Whether the run is what it claims: every message the protocol and the
     /// scenario's own faults say should reach a controller did, and nothing else did
-    /// (rejected input is counted apart, in `rejected_messages`).
-    pub exact: bool,
+    /// (rejected input is counted apart, in `rejected_messages`). `null` on the wall
+    /// clock, which promises no replay to be exact against.
+    pub exact: Option<bool>,
+    /// "lockstep", or "wall" (`coordinator run --clock wall`).
+    pub clock: String,
+    /// The wall clock: the physics rate achieved, loop periods, message and command
+    /// ages.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub wall: Option<coverage_sim::wall_stats::WallReport>,
     /// What broke exactness (all zero when `exact`).
     pub degraded: Degraded,
     /// Messages refused as not of the protocol (not sealed under the run's key,
@@ -519,7 +526,9 @@ impl Summary {
             stale_commands: 0,
             malformed_reports: 0,
             stale_reports: 0,
-            exact: true,
+            exact: Some(true),
+            clock: "lockstep".into(),
+            wall: None,
             degraded: Degraded::default(),
             rejected_messages: 0,
             rejected_by_reason: Default::default(),

@@ -17,6 +17,7 @@ use coverage_link::link::{
     Collected, CoordinatorLink, JoinRequest, LinkError, LinkEvent, LinkStats, Missing, Start,
 };
 use coverage_link::proto::{AgentId, FromAgent, StepOutput, ToAgent};
+use coverage_sim::scenario::{Scenario, with_live_network_faults};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -45,6 +46,12 @@ pub struct ProcessLink {
     /// Agents killed because their channel is damaged, with what the transport said,
     /// until the collection reports them out.
     damaged: Vec<(AgentId, String)>,
+    /// The run's `scenario.toml` as it was written at the start (read when network
+    /// faults are first added live).
+    scenario_text: Option<String>,
+    /// The wall clock: each agent's last sign of life (of which incarnation), kept
+    /// across gatherings.
+    signs: Vec<Option<(u32, Instant)>>,
 }
 
 impl ProcessLink {
@@ -59,6 +66,8 @@ impl ProcessLink {
             stale_reports: 0,
             changed: true,
             damaged: Vec::new(),
+            scenario_text: None,
+            signs: Vec::new(),
         }
     }
 
@@ -116,6 +125,32 @@ impl ProcessLink {
                 return Ok(failed);
             }
             self.bus.wait_commands(deadline - now)?;
+        }
+    }
+
+    /// Whether agent `a`, silent for `silent`, is out of the run, and why: its channel
+    /// damaged (it was killed), its process exited, or no sign of life for `health`
+    /// (hung: killed now).
+    fn out_of_run(
+        &mut self,
+        a: AgentId,
+        silent: Duration,
+        health: Duration,
+        step: u64,
+    ) -> Option<Missing> {
+        if let Some(k) = self.damaged.iter().position(|(d, _)| *d == a) {
+            let (_, what) = self.damaged.swap_remove(k);
+            Some(Missing::Exited(format!(
+                "its channel is damaged ({what}); killed"
+            )))
+        } else if let Some(status) = self.fleet.exit_status(a) {
+            Some(Missing::Exited(status))
+        } else if silent >= health {
+            self.fleet.kill(a, step as usize);
+            self.changed = true;
+            Some(Missing::Hung(silent))
+        } else {
+            None
         }
     }
 
@@ -310,18 +345,8 @@ impl CoordinatorLink for ProcessLink {
                     .iter()
                     .find(|(b, _)| *b == a)
                     .map_or(Duration::ZERO, |(_, t)| now.saturating_duration_since(*t));
-                if let Some(k) = self.damaged.iter().position(|(d, _)| *d == a) {
-                    let (_, what) = self.damaged.swap_remove(k);
-                    let why = format!("its channel is damaged ({what}); killed");
-                    out.missing.push((a, Missing::Exited(why)));
-                    gone.push(a);
-                } else if let Some(status) = self.fleet.exit_status(a) {
-                    out.missing.push((a, Missing::Exited(status)));
-                    gone.push(a);
-                } else if silent >= health {
-                    self.fleet.kill(a, step as usize);
-                    self.changed = true;
-                    out.missing.push((a, Missing::Hung(silent)));
+                if let Some(why) = self.out_of_run(a, silent, health, step) {
+                    out.missing.push((a, why));
                     gone.push(a);
                 }
             }
@@ -358,6 +383,127 @@ impl CoordinatorLink for ProcessLink {
             .map(|(a, o)| (a, FromAgent::Output(o)))
             .collect();
         Ok(out)
+    }
+
+    fn gather(
+        &mut self,
+        step: u64,
+        expected: &[(AgentId, u32)],
+        until: Instant,
+        health: Duration,
+    ) -> Result<Collected, LinkError> {
+        let mut out = Collected::default();
+        let mut got: Vec<(AgentId, Box<StepOutput>)> = Vec::new();
+        let start = Instant::now();
+        for &(a, inc) in expected {
+            if self.signs.len() <= a {
+                self.signs.resize(a + 1, None);
+            }
+            // A new incarnation's silence counts from its first awaited step.
+            if self.signs[a].is_none_or(|(i, _)| i != inc) {
+                self.signs[a] = Some((inc, start));
+            }
+        }
+        loop {
+            let now = Instant::now();
+            for m in self.bus.receive_commands()? {
+                match m {
+                    Received::Ready(j) => self.joins.push(j),
+                    Received::Alive { agent, incarnation } => {
+                        if expected.contains(&(agent, incarnation)) {
+                            self.signs[agent] = Some((incarnation, now));
+                        }
+                    }
+                    Received::Output { agent, output } => {
+                        out.received.push((agent, COMMAND_BYTES));
+                        if output.step <= step && expected.contains(&(agent, output.incarnation)) {
+                            self.signs[agent] = Some((output.incarnation, now));
+                            out.arrivals.push((agent, now));
+                            got.push((agent, output));
+                        } else {
+                            out.dropped.push(agent);
+                            self.stale += 1;
+                        }
+                    }
+                }
+            }
+            for &(a, _) in expected {
+                if out.missing.iter().any(|(m, _)| *m == a) {
+                    continue;
+                }
+                let silent =
+                    self.signs[a].map_or(Duration::ZERO, |(_, t)| now.saturating_duration_since(t));
+                if let Some(why) = self.out_of_run(a, silent, health, step) {
+                    out.missing.push((a, why));
+                }
+            }
+            if now >= until {
+                break;
+            }
+            self.bus
+                .wait_commands((until - now).min(Duration::from_millis(100)))?;
+        }
+        // Reports: onto their outputs when these came now, else counted on their own.
+        for r in self.bus.receive_reports()? {
+            let Ok(report) = r else {
+                self.malformed_reports += 1;
+                continue;
+            };
+            let agent = report.agent as usize;
+            let slot = got.iter_mut().find(|(a, o)| {
+                *a == agent
+                    && o.incarnation == report.incarnation
+                    && o.step == report.step
+                    && o.traffic.is_none()
+            });
+            match slot {
+                Some((_, o)) => {
+                    o.lost = report.lost.iter().map(|&p| p as AgentId).collect();
+                    o.rejoined = report.rejoined.iter().map(|&p| p as AgentId).collect();
+                    o.traffic = Some(report);
+                }
+                None if expected.contains(&(agent, report.incarnation)) => out.reports.push(report),
+                None => self.stale_reports += 1,
+            }
+        }
+        out.from = got
+            .into_iter()
+            .map(|(a, o)| (a, FromAgent::Output(o)))
+            .collect();
+        Ok(out)
+    }
+
+    /// The faults go to `network.json` in the run folder (atomically, before any tick
+    /// that names the new epoch): each agent reads it when a tick's epoch is new to it.
+    fn set_network(
+        &mut self,
+        faults: &std::sync::Arc<coverage_link::netfault::NetFaults>,
+        _epoch: u32,
+    ) -> Result<(), LinkError> {
+        let path = self.out.join(coverage_ipc::runfile::RunFile::NETWORK);
+        write_json_atomically(&path, faults.as_ref()).map_err(Self::fleet_err)?;
+        // The scenario as played: its own faults, then those added live, so
+        // `simulate RUN/scenario.toml` (and an agent started from now on) plays them.
+        let scenario = self.out.join(coverage_ipc::runfile::RunFile::SCENARIO);
+        let base = match &self.scenario_text {
+            Some(t) => t.clone(),
+            None => {
+                let t = std::fs::read_to_string(&scenario).map_err(LinkError::transport(
+                    format!("cannot read {}", scenario.display()),
+                ))?;
+                self.scenario_text = Some(t.clone());
+                t
+            }
+        };
+        let own = Scenario::parse(&base, &scenario)
+            .map_err(LinkError::transport(format!("{}", scenario.display())))?
+            .faults
+            .network
+            .faults
+            .len();
+        let text = with_live_network_faults(&base, &faults.faults[own.min(faults.faults.len())..])
+            .map_err(LinkError::transport("cannot state the live network faults"))?;
+        crate::output::write_atomically(&scenario, text.as_bytes()).map_err(Self::fleet_err)
     }
 
     fn flush(&mut self) -> Result<(), LinkError> {

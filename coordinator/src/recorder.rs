@@ -183,7 +183,7 @@ impl Recorder {
     /// Fills the summary's exactness from what was recorded.
     pub fn judge(&self, summary: &mut crate::output::Summary) {
         summary.degraded = self.degraded;
-        summary.exact = self.degraded.is_exact();
+        summary.exact = Some(self.degraded.is_exact());
         summary.rejected_by_reason = self.rejected_by_reason();
         summary.rejected_messages = summary.rejected_by_reason.values().sum();
         summary.injected_messages = self

@@ -19,9 +19,9 @@ use coverage_core::controller::Controller;
 use coverage_ipc::bus::{CoordinatorBus, RunBus, clean_up_run};
 use coverage_ipc::codec::MAX_BUS_AGENTS;
 use coverage_ipc::guard;
-use coverage_ipc::runfile::{RunFile, Transport};
+use coverage_ipc::runfile::{RunClock, RunFile, Transport};
 use coverage_link::auth::RunKey;
-use coverage_link::link::{CoordinatorLink, Lockstep};
+use coverage_link::link::{Clock, CoordinatorLink, Lockstep, WallClock};
 use coverage_sim::scenario::Scenario;
 use coverage_sim::stepper::WorldStepper;
 use std::path::{Path, PathBuf};
@@ -39,6 +39,9 @@ pub struct RunOptions {
     /// A base key (`--key FILE`): the run's key is derived from it, the run's name and
     /// a fresh salt. Without one the run's key is fresh.
     pub base_key: Option<PathBuf>,
+    /// `--clock wall [--rate HZ]`: physics steps per second of wall time, no barrier
+    /// (`None`: lockstep).
+    pub wall_rate: Option<f64>,
 }
 
 /// The health timeout's floor: several heartbeats, so a waiting agent is never taken
@@ -84,6 +87,16 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
             coverage_ipc::bus::HEARTBEAT.as_millis()
         );
     }
+    if let Some(rate) = opts.wall_rate {
+        if !(rate.is_finite() && rate > 0.0 && rate <= 10_000.0) {
+            bail!("--rate {rate}: must be a number of physics steps per second in (0, 10000]");
+        }
+        if !scenario.faults.network.is_empty() {
+            bail!(
+                "--clock wall: the scenario has [[faults.network]] entries, which are decided by step and phase in lockstep; run it without --clock wall"
+            );
+        }
+    }
     let deadline = opts.health_timeout;
     let n = scenario.agents();
     if n > MAX_BUS_AGENTS {
@@ -113,7 +126,15 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
     // run like any failure: the agents are stopped as the link is dropped, the run's
     // objects removed below, and the error says what the files hold.
     let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        drive(scenario, controller, &out, &bus_id, &key, key_salt, deadline)
+        drive(
+            scenario,
+            controller,
+            &out,
+            &bus_id,
+            (&key, key_salt),
+            deadline,
+            opts.wall_rate,
+        )
     }))
     .unwrap_or_else(|panic| {
         let what = guard::panic_text(&*panic);
@@ -143,9 +164,9 @@ fn drive(
     controller: Controller,
     out: &Path,
     bus_id: &RunBus,
-    key: &RunKey,
-    key_salt: Option<u64>,
+    (key, key_salt): (&RunKey, Option<u64>),
     health_timeout: Duration,
+    wall_rate: Option<f64>,
 ) -> Result<Summary> {
     let started = Instant::now();
     let n = bus_id.agents;
@@ -174,17 +195,24 @@ fn drive(
             transport: Transport::Iceoryx2 {
                 coordinator_node: bus.node_id().to_string(),
             },
+            clock: match wall_rate {
+                None => RunClock::Lockstep,
+                Some(rate_hz) => RunClock::Wall { rate_hz },
+            },
         },
     )?;
     let link = ProcessLink::new(bus, Fleet::new(agent_binary()?, out), out.to_path_buf());
-    let mut stepper = WorldStepper::new(
-        scenario,
-        controller,
-        link,
-        Lockstep {
+    let clock: Box<dyn Clock> = match wall_rate {
+        None => Box::new(Lockstep {
             deadline: health_timeout,
-        },
-    );
+        }),
+        Some(rate) => Box::new(WallClock {
+            period: Duration::from_secs_f64(1.0 / rate),
+            health: health_timeout,
+            start: None,
+        }),
+    };
+    let mut stepper = WorldStepper::new(scenario, controller, link, clock);
     let mut rec = Recorder::create(out, scenario, true, true)?;
     if let Err(e) = stepper.start() {
         let _ = stepper.shut_down();
@@ -245,6 +273,9 @@ fn drive(
         return Err(e);
     }
     let f = stepper.final_state()?;
+    // The scenario's network faults and those added live.
+    let network_faults = stepper.network().faults.len();
+    let wall_report = stepper.wall_report();
     // Every agent process is gone (the fleet reaped or killed each one), and the run's
     // objects go by name, in one pass over each folder. iceoryx2's own tear-down of the
     // coordinator's node is skipped (the link is forgotten, not dropped): with the
@@ -280,7 +311,14 @@ fn drive(
     summary.stale_commands = stats.stale_commands;
     summary.malformed_reports = stats.malformed_reports;
     summary.stale_reports = stats.stale_reports;
+    summary.network_faults = network_faults;
     rec.judge(&mut summary);
+    if let Some(wall) = wall_report {
+        // Not a replay of anything: there is nothing for it to be exact against.
+        summary.exact = None;
+        summary.clock = "wall".into();
+        summary.wall = Some(wall);
+    }
     finish_run(out, scenario, &controller.to_string(), &rec, &mut summary)?;
     if interrupted {
         let done = match steps_done {

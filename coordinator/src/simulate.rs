@@ -134,7 +134,9 @@ pub fn finish_run(
     let steps = summary.completed_steps.min(costs.len());
     summary.faults = events.fault_summary(&costs[..steps], window);
     summary.events = events.rows.len();
-    summary.network_faults = scenario_in_full.faults.network.faults.len();
+    // A run may have had more added live (set by `run`).
+    let own = scenario_in_full.faults.network.faults.len();
+    summary.network_faults = summary.network_faults.max(own);
     for r in events.rows.iter().filter(|r| r.event.is_membership()) {
         marks.push((r.t, format!("{} {}", r.event.name(), r.agent)));
     }
@@ -226,13 +228,41 @@ pub fn plot_cost(
     )
 }
 
+/// What a wall-clock run was: its physics rate against the one asked for, and how
+/// often a robot moved on a command older than one step (or on none); what lockstep
+/// would call degradation is said as what happened.
+fn wall_verdict(w: &coverage_sim::wall_stats::WallReport, d: &crate::output::Degraded) -> String {
+    let mut v = format!(
+        "wall clock: physics at {:.1} Hz of {:.1}",
+        w.physics_rate_hz, w.rate_hz_target
+    );
+    if w.physics_rate_hz < 0.95 * w.rate_hz_target {
+        v += " (BEHIND)";
+    }
+    v += &format!(
+        ", {} late steps; {} of {} robot-steps ({:.1}%) moved on a command older than one step",
+        w.late_steps,
+        w.moved_on_stale_command,
+        w.robot_steps,
+        100.0 * w.stale_command_fraction
+    );
+    if w.without_command > 0 {
+        v += &format!(", {} on none yet", w.without_command);
+    }
+    if !d.is_exact() {
+        v += &format!("; {}", d.describe());
+    }
+    v
+}
+
 /// The one-line summary printed after a run; it ends by saying whether the run is
 /// exact or how it is degraded.
 pub fn one_line(s: &Summary, out: &Path) -> String {
-    let mut verdict = if s.exact {
-        "exact".to_string()
-    } else {
-        format!("DEGRADED: {}", s.degraded.describe())
+    let mut verdict = match (s.exact, &s.wall) {
+        (Some(true), _) => "exact".to_string(),
+        (Some(false), _) => format!("DEGRADED: {}", s.degraded.describe()),
+        (None, Some(w)) => wall_verdict(w, &s.degraded),
+        (None, None) => "not judged".to_string(),
     };
     if s.rejected_messages > 0 {
         let reasons: Vec<String> = s

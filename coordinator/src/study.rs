@@ -3,7 +3,9 @@
 //! and 10 steps; a loss of 10, 30 and 50%; the swarm cut in two halves for 300 steps;
 //! one agent paused for 100 steps), each run in process (`simulate`: a run under
 //! network faults equals it bit for bit) in its own folder
-//! `OUT/<base>/<case>/<controller>`.
+//! `OUT/<base>/<case>/<controller>`; with `--wall`, also on the wall clock with the
+//! agents' loops at 1, 2 and 5 times `dt` ([`wall_cases`]: real agent processes, in real
+//! time, one run at a time after the others).
 //!
 //! Contract: each case is an override of the base's `[[faults.network]]` (the run's
 //! `scenario.toml` states it, so a folder can be run again alone); the table
@@ -26,9 +28,26 @@ use std::sync::Mutex;
 #[derive(Debug, Clone, PartialEq)]
 pub struct Case {
     pub name: String,
-    /// What the case varies, for the plots: `("delay", steps)` or `("loss", percent)`.
+    /// What the case varies, for the plots: `("delay", steps)`, `("loss", percent)` or
+    /// `("period", multiple of dt)`.
     pub axis: Option<(&'static str, f64)>,
     pub network: Vec<NetworkEntry>,
+    /// A wall-clock case: the agents' loop period, in multiples of `dt` (run with real
+    /// processes, one run at a time, in real time).
+    pub wall_period: Option<u32>,
+}
+
+/// The wall-clock cases (`--wall`): agents at 1, 2 and 5 times `dt`.
+pub fn wall_cases() -> Vec<Case> {
+    [1u32, 2, 5]
+        .into_iter()
+        .map(|k| Case {
+            name: format!("wall-{k}x"),
+            axis: Some(("period", f64::from(k))),
+            network: Vec::new(),
+            wall_period: Some(k),
+        })
+        .collect()
 }
 
 fn entry(kind: &str, steps: [usize; 2]) -> NetworkEntry {
@@ -53,6 +72,7 @@ pub fn cases(agents: usize, steps: usize) -> Vec<Case> {
         name: "none".into(),
         axis: None,
         network: Vec::new(),
+        wall_period: None,
     }];
     for d in [1u32, 2, 5, 10] {
         cases.push(Case {
@@ -62,6 +82,7 @@ pub fn cases(agents: usize, steps: usize) -> Vec<Case> {
                 ticks: Some(d),
                 ..entry("delay", whole)
             }],
+            wall_period: None,
         });
     }
     for p in [10u32, 30, 50] {
@@ -72,6 +93,7 @@ pub fn cases(agents: usize, steps: usize) -> Vec<Case> {
                 probability: Some(f64::from(p) / 100.0),
                 ..entry("loss", whole)
             }],
+            wall_period: None,
         });
     }
     let start = steps / 3;
@@ -87,6 +109,7 @@ pub fn cases(agents: usize, steps: usize) -> Vec<Case> {
                 symmetric: Some(true),
                 ..entry("partition", window(300))
             }],
+            wall_period: None,
         });
     }
     cases.push(Case {
@@ -96,6 +119,7 @@ pub fn cases(agents: usize, steps: usize) -> Vec<Case> {
             from: Some(vec![0]),
             ..entry("pause", window(100))
         }],
+        wall_period: None,
     });
     cases
 }
@@ -111,7 +135,8 @@ pub struct Row {
     #[serde(rename = "H_final")]
     pub h_final: f64,
     pub estimate_rmse: Option<f64>,
-    pub exact: bool,
+    /// `None` on the wall clock (nothing to be exact against).
+    pub exact: Option<bool>,
 }
 
 /// A base scenario, read once.
@@ -123,7 +148,12 @@ struct Base {
 
 /// Runs the study over `bases` and `controllers` into `out`; returns its rows in
 /// table order (base, case, controller).
-pub fn study(bases: &[PathBuf], controllers: &[Controller], out: &Path) -> Result<Vec<Row>> {
+pub fn study(
+    bases: &[PathBuf],
+    controllers: &[Controller],
+    out: &Path,
+    wall: bool,
+) -> Result<Vec<Row>> {
     if controllers.is_empty() {
         bail!("--controllers: name at least one controller");
     }
@@ -157,18 +187,28 @@ pub fn study(bases: &[PathBuf], controllers: &[Controller], out: &Path) -> Resul
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     // Every job first, so a bad case is found before anything runs.
     let mut jobs: Vec<(Effective, Controller, PathBuf, String)> = Vec::new();
+    let mut wall_jobs: Vec<(Effective, Controller, PathBuf, String)> = Vec::new();
     for b in &bases {
         let s = &b.scenario;
-        for case in cases(s.agents(), s.steps) {
+        let mut all = cases(s.agents(), s.steps);
+        if wall {
+            all.extend(wall_cases());
+        }
+        for case in all {
             let overrides = Overrides {
                 network: Some(case.network.clone()),
+                period_ms: case.wall_period.map(|k| f64::from(k) * s.dt * 1e3),
                 ..Overrides::default()
             };
             let effective = Scenario::parse_with(&b.text, &b.path, &overrides)
                 .with_context(|| format!("case `{}` of {}", case.name, b.path.display()))?;
             for &c in controllers {
                 let dir = out.join(&s.name).join(&case.name).join(c.to_string());
-                jobs.push((effective.clone(), c, dir, case.name.clone()));
+                let job = (effective.clone(), c, dir, case.name.clone());
+                match case.wall_period {
+                    None => jobs.push(job),
+                    Some(_) => wall_jobs.push(job),
+                }
             }
         }
     }
@@ -176,7 +216,7 @@ pub fn study(bases: &[PathBuf], controllers: &[Controller], out: &Path) -> Resul
         csv::Writer::from_path(out.join("study.csv"))
             .with_context(|| format!("cannot write {}", out.join("study.csv").display()))?,
     );
-    let bar = indicatif::ProgressBar::new(jobs.len() as u64);
+    let bar = indicatif::ProgressBar::new((jobs.len() + wall_jobs.len()) as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template("study [{bar:40}] {pos}/{len} runs, {elapsed}")
             .expect("valid template")
@@ -210,6 +250,27 @@ pub fn study(bases: &[PathBuf], controllers: &[Controller], out: &Path) -> Resul
             });
         }
     });
+    // In real time, one at a time: each has the machine to itself.
+    let mut wall_rows = Vec::with_capacity(wall_jobs.len());
+    for (effective, c, dir, case) in &wall_jobs {
+        let opts = crate::run::RunOptions {
+            controller: Some(*c),
+            out: Some(dir.clone()),
+            force: true,
+            health_timeout: crate::run::HEALTH_TIMEOUT,
+            base_key: None,
+            wall_rate: Some(1.0 / effective.scenario.dt),
+        };
+        let row = crate::run::run(&effective.scenario, &effective.text, &opts)
+            .with_context(|| format!("{}", dir.display()))
+            .map(|(s, _)| row_of(&s, case));
+        if let Ok(r) = &row {
+            let mut w = csv.lock().expect("csv lock");
+            let _ = w.serialize(r).and_then(|_| Ok(w.flush()?));
+        }
+        wall_rows.push(row);
+        bar.inc(1);
+    }
     bar.finish_and_clear();
     csv.into_inner()
         .expect("csv lock")
@@ -220,6 +281,7 @@ pub fn study(bases: &[PathBuf], controllers: &[Controller], out: &Path) -> Resul
         .expect("results lock")
         .into_iter()
         .map(|r| r.expect("every job ran"))
+        .chain(wall_rows)
         .collect::<Result<_>>()?;
     let names: Vec<String> = controllers.iter().map(|c| c.to_string()).collect();
     let mut md = String::new();
@@ -327,19 +389,25 @@ fn plot(out: &Path, s: &Scenario, rows: &[&Row], controllers: &[String]) -> Resu
     if rows.iter().any(|r| r.estimate_rmse.is_some()) {
         metrics.push(("rmse-", "estimate RMSE [m]", rmse));
     }
-    let axes = [("delay", "delay [steps]"), ("loss", "loss [%]")];
+    let mut axes = vec![("delay", "delay [steps]"), ("loss", "loss [%]")];
+    if rows.iter().any(|r| r.exact.is_none()) {
+        axes.push(("period", "agent period on the wall clock [dt]"));
+    }
     for ((axis, label), (prefix, y_label, metric)) in axes
         .iter()
         .flat_map(|a| metrics.iter().map(move |m| (*a, *m)))
     {
-        let cases = cases(s.agents(), s.steps);
+        let mut cases = cases(s.agents(), s.steps);
+        cases.extend(wall_cases());
         let lines: Vec<(String, Vec<(f64, f64)>)> = controllers
             .iter()
             .map(|c| {
                 let mut points: Vec<(f64, f64)> = Vec::new();
                 for case in &cases {
                     let x = match case.axis {
-                        None if case.name == "none" => 0.0,
+                        // Lockstep without faults is the others' origin; the wall
+                        // clock's cases stand alone.
+                        None if case.name == "none" && axis != "period" => 0.0,
                         Some((a, x)) if a == axis => x,
                         _ => continue,
                     };

@@ -150,11 +150,30 @@ pub fn kill(run: &str, agent: usize, restart_after: Option<u32>) -> Result<()> {
             file.agents
         );
     }
+    let before = count_kills(&dir, agent);
+    request(
+        &dir,
+        &file,
+        &format!("the kill of agent {agent}"),
+        |sender| sender.kill(agent as u32, restart_after),
+        || Ok((count_kills(&dir, agent) > before).then(|| format!("agent {agent} killed"))),
+    )
+}
+
+/// Sends a request with `send` on the `ctl` service of the live run in `dir`, then
+/// waits (the request still published) up to 60 s until `logged` finds it acted on
+/// in its files, and prints what it says; `what` names the request in errors.
+fn request(
+    dir: &Path,
+    file: &RunFile,
+    what: &str,
+    send: impl FnOnce(&ControlSender) -> Result<(), coverage_ipc::bus::BusError>,
+    mut logged: impl FnMut() -> Result<Option<String>>,
+) -> Result<()> {
     let bus = RunBus {
         name: file.name.clone(),
         agents: file.agents,
     };
-    let before = count_kills(&dir, agent);
     let not_live = || format!("run `{}` is not live (its coordinator is gone)", file.name);
     let key = RunKey::load(&dir.join(RunKey::FILE))
         .with_context(|| format!("run `{}`: a request needs the run's key", file.name))?;
@@ -166,24 +185,82 @@ pub fn kill(run: &str, agent: usize, restart_after: Option<u32>) -> Result<()> {
             return Err(e).with_context(not_live);
         }
     };
-    sender
-        .kill(agent as u32, restart_after)
-        .with_context(not_live)?;
-    // The coordinator acts at the start of its next step: wait to see it logged, with
-    // the request still published.
+    send(&sender).with_context(not_live)?;
+    // The coordinator acts at the start of its next step.
     let end = Instant::now() + Duration::from_secs(60);
     while Instant::now() < end {
-        if count_kills(&dir, agent) > before {
-            println!("run `{}`: agent {agent} killed", file.name);
+        if let Some(said) = logged()? {
+            println!("run `{}`: {said}", file.name);
             return Ok(());
         }
         std::thread::sleep(Duration::from_millis(50));
     }
     drop(sender);
     bail!(
-        "run `{}`: the kill of agent {agent} was sent but is not in events.csv after 60 s (is the run stuck, or over?)",
+        "run `{}`: {what} was sent but is not in events.csv after 60 s (is the run stuck, or over?)",
         file.name
     )
+}
+
+/// `coordinator net RUN ...`: asks a live run's coordinator to add the network fault
+/// `entry` for `length` steps (default: the run's length; it ends with the run at the
+/// latest) from its next step on, and waits until the run logs it (or refuses it).
+pub fn net(
+    run: &str,
+    entry: &coverage_sim::scenario::NetworkEntry,
+    length: Option<usize>,
+) -> Result<()> {
+    let dir = resolve_run(run)?;
+    let file = RunFile::load(&dir)?;
+    let scenario = coverage_sim::scenario::Scenario::load(&dir.join(RunFile::SCENARIO))?;
+    let steps = scenario.steps;
+    let length = length.unwrap_or(steps);
+    if length == 0 || length > steps {
+        bail!("--steps: must be in 1..={steps} (the run's length), got {length}");
+    }
+    let entry = coverage_sim::scenario::NetworkEntry {
+        steps: [0, length],
+        ..entry.clone()
+    };
+    let fault = coverage_sim::scenario::network_fault(&entry, file.agents, steps)
+        .map_err(|(field, why)| anyhow::anyhow!("--{field}: {why}"))?;
+    let seen = |kind: EventKind| count_events(&dir, kind);
+    let (starts, refusals) = (seen(EventKind::NetworkFault), seen(EventKind::Refused));
+    request(
+        &dir,
+        &file,
+        "the network fault",
+        |sender| sender.net(&fault),
+        || {
+            if let Some(row) = newest_event(&dir, EventKind::Refused, refusals) {
+                bail!("run `{}`: {}", file.name, row.1);
+            }
+            Ok(newest_event(&dir, EventKind::NetworkFault, starts)
+                .filter(|(_, d)| d.contains(" starts: "))
+                .map(|(step, detail)| format!("from step {step}, {detail}")))
+        },
+    )
+}
+
+/// Rows of `kind` in the run's events.csv.
+fn count_events(dir: &Path, kind: EventKind) -> usize {
+    let Ok(mut r) = csv::Reader::from_path(dir.join("events.csv")) else {
+        return 0;
+    };
+    r.records()
+        .flatten()
+        .filter(|row| &row[2] == kind.name())
+        .count()
+}
+
+/// The step and detail of the first row of `kind` after the first `after` of them.
+fn newest_event(dir: &Path, kind: EventKind, after: usize) -> Option<(String, String)> {
+    let mut r = csv::Reader::from_path(dir.join("events.csv")).ok()?;
+    r.records()
+        .flatten()
+        .filter(|row| &row[2] == kind.name())
+        .nth(after)
+        .map(|row| (row[0].to_string(), row[7].to_string()))
 }
 
 fn count_kills(dir: &Path, agent: usize) -> usize {

@@ -291,6 +291,17 @@ impl AgentCore {
         self.dropped
     }
 
+    /// The time since the agent's last step (s), for the next step's prediction and
+    /// reach: the step length in lockstep; on the wall clock, the physics steps since
+    /// the tick it last acted on times their length (an agent slower than the physics
+    /// skips ticks).
+    pub fn set_dt(&mut self, dt: f64) {
+        self.config.dt = dt;
+        if let Estimation::Consensus(c) = &mut self.config.estimation {
+            c.model.dt = dt;
+        }
+    }
+
     /// Step 1: take the own position and reading; returns the state message.
     /// `range` is what the radio says the agent hears within this step (adaptive
     /// discovery; under a fixed radius the configured one is used, and everyone

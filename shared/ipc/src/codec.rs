@@ -24,6 +24,7 @@ use coverage_core::geom::{Mat2, Vec2};
 use coverage_core::kcf::{FilterInfo, Measurement};
 use coverage_core::target::TargetBelief;
 use coverage_link::auth::{RunKey, Tag};
+use coverage_link::netfault::{FaultKind, NetFault};
 use coverage_link::proto::{
     AgentId, BarrierOutcome, Estimate, PeerBody, PeerMessage, StepOutput, StepReport, Tick, ToAgent,
 };
@@ -134,6 +135,8 @@ pub enum CommandKind {
 #[repr(u32)]
 pub enum ControlKind {
     Kill = 1,
+    /// Add a network fault (the `net_*` fields).
+    Net = 2,
 }
 
 macro_rules! wire_enum {
@@ -159,7 +162,7 @@ wire_enum!(CommandKind {
     Command,
     Alive
 });
-wire_enum!(ControlKind { Kill });
+wire_enum!(ControlKind { Kill, Net });
 
 bitflags! {
     /// `CommandMsg::flags`.
@@ -211,6 +214,10 @@ pub struct TickMsg {
     /// The range the recipient hears within this step (m; anything but a positive
     /// number: everyone).
     pub range: f64,
+    /// How many times network faults were added live (the agent reads the run's
+    /// `network.json` when it changes).
+    pub network_epoch: u32,
+    pub _pad: u32,
 }
 
 /// Agent to agents: its state, or a TVD-Dk round value.
@@ -360,7 +367,106 @@ pub struct ControlMsg {
     pub agent: u32,
     /// Steps after the kill at which to restart the agent ([`NO_RESTART`]: never).
     pub restart_after: u32,
-    pub _pad: u32,
+    /// `Net`: the fault's kind ([`NET_KINDS`] index), its length in steps, `ticks`,
+    /// `jitter`, [`NetFlags`] bits.
+    pub net_kind: u32,
+    pub net_steps: u32,
+    pub net_ticks: u32,
+    pub net_jitter: u32,
+    pub net_flags: u32,
+    pub net_probability: f64,
+    /// The senders and receivers covered, as bits (unless `NetFlags` says all).
+    pub net_from: [u64; MAX_BUS_AGENTS / 64],
+    pub net_to: [u64; MAX_BUS_AGENTS / 64],
+}
+
+/// The fault kinds on the wire, by index.
+pub const NET_KINDS: [FaultKind; 6] = [
+    FaultKind::Delay,
+    FaultKind::Loss,
+    FaultKind::Duplicate,
+    FaultKind::Reorder,
+    FaultKind::Partition,
+    FaultKind::Pause,
+];
+
+bitflags! {
+    /// `ControlMsg::net_flags`.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    pub struct NetFlags: u32 {
+        const SYMMETRIC = 1;
+        /// `net_from` is everyone.
+        const FROM_ALL = 2;
+        /// `net_to` is everyone.
+        const TO_ALL = 4;
+    }
+}
+
+fn agent_bits(set: &Option<Vec<AgentId>>) -> [u64; MAX_BUS_AGENTS / 64] {
+    let mut bits = [0; MAX_BUS_AGENTS / 64];
+    for &a in set.iter().flatten().filter(|&&a| a < MAX_BUS_AGENTS) {
+        bits[a / 64] |= 1 << (a % 64);
+    }
+    bits
+}
+
+fn agents_of(bits: &[u64; MAX_BUS_AGENTS / 64]) -> Vec<AgentId> {
+    (0..MAX_BUS_AGENTS)
+        .filter(|&a| bits[a / 64] & (1 << (a % 64)) != 0)
+        .collect()
+}
+
+impl ControlMsg {
+    /// A request to add `f` (its `steps[1] - steps[0]` is its length) to the live run.
+    pub fn net(header: Header, f: &NetFault) -> ControlMsg {
+        let mut flags = NetFlags::empty();
+        flags.set(NetFlags::SYMMETRIC, f.symmetric);
+        flags.set(NetFlags::FROM_ALL, f.from.is_none());
+        flags.set(NetFlags::TO_ALL, f.to.is_none());
+        let len = f.steps[1].saturating_sub(f.steps[0]);
+        ControlMsg {
+            header,
+            kind: ControlKind::Net as u32,
+            net_kind: NET_KINDS.iter().position(|k| *k == f.kind).unwrap_or(0) as u32,
+            net_steps: u32::try_from(len).unwrap_or(u32::MAX),
+            net_ticks: f.ticks,
+            net_jitter: f.jitter,
+            net_flags: flags.bits(),
+            net_probability: f.probability,
+            net_from: agent_bits(&f.from),
+            net_to: agent_bits(&f.to),
+            ..ControlMsg::default()
+        }
+    }
+
+    /// The fault a `Net` request asks for (steps `[0, length)`), or why it is not one.
+    pub fn net_fault(&self) -> Result<NetFault, String> {
+        let kind = *NET_KINDS
+            .get(self.net_kind as usize)
+            .ok_or_else(|| format!("unknown network fault kind {}", self.net_kind))?;
+        let flags = NetFlags::from_bits(self.net_flags)
+            .ok_or_else(|| format!("unknown network fault flags {:#x}", self.net_flags))?;
+        if !(0.0..=1.0).contains(&self.net_probability) {
+            return Err(format!(
+                "probability {} is not in [0, 1]",
+                self.net_probability
+            ));
+        }
+        if self.net_steps == 0 {
+            return Err("a fault of 0 steps".into());
+        }
+        let set = |all: bool, bits| (!all).then(|| agents_of(bits));
+        Ok(NetFault {
+            kind,
+            from: set(flags.contains(NetFlags::FROM_ALL), &self.net_from),
+            to: set(flags.contains(NetFlags::TO_ALL), &self.net_to),
+            steps: [0, u64::from(self.net_steps)],
+            ticks: self.net_ticks,
+            jitter: self.net_jitter,
+            probability: self.net_probability,
+            symmetric: flags.contains(NetFlags::SYMMETRIC),
+        })
+    }
 }
 
 fn v2(a: [f64; 2]) -> Vec2 {
@@ -399,6 +505,8 @@ impl TickMsg {
             z: [0.0; 2],
             r: [0.0; 4],
             range: 0.0,
+            network_epoch: 0,
+            _pad: 0,
         }
     }
 
@@ -435,6 +543,7 @@ impl TickMsg {
         m.incarnation = tick.incarnation;
         m.pid = tick.pid;
         m.newest_incarnation = tick.newest_incarnation;
+        m.network_epoch = tick.network_epoch;
         m.range = tick.range.unwrap_or(0.0);
         match &tick.reading {
             Reading::Told(b) => {
@@ -498,6 +607,8 @@ impl TickMsg {
             incarnation: self.incarnation,
             pid: self.pid,
             newest_incarnation: self.newest_incarnation,
+            network_epoch: self.network_epoch,
+            network: None,
         })))
     }
 }
@@ -884,6 +995,8 @@ mod tests {
             incarnation: 2,
             pid: 99,
             newest_incarnation: 4,
+            network_epoch: 3,
+            network: None,
         };
         let k = key();
         let wire = TickMsg::encode(header(COORDINATOR), &tick, 1001);

@@ -1,5 +1,6 @@
 //! `run.json`: what a run's folder tells an agent process joining it — the run's
-//! name, its size, the controller, the coordinator's pid, the health timeout, and how to
+//! name, its size, the controller, the coordinator's pid, the health timeout, its clock,
+//! and how to
 //! reach the coordinator on the run's transport (`transport`, one variant per
 //! transport). The coordinator writes it before starting any agent; `agent --run DIR
 //! --id I` reads it (with the effective scenario beside it, `scenario.toml`).
@@ -24,6 +25,22 @@ pub struct RunFile {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub key_salt: Option<u64>,
     pub transport: Transport,
+    /// How the run keeps time (lockstep when absent).
+    #[serde(default)]
+    pub clock: RunClock,
+}
+
+/// How a run keeps time: every agent acts on the world's tick, in lockstep, or on its
+/// own loop's turns, with the physics on the wall clock (`rate_hz` physics steps per
+/// second).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum RunClock {
+    #[default]
+    Lockstep,
+    Wall {
+        rate_hz: f64,
+    },
 }
 
 /// How the coordinator is reached.
@@ -47,6 +64,9 @@ pub enum RunFileError {
 impl RunFile {
     pub const NAME: &'static str = "run.json";
     pub const SCENARIO: &'static str = "scenario.toml";
+    /// The run's network faults as they stand, once `coordinator net` has added one
+    /// (the coordinator writes it before the first tick that names the new epoch).
+    pub const NETWORK: &'static str = "network.json";
 
     pub fn load(dir: &Path) -> Result<RunFile, RunFileError> {
         let path = dir.join(Self::NAME);

@@ -14,11 +14,12 @@
 //! message the phase would use: a lost one is counted `injected` and not waited for; a
 //! held one is not waited for either, and becomes usable at the tick of the step it is
 //! due (or, overtaken by a later one of its sender, is dropped `injected`); a fault's
-//! copy of a message is dropped `injected`. Under network faults a receiver keeps, per sender, the freshest state and round
-//! value it has had (with the step it was sent at); when a linked peer's message of a
-//! phase is lost or held, it uses that one, and reports the ages of the states it used
-//! (a cell built on a stale state is not certain). A lost message is never a death:
-//! only the link's or the world's word is.
+//! copy of a message is dropped `injected`. A receiver keeps, per sender, the freshest
+//! state and round value it has had (with the step it was sent at; always, so faults
+//! added to a live run find it); when a linked peer's message of a phase is lost or
+//! held, it uses that one, and under network faults reports the ages of the states it
+//! used (a cell built on a stale state is not certain). A lost message is never a
+//! death: only the link's or the world's word is.
 //!
 //! [`advance`] runs a driver on a link until the link has nothing more for it: a
 //! blocking link (a process) returns only when the run ends; the in-memory link returns
@@ -129,15 +130,15 @@ struct StepState {
 
 /// The freshest message had from one sender (under network faults).
 #[derive(Debug, Clone, PartialEq)]
-struct Fresh<T> {
+pub(crate) struct Fresh<T> {
     /// The step it was sent at.
-    step: u64,
-    incarnation: u32,
-    msg: T,
+    pub(crate) step: u64,
+    pub(crate) incarnation: u32,
+    pub(crate) msg: T,
 }
 
 /// What a receiver has had from its peers, for when a fault keeps the current message
-/// from it (kept only under network faults).
+/// from it.
 #[derive(Debug, Clone, Default)]
 struct Memory {
     /// Per sender.
@@ -180,7 +181,12 @@ impl<T> Fresh<T> {
 }
 
 /// Files `msg` of `step` in `slot` if it is fresher than what is there.
-fn keep_fresher<T>(slot: &mut Option<Fresh<T>>, step: u64, incarnation: u32, msg: T) -> bool {
+pub(crate) fn keep_fresher<T>(
+    slot: &mut Option<Fresh<T>>,
+    step: u64,
+    incarnation: u32,
+    msg: T,
+) -> bool {
     let fresher = slot
         .as_ref()
         .is_none_or(|f| f.older_than(step, incarnation));
@@ -214,7 +220,7 @@ pub struct AgentDriver {
     early: Vec<PeerMessage>,
     /// The buffer `early` is swapped with while it is re-judged (keeps both allocations).
     rejudge: Vec<PeerMessage>,
-    /// What it had from its peers (under network faults only).
+    /// What it had from its peers.
     memory: Memory,
     /// The newest incarnation heard from each agent.
     incarnations: Vec<u32>,
@@ -392,6 +398,11 @@ impl AgentDriver {
         }
         self.last_step = Some(t.step);
         self.newest_incarnation = t.newest_incarnation;
+        if let Some(network) = &t.network {
+            // From this step on (faults added live begin here).
+            self.config.network = network.clone();
+        }
+        let c = &self.config;
         if self.config.network.paused(c.id, t.step) {
             let linked = self.linked_of(&t);
             self.stage = Stage::Collecting(StepState {
@@ -430,18 +441,8 @@ impl AgentDriver {
         self.take_early(link)
     }
 
-    /// The tick's linked agents: others of the run, ascending, once each.
     fn linked_of(&self, t: &Tick) -> Vec<AgentId> {
-        let c = &self.config;
-        let mut linked: Vec<AgentId> = t
-            .linked
-            .iter()
-            .copied()
-            .filter(|&j| j != c.id && j < c.agents)
-            .collect();
-        linked.sort_unstable();
-        linked.dedup();
-        linked
+        linked_of(t, self.config.id, self.config.agents)
     }
 
     /// Whom a phase of `step` awaits: every linked peer not gone and not paused (a
@@ -461,12 +462,7 @@ impl AgentDriver {
         msg: &PeerMessage,
         link: &mut L,
     ) -> Result<(), DriverError> {
-        link.send_peers(to, msg)?;
-        let bytes = link.wire_size(msg.kind());
-        for &j in to {
-            self.traffic.sent(j as u32, msg.kind(), bytes);
-        }
-        Ok(())
+        send_counted(link, &mut self.traffic, to, msg)
     }
 
     /// Judges `m` against the phase being collected (see the module doc): what is
@@ -485,27 +481,9 @@ impl AgentDriver {
         if m.incarnation < self.incarnations[j] {
             return Verdict::Drop(DropReason::StaleIncarnation);
         }
-        let theirs = match &m.body {
-            PeerBody::State(st) => {
-                let finite = st.position.iter().all(|v| v.is_finite())
-                    && st.filter.is_none_or(|f| f.is_finite());
-                if !finite {
-                    return Verdict::Drop(DropReason::NonFinite);
-                }
-                if !c.arena.contains(st.position, 1e-9) {
-                    return Verdict::Drop(DropReason::OutsideArena);
-                }
-                0
-            }
-            PeerBody::Round(r) => {
-                if r.round >= self.core.config().controller.rounds() {
-                    return Verdict::Drop(DropReason::Malformed);
-                }
-                if !r.value.iter().all(|v| v.is_finite()) {
-                    return Verdict::Drop(DropReason::NonFinite);
-                }
-                1 + r.round
-            }
+        let theirs = match body_phase(&m.body, &c.arena, self.core.config().controller.rounds()) {
+            Ok(phase) => phase,
+            Err(reason) => return Verdict::Drop(reason),
         };
         if m.step < s.step || (m.step == s.step && theirs < s.phase) {
             // Honest lateness is at most a step old; anything older was never sent by
@@ -650,13 +628,11 @@ impl AgentDriver {
         }
     }
 
-    /// Under network faults, at the close of a phase of `s`: files what was heard as
-    /// the freshest from its sender, and adds, for every linked peer not heard and not
-    /// gone, the freshest it has (with its age, for states).
+    /// At the close of a phase of `s`: files what was heard as the freshest from its
+    /// sender (always, so that faults added to a live run find a memory), and adds,
+    /// for every linked peer not heard and not gone, the freshest it has (with its age,
+    /// for states); without network faults every linked peer not gone was heard.
     fn fill_from_memory(&mut self, s: &mut StepState) {
-        if self.config.network.is_empty() {
-            return;
-        }
         let rounds = self.core.config().controller.rounds() as usize;
         let missing: Vec<AgentId> = s
             .linked
@@ -850,8 +826,65 @@ impl AgentDriver {
     }
 }
 
+/// The tick's linked agents: others (than `me`) of the run of `agents`, ascending,
+/// once each.
+pub(crate) fn linked_of(t: &Tick, me: AgentId, agents: usize) -> Vec<AgentId> {
+    let mut linked: Vec<AgentId> = t
+        .linked
+        .iter()
+        .copied()
+        .filter(|&j| j != me && j < agents)
+        .collect();
+    linked.sort_unstable();
+    linked.dedup();
+    linked
+}
+
+/// Sends `msg` to `to` over `link`, counting each copy as sent.
+pub(crate) fn send_counted<L: AgentLink + ?Sized>(
+    link: &mut L,
+    traffic: &mut TrafficCounter,
+    to: &[AgentId],
+    msg: &PeerMessage,
+) -> Result<(), DriverError> {
+    link.send_peers(to, msg)?;
+    let bytes = link.wire_size(msg.kind());
+    for &j in to {
+        traffic.sent(j as u32, msg.kind(), bytes);
+    }
+    Ok(())
+}
+
+/// The phase a peer message's body is for (0: its state; `1 + r`: round `r`), or why
+/// it is unusable: a value not finite, a position outside `arena`, a round the
+/// controller (of `rounds` rounds) does not have.
+pub(crate) fn body_phase(body: &PeerBody, arena: &Arena, rounds: u32) -> Result<u32, DropReason> {
+    match body {
+        PeerBody::State(st) => {
+            let finite = st.position.iter().all(|v| v.is_finite())
+                && st.filter.is_none_or(|f| f.is_finite());
+            if !finite {
+                return Err(DropReason::NonFinite);
+            }
+            if !arena.contains(st.position, 1e-9) {
+                return Err(DropReason::OutsideArena);
+            }
+            Ok(0)
+        }
+        PeerBody::Round(r) => {
+            if r.round >= rounds {
+                return Err(DropReason::Malformed);
+            }
+            if !r.value.iter().all(|v| v.is_finite()) {
+                return Err(DropReason::NonFinite);
+            }
+            Ok(1 + r.round)
+        }
+    }
+}
+
 /// Whether the fields an agent acts on are usable: finite, the pose inside `arena`.
-fn tick_is_well_formed(t: &Tick, arena: &Arena) -> bool {
+pub(crate) fn tick_is_well_formed(t: &Tick, arena: &Arena) -> bool {
     let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
     let reading = match &t.reading {
         Reading::Told(b) => {
@@ -953,7 +986,7 @@ pub(crate) mod tests {
         }
     }
 
-    fn tick(step: u64, me: AgentId, incarnation: u32) -> Tick {
+    pub(crate) fn tick(step: u64, me: AgentId, incarnation: u32) -> Tick {
         Tick {
             step,
             t: 0.0,
@@ -972,10 +1005,12 @@ pub(crate) mod tests {
             incarnation,
             pid: 0,
             newest_incarnation: 3,
+            network_epoch: 0,
+            network: None,
         }
     }
 
-    fn state(sender: AgentId, step: u64) -> PeerMessage {
+    pub(crate) fn state(sender: AgentId, step: u64) -> PeerMessage {
         PeerMessage {
             step,
             incarnation: 0,
@@ -990,10 +1025,10 @@ pub(crate) mod tests {
     /// A link fed by a script; what is sent is recorded. Returns `None` when the script
     /// is used up, as the in-memory link does when its queues are empty.
     #[derive(Default)]
-    struct Script {
-        inbound: VecDeque<Inbound>,
-        peers: Vec<(Vec<AgentId>, PeerMessage)>,
-        world: Vec<FromAgent>,
+    pub(crate) struct Script {
+        pub(crate) inbound: VecDeque<Inbound>,
+        pub(crate) peers: Vec<(Vec<AgentId>, PeerMessage)>,
+        pub(crate) world: Vec<FromAgent>,
     }
 
     impl AgentLink for Script {
@@ -1013,7 +1048,7 @@ pub(crate) mod tests {
         }
     }
 
-    fn world(t: Tick) -> Inbound {
+    pub(crate) fn world(t: Tick) -> Inbound {
         Inbound::World(ToAgent::Tick(Box::new(t)), 10)
     }
 

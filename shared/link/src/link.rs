@@ -78,6 +78,9 @@ pub enum Wait<'a> {
     },
     /// The world's answer within a step (the centralised law's velocity).
     World,
+    /// Anything, until the instant (the wall clock: an agent takes what comes until
+    /// its loop's next turn, then acts on the freshest). `None` once it passes.
+    Until(Instant),
 }
 
 /// What an agent's link hands it.
@@ -116,7 +119,7 @@ pub trait AgentLink {
 }
 
 /// How an agent joined or left, as the world's link reports it.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub enum LinkEvent {
     /// A tool asked to kill `agent` (raw, unchecked), restarting it `restart_after`
     /// steps later if given.
@@ -126,6 +129,9 @@ pub enum LinkEvent {
     },
     /// A tool sent a request the link does not know.
     BadRequest { agent: u64, detail: String },
+    /// A tool asks to add a network fault to the live run, from the next step on for
+    /// `fault.steps[1]` steps (`fault.steps[0]` is 0; raw, unchecked).
+    NetRequest(crate::netfault::NetFault),
     /// An agent started from outside asks to join as `incarnation`.
     Join(JoinRequest),
     /// One that cannot be admitted at all (not an agent process of this run).
@@ -169,6 +175,12 @@ pub struct Collected {
     /// for the health window: a message they wait for will never come (lost on the
     /// way). They were told to go on without it.
     pub stalled: Vec<AgentId>,
+    /// The wall clock only: step reports of current members not attached to an output
+    /// of this gathering (their output came in an earlier one), to be counted all the
+    /// same.
+    pub reports: Vec<crate::traffic::StepTraffic>,
+    /// The wall clock only: when each output in `from` arrived.
+    pub arrivals: Vec<(AgentId, Instant)>,
 }
 
 /// Why an awaited agent sent nothing for a step.
@@ -233,8 +245,31 @@ pub trait CoordinatorLink {
         expected: &[(AgentId, u32)],
         until: Instant,
     ) -> Result<Collected, LinkError>;
+    /// The wall clock: what the agents of `expected` (id, incarnation) send until
+    /// `until`, waiting for none of them: every output for a step up to `step`, in the
+    /// order they came. An agent that exits is reported as in [`collect`](Self::collect);
+    /// one that shows no sign of life for `health` (across gatherings) is hung.
+    fn gather(
+        &mut self,
+        _step: u64,
+        _expected: &[(AgentId, u32)],
+        _until: Instant,
+        _health: std::time::Duration,
+    ) -> Result<Collected, LinkError> {
+        Err(LinkError::Unsupported("the wall clock"))
+    }
     /// Persists who is a member now, if the link keeps such a record.
     fn flush(&mut self) -> Result<(), LinkError> {
+        Ok(())
+    }
+    /// The run's network faults changed (the `epoch`-th time): from the next ticks on,
+    /// the agents must hold `faults` (every tick says the epoch; the link gets the
+    /// faults to an agent that has not seen it).
+    fn set_network(
+        &mut self,
+        _faults: &std::sync::Arc<crate::netfault::NetFaults>,
+        _epoch: u32,
+    ) -> Result<(), LinkError> {
         Ok(())
     }
     /// What the link dropped so far.
@@ -246,10 +281,52 @@ pub trait CoordinatorLink {
 }
 
 /// When the world stops collecting a step: the stepper takes one, so lockstep and
-/// (later) the wall clock are two clocks, not two steppers.
+/// the wall clock are two clocks, not two steppers.
 pub trait Clock {
-    /// The instant by which every awaited agent's output for `step` must be in.
+    /// The instant by which every awaited agent's output for `step` must be in
+    /// (lockstep), or at which the step's physics comes (the wall clock).
     fn until(&mut self, step: usize) -> Instant;
+    /// Whether a step waits for every live agent.
+    fn barrier(&self) -> Barrier {
+        Barrier::EveryAgent
+    }
+}
+
+/// What a step waits for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Barrier {
+    /// Every live agent's output for the step (lockstep).
+    EveryAgent,
+    /// Nobody: at [`Clock::until`], every `period`, the physics applies each robot's
+    /// latest command; an agent silent for `health` is hung.
+    Nothing {
+        health: std::time::Duration,
+        period: std::time::Duration,
+    },
+}
+
+/// The wall clock: step `n`'s physics comes at `start + (n + 1) * period`, `start`
+/// being the first time it is asked. A step whose instant has passed comes at once:
+/// the achieved rate says how far the world fell behind.
+#[derive(Debug, Clone, Copy)]
+pub struct WallClock {
+    pub period: std::time::Duration,
+    pub health: std::time::Duration,
+    pub start: Option<Instant>,
+}
+
+impl Clock for WallClock {
+    fn until(&mut self, step: usize) -> Instant {
+        let start = *self.start.get_or_insert_with(Instant::now);
+        start + self.period.mul_f64((step + 1) as f64)
+    }
+
+    fn barrier(&self) -> Barrier {
+        Barrier::Nothing {
+            health: self.health,
+            period: self.period,
+        }
+    }
 }
 
 /// Lockstep: every step waits for every live agent, up to `deadline` after the ticks.
@@ -261,5 +338,16 @@ pub struct Lockstep {
 impl Clock for Lockstep {
     fn until(&mut self, _step: usize) -> Instant {
         Instant::now() + self.deadline
+    }
+}
+
+/// A clock chosen at run time (`coordinator run --clock`).
+impl<C: Clock + ?Sized> Clock for Box<C> {
+    fn until(&mut self, step: usize) -> Instant {
+        (**self).until(step)
+    }
+
+    fn barrier(&self) -> Barrier {
+        (**self).barrier()
     }
 }

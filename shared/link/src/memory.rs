@@ -71,6 +71,14 @@ impl AgentLink for End<'_> {
                 }
                 None => None,
             },
+            // What is queued, world first (the in-memory engine has no wall clock of
+            // its own: it never waits).
+            Wait::Until(_) => match self.hub.to_agent[self.id].pop_front() {
+                Some(m) => Some(Inbound::World(m, 0)),
+                None => self.hub.peers[self.id]
+                    .pop_front()
+                    .map(|m| Inbound::Peer(m, 0)),
+            },
         };
         self.hub.taken += usize::from(got.is_some());
         Ok(got)
@@ -168,6 +176,16 @@ impl CoordinatorLink for Memory {
         self.clear(agent);
         self.hub.live[agent] = false;
         Ok(self.drivers[agent].take().is_some())
+    }
+
+    fn set_network(
+        &mut self,
+        faults: &std::sync::Arc<crate::netfault::NetFaults>,
+        _epoch: u32,
+    ) -> Result<(), LinkError> {
+        // Drivers started from now on hold them; live ones get them with their tick.
+        self.network = faults.clone();
+        Ok(())
     }
 
     fn admit(&mut self, join: &JoinRequest, _step: usize) -> Result<(), LinkError> {
@@ -268,6 +286,8 @@ mod tests {
             incarnation: 0,
             pid: 0,
             newest_incarnation: 0,
+            network_epoch: 0,
+            network: None,
         }))
     }
 

@@ -18,7 +18,8 @@
 use crate::proto::AgentId;
 
 /// What a fault does to the messages it covers.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum FaultKind {
     /// Held for `ticks` steps (plus a seeded `0..=jitter`).
     Delay,
@@ -49,8 +50,9 @@ impl FaultKind {
     }
 }
 
-/// One `[[faults.network]]` entry, validated.
-#[derive(Debug, Clone, PartialEq)]
+/// One `[[faults.network]]` entry, validated (or one `coordinator net` added to a live
+/// run).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct NetFault {
     pub kind: FaultKind,
     /// Senders covered (`None`: every agent).
@@ -123,7 +125,7 @@ pub enum Fate {
 }
 
 /// The network faults of a run.
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct NetFaults {
     pub seed: u64,
     pub faults: Vec<NetFault>,

@@ -38,6 +38,13 @@ pub struct Tick {
     /// claiming a newer one is from no process of the run, and is dropped. So a peer's
     /// incarnation moves forward only by the world's word.
     pub newest_incarnation: u32,
+    /// How many times faults were added to the run's network faults while it ran
+    /// (`coordinator net`): 0 while they are the scenario's.
+    pub network_epoch: u32,
+    /// The run's network faults as of this tick, when they changed (the link fills it
+    /// in: the in-memory link hands them over, a process link reads them from the run);
+    /// from this step on they are the ones that hold.
+    pub network: Option<std::sync::Arc<crate::netfault::NetFaults>>,
 }
 
 /// What the world tells an agent.

@@ -111,6 +111,8 @@ pub struct Membership {
     events: Vec<Event>,
     /// Who left the run last (killed, dead or hung).
     last_left: Option<AgentId>,
+    /// Network faults asked for live, for the stepper to place.
+    net_requests: Vec<coverage_link::netfault::NetFault>,
 }
 
 impl Membership {
@@ -120,7 +122,13 @@ impl Membership {
             plan,
             events: Vec::new(),
             last_left: None,
+            net_requests: Vec::new(),
         }
+    }
+
+    /// The network faults asked for live since the last call (raw, unchecked).
+    pub fn take_net_requests(&mut self) -> Vec<coverage_link::netfault::NetFault> {
+        std::mem::take(&mut self.net_requests)
     }
 
     pub fn alive(&self) -> &[bool] {
@@ -214,6 +222,7 @@ impl Membership {
                 LinkEvent::BadRequest { agent, detail } => {
                     self.refuse_request(step, *agent, detail)
                 }
+                LinkEvent::NetRequest(f) => self.net_requests.push(f.clone()),
                 LinkEvent::Refused { agent, detail } => self.event(
                     step,
                     EventKind::Refused,

@@ -14,6 +14,7 @@ pub(crate) mod validate;
 
 pub use overrides::{Effective, Overrides};
 pub use raw::*;
+pub use validate::{network_fault, with_live_network_faults};
 
 use crate::faults::FaultSchedule;
 use crate::sensing::SensorModel;
@@ -22,7 +23,18 @@ use coverage_core::barrier::BarrierParams;
 use coverage_core::controller::Controller;
 use coverage_core::geom::{Arena, Vec2};
 use coverage_core::target::{Target, Told};
+use coverage_link::wall::AgentTiming;
 use std::path::{Path, PathBuf};
+
+/// `[timing]`, checked: each agent's pacing on the wall clock, and the silence after
+/// which a peer is presumed gone.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Timing {
+    /// Per agent.
+    pub agents: Vec<AgentTiming>,
+    /// Seconds.
+    pub silence: f64,
+}
 
 /// Why a scenario is refused.
 #[derive(Debug, thiserror::Error)]
@@ -114,6 +126,8 @@ pub struct Scenario {
     pub estimation: Estimation,
     /// Kills and restarts (empty: none).
     pub faults: FaultSchedule,
+    /// How agents pace themselves on the wall clock (`[timing]`).
+    pub timing: Timing,
 }
 
 /// Largest number of agents a scenario may ask for.
@@ -672,6 +686,7 @@ pub(crate) mod tests {
                     probability: None,
                     symmetric: Some(true),
                 }]),
+                period_ms: Some(66.0),
             },
         ];
         for (path, text) in shipped() {

@@ -10,7 +10,7 @@
 //! that sent nothing declared out (`dead`, or `hung`), (6) physics to `p_{n+1}`. A killed agent's robot
 //! stops where it is; the centralised filter fuses only live agents' readings.
 
-use crate::faults::FaultPlan;
+use crate::faults::{Cause, FaultPlan};
 use crate::membership::{Event, EventKind, Membership, MembershipError};
 use crate::physics::World;
 use crate::scenario::Scenario;
@@ -24,7 +24,7 @@ use coverage_core::discovery;
 use coverage_core::geom::Vec2;
 use coverage_core::kcf::{CentralKf, FilterError};
 use coverage_core::quadrature::Tolerance;
-use coverage_link::link::{Clock, CoordinatorLink, LinkError};
+use coverage_link::link::{Barrier, Clock, CoordinatorLink, LinkError};
 use coverage_link::proto::{AgentId, FromAgent, StepReport, Tick, ToAgent};
 use coverage_link::traffic::StepTraffic;
 
@@ -373,6 +373,15 @@ pub struct WorldStepper<L, C> {
     started: bool,
     /// Whether the last step had a live agent (to log when the swarm empties).
     had_agents: bool,
+    /// The run's network faults: the scenario's, and any added live.
+    network: std::sync::Arc<coverage_link::netfault::NetFaults>,
+    /// How many times faults were added live.
+    network_epoch: u32,
+    /// The wall clock: per agent, the latest command (of which incarnation, computed
+    /// from the tick of which step), which its robot moves on until another comes.
+    latest: Vec<Option<(u32, Command, u64)>>,
+    /// The wall clock: what the run measures about itself.
+    wall: Option<crate::wall_stats::WallStats>,
 }
 
 impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
@@ -394,7 +403,64 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
             step: 0,
             started: false,
             had_agents: true,
+            network: std::sync::Arc::new(scenario.faults.network.clone()),
+            network_epoch: 0,
+            latest: vec![None; scenario.agents()],
+            wall: None,
         }
+    }
+
+    /// What the run measured about its timing (the wall clock only).
+    pub fn wall_report(&self) -> Option<crate::wall_stats::WallReport> {
+        self.wall.as_ref().map(|w| w.report())
+    }
+
+    /// The run's network faults as played: the scenario's, then those added live (by
+    /// `coordinator net`), in the order they came.
+    pub fn network(&self) -> &coverage_link::netfault::NetFaults {
+        &self.network
+    }
+
+    /// The faults asked for live at the start of step `n`: each checked against the
+    /// run (agent ids), placed at `[n, n + duration)` (to the end of the run at most)
+    /// and handed to the link; a bad one is refused and logged.
+    fn add_live_faults(&mut self, n: usize) -> Result<(), StepperError> {
+        let asked = self.members.take_net_requests();
+        if asked.is_empty() {
+            return Ok(());
+        }
+        let agents = self.scenario.agents();
+        let mut network = (*self.network).clone();
+        for mut f in asked {
+            let bad = [&f.from, &f.to]
+                .into_iter()
+                .flatten()
+                .flatten()
+                .find(|&&a| a >= agents);
+            if let Some(&a) = bad {
+                let detail = format!(
+                    "a {} fault naming agent {a}, of a run of {agents}: refused",
+                    f.kind.name()
+                );
+                self.members
+                    .event(n, EventKind::Refused, 0, None, Some(Cause::Command), detail);
+                continue;
+            }
+            let len = f.steps[1].saturating_sub(f.steps[0]).max(1);
+            let end = (n as u64)
+                .saturating_add(len)
+                .min(self.scenario.steps as u64);
+            f.steps = [n as u64, end.max(n as u64 + 1)];
+            network.faults.push(f);
+        }
+        if network.faults.len() == self.network.faults.len() {
+            return Ok(());
+        }
+        self.network = std::sync::Arc::new(network);
+        self.network_epoch += 1;
+        self.link
+            .set_network(&self.network, self.network_epoch)
+            .map_err(|source| StepperError::Link { step: n, source })
     }
 
     pub fn scenario(&self) -> &Scenario {
@@ -457,7 +523,8 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
             );
         }
         self.had_agents = !cost.is_nan();
-        for (k, f, starts) in self.scenario.faults.network.edges(n as u64) {
+        self.add_live_faults(n)?;
+        for (k, f, starts) in self.network.edges(n as u64) {
             let agent = f
                 .from
                 .as_ref()
@@ -505,11 +572,54 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
         if self.controller == Controller::TvdCentral {
             self.solve_central(n, &expected)?;
         }
+        let mut reports: Vec<(AgentId, StepReport)> = Vec::with_capacity(expected.len());
+        let mut traffic = Vec::new();
         let until = self.clock.until(n);
-        let mut collected = self
-            .link
-            .collect(n as u64, &expected, until)
-            .map_err(link_err)?;
+        let barrier = self.clock.barrier();
+        let mut collected = match barrier {
+            Barrier::EveryAgent => self.link.collect(n as u64, &expected, until),
+            Barrier::Nothing { health, period } => {
+                let period = period.as_secs_f64();
+                let wall = self
+                    .wall
+                    .get_or_insert_with(|| crate::wall_stats::WallStats::new(alive.len(), period));
+                wall.begin_step(std::time::Instant::now(), until);
+                self.link.gather(n as u64, &expected, until, health)
+            }
+        }
+        .map_err(link_err)?;
+        if let Some(wall) = &mut self.wall {
+            for (&(id, at), (_, msg)) in collected.arrivals.iter().zip(&collected.from) {
+                if let FromAgent::Output(out) = msg {
+                    wall.output(id, out.incarnation, at, u64::from(out.report.state_age_max));
+                }
+            }
+        }
+        // Reports whose output came in an earlier gathering (the wall clock).
+        for late in std::mem::take(&mut collected.reports) {
+            let id = late.agent as AgentId;
+            for &p in &late.lost {
+                self.members.event(
+                    n,
+                    EventKind::Lost,
+                    id,
+                    Some(p as AgentId),
+                    None,
+                    String::new(),
+                );
+            }
+            for &p in &late.rejoined {
+                self.members.event(
+                    n,
+                    EventKind::Rejoined,
+                    id,
+                    Some(p as AgentId),
+                    None,
+                    String::new(),
+                );
+            }
+            traffic.push(late);
+        }
         world_traffic.ticks.append(&mut collected.sent);
         for &id in &collected.stalled {
             self.members.event(
@@ -524,8 +634,7 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
         world_traffic.commands = std::mem::take(&mut collected.received);
         world_traffic.dropped = std::mem::take(&mut collected.dropped);
         collected.from.sort_by_key(|(id, _)| *id);
-        let mut reports = Vec::with_capacity(collected.from.len());
-        let mut traffic = Vec::new();
+
         let mut commands: Vec<Option<Command>> = vec![None; alive.len()];
         for (id, msg) in collected.from {
             let FromAgent::Output(out) = msg else {
@@ -562,7 +671,31 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
             // A range that is not a positive number is no range: everyone.
             let next = out.report.next_range.and_then(discovery::range_from);
             self.asked[id] = Some((out.incarnation, next));
+            if barrier != Barrier::EveryAgent {
+                // The wall clock: the newest of an agent's outputs counts (sorted by
+                // id, stable, so it is the last of its run).
+                if reports.last().is_some_and(|(last, _)| *last == id) {
+                    reports.pop();
+                }
+                self.latest[id] = Some((out.incarnation, command, out.step));
+            }
             reports.push((id, out.report));
+        }
+        if barrier != Barrier::EveryAgent {
+            // Each live robot moves on its agent's latest command, however old.
+            for (i, c) in commands.iter_mut().enumerate() {
+                let latest = self.latest[i]
+                    .filter(|&(inc, _, _)| alive[i] && inc == self.members.incarnation(i));
+                *c = latest.map(|(_, command, _)| command);
+                if alive[i]
+                    && let Some(w) = &mut self.wall
+                {
+                    w.moved(
+                        i,
+                        latest.map(|(_, _, step)| (n as u64).saturating_sub(step)),
+                    );
+                }
+            }
         }
         collected.missing.sort_by_key(|(id, _)| *id);
         for (id, missing) in collected.missing {
@@ -594,6 +727,9 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
             alive,
         };
         self.world.apply(n, &commands);
+        if let Some(w) = &mut self.wall {
+            w.end_step(std::time::Instant::now());
+        }
         self.step += 1;
         Ok(record)
     }
@@ -622,6 +758,8 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
             incarnation: self.members.incarnation(i),
             pid: self.members.pid(i),
             newest_incarnation: self.members.newest_incarnation(),
+            network_epoch: self.network_epoch,
+            network: (self.network_epoch > 0).then(|| self.network.clone()),
         }
     }
 

@@ -15,7 +15,8 @@ use super::*;
 use crate::codec::{self, Header, Sealed};
 use coverage_link::auth::RunKey;
 use coverage_link::link::{AgentLink, Inbound, Wait};
-use coverage_link::proto::{AgentId, FromAgent, PeerMessage};
+use coverage_link::netfault::NetFaults;
+use coverage_link::proto::{AgentId, FromAgent, PeerMessage, ToAgent};
 use coverage_link::traffic::{COORDINATOR_PEER, Kind};
 use std::collections::VecDeque;
 use std::time::Instant;
@@ -78,6 +79,9 @@ pub struct AgentBus {
     pending: VecDeque<Inbound>,
     /// Raw messages drained, reused.
     buf_ticks: Vec<TickMsg>,
+    /// Where the run's network faults stand once added live, and the epoch last read.
+    network_file: Option<std::path::PathBuf>,
+    network_epoch: u32,
     buf_peers: Vec<PeerMsg>,
 }
 
@@ -97,6 +101,9 @@ pub struct AgentEndpoint {
     pub route: PeerRoute,
     /// The run's key: every message is sealed and checked under it.
     pub key: RunKey,
+    /// Where the run's network faults stand when faults are added live (read when a
+    /// tick names an epoch this agent has not seen).
+    pub network_file: Option<std::path::PathBuf>,
 }
 
 impl AgentBus {
@@ -156,6 +163,8 @@ impl AgentBus {
             pending: VecDeque::new(),
             buf_ticks: Vec::new(),
             buf_peers: Vec::new(),
+            network_file: at.network_file.clone(),
+            network_epoch: 0,
         })
     }
 
@@ -245,8 +254,16 @@ impl AgentBus {
         while let Some(s) = self.tick.receive().map_err(ipc("receive tick"))? {
             self.buf_ticks.push(*s);
         }
-        for m in &self.buf_ticks {
-            self.pending.push_back(match self.gate.tick(m) {
+        for k in 0..self.buf_ticks.len() {
+            let decoded = self.gate.tick(&self.buf_ticks[k]);
+            self.pending.push_back(match decoded {
+                Ok(ToAgent::Tick(mut t)) => {
+                    if t.network_epoch > self.network_epoch {
+                        t.network = Some(self.read_network()?);
+                        self.network_epoch = t.network_epoch;
+                    }
+                    Inbound::World(ToAgent::Tick(t), TICK_BYTES)
+                }
                 Ok(msg) => Inbound::World(msg, TICK_BYTES),
                 Err(reason) => Inbound::Rejected {
                     from: COORDINATOR_PEER,
@@ -257,6 +274,23 @@ impl AgentBus {
             });
         }
         Ok(())
+    }
+
+    /// The run's network faults from its `network.json`: without them this agent cannot
+    /// follow the run, and says why.
+    fn read_network(&self) -> Result<std::sync::Arc<NetFaults>, BusError> {
+        let path = self.network_file.as_ref().ok_or_else(|| BusError::Transport {
+            what: "the run added network faults, but this agent has no run folder to read them from".into(),
+            source: "no network file".into(),
+        })?;
+        let text = std::fs::read_to_string(path).map_err(BusError::transport(format!(
+            "cannot read {}",
+            path.display()
+        )))?;
+        let faults: NetFaults = serde_json::from_str(&text).map_err(BusError::transport(
+            format!("{}: not the run's network faults", path.display()),
+        ))?;
+        Ok(std::sync::Arc::new(faults))
     }
 
     /// Drains the peer inbox (and the multicast service) into `pending`, decoded.
@@ -350,6 +384,39 @@ impl AgentBus {
     }
 }
 
+impl AgentBus {
+    /// The wall clock: what has come (ticks first), one event at a time, until `turn`;
+    /// `None` once it passes. It sleeps between drains without asking to be woken (the
+    /// loop acts at its turn, not at a message), checking for SIGINT/SIGTERM and the
+    /// coordinator every slice and telling the coordinator it is alive every
+    /// [`HEARTBEAT`] (its commands are signs of life too).
+    fn wait_until(&mut self, turn: Instant) -> Result<Option<Inbound>, BusError> {
+        loop {
+            if let Some(m) = self.pending.pop_front() {
+                if let Inbound::World(coverage_link::proto::ToAgent::Tick(t), _) = &m {
+                    self.step = t.step;
+                }
+                return Ok(Some(m));
+            }
+            self.drain_ticks()?;
+            self.drain_peers()?;
+            if !self.pending.is_empty() {
+                continue;
+            }
+            let now = Instant::now();
+            if now >= turn {
+                return Ok(None);
+            }
+            self.check()?;
+            if self.last_beat.elapsed() >= HEARTBEAT && !self.coordinator_alive() {
+                return Err(BusError::CoordinatorGone(self.run.name.clone()));
+            }
+            self.beat_if_due()?;
+            std::thread::sleep((turn - now).min(WAIT_SLICE));
+        }
+    }
+}
+
 impl AgentLink for AgentBus {
     fn send_peers(&mut self, to: &[AgentId], msg: &PeerMessage) -> Result<(), BusError> {
         self.step = msg.step;
@@ -401,6 +468,7 @@ impl AgentLink for AgentBus {
             Wait::Tick => self.wait_tick().map(Some),
             Wait::Peers { step, expected, .. } => self.wait_peers(step, expected.len()).map(Some),
             Wait::World => Err(BusError::Unsupported("the centralised law's velocities")),
+            Wait::Until(turn) => self.wait_until(turn),
         }
     }
 

@@ -274,6 +274,13 @@ impl CoordinatorBus {
                     agent: u64::from(s.agent),
                     restart_after: (s.restart_after != NO_RESTART).then_some(s.restart_after),
                 },
+                Ok(ControlKind::Net) => match s.net_fault() {
+                    Ok(f) => LinkEvent::NetRequest(f),
+                    Err(why) => LinkEvent::BadRequest {
+                        agent: u64::from(s.agent),
+                        detail: format!("a network fault refused: {why}"),
+                    },
+                },
                 Err(_) => LinkEvent::BadRequest {
                     agent: u64::from(s.agent),
                     detail: format!("unknown request kind {} for agent {}", s.kind, s.agent),
@@ -313,23 +320,36 @@ impl ControlSender {
     /// Asks the coordinator to kill `agent`, restarting it `restart_after` steps later
     /// if given.
     pub fn kill(&self, agent: u32, restart_after: Option<u32>) -> Result<(), BusError> {
-        let msg = ControlMsg {
-            header: Header {
-                run: self.run,
-                sender: crate::codec::COORDINATOR - 1,
-                // Tools come and go: the clock keeps their requests' numbers rising,
-                // so a request copied off the bus and sent again is refused.
-                seq: std::time::SystemTime::now()
-                    .duration_since(std::time::UNIX_EPOCH)
-                    .map_or(0, |d| d.as_nanos() as u64),
-                ..Header::default()
-            },
+        self.send(ControlMsg {
+            header: self.header(),
             kind: ControlKind::Kill as u32,
             agent,
             restart_after: restart_after.unwrap_or(NO_RESTART),
-            _pad: 0,
+            ..ControlMsg::default()
+        })
+    }
+
+    /// Asks the coordinator to add network fault `f` from its next step on, for
+    /// `f.steps[1] - f.steps[0]` steps.
+    pub fn net(&self, f: &coverage_link::netfault::NetFault) -> Result<(), BusError> {
+        self.send(ControlMsg::net(self.header(), f))
+    }
+
+    fn header(&self) -> Header {
+        Header {
+            run: self.run,
+            sender: crate::codec::COORDINATOR - 1,
+            // Tools come and go: the clock keeps their requests' numbers rising, so a
+            // request copied off the bus and sent again is refused.
+            seq: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_nanos() as u64),
+            ..Header::default()
         }
-        .seal(&self.key);
+    }
+
+    fn send(&self, msg: ControlMsg) -> Result<(), BusError> {
+        let msg = msg.seal(&self.key);
         self.publisher.send_copy(msg).map_err(ipc("send control"))?;
         Ok(())
     }

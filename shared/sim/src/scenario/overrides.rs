@@ -23,6 +23,8 @@ pub struct Overrides {
     pub chaos: Option<ChaosSection>,
     /// Every `[[faults.network]]` entry (a study's case).
     pub network: Option<Vec<NetworkEntry>>,
+    /// `[timing] period_ms` for every agent (a study's wall-clock case).
+    pub period_ms: Option<f64>,
 }
 
 /// A scenario after its overrides, and the TOML stating it (comments aside).
@@ -56,6 +58,13 @@ impl Overrides {
         }
         if let Some(network) = &self.network {
             raw.faults.get_or_insert_default().network = Some(network.clone());
+        }
+        if let Some(ms) = self.period_ms {
+            let timing = raw.timing.get_or_insert_default();
+            timing.period_ms = Some(ms);
+            for a in timing.agents.iter_mut().flatten() {
+                a.period_ms = None;
+            }
         }
     }
 
@@ -138,6 +147,9 @@ impl fmt::Display for Overrides {
         if let Some(n) = &self.network {
             let kinds: Vec<&str> = n.iter().map(|e| e.kind.as_str()).collect();
             flags.push(format!("the network faults [{}]", kinds.join(", ")));
+        }
+        if let Some(ms) = self.period_ms {
+            flags.push(format!("agents at a {ms} ms period"));
         }
         f.write_str(&flags.join(" "))
     }
@@ -294,6 +306,7 @@ mod tests {
                 ..chaos(0.002)
             }),
             network: None,
+            period_ms: None,
         };
         assert_eq!(
             o.to_string(),

@@ -37,6 +37,7 @@ pub struct ScenarioFile {
     pub estimation: Option<EstimationSection>,
     pub safety: Option<SafetySection>,
     pub faults: Option<FaultsSection>,
+    pub timing: Option<TimingSection>,
 }
 
 impl ScenarioFile {
@@ -87,6 +88,32 @@ fn syntax_error(text: &str, e: &toml::de::Error) -> String {
 /// optional `[faults.chaos]` table (`kill_rate` per live agent and step,
 /// `restart_after` steps, `min_alive` default 1, `seed` default the scenario's), and
 /// `settle_window` (steps after a kill used to measure settling, default 300), and
+/// `[timing]`: how the agents pace their loops on the wall clock (`coordinator run
+/// --clock wall`; lockstep does not read it). `period_ms` (default: `dt`), `jitter_ms`
+/// (a seeded extra delay per turn, default 0), `skew` (the agent's clock runs `1 +
+/// skew` times as fast, default 0), `silence_ms` (a peer silent for longer is not used
+/// and presumed gone; default the larger of 1 s and 10 periods), and `[[timing.agents]]`
+/// entries that set these for one agent (`id`).
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct TimingSection {
+    pub period_ms: Option<f64>,
+    pub jitter_ms: Option<f64>,
+    pub skew: Option<f64>,
+    pub silence_ms: Option<f64>,
+    pub agents: Option<Vec<AgentTimingEntry>>,
+}
+
+/// One agent's own pacing under `[timing]`.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct AgentTimingEntry {
+    pub id: usize,
+    pub period_ms: Option<f64>,
+    pub jitter_ms: Option<f64>,
+    pub skew: Option<f64>,
+}
+
 /// `[[faults.network]]` entries (faults on the messages between agents).
 #[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]

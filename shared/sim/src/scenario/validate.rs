@@ -5,7 +5,7 @@
 //! (`dynamics.v_max`); a valid file gives the same scenario every time.
 
 use super::raw::*;
-use super::{Dynamics, Scenario, ScenarioError};
+use super::{Dynamics, Scenario, ScenarioError, Timing};
 use crate::faults::{Chaos, FaultSchedule, ScheduledKill};
 use crate::sensing::{Blackout, SensorModel};
 use coverage_core::agent::{ConsensusConfig, Estimation};
@@ -15,6 +15,7 @@ use coverage_core::discovery::Discovery;
 use coverage_core::geom::{Arena, Vec2};
 use coverage_core::kcf::{CvModel, Mat4, Vec4};
 use coverage_core::target::{SpreadSchedule, Target, TargetPath, Told};
+use coverage_link::wall::AgentTiming;
 use std::path::Path;
 
 /// The spread without `gamma` or `sigma`: gamma = 10.
@@ -173,7 +174,13 @@ impl ScenarioFile {
             None => FaultSchedule::default(),
             Some(f) => f.validate(&check, starts.len(), steps, seed)?,
         };
+        let timing = self
+            .timing
+            .clone()
+            .unwrap_or_default()
+            .validate(&check, starts.len(), dt)?;
         Ok(Scenario {
+            timing,
             name: plain_name(&check, self.name.clone().unwrap_or_else(|| stem(file)))?,
             description: self.description.clone().unwrap_or_default(),
             steps,
@@ -256,6 +263,86 @@ const FILTER_SIGMA_RANGE: (f64, f64) = (1e-6, 1e6);
 /// estimates diverge within a run (the run stops on a non-finite covariance).
 const ACCEL_NOISE_LIMIT: f64 = 100.0;
 const CONSENSUS_GAIN_LIMIT: f64 = 10.0;
+
+/// The longest loop period, jitter and silence bound (ms): an hour.
+const TIMING_LIMIT_MS: f64 = 3.6e6;
+
+impl TimingSection {
+    fn validate(&self, check: &Check, agents: usize, dt: f64) -> Result<Timing, ScenarioError> {
+        let ms = |field: &str, v: Option<f64>, default: f64, zero_ok: bool| {
+            let v = v.unwrap_or(default);
+            let v = if zero_ok {
+                check.non_negative(field, v)?
+            } else {
+                check.positive(field, v)?
+            };
+            Ok::<f64, ScenarioError>(check.at_most(field, v, TIMING_LIMIT_MS)? / 1e3)
+        };
+        let skew = |field: &str, v: Option<f64>| {
+            let v = check.finite(field, v.unwrap_or(0.0))?;
+            if v.abs() >= 0.5 {
+                return Err(check.error(field, format!("must be within (-0.5, 0.5), got {v}")));
+            }
+            Ok(v)
+        };
+        let base = AgentTiming {
+            period: ms("timing.period_ms", self.period_ms, dt * 1e3, false)?,
+            jitter: ms("timing.jitter_ms", self.jitter_ms, 0.0, true)?,
+            skew: skew("timing.skew", self.skew)?,
+        };
+        let mut each = vec![base; agents];
+        let mut set = vec![false; agents];
+        for (k, e) in self.agents.iter().flatten().enumerate() {
+            let field = |f: &str| format!("timing.agents[{k}].{f}");
+            if e.id >= agents {
+                return Err(check.error(
+                    field("id"),
+                    format!("names agent {}, of a run of {agents}", e.id),
+                ));
+            }
+            if std::mem::replace(&mut set[e.id], true) {
+                return Err(check.error(field("id"), format!("agent {} is set twice", e.id)));
+            }
+            each[e.id] = AgentTiming {
+                period: match e.period_ms {
+                    Some(_) => ms(&field("period_ms"), e.period_ms, 0.0, false)?,
+                    None => base.period,
+                },
+                jitter: match e.jitter_ms {
+                    Some(_) => ms(&field("jitter_ms"), e.jitter_ms, 0.0, true)?,
+                    None => base.jitter,
+                },
+                skew: match e.skew {
+                    Some(_) => skew(&field("skew"), e.skew)?,
+                    None => base.skew,
+                },
+            };
+        }
+        let slowest = each
+            .iter()
+            .map(|a| (a.period + a.jitter) / (1.0 + a.skew))
+            .fold(0.0, f64::max);
+        let silence = ms(
+            "timing.silence_ms",
+            self.silence_ms,
+            (10.0 * slowest * 1e3).max(1e3),
+            false,
+        )?;
+        if silence < slowest {
+            return Err(check.error(
+                "timing.silence_ms",
+                format!(
+                    "must be at least the slowest agent's period with its jitter, {} ms",
+                    slowest * 1e3
+                ),
+            ));
+        }
+        Ok(Timing {
+            agents: each,
+            silence,
+        })
+    }
+}
 
 impl ArenaSection {
     fn validate(&self, check: &Check) -> Result<Arena, ScenarioError> {
@@ -742,6 +829,86 @@ impl KillEntry {
             restart: self.restart,
         })
     }
+}
+
+/// A network fault given field by field outside a file (`coordinator net` against a
+/// live run of `agents` agents and `steps` steps), checked as a `[[faults.network]]`
+/// entry would be; on error, the field (`ticks`, `from`, ...) and what is wrong.
+pub fn network_fault(
+    entry: &NetworkEntry,
+    agents: usize,
+    steps: usize,
+) -> Result<coverage_link::netfault::NetFault, (String, String)> {
+    let check = Check {
+        file: Path::new("coordinator net"),
+    };
+    entry
+        .validate(&check, 0, agents, steps)
+        .map_err(|e| match e {
+            ScenarioError::Field { field, message, .. } => {
+                let name = field.rsplit('.').next().unwrap_or(&field).to_string();
+                (name, message)
+            }
+            other => (String::new(), other.to_string()),
+        })
+}
+
+impl NetworkEntry {
+    /// The entry that states `f` (only the fields its kind takes).
+    pub fn of(f: &coverage_link::netfault::NetFault) -> NetworkEntry {
+        use coverage_link::netfault::FaultKind::*;
+        let (ticks, jitter, probability, symmetric) = match f.kind {
+            Delay => (
+                Some(f.ticks),
+                (f.jitter > 0).then_some(f.jitter),
+                None,
+                None,
+            ),
+            Reorder => (Some(f.ticks), None, Some(f.probability), None),
+            Loss | Duplicate => (None, None, Some(f.probability), None),
+            Partition => (None, None, None, f.symmetric.then_some(true)),
+            Pause => (None, None, None, None),
+        };
+        NetworkEntry {
+            kind: f.kind.name().to_string(),
+            from: f.from.clone(),
+            to: f.to.clone(),
+            steps: [f.steps[0] as usize, f.steps[1] as usize],
+            ticks,
+            jitter,
+            probability,
+            symmetric,
+        }
+    }
+}
+
+/// `text` (a scenario file) with `faults` appended as `[[faults.network]]` entries,
+/// under a comment that says where they came from: what a run that had faults added
+/// live writes as its `scenario.toml`, so `simulate` plays them too.
+pub fn with_live_network_faults(
+    text: &str,
+    faults: &[coverage_link::netfault::NetFault],
+) -> Result<String, toml::ser::Error> {
+    #[derive(serde::Serialize)]
+    struct Faults {
+        network: Vec<NetworkEntry>,
+    }
+    #[derive(serde::Serialize)]
+    struct Tail {
+        faults: Faults,
+    }
+    let tail = toml::to_string(&Tail {
+        faults: Faults {
+            network: faults.iter().map(NetworkEntry::of).collect(),
+        },
+    })?;
+    Ok(format!(
+        "{}
+
+# Added while the run went, by `coordinator net`, at the steps it played them:
+{tail}",
+        text.trim_end()
+    ))
 }
 
 impl NetworkEntry {
