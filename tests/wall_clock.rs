@@ -129,6 +129,25 @@ fn a_wall_clock_run_has_no_barrier_a_slow_agent_is_slow_alone_and_the_summary_sa
         "H_tot wall {hw}, lockstep {hl}"
     );
     assert!(leftovers(&run_name(&out)).is_empty());
+    // A network fault is lockstep's: refused for a wall-clock run, before anything is
+    // sent.
+    let o = coordinator(
+        &[
+            "net",
+            out.to_str().unwrap(),
+            "--kind",
+            "loss",
+            "--probability",
+            "0.5",
+        ],
+        "",
+        Duration::from_secs(30),
+    );
+    let (_, stderr) = text(&o);
+    assert!(
+        !o.status.success() && stderr.contains("is on the wall clock"),
+        "{stderr}"
+    );
     // Every agent process is gone (wait_gone fails if one is alive after the bound).
     assert!(pids_gone(&out));
 }
@@ -170,6 +189,14 @@ fn what_cannot_hold_on_the_wall_clock_is_refused_with_its_reason() {
     for (timing, field) in [
         ("[timing]\nperiod_ms = -1.0", "timing.period_ms"),
         ("[timing]\nskew = 0.7", "timing.skew"),
+        (
+            "[timing]\nperiod_ms = 10.0\njitter_ms = 10.0",
+            "timing.jitter_ms",
+        ),
+        (
+            "[[timing.agents]]\nid = 1\njitter_ms = 40.0",
+            "timing.agents[0].jitter_ms",
+        ),
         (
             "[timing]\nperiod_ms = 100.0\nsilence_ms = 50.0",
             "timing.silence_ms",

@@ -124,13 +124,15 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
             let mut driver = AgentDriver::new(driver_config, AgentCore::new(id, config));
             advance(&mut driver, &mut link).map(|_| ())
         }
-        RunClock::Wall { .. } => {
+        RunClock::Wall { rate_hz } => {
             let timing = scenario.timing.agents[id];
+            // The bound is wall time; the world's steps come at `rate_hz`.
+            let silence = (scenario.timing.silence * rate_hz).floor() as u64;
             let mut driver = WallDriver::new(
                 driver_config,
                 AgentCore::new(id, config),
                 scenario.dt,
-                scenario.timing.silence,
+                silence,
             );
             let mut pacer = Pacer::new(timing, scenario.seed, id, std::time::Instant::now());
             tracing::info!(

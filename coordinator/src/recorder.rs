@@ -97,6 +97,11 @@ impl Recorder {
     /// Events, as they happened; `alive`: who took part in their step, when it was
     /// completed (to tell a false presumption of death).
     pub fn record_events(&mut self, events: &[Event], alive: Option<&[bool]>) -> Result<()> {
+        if events.iter().any(|e| e.kind == EventKind::NetworkFault) {
+            // A fault added live: its stale cells are the fault's, as for the
+            // scenario's own (see `create`).
+            self.promises_certain_cells = false;
+        }
         for e in events {
             if self.announce && (e.kind.is_membership() || e.kind == EventKind::Refused) {
                 let detail = if e.detail.is_empty() {

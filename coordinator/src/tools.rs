@@ -224,6 +224,15 @@ pub fn net(
     };
     let fault = coverage_sim::scenario::network_fault(&entry, file.agents, steps)
         .map_err(|(field, why)| anyhow::anyhow!("--{field}: {why}"))?;
+    if file.clock != coverage_ipc::runfile::RunClock::Lockstep {
+        bail!(
+            "run `{}` is on the wall clock: network faults are decided by step and phase, in lockstep only",
+            file.name
+        );
+    }
+    // It will be the run's fault number `known` (the scenario's and those added live
+    // so far), unless another request comes first: then a later one.
+    let known = scenario.faults.network.faults.len();
     let seen = |kind: EventKind| count_events(&dir, kind);
     let (starts, refusals) = (seen(EventKind::NetworkFault), seen(EventKind::Refused));
     request(
@@ -232,15 +241,25 @@ pub fn net(
         "the network fault",
         |sender| sender.net(&fault),
         || {
-            if let Some(row) = newest_event(&dir, EventKind::Refused, refusals) {
-                bail!("run `{}`: {}", file.name, row.1);
+            let refused = new_events(&dir, EventKind::Refused, refusals);
+            if let Some((_, why)) = refused.iter().find(|(_, d)| d.starts_with(NET_REFUSED)) {
+                bail!("run `{}`: {why}", file.name);
             }
-            Ok(newest_event(&dir, EventKind::NetworkFault, starts)
-                .filter(|(_, d)| d.contains(" starts: "))
-                .map(|(step, detail)| format!("from step {step}, {detail}")))
+            let started = new_events(&dir, EventKind::NetworkFault, starts)
+                .into_iter()
+                .find(|(_, d)| {
+                    d.strip_prefix("faults.network[")
+                        .and_then(|rest| rest.split_once("] starts: "))
+                        .and_then(|(k, _)| k.parse::<usize>().ok())
+                        .is_some_and(|k| k >= known)
+                });
+            Ok(started.map(|(step, detail)| format!("from step {step}, {detail}")))
         },
     )
 }
+
+/// How the stepper's refusal of a live network fault begins (`refused` rows).
+const NET_REFUSED: &str = coverage_sim::stepper::NET_REFUSED;
 
 /// Rows of `kind` in the run's events.csv.
 fn count_events(dir: &Path, kind: EventKind) -> usize {
@@ -254,13 +273,17 @@ fn count_events(dir: &Path, kind: EventKind) -> usize {
 }
 
 /// The step and detail of the first row of `kind` after the first `after` of them.
-fn newest_event(dir: &Path, kind: EventKind, after: usize) -> Option<(String, String)> {
-    let mut r = csv::Reader::from_path(dir.join("events.csv")).ok()?;
+/// The rows of `kind` after the first `after`, as (step, detail).
+fn new_events(dir: &Path, kind: EventKind, after: usize) -> Vec<(String, String)> {
+    let Ok(mut r) = csv::Reader::from_path(dir.join("events.csv")) else {
+        return Vec::new();
+    };
     r.records()
         .flatten()
-        .filter(|row| &row[2] == kind.name())
-        .nth(after)
+        .filter(|row| row.len() > 7 && &row[2] == kind.name())
+        .skip(after)
         .map(|row| (row[0].to_string(), row[7].to_string()))
+        .collect()
 }
 
 fn count_kills(dir: &Path, agent: usize) -> usize {

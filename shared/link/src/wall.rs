@@ -71,20 +71,30 @@ impl Pacer {
         }
     }
 
-    /// The next turn after `now`.
+    /// Turn `k`: its nominal instant plus its seeded jitter.
+    fn turn(&self, k: u64) -> Instant {
+        let draw = coverage_core::seed::splitmix64(self.seed ^ k);
+        let u = (draw >> 11) as f64 / (1u64 << 53) as f64;
+        self.start + self.period.mul_f64(k as f64) + Duration::from_secs_f64(self.jitter * u)
+    }
+
+    /// The next turn not already past at `now` (the turns it is too late for are
+    /// skipped and counted).
     pub fn next(&mut self, now: Instant) -> Instant {
-        self.k += 1;
-        let nominal = |k: u64| self.start + self.period.mul_f64(k as f64);
-        if nominal(self.k) < now {
+        let mut k = self.k + 1;
+        if self.turn(k) < now {
+            // The first turn whose nominal instant is not past, then on past any
+            // whose jitter still leaves it behind.
             let behind = now.saturating_duration_since(self.start).as_secs_f64()
                 / self.period.as_secs_f64().max(1e-9);
-            let k = behind.ceil() as u64;
-            self.overruns += k.saturating_sub(self.k);
-            self.k = k.max(self.k);
+            k = k.max(behind.ceil() as u64);
+            while self.turn(k) < now {
+                k += 1;
+            }
         }
-        let draw = coverage_core::seed::splitmix64(self.seed ^ self.k);
-        let u = (draw >> 11) as f64 / (1u64 << 53) as f64;
-        nominal(self.k) + Duration::from_secs_f64(self.jitter * u)
+        self.overruns += k - self.k - 1;
+        self.k = k;
+        self.turn(k)
     }
 }
 
@@ -115,9 +125,9 @@ pub struct WallDriver {
 }
 
 impl WallDriver {
-    /// `dt` is the physics step (s); `silence` the bound (s) past which a peer's
-    /// messages are not used.
-    pub fn new(config: DriverConfig, core: AgentCore, dt: f64, silence: f64) -> WallDriver {
+    /// `dt` is the physics step (s, of the world's time); `silence` the bound (in
+    /// physics steps) past which a peer's messages are not used.
+    pub fn new(config: DriverConfig, core: AgentCore, dt: f64, silence: u64) -> WallDriver {
         let n = config.agents;
         let rounds = core.config().controller.rounds() as usize;
         let traffic = if config.count_traffic {
@@ -126,7 +136,7 @@ impl WallDriver {
             TrafficCounter::off()
         };
         WallDriver {
-            silence: (silence / dt).floor().max(1.0) as u64,
+            silence: silence.max(1),
             dt,
             tick: None,
             newest_tick: None,
@@ -387,7 +397,7 @@ mod tests {
 
     const DT: f64 = 0.033;
 
-    fn wall_driver(controller: Controller, silence: f64) -> WallDriver {
+    fn wall_driver(controller: Controller, silence: u64) -> WallDriver {
         WallDriver::new(
             DriverConfig {
                 id: 0,
@@ -426,7 +436,7 @@ mod tests {
 
     #[test]
     fn a_turn_acts_on_the_newest_tick_with_the_freshest_state_of_each_peer() {
-        let mut d = wall_driver(Controller::Lloyd, 1.0);
+        let mut d = wall_driver(Controller::Lloyd, 30);
         let mut link = Script::default();
         feed(
             &mut d,
@@ -462,7 +472,7 @@ mod tests {
 
     #[test]
     fn an_agent_slower_than_the_physics_steps_over_the_ticks_it_skipped() {
-        let mut d = wall_driver(Controller::Lloyd, 1.0);
+        let mut d = wall_driver(Controller::Lloyd, 30);
         let mut link = Script::default();
         feed(&mut d, [world(tick(0, 0, 0))]);
         d.turn(&mut link).unwrap();
@@ -481,8 +491,7 @@ mod tests {
 
     #[test]
     fn a_peer_silent_past_the_bound_is_not_used_and_is_presumed_gone() {
-        // 0.1 s of silence: 3 steps of 33 ms.
-        let mut d = wall_driver(Controller::Lloyd, 0.1);
+        let mut d = wall_driver(Controller::Lloyd, 3);
         assert_eq!(d.silence_steps(), 3);
         let mut link = Script::default();
         feed(
@@ -517,7 +526,7 @@ mod tests {
 
     #[test]
     fn a_peer_the_world_calls_gone_is_forgotten_until_a_newer_incarnation_speaks() {
-        let mut d = wall_driver(Controller::TvdD(1), 1.0);
+        let mut d = wall_driver(Controller::TvdD(1), 30);
         let mut link = Script::default();
         feed(
             &mut d,
@@ -580,11 +589,29 @@ mod tests {
             );
         }
         assert_eq!(p.overruns, 0);
-        // Busy for 83 ms past turn 50 (at 400 ms): turns 51 to 60 are skipped, not run.
+        // Busy for 83 ms past turn 50 (at 400 ms): turns 51 to 60 are skipped, not run,
+        // and 61 too if its jitter leaves it before 483 ms.
         let late = t0 + Duration::from_secs_f64(0.483);
         let at = p.next(late);
-        assert!(at >= late);
-        assert_eq!(p.overruns, 10);
+        assert!(at >= late && at <= late + Duration::from_millis(10));
+        assert!(p.overruns == 10 || p.overruns == 11, "{}", p.overruns);
+        // A turn whose jitter alone makes it later than the next nominal one is not
+        // an overrun.
+        let mut q = Pacer::new(
+            AgentTiming {
+                period: 0.010,
+                jitter: 0.009,
+                skew: 0.0,
+            },
+            1,
+            0,
+            t0,
+        );
+        for _ in 0..100 {
+            let at = q.next(t0);
+            q.next(at);
+        }
+        assert_eq!(q.overruns, 0);
         // Seeded: the same agent and seed turn at the same instants.
         let turns = |seed| {
             let mut p = Pacer::new(timing, seed, 3, t0);

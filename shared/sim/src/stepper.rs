@@ -355,6 +355,9 @@ impl Radio<'_> {
     }
 }
 
+/// How the detail of a `refused` event for a live network fault begins.
+pub const NET_REFUSED: &str = "network fault: ";
+
 /// A run's world side over `link`, on `clock`.
 pub struct WorldStepper<L, C> {
     scenario: Scenario,
@@ -437,11 +440,19 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
                 .flatten()
                 .flatten()
                 .find(|&&a| a >= agents);
-            if let Some(&a) = bad {
-                let detail = format!(
+            let why = match bad {
+                Some(&a) => Some(format!(
                     "a {} fault naming agent {a}, of a run of {agents}: refused",
                     f.kind.name()
-                );
+                )),
+                None if self.clock.barrier() != Barrier::EveryAgent => Some(format!(
+                    "a {} fault on the wall clock, which has no steps and phases to decide by: refused",
+                    f.kind.name()
+                )),
+                None => None,
+            };
+            if let Some(why) = why {
+                let detail = format!("{NET_REFUSED}{why}");
                 self.members
                     .event(n, EventKind::Refused, 0, None, Some(Cause::Command), detail);
                 continue;
@@ -684,10 +695,13 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
         if barrier != Barrier::EveryAgent {
             // Each live robot moves on its agent's latest command, however old.
             for (i, c) in commands.iter_mut().enumerate() {
+                // An agent found out of the run in this gathering drives nothing.
+                let out = collected.missing.iter().any(|(m, _)| *m == i);
                 let latest = self.latest[i]
-                    .filter(|&(inc, _, _)| alive[i] && inc == self.members.incarnation(i));
+                    .filter(|&(inc, _, _)| alive[i] && !out && inc == self.members.incarnation(i));
                 *c = latest.map(|(_, command, _)| command);
                 if alive[i]
+                    && !out
                     && let Some(w) = &mut self.wall
                 {
                     w.moved(

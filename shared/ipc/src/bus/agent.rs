@@ -42,6 +42,11 @@ struct Multicast {
 /// How long without a tick before the agent checks that the coordinator is alive.
 const TICK_PATIENCE: Duration = Duration::from_millis(250);
 
+/// How often an agent on the wall clock drains its queues between turns: well within
+/// the time a few messages of one sender take to come (at most a few per physics
+/// step), so none is overwritten unread.
+const WALL_DRAIN: Duration = Duration::from_millis(10);
+
 /// How often a waiting agent tells the coordinator it is alive (and checks that the
 /// coordinator is).
 pub const HEARTBEAT: Duration = Duration::from_secs(1);
@@ -83,6 +88,8 @@ pub struct AgentBus {
     network_file: Option<std::path::PathBuf>,
     network_epoch: u32,
     buf_peers: Vec<PeerMsg>,
+    /// The wall clock: the turn whose last drain is done.
+    drained_for: Option<Instant>,
 }
 
 const PEER_BYTES: usize = std::mem::size_of::<PeerMsg>();
@@ -163,6 +170,7 @@ impl AgentBus {
             pending: VecDeque::new(),
             buf_ticks: Vec::new(),
             buf_peers: Vec::new(),
+            drained_for: None,
             network_file: at.network_file.clone(),
             network_epoch: 0,
         })
@@ -386,10 +394,12 @@ impl AgentBus {
 
 impl AgentBus {
     /// The wall clock: what has come (ticks first), one event at a time, until `turn`;
-    /// `None` once it passes. It sleeps between drains without asking to be woken (the
-    /// loop acts at its turn, not at a message), checking for SIGINT/SIGTERM and the
-    /// coordinator every slice and telling the coordinator it is alive every
-    /// [`HEARTBEAT`] (its commands are signs of life too).
+    /// `None` once it passes (what comes after is for the next turn). It sleeps between
+    /// drains without asking to be woken (the loop acts at its turn, not at a message),
+    /// but drains every [`WALL_DRAIN`], so a queue of a few messages per sender never
+    /// overflows between turns; it checks for SIGINT/SIGTERM and the coordinator and
+    /// tells the coordinator it is alive every [`HEARTBEAT`] (its commands are signs of
+    /// life too), whatever comes.
     fn wait_until(&mut self, turn: Instant) -> Result<Option<Inbound>, BusError> {
         loop {
             if let Some(m) = self.pending.pop_front() {
@@ -398,21 +408,24 @@ impl AgentBus {
                 }
                 return Ok(Some(m));
             }
-            self.drain_ticks()?;
-            self.drain_peers()?;
-            if !self.pending.is_empty() {
-                continue;
-            }
-            let now = Instant::now();
-            if now >= turn {
-                return Ok(None);
-            }
             self.check()?;
             if self.last_beat.elapsed() >= HEARTBEAT && !self.coordinator_alive() {
                 return Err(BusError::CoordinatorGone(self.run.name.clone()));
             }
             self.beat_if_due()?;
-            std::thread::sleep((turn - now).min(WAIT_SLICE));
+            let now = Instant::now();
+            if now >= turn {
+                // One last drain for this turn, so it acts on what came until now.
+                if self.drained_for == Some(turn) {
+                    return Ok(None);
+                }
+                self.drained_for = Some(turn);
+            }
+            self.drain_ticks()?;
+            self.drain_peers()?;
+            if self.pending.is_empty() && now < turn {
+                std::thread::sleep((turn - now).min(WALL_DRAIN));
+            }
         }
     }
 }

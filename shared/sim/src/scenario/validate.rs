@@ -318,6 +318,22 @@ impl TimingSection {
                 },
             };
         }
+        for (i, a) in each.iter().enumerate() {
+            if a.jitter >= a.period {
+                let field = match self.agents.iter().flatten().position(|e| e.id == i) {
+                    Some(k) => format!("timing.agents[{k}].jitter_ms"),
+                    None => "timing.jitter_ms".to_string(),
+                };
+                return Err(check.error(
+                    field,
+                    format!(
+                        "must be less than agent {i}'s period, {} ms, got {} ms",
+                        a.period * 1e3,
+                        a.jitter * 1e3
+                    ),
+                ));
+            }
+        }
         let slowest = each
             .iter()
             .map(|a| (a.period + a.jitter) / (1.0 + a.skew))
