@@ -73,7 +73,8 @@ fn a_wall_clock_run_has_no_barrier_a_slow_agent_is_slow_alone_and_the_summary_sa
     assert_eq!(summary["clock"], "wall");
     assert_eq!(read_json(&out.join("run.json"))["clock"]["kind"], "wall");
     let wall = &summary["wall"];
-    assert_eq!(wall["steps"], 150);
+    // On the clock: every step but the first, which waits for every agent.
+    assert_eq!(wall["steps"], 149);
     assert!((wall["rate_hz_target"].as_f64().unwrap() - 1.0 / 0.033).abs() < 1e-9);
     assert!(wall["physics_rate_hz"].as_f64().unwrap() > 0.0);
     // Live robots times steps: 4 x 150 less agent 1's 40 steps out.

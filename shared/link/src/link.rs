@@ -305,20 +305,21 @@ pub enum Barrier {
     },
 }
 
-/// The wall clock: step `n`'s physics comes at `start + (n + 1) * period`, `start`
-/// being the first time it is asked. A step whose instant has passed comes at once:
-/// the achieved rate says how far the world fell behind.
+/// The wall clock: step `n`'s physics comes at `start + (n - first + 1) * period`,
+/// `start` being when it is first asked, for step `first`. A step whose instant has
+/// passed comes at once: the achieved rate says how far the world fell behind.
 #[derive(Debug, Clone, Copy)]
 pub struct WallClock {
     pub period: std::time::Duration,
     pub health: std::time::Duration,
-    pub start: Option<Instant>,
+    /// When it was first asked, and for which step.
+    pub start: Option<(Instant, usize)>,
 }
 
 impl Clock for WallClock {
     fn until(&mut self, step: usize) -> Instant {
-        let start = *self.start.get_or_insert_with(Instant::now);
-        start + self.period.mul_f64((step + 1) as f64)
+        let (start, first) = *self.start.get_or_insert_with(|| (Instant::now(), step));
+        start + self.period.mul_f64((step.saturating_sub(first) + 1) as f64)
     }
 
     fn barrier(&self) -> Barrier {

@@ -585,16 +585,33 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
         }
         let mut reports: Vec<(AgentId, StepReport)> = Vec::with_capacity(expected.len());
         let mut traffic = Vec::new();
-        let until = self.clock.until(n);
-        let barrier = self.clock.barrier();
+        let clock = self.clock.barrier();
+        let on_wall = clock != Barrier::EveryAgent;
+        if let Barrier::Nothing { period, .. } = clock {
+            let (agents, period) = (alive.len(), period.as_secs_f64());
+            self.wall
+                .get_or_insert_with(|| crate::wall_stats::WallStats::new(agents, period));
+        }
+        // On the wall clock the first step waits for every agent all the same (its first
+        // turn opens its ways to its peers), and the clock starts after it.
+        let barrier = if on_wall && n == 0 {
+            Barrier::EveryAgent
+        } else {
+            clock
+        };
         let mut collected = match barrier {
-            Barrier::EveryAgent => self.link.collect(n as u64, &expected, until),
-            Barrier::Nothing { health, period } => {
-                let period = period.as_secs_f64();
-                let wall = self
-                    .wall
-                    .get_or_insert_with(|| crate::wall_stats::WallStats::new(alive.len(), period));
-                wall.begin_step(std::time::Instant::now(), until);
+            Barrier::EveryAgent => {
+                let until = match clock {
+                    Barrier::Nothing { health, .. } => std::time::Instant::now() + health,
+                    Barrier::EveryAgent => self.clock.until(n),
+                };
+                self.link.collect(n as u64, &expected, until)
+            }
+            Barrier::Nothing { health, .. } => {
+                let until = self.clock.until(n);
+                if let Some(w) = &mut self.wall {
+                    w.begin_step(std::time::Instant::now(), until);
+                }
                 self.link.gather(n as u64, &expected, until, health)
             }
         }
@@ -682,7 +699,7 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
             // A range that is not a positive number is no range: everyone.
             let next = out.report.next_range.and_then(discovery::range_from);
             self.asked[id] = Some((out.incarnation, next));
-            if barrier != Barrier::EveryAgent {
+            if on_wall {
                 // The wall clock: the newest of an agent's outputs counts (sorted by
                 // id, stable, so it is the last of its run).
                 if reports.last().is_some_and(|(last, _)| *last == id) {
@@ -692,7 +709,7 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
             }
             reports.push((id, out.report));
         }
-        if barrier != Barrier::EveryAgent {
+        if on_wall {
             // Each live robot moves on its agent's latest command, however old.
             for (i, c) in commands.iter_mut().enumerate() {
                 // An agent found out of the run in this gathering drives nothing.

@@ -116,9 +116,10 @@ pub struct AgentWallReport {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct WallReport {
     pub rate_hz_target: f64,
-    /// Physics steps per second of wall time, from the first step's start to the last
-    /// one's physics.
+    /// Physics steps per second of wall time, from the clock's first step's start to
+    /// the last one's physics.
     pub physics_rate_hz: f64,
+    /// Steps on the clock: all but the first, which waits for every agent.
     pub steps: u64,
     /// Steps whose instant had already passed when they began (the world fell behind).
     pub late_steps: u64,
@@ -181,10 +182,13 @@ impl WallStats {
         }
     }
 
-    /// A step's physics is done at `now`.
+    /// A step's physics is done at `now` (counted once the clock has begun: the first
+    /// step, which waits for every agent, is not on it).
     pub fn end_step(&mut self, now: Instant) {
-        self.steps += 1;
-        self.ended = Some(now);
+        if self.started.is_some() {
+            self.steps += 1;
+            self.ended = Some(now);
+        }
     }
 
     pub fn report(&self) -> WallReport {
