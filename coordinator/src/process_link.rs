@@ -155,13 +155,16 @@ impl ProcessLink {
     }
 
     /// Takes the step reports waiting and hands each valid one's detections and
-    /// traffic to the output of the same agent, step and incarnation.
+    /// traffic to the output of the same agent, step and incarnation, once. A report
+    /// with no such output is refused, unless `keep` names its agent and incarnation
+    /// (the wall clock: its output came in an earlier gathering): then it is returned,
+    /// to be counted on its own.
     fn attach_reports(
         &mut self,
-        step: u64,
         got: &mut [(AgentId, Box<StepOutput>)],
-    ) -> Result<(), LinkError> {
-        let mut reported: Vec<AgentId> = Vec::new();
+        keep: Option<&[(AgentId, u32)]>,
+    ) -> Result<Vec<coverage_link::traffic::StepTraffic>, LinkError> {
+        let mut apart = Vec::new();
         for r in self.bus.receive_reports()? {
             let Ok(report) = r else {
                 self.malformed_reports += 1;
@@ -169,19 +172,24 @@ impl ProcessLink {
             };
             let agent = report.agent as usize;
             let slot = got.iter_mut().find(|(a, o)| {
-                *a == agent && o.incarnation == report.incarnation && report.step == step
+                *a == agent
+                    && o.incarnation == report.incarnation
+                    && o.step == report.step
+                    && o.traffic.is_none()
             });
             match slot {
-                Some((_, out)) if !reported.contains(&agent) => {
-                    reported.push(agent);
+                Some((_, out)) => {
                     out.lost = report.lost.iter().map(|&p| p as AgentId).collect();
                     out.rejoined = report.rejoined.iter().map(|&p| p as AgentId).collect();
                     out.traffic = Some(report);
                 }
-                _ => self.stale_reports += 1,
+                None if keep.is_some_and(|k| k.contains(&(agent, report.incarnation))) => {
+                    apart.push(report)
+                }
+                None => self.stale_reports += 1,
             }
         }
-        Ok(())
+        Ok(apart)
     }
 }
 
@@ -377,7 +385,7 @@ impl CoordinatorLink for ProcessLink {
             self.bus
                 .wait_commands(health.min(Duration::from_millis(100)))?;
         }
-        self.attach_reports(step, &mut got)?;
+        self.attach_reports(&mut got, None)?;
         out.from = got
             .into_iter()
             .map(|(a, o)| (a, FromAgent::Output(o)))
@@ -444,28 +452,7 @@ impl CoordinatorLink for ProcessLink {
                 .wait_commands((until - now).min(Duration::from_millis(100)))?;
         }
         // Reports: onto their outputs when these came now, else counted on their own.
-        for r in self.bus.receive_reports()? {
-            let Ok(report) = r else {
-                self.malformed_reports += 1;
-                continue;
-            };
-            let agent = report.agent as usize;
-            let slot = got.iter_mut().find(|(a, o)| {
-                *a == agent
-                    && o.incarnation == report.incarnation
-                    && o.step == report.step
-                    && o.traffic.is_none()
-            });
-            match slot {
-                Some((_, o)) => {
-                    o.lost = report.lost.iter().map(|&p| p as AgentId).collect();
-                    o.rejoined = report.rejoined.iter().map(|&p| p as AgentId).collect();
-                    o.traffic = Some(report);
-                }
-                None if expected.contains(&(agent, report.incarnation)) => out.reports.push(report),
-                None => self.stale_reports += 1,
-            }
-        }
+        out.reports = self.attach_reports(&mut got, Some(expected))?;
         out.from = got
             .into_iter()
             .map(|(a, o)| (a, FromAgent::Output(o)))

@@ -240,10 +240,7 @@ pub fn study(
                     let row = simulate(effective, *c, dir, &hidden)
                         .with_context(|| format!("{}", dir.display()))
                         .map(|s| row_of(&s, case));
-                    if let Ok(r) = &row {
-                        let mut w = csv.lock().expect("csv lock");
-                        let _ = w.serialize(r).and_then(|_| Ok(w.flush()?));
-                    }
+                    append(&csv, &row);
                     results.lock().expect("results lock")[k] = Some(row);
                     bar.inc(1);
                 }
@@ -264,10 +261,7 @@ pub fn study(
         let row = crate::run::run(&effective.scenario, &effective.text, &opts)
             .with_context(|| format!("{}", dir.display()))
             .map(|(s, _)| row_of(&s, case));
-        if let Ok(r) = &row {
-            let mut w = csv.lock().expect("csv lock");
-            let _ = w.serialize(r).and_then(|_| Ok(w.flush()?));
-        }
+        append(&csv, &row);
         wall_rows.push(row);
         bar.inc(1);
     }
@@ -294,6 +288,15 @@ pub fn study(
     std::fs::write(out.join("study.md"), &md)
         .with_context(|| format!("cannot write {}", out.join("study.md").display()))?;
     Ok(rows)
+}
+
+/// Appends a finished run's row to `study.csv` as it comes (a failed run has none; a
+/// write that fails is found at the final flush).
+fn append(csv: &Mutex<csv::Writer<std::fs::File>>, row: &Result<Row>) {
+    if let Ok(r) = row {
+        let mut w = csv.lock().expect("csv lock");
+        let _ = w.serialize(r).and_then(|_| Ok(w.flush()?));
+    }
 }
 
 fn row_of(s: &Summary, case: &str) -> Row {

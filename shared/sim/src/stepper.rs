@@ -625,27 +625,14 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
         }
         // Reports whose output came in an earlier gathering (the wall clock).
         for late in std::mem::take(&mut collected.reports) {
-            let id = late.agent as AgentId;
-            for &p in &late.lost {
-                self.members.event(
-                    n,
-                    EventKind::Lost,
-                    id,
-                    Some(p as AgentId),
-                    None,
-                    String::new(),
-                );
-            }
-            for &p in &late.rejoined {
-                self.members.event(
-                    n,
-                    EventKind::Rejoined,
-                    id,
-                    Some(p as AgentId),
-                    None,
-                    String::new(),
-                );
-            }
+            let (lost, rejoined) = (late.lost.iter(), late.rejoined.iter());
+            let widen = |p: &u32| *p as AgentId;
+            self.presumptions(
+                n,
+                late.agent as AgentId,
+                lost.map(widen),
+                rejoined.map(widen),
+            );
             traffic.push(late);
         }
         world_traffic.ticks.append(&mut collected.sent);
@@ -662,20 +649,13 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
         world_traffic.commands = std::mem::take(&mut collected.received);
         world_traffic.dropped = std::mem::take(&mut collected.dropped);
         collected.from.sort_by_key(|(id, _)| *id);
-
         let mut commands: Vec<Option<Command>> = vec![None; alive.len()];
         for (id, msg) in collected.from {
             let FromAgent::Output(out) = msg else {
                 continue;
             };
-            for &p in &out.lost {
-                self.members
-                    .event(n, EventKind::Lost, id, Some(p), None, String::new());
-            }
-            for &p in &out.rejoined {
-                self.members
-                    .event(n, EventKind::Rejoined, id, Some(p), None, String::new());
-            }
+            let (lost, rejoined) = (out.lost.iter().copied(), out.rejoined.iter().copied());
+            self.presumptions(n, id, lost, rejoined);
             traffic.extend(out.traffic);
             let (command, clamped) = bound_command(out.command, &self.scenario);
             if clamped {
@@ -763,6 +743,25 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
         }
         self.step += 1;
         Ok(record)
+    }
+
+    /// Agent `id`'s word at step `n` that it presumed the peers `lost` dead and heard
+    /// the presumed-dead `rejoined` again, as events.
+    fn presumptions(
+        &mut self,
+        n: usize,
+        id: AgentId,
+        lost: impl Iterator<Item = AgentId>,
+        rejoined: impl Iterator<Item = AgentId>,
+    ) {
+        for p in lost {
+            self.members
+                .event(n, EventKind::Lost, id, Some(p), None, String::new());
+        }
+        for p in rejoined {
+            self.members
+                .event(n, EventKind::Rejoined, id, Some(p), None, String::new());
+        }
     }
 
     /// The range agent `i` hears within this step: the scenario's radius, or under

@@ -379,20 +379,24 @@ impl AgentBus {
             if let Some(m) = self.pending.pop_front() {
                 return Ok(m);
             }
-            self.check()?;
             self.step = step;
-            if self.last_beat.elapsed() >= HEARTBEAT && !self.coordinator_alive() {
-                return Err(BusError::CoordinatorGone(self.run.name.clone()));
-            }
-            self.beat_if_due()?;
+            self.stay_in_touch()?;
             if self.bells.wake_at(me, seen + missing.max(1) as u64) {
                 self.inbox.sleep(WAIT_SLICE)?;
             }
         }
     }
-}
 
-impl AgentBus {
+    /// Between waits: SIGINT/SIGTERM and the parent checked, the coordinator's node at
+    /// each heartbeat, and a heartbeat sent if one is due.
+    fn stay_in_touch(&mut self) -> Result<(), BusError> {
+        self.check()?;
+        if self.last_beat.elapsed() >= HEARTBEAT && !self.coordinator_alive() {
+            return Err(BusError::CoordinatorGone(self.run.name.clone()));
+        }
+        self.beat_if_due()
+    }
+
     /// The wall clock: what has come (ticks first), one event at a time, until `turn`;
     /// `None` once it passes (what comes after is for the next turn). It sleeps between
     /// drains without asking to be woken (the loop acts at its turn, not at a message),
@@ -403,16 +407,12 @@ impl AgentBus {
     fn wait_until(&mut self, turn: Instant) -> Result<Option<Inbound>, BusError> {
         loop {
             if let Some(m) = self.pending.pop_front() {
-                if let Inbound::World(coverage_link::proto::ToAgent::Tick(t), _) = &m {
+                if let Inbound::World(ToAgent::Tick(t), _) = &m {
                     self.step = t.step;
                 }
                 return Ok(Some(m));
             }
-            self.check()?;
-            if self.last_beat.elapsed() >= HEARTBEAT && !self.coordinator_alive() {
-                return Err(BusError::CoordinatorGone(self.run.name.clone()));
-            }
-            self.beat_if_due()?;
+            self.stay_in_touch()?;
             let now = Instant::now();
             if now >= turn {
                 // One last drain for this turn, so it acts on what came until now.
