@@ -5,14 +5,25 @@
 # N = 16, 64, 256 with adaptive discovery, TVD-D1, with each agent's peer messages per step and the run's start-up and shut-down
 # (`startup_seconds`, `shutdown_seconds` in summary.json); the latency of one message round, from the
 # difference per step between TVD-D3 and TVD-D1 (two extra neighbour rounds); and the wall clock
-# (`--clock wall`): the physics rate achieved against 1/dt, and H_tot against lockstep.
-# Usage: scripts/bench-distributed.sh   (builds release binaries; takes a few minutes)
+# (`--clock wall`): the physics rate achieved against 1/dt, and H_tot against lockstep;
+# and, as root, across hosts: two emulated machines (network namespaces with private shared
+# memory, veth links to the coordinator's namespace) against one host, steps/s and one round.
+# Usage: scripts/bench-distributed.sh [hosts]   (builds release binaries; takes a few
+# minutes; `hosts`: only the hosts case)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 cargo build --release --workspace -q
 bin=target/release/coordinator
+agent=$(pwd)/target/release/agent
 work=$(mktemp -d)
-trap 'rm -rf "$work"' EXIT
+lab=covb$$
+cleanup() {
+  for k in 1 2; do ip netns pids "$lab$k" 2>/dev/null | xargs -r kill -9 2>/dev/null || true; done
+  for k in 1 2; do ip netns del "$lab$k" 2>/dev/null || true; done
+  ip link del "${lab}br" 2>/dev/null || true
+  rm -rf "$work"
+}
+trap cleanup EXIT
 
 scenario() { # N STEPS
   sed -e "s/^steps = 1500/steps = $2/" -e '/^\[agents\]/,/^\[/{/^starts/d}' scenarios/default.toml \
@@ -35,7 +46,56 @@ PY
 }
 header() { printf '%17s %6s %11s %9s %6s %9s %8s %8s\n' case steps "simulate/s" "run/s" ratio "msgs/a/s" "start s" "stop s"; }
 
+# Across hosts: `run` on one host against `run --listen --hosts 2` with every agent on one
+# of two namespaces; steps/s of each, and one message round from TVD-D3 - TVD-D1.
+hosts_case() {
+  if [ "$(id -u)" != 0 ]; then echo "across hosts: skipped (needs root for network namespaces)"; return; fi
+  ip link add "${lab}br" type bridge && ip addr add 10.79.0.1/24 dev "${lab}br" && ip link set "${lab}br" up
+  for k in 1 2; do
+    ip netns add "$lab$k"
+    ip link add "${lab}v$k" type veth peer name eth0 netns "$lab$k"
+    ip link set "${lab}v$k" master "${lab}br" up
+    ip -n "$lab$k" addr add "10.79.0.$((k + 1))/24" dev eth0
+    ip -n "$lab$k" link set eth0 up && ip -n "$lab$k" link set lo up
+  done
+  mkdir -p /tmp/iceoryx2
+  "$bin" key new "$work/base.key" > /dev/null
+  across() { # SCENARIO CONTROLLER OUT
+    local port=$((17000 + RANDOM % 1000))
+    for k in 1 2; do
+      ip netns exec "$lab$k" unshare --mount --propagation private sh -c \
+        "mount -t tmpfs tmpfs /dev/shm && mount -t tmpfs tmpfs /tmp/iceoryx2 && exec $agent host --connect tcp/10.79.0.1:$port --key $work/base.key --name h$k --once" \
+        2> "$3.h$k.log" &
+    done
+    "$bin" run "$1" --controller "$2" --listen "tcp/10.79.0.1:$port" --hosts 2 --key "$work/base.key" --out "$3" > /dev/null 2>"$3.log"
+    wait
+  }
+  echo "across hosts (2 namespaces, veth, zenoh over TCP; against one host, same run):"
+  printf '%17s %6s %12s %12s %6s %12s %12s\n' case steps "1 host /s" "2 hosts /s" ratio "round 1 us" "round 2 us"
+  for spec in "4 600" "16 200"; do
+    set -- $spec
+    s=$(scenario "$1" "$2")
+    for c in tvd-d1 tvd-d3; do
+      "$bin" run "$s" --controller $c --out "$work/one-$c$1" > /dev/null
+      across "$s" $c "$work/two-$c$1"
+    done
+    python3 - "$1" "$work" <<'PY'
+import json, sys
+n, work = int(sys.argv[1]), sys.argv[2]
+s = lambda d: json.load(open(f"{work}/{d}/summary.json"))
+o1, o3, t1, t3 = (s(f"{w}-{c}{n}") for w in ("one", "two") for c in ("tvd-d1", "tvd-d3"))
+steps = o1["completed_steps"]
+assert all(x["exact"] for x in (o1, o3, t1, t3)), "a run was not exact"
+r1 = (o3["step_seconds"] - o1["step_seconds"]) / 2 / steps * 1e6
+r2 = (t3["step_seconds"] - t1["step_seconds"]) / 2 / steps * 1e6
+print(f"{'N = ' + str(n):>17} {steps:6d} {steps / o1['step_seconds']:12.1f} {steps / t1['step_seconds']:12.1f} "
+      f"{o1['step_seconds'] / t1['step_seconds']:6.3f} {r1:12.1f} {r2:12.1f}")
+PY
+  done
+}
+
 echo "machine: $(nproc) cores, $(uname -m); $(date -u +%F)"
+if [ "${1:-all}" = hosts ]; then hosts_case; exit 0; fi
 echo "everyone hears everyone (TVD-D1; msgs/a/s: peer messages each agent sent per step):"
 header
 for spec in "4 600" "16 300" "64 60"; do
@@ -104,3 +164,6 @@ print(f"{label:>17} {r['steps']:6d} {r['rate_hz_target']:10.2f} {r['physics_rate
       f"  (late steps {r['late_steps']}, stale commands {100 * r['stale_command_fraction']:.1f}%)")
 PY
 done
+
+echo
+hosts_case

@@ -34,19 +34,6 @@ fn ok(o: &std::process::Output) {
     );
 }
 
-/// The first step at which two trajectory files differ, if any.
-fn first_difference(a: &Path, b: &Path) -> Option<String> {
-    let (_, ra) = read_csv(&a.join("trajectories.csv"));
-    let (_, rb) = read_csv(&b.join("trajectories.csv"));
-    if ra.len() != rb.len() {
-        return Some(format!("{} rows against {}", ra.len(), rb.len()));
-    }
-    ra.iter()
-        .zip(&rb)
-        .find(|(x, y)| x != y)
-        .map(|(x, y)| format!("{x:?} vs {y:?}"))
-}
-
 #[test]
 fn run_reproduces_simulate_bit_for_bit_for_every_controller() {
     let tmp = tempfile::tempdir().unwrap();

@@ -4,13 +4,18 @@
 //! joined the run are not children: they are known by process id, and exit on the
 //! stop tick or when the coordinator is gone.
 //!
+//! In a run that spans machines ([`Fleet::with_hosts`]) every agent runs on a host
+//! and is started, killed and watched through its host's daemon
+//! (`coverage_hosts::world::Hosts`): its pid is the host's, its exit what the host
+//! reports, or `host-lost` when the host is gone.
+//!
 //! Every incarnation of every agent is kept (`agents.json` lists them all, with the
 //! steps they joined and left), so a restarted agent's predecessor is always reaped.
 
 use anyhow::{Context, Result};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Child;
 use std::time::{Duration, Instant};
 
 /// One incarnation of one agent.
@@ -18,8 +23,10 @@ pub struct Member {
     pub id: usize,
     pub incarnation: u32,
     pub pid: u32,
-    /// `None` for an agent started by hand.
+    /// `None` for an agent started by hand, or on another host.
     pub child: Option<Child>,
+    /// The host it runs on, in a run that spans machines.
+    pub host: Option<String>,
     pub joined: usize,
     /// The step it left the run (killed, died, or superseded), if it has.
     pub left: Option<usize>,
@@ -35,12 +42,17 @@ pub struct MemberInfo {
     pub spawned: bool,
     pub joined_step: usize,
     pub left_step: Option<usize>,
+    /// The host it runs on, in a run that spans machines.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub host: Option<String>,
 }
 
 pub struct Fleet {
     agent_bin: PathBuf,
     run_dir: PathBuf,
     pub members: Vec<Member>,
+    /// The hosts every agent runs on, in a run that spans machines.
+    hosts: Option<coverage_hosts::world::Hosts>,
 }
 
 /// Where the agent binary is: `COVERAGE_AGENT_BIN`, else beside this executable.
@@ -116,7 +128,23 @@ impl Fleet {
             agent_bin,
             run_dir: run_dir.to_path_buf(),
             members: Vec::new(),
+            hosts: None,
         }
+    }
+
+    /// A fleet whose agents run on `hosts` (each on the one its placement names).
+    pub fn with_hosts(mut self, hosts: coverage_hosts::world::Hosts) -> Fleet {
+        self.hosts = Some(hosts);
+        self
+    }
+
+    /// The hosts of a run that spans machines.
+    pub fn hosts(&self) -> Option<&coverage_hosts::world::Hosts> {
+        self.hosts.as_ref()
+    }
+
+    pub fn hosts_mut(&mut self) -> Option<&mut coverage_hosts::world::Hosts> {
+        self.hosts.as_mut()
     }
 
     /// The current (newest) incarnation of agent `id`.
@@ -124,13 +152,23 @@ impl Fleet {
         self.members.iter().rev().find(|m| m.id == id)
     }
 
-    fn current_mut(&mut self, id: usize) -> Option<&mut Member> {
-        self.members.iter_mut().rev().find(|m| m.id == id)
-    }
-
     /// Starts agent `id` as incarnation `incarnation` at step `step`; its stderr goes
     /// to `logs/agent-<id>.log` (`agent-<id>.<incarnation>.log` after a restart).
     pub fn spawn(&mut self, id: usize, incarnation: u32, step: usize) -> Result<u32> {
+        if let Some(hosts) = &mut self.hosts {
+            let host = hosts.host_of(id).map(str::to_string);
+            let pid = hosts.start(id, incarnation)?;
+            self.members.push(Member {
+                id,
+                incarnation,
+                pid,
+                child: None,
+                host,
+                joined: step,
+                left: None,
+            });
+            return Ok(pid);
+        }
         let logs = self.run_dir.join("logs");
         std::fs::create_dir_all(&logs)
             .with_context(|| format!("cannot create {}", logs.display()))?;
@@ -139,21 +177,13 @@ impl Fleet {
             k => format!("agent-{id}.{k}.log"),
         };
         let log = std::fs::File::create(logs.join(name)).context("cannot create agent log")?;
-        let child = Command::new(&self.agent_bin)
-            .arg("--run")
-            .arg(&self.run_dir)
-            .args([
-                "--id",
-                &id.to_string(),
-                "--incarnation",
-                &incarnation.to_string(),
-                "--spawned",
-            ])
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(log)
-            .spawn()
-            .with_context(|| format!("cannot start {} for agent {id}", self.agent_bin.display()))?;
+        let child =
+            coverage_ipc::runfile::spawned_agent(&self.agent_bin, &self.run_dir, id, incarnation)
+                .stderr(log)
+                .spawn()
+                .with_context(|| {
+                    format!("cannot start {} for agent {id}", self.agent_bin.display())
+                })?;
         let pid = child.id();
         // Killed with the coordinator if it must end abruptly.
         coverage_ipc::guard::register_child(pid);
@@ -162,6 +192,7 @@ impl Fleet {
             incarnation,
             pid,
             child: Some(child),
+            host: None,
             joined: step,
             left: None,
         });
@@ -175,6 +206,7 @@ impl Fleet {
             incarnation,
             pid,
             child: None,
+            host: None,
             joined: step,
             left: None,
         });
@@ -183,10 +215,13 @@ impl Fleet {
     /// Kills (SIGKILL) and reaps the current incarnation of `id`, marking it left at
     /// `step`. Returns false if it had already exited.
     pub fn kill(&mut self, id: usize, step: usize) -> bool {
-        let Some(m) = self.current_mut(id) else {
+        let Some(m) = self.members.iter_mut().rev().find(|m| m.id == id) else {
             return false;
         };
         m.left.get_or_insert(step);
+        if m.host.is_some() {
+            return self.hosts.as_mut().is_some_and(|h| h.kill(id));
+        }
         match &mut m.child {
             Some(c) => {
                 let was_running = matches!(c.try_wait(), Ok(None));
@@ -201,7 +236,11 @@ impl Fleet {
 
     /// Whether the current incarnation of `id` has exited; if so, how (for the log).
     pub fn exit_status(&mut self, id: usize) -> Option<String> {
-        let m = self.current_mut(id)?;
+        let m = self.members.iter_mut().rev().find(|m| m.id == id)?;
+        if m.host.is_some() {
+            let incarnation = m.incarnation;
+            return self.hosts.as_mut()?.exit_status(id, incarnation);
+        }
         match &mut m.child {
             Some(c) => match c.try_wait() {
                 Ok(Some(status)) => {
@@ -215,6 +254,13 @@ impl Fleet {
         }
     }
 
+    /// The host of the current incarnation of `id`, if that host is lost.
+    pub fn lost_host(&mut self, id: usize) -> Option<String> {
+        let m = self.members.iter().rev().find(|m| m.id == id)?;
+        m.host.as_ref()?;
+        self.hosts.as_mut()?.lost_host(id)
+    }
+
     pub fn info(&self) -> Vec<MemberInfo> {
         self.members
             .iter()
@@ -222,9 +268,10 @@ impl Fleet {
                 id: m.id,
                 pid: m.pid,
                 incarnation: m.incarnation,
-                spawned: m.child.is_some(),
+                spawned: m.child.is_some() || m.host.is_some(),
                 joined_step: m.joined,
                 left_step: m.left,
+                host: m.host.clone(),
             })
             .collect()
     }
@@ -235,7 +282,12 @@ impl Fleet {
     pub fn shut_down(&mut self, grace: Duration) -> Vec<usize> {
         let end = Instant::now() + grace;
         let mut killed = Vec::new();
-        for m in &mut self.members {
+        if let Some(hosts) = &mut self.hosts
+            && self.members.iter().any(|m| m.host.is_some())
+        {
+            killed.extend(hosts.stop(grace));
+        }
+        for m in self.members.iter_mut().filter(|m| m.host.is_none()) {
             match &mut m.child {
                 Some(c) => loop {
                     match c.try_wait() {
@@ -278,6 +330,7 @@ impl Drop for Fleet {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::process::Command;
 
     #[test]
     fn only_agent_processes_of_the_right_id_are_recognised() {

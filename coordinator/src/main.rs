@@ -169,6 +169,17 @@ enum Command {
         /// With --clock wall: physics steps per second (default 1 / dt).
         #[arg(long, value_name = "HZ")]
         rate: Option<f64>,
+        /// Span machines: listen on this zenoh locator (e.g. tcp/10.0.0.1:7447; may be
+        /// given more than once) for `agent host` daemons, and run every agent on one
+        /// of them. Needs --hosts and --key.
+        #[arg(long, value_name = "ENDPOINT", requires = "hosts")]
+        listen: Vec<String>,
+        /// How many hosts to wait for (with --listen).
+        #[arg(long, value_name = "K", requires = "listen")]
+        hosts: Option<usize>,
+        /// How long to wait for the hosts, in seconds.
+        #[arg(long, default_value_t = 60, value_name = "S")]
+        host_wait_s: u64,
         #[command(flatten)]
         chaos: ChaosArgs,
     },
@@ -360,6 +371,9 @@ fn run(cli: Cli) -> Result<()> {
             key,
             clock,
             rate,
+            listen,
+            hosts,
+            host_wait_s,
             chaos,
         } => {
             if clock == ClockArg::Wall && strict {
@@ -393,6 +407,11 @@ fn run(cli: Cli) -> Result<()> {
                 base_key: key,
                 wall_rate: (clock == ClockArg::Wall)
                     .then(|| rate.unwrap_or(1.0 / effective.scenario.dt)),
+                hosts: hosts.map(|count| run::HostsOptions {
+                    listen: listen.clone(),
+                    count,
+                    wait: std::time::Duration::from_secs(host_wait_s),
+                }),
             };
             let (summary, dir) = run::run(&effective.scenario, &effective.text, &opts)?;
             println!("{}", simulate::one_line(&summary, &dir));

@@ -371,6 +371,80 @@ pub struct Summary {
     /// or held and overtaken); counted in a distributed run only.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub injected_messages: Option<u64>,
+    /// A run that spans machines: its hosts, what crossed between them, and who was
+    /// refused at the door.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub hosts: Option<HostsSummary>,
+}
+
+/// The hosts of a run that spans machines.
+#[derive(Debug, Clone, Serialize)]
+pub struct HostsSummary {
+    pub hosts: Vec<HostSummary>,
+    /// What the coordinator's own relay carried (every tick out, every command and
+    /// report in).
+    pub coordinator_relay: coverage_hosts::wire::RelayStats,
+    /// Hosts refused at the door, and why.
+    pub refused: Vec<RefusedHost>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct HostSummary {
+    pub name: String,
+    pub agents: Vec<usize>,
+    /// Lost mid-run (its daemon died, or its network was cut for a lease).
+    pub lost: bool,
+    /// What its relay carried, as it said on leaving (absent when lost).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub relay: Option<coverage_hosts::wire::RelayStats>,
+    /// Shared-memory objects of the run it removed at the end, and still there after.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub removed_objects: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub left_objects: Option<usize>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RefusedHost {
+    pub name: String,
+    pub why: String,
+}
+
+impl HostsSummary {
+    pub fn of(hosts: &coverage_hosts::world::Hosts) -> Option<HostsSummary> {
+        let (byes, lost) = hosts.report()?;
+        let placement = hosts.placement()?;
+        let mut names: Vec<&String> = placement.iter().collect();
+        names.sort_unstable();
+        names.dedup();
+        Some(HostsSummary {
+            hosts: names
+                .into_iter()
+                .map(|name| {
+                    let bye = byes.get(name);
+                    HostSummary {
+                        name: name.clone(),
+                        agents: (0..placement.len())
+                            .filter(|&i| &placement[i] == name)
+                            .collect(),
+                        lost: lost.contains(name),
+                        relay: bye.map(|b| b.relay),
+                        removed_objects: bye.map(|b| b.removed),
+                        left_objects: bye.map(|b| b.left),
+                    }
+                })
+                .collect(),
+            coordinator_relay: hosts.relay_stats().unwrap_or_default(),
+            refused: hosts
+                .refused()
+                .iter()
+                .map(|r| RefusedHost {
+                    name: r.name.clone(),
+                    why: r.why.clone(),
+                })
+                .collect(),
+        })
+    }
 }
 
 /// What made a run differ from the protocol's promise.
@@ -534,6 +608,7 @@ impl Summary {
             rejected_by_reason: Default::default(),
             network_faults: 0,
             injected_messages: None,
+            hosts: None,
         }
     }
 }

@@ -71,6 +71,11 @@ impl ProcessLink {
         }
     }
 
+    /// The hosts of a run that spans machines.
+    pub fn hosts(&self) -> Option<&coverage_hosts::world::Hosts> {
+        self.fleet.hosts()
+    }
+
     fn fleet_err(e: anyhow::Error) -> LinkError {
         LinkError::Fleet(format!("{e:#}"))
     }
@@ -105,7 +110,9 @@ impl ProcessLink {
             }
             let mut failed: Vec<(AgentId, String)> = Vec::new();
             for &(a, _) in wanted {
-                if let Some(status) = self.fleet.exit_status(a) {
+                if let Some(host) = self.fleet.lost_host(a) {
+                    failed.push((a, format!("its host `{host}` was lost before it was up")));
+                } else if let Some(status) = self.fleet.exit_status(a) {
                     failed.push((a, format!("exited before it was up: {status}")));
                 }
             }
@@ -143,6 +150,10 @@ impl ProcessLink {
             Some(Missing::Exited(format!(
                 "its channel is damaged ({what}); killed"
             )))
+        } else if let Some(host) = self.fleet.lost_host(a) {
+            self.fleet.kill(a, step as usize);
+            self.changed = true;
+            Some(Missing::HostLost(host))
         } else if let Some(status) = self.fleet.exit_status(a) {
             Some(Missing::Exited(status))
         } else if silent >= health {
@@ -252,7 +263,12 @@ impl CoordinatorLink for ProcessLink {
             }
         }
         for (agent, &live) in alive.iter().enumerate() {
-            if live && let Some(status) = self.fleet.exit_status(agent) {
+            if !live {
+                continue;
+            }
+            if let Some(host) = self.fleet.lost_host(agent) {
+                events.push(LinkEvent::HostLost { agent, host });
+            } else if let Some(status) = self.fleet.exit_status(agent) {
                 events.push(LinkEvent::Exited { agent, status });
             }
         }
@@ -465,10 +481,16 @@ impl CoordinatorLink for ProcessLink {
     fn set_network(
         &mut self,
         faults: &std::sync::Arc<coverage_link::netfault::NetFaults>,
-        _epoch: u32,
+        epoch: u32,
     ) -> Result<(), LinkError> {
         let path = self.out.join(coverage_ipc::runfile::RunFile::NETWORK);
         write_json_atomically(&path, faults.as_ref()).map_err(Self::fleet_err)?;
+        // Agents on other machines read their host's copy.
+        if let Some(hosts) = self.fleet.hosts_mut() {
+            let json = serde_json::to_string(faults.as_ref())
+                .map_err(LinkError::transport("cannot state the network faults"))?;
+            hosts.set_network(epoch, &json).map_err(Self::fleet_err)?;
+        }
         // The scenario as played: its own faults, then those added live, so
         // `simulate RUN/scenario.toml` (and an agent started from now on) plays them.
         let scenario = self.out.join(coverage_ipc::runfile::RunFile::SCENARIO);

@@ -42,6 +42,24 @@ pub struct RunOptions {
     /// `--clock wall [--rate HZ]`: physics steps per second of wall time, no barrier
     /// (`None`: lockstep).
     pub wall_rate: Option<f64>,
+    /// `--listen ENDPOINT --hosts K`: every agent on one of `K` hosts.
+    pub hosts: Option<HostsOptions>,
+}
+
+/// Where the hosts of a run that spans machines join it.
+pub struct HostsOptions {
+    /// zenoh locators to listen on.
+    pub listen: Vec<String>,
+    /// How many hosts to wait for.
+    pub count: usize,
+    /// How long to wait for them.
+    pub wait: Duration,
+}
+
+/// The hosts of a run, joined, and where each agent runs.
+struct Joined {
+    hosts: coverage_hosts::world::Hosts,
+    placement: Vec<String>,
 }
 
 /// The health timeout's floor: several heartbeats, so a waiting agent is never taken
@@ -117,6 +135,10 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
     crate::run_dir::prepare(&out, opts.force)?;
     std::fs::write(out.join(RunFile::SCENARIO), text).context("cannot write scenario.toml")?;
     key.save(&out.join(RunKey::FILE))?;
+    let joined = match &opts.hosts {
+        None => None,
+        Some(h) => Some(join_hosts(h, opts, n)?),
+    };
 
     let bus_id = RunBus {
         name: name.clone(),
@@ -126,15 +148,18 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
     // run like any failure: the agents are stopped as the link is dropped, the run's
     // objects removed below, and the error says what the files hold.
     let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        drive(
+        drive(Plan {
             scenario,
             controller,
-            &out,
-            &bus_id,
-            (&key, key_salt),
-            deadline,
-            opts.wall_rate,
-        )
+            out: &out,
+            bus_id: &bus_id,
+            key: &key,
+            key_salt,
+            health_timeout: deadline,
+            wall_rate: opts.wall_rate,
+            text,
+            joined,
+        })
     }))
     .unwrap_or_else(|panic| {
         let what = guard::panic_text(&*panic);
@@ -158,16 +183,65 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
     result.map(|s| (s, out))
 }
 
-/// The run itself, between creating its services and removing them.
-fn drive(
-    scenario: &Scenario,
+/// Listens for the run's hosts and waits until `h.count` have joined; the agents
+/// placed round-robin on them.
+fn join_hosts(h: &HostsOptions, opts: &RunOptions, agents: usize) -> Result<Joined> {
+    let Some(path) = &opts.base_key else {
+        bail!(
+            "--hosts needs --key FILE: hosts prove they belong to the run with that key (make one with `coordinator key new FILE` and give it to every host)"
+        );
+    };
+    if h.count == 0 {
+        bail!("--hosts 0: give the number of hosts to wait for (at least 1)");
+    }
+    if h.count > agents {
+        bail!(
+            "--hosts {}: more hosts than the run's {agents} agents",
+            h.count
+        );
+    }
+    let base = RunKey::load(path).context("--key")?;
+    let mut hosts =
+        coverage_hosts::world::Hosts::listen(&h.listen, base, coverage_hosts::net::LEASE)?;
+    eprintln!(
+        "waiting for {} host(s) on {} (start `agent host --connect ENDPOINT --key FILE` on each)",
+        h.count,
+        h.listen.join(", ")
+    );
+    hosts.wait_for(h.count, h.wait, &h.listen[0])?;
+    let placement = hosts.round_robin(agents);
+    Ok(Joined { hosts, placement })
+}
+
+/// What a run is, once its folder, name and key are made.
+struct Plan<'a> {
+    scenario: &'a Scenario,
     controller: Controller,
-    out: &Path,
-    bus_id: &RunBus,
-    (key, key_salt): (&RunKey, Option<u64>),
+    out: &'a Path,
+    bus_id: &'a RunBus,
+    key: &'a RunKey,
+    key_salt: Option<u64>,
     health_timeout: Duration,
     wall_rate: Option<f64>,
-) -> Result<Summary> {
+    /// The scenario's text (the run's `scenario.toml`).
+    text: &'a str,
+    joined: Option<Joined>,
+}
+
+/// The run itself, between creating its services and removing them.
+fn drive(plan: Plan<'_>) -> Result<Summary> {
+    let Plan {
+        scenario,
+        controller,
+        out,
+        bus_id,
+        key,
+        key_salt,
+        health_timeout,
+        wall_rate,
+        text,
+        joined,
+    } = plan;
     let started = Instant::now();
     let n = bus_id.agents;
     let bus = CoordinatorBus::create(bus_id, key).context("cannot create the run's services")?;
@@ -201,7 +275,29 @@ fn drive(
             },
         },
     )?;
-    let link = ProcessLink::new(bus, Fleet::new(agent_binary()?, out), out.to_path_buf());
+    let fleet = match joined {
+        None => Fleet::new(agent_binary()?, out),
+        Some(Joined {
+            mut hosts,
+            placement,
+        }) => {
+            let run_json = std::fs::read_to_string(out.join(RunFile::NAME))
+                .context("cannot read back run.json")?;
+            hosts.welcome(
+                bus_id,
+                key,
+                key_salt.context("a run across hosts derives its key from --key")?,
+                placement,
+                run_json,
+                text.to_string(),
+                out.join("logs"),
+            )?;
+            tracing::info!(seconds = started.elapsed().as_secs_f64(), "hosts ready");
+            // Agents are started through their hosts: no local agent binary needed.
+            Fleet::new(PathBuf::from("agent"), out).with_hosts(hosts)
+        }
+    };
+    let link = ProcessLink::new(bus, fleet, out.to_path_buf());
     let clock: Box<dyn Clock> = match wall_rate {
         None => Box::new(Lockstep {
             deadline: health_timeout,
@@ -266,6 +362,10 @@ fn drive(
         }
     }
     let stats = stepper.link().stats();
+    let hosts = stepper
+        .link()
+        .hosts()
+        .and_then(crate::output::HostsSummary::of);
     if let Err(e) = rec.finish_traffic(stats) {
         failure.get_or_insert(e);
     }
@@ -312,6 +412,7 @@ fn drive(
     summary.malformed_reports = stats.malformed_reports;
     summary.stale_reports = stats.stale_reports;
     summary.network_faults = network_faults;
+    summary.hosts = hosts;
     rec.judge(&mut summary);
     if let Some(wall) = wall_report {
         // Not a replay of anything: there is nothing for it to be exact against.

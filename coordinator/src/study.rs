@@ -257,6 +257,7 @@ pub fn study(
             health_timeout: crate::run::HEALTH_TIMEOUT,
             base_key: None,
             wall_rate: Some(1.0 / effective.scenario.dt),
+            hosts: None,
         };
         let row = crate::run::run(&effective.scenario, &effective.text, &opts)
             .with_context(|| format!("{}", dir.display()))

@@ -1,5 +1,8 @@
 //! Support for the end-to-end tests: where the built binaries are, and how to run
-//! them with a deadline so a hang fails the test instead of stalling CI.
+//! them with a deadline so a hang fails the test instead of stalling CI; and, in
+//! [`netns`], several emulated machines on one Linux box.
+
+pub mod netns;
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -161,14 +164,19 @@ pub fn wait_gone(pids: &[u32], deadline: Duration) -> Duration {
     start.elapsed()
 }
 
-/// Files iceoryx2 left for the run named `name` in shared memory, its service folder
-/// or a node folder.
+/// Files iceoryx2 left for the run named `name` in shared memory, its root folder
+/// (event listeners' sockets), its service folder or a node folder.
 pub fn leftovers(name: &str) -> Vec<String> {
     let prefix = format!("cov_{name}_");
-    let mut dirs: Vec<PathBuf> = ["/dev/shm", "/tmp/iceoryx2/services", "/tmp/iceoryx2/nodes"]
-        .iter()
-        .map(PathBuf::from)
-        .collect();
+    let mut dirs: Vec<PathBuf> = [
+        "/dev/shm",
+        "/tmp/iceoryx2",
+        "/tmp/iceoryx2/services",
+        "/tmp/iceoryx2/nodes",
+    ]
+    .iter()
+    .map(PathBuf::from)
+    .collect();
     if let Ok(nodes) = std::fs::read_dir("/tmp/iceoryx2/nodes") {
         dirs.extend(nodes.flatten().map(|n| n.path()).filter(|p| p.is_dir()));
     }
@@ -216,6 +224,19 @@ pub fn coordinator_ok(subcommand: &str, scenario: &Path, controller: Option<&str
         String::from_utf8_lossy(&o.stdout),
         String::from_utf8_lossy(&o.stderr)
     );
+}
+
+/// The first row at which two run folders' `trajectories.csv` differ, if any.
+pub fn first_difference(a: &Path, b: &Path) -> Option<String> {
+    let (_, ra) = read_csv(&a.join("trajectories.csv"));
+    let (_, rb) = read_csv(&b.join("trajectories.csv"));
+    if ra.len() != rb.len() {
+        return Some(format!("{} rows against {}", ra.len(), rb.len()));
+    }
+    ra.iter()
+        .zip(&rb)
+        .find(|(x, y)| x != y)
+        .map(|(x, y)| format!("{x:?} vs {y:?}"))
 }
 
 /// The bus name of the run in `dir` (from its `run.json`).

@@ -52,6 +52,31 @@ pub enum Transport {
     Iceoryx2 { coordinator_node: String },
 }
 
+/// The command that starts agent `id` as `incarnation` in the run in folder `dir`, as
+/// its starter's child (it exits when its starter is gone): `AGENT --run DIR --id I
+/// --incarnation K --spawned`, its stdin and stdout closed. The coordinator and the host
+/// daemon start agents with it.
+pub fn spawned_agent(
+    agent_bin: &Path,
+    dir: &Path,
+    id: usize,
+    incarnation: u32,
+) -> std::process::Command {
+    let mut cmd = std::process::Command::new(agent_bin);
+    cmd.arg("--run")
+        .arg(dir)
+        .args([
+            "--id",
+            &id.to_string(),
+            "--incarnation",
+            &incarnation.to_string(),
+            "--spawned",
+        ])
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null());
+    cmd
+}
+
 /// Why a run folder cannot be read.
 #[derive(Debug, thiserror::Error)]
 pub enum RunFileError {

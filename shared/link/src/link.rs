@@ -138,6 +138,9 @@ pub enum LinkEvent {
     Refused { agent: AgentId, detail: String },
     /// The agent's process is gone (`status` says how).
     Exited { agent: AgentId, status: String },
+    /// The machine the agent runs on is gone (its host daemon died, or the network to
+    /// it was cut): the agent is out, whatever its process does.
+    HostLost { agent: AgentId, host: String },
 }
 
 /// An agent started from outside that asks to join.
@@ -193,6 +196,8 @@ pub enum Missing {
     Hung(std::time::Duration),
     /// It sent nothing and the link knows no more.
     Silent,
+    /// The machine it runs on is gone (named).
+    HostLost(String),
 }
 
 impl std::fmt::Display for Missing {
@@ -201,6 +206,7 @@ impl std::fmt::Display for Missing {
             Missing::Exited(status) => write!(f, "process exited: {status}"),
             Missing::Hung(d) => write!(f, "no sign of life for {d:.1?}; killed"),
             Missing::Silent => write!(f, "sent nothing"),
+            Missing::HostLost(host) => write!(f, "its host `{host}` is lost"),
         }
     }
 }

@@ -87,6 +87,9 @@ pub enum Cause {
     External,
     /// An agent started by hand joined the run.
     Hand,
+    /// The machine the agent ran on was lost (a run across hosts).
+    #[serde(rename = "host-lost")]
+    HostLost,
 }
 
 impl std::fmt::Display for Cause {
@@ -97,6 +100,7 @@ impl std::fmt::Display for Cause {
             Cause::Command => "command",
             Cause::External => "external",
             Cause::Hand => "hand",
+            Cause::HostLost => "host-lost",
         })
     }
 }

@@ -231,16 +231,27 @@ impl Membership {
                     Some(Cause::Hand),
                     detail.clone(),
                 ),
-                LinkEvent::Join(_) | LinkEvent::Exited { .. } => {}
+                LinkEvent::Join(_) | LinkEvent::Exited { .. } | LinkEvent::HostLost { .. } => {}
             }
         }
         // Exits before joins: an exit the link saw refers to the process that was
         // the agent until now, never to one admitted below.
         for e in &happened {
-            if let LinkEvent::Exited { agent, status } = e
-                && self.plan.is_alive(*agent)
-            {
-                self.declare_dead(link, step, *agent, format!("process exited: {status}"))?;
+            match e {
+                LinkEvent::Exited { agent, status } if self.plan.is_alive(*agent) => {
+                    self.declare_dead(link, step, *agent, format!("process exited: {status}"))?;
+                }
+                LinkEvent::HostLost { agent, host } if self.plan.is_alive(*agent) => {
+                    self.declare_out(
+                        link,
+                        step,
+                        *agent,
+                        EventKind::Dead,
+                        Cause::HostLost,
+                        format!("its host `{host}` is lost"),
+                    )?;
+                }
+                _ => {}
             }
         }
         for e in &happened {
@@ -407,7 +418,7 @@ impl Membership {
         agent: AgentId,
         why: String,
     ) -> Result<(), MembershipError> {
-        self.declare_out(link, step, agent, EventKind::Dead, why)
+        self.declare_out(link, step, agent, EventKind::Dead, Cause::External, why)
     }
 
     /// `agent` sent nothing for `step`: out of the run, logged `hung` when the link
@@ -419,11 +430,12 @@ impl Membership {
         agent: AgentId,
         missing: &Missing,
     ) -> Result<(), MembershipError> {
-        let kind = match missing {
-            Missing::Hung(_) => EventKind::Hung,
-            Missing::Exited(_) | Missing::Silent => EventKind::Dead,
+        let (kind, cause) = match missing {
+            Missing::Hung(_) => (EventKind::Hung, Cause::External),
+            Missing::Exited(_) | Missing::Silent => (EventKind::Dead, Cause::External),
+            Missing::HostLost(_) => (EventKind::Dead, Cause::HostLost),
         };
-        self.declare_out(link, step, agent, kind, missing.to_string())
+        self.declare_out(link, step, agent, kind, cause, missing.to_string())
     }
 
     fn declare_out<L: CoordinatorLink>(
@@ -432,12 +444,13 @@ impl Membership {
         step: usize,
         agent: AgentId,
         kind: EventKind,
+        cause: Cause,
         why: String,
     ) -> Result<(), MembershipError> {
         link.kill(agent, step)?;
         self.plan.note_dead(agent, None);
         self.last_left = Some(agent);
-        self.event(step, kind, agent, None, Some(Cause::External), why);
+        self.event(step, kind, agent, None, Some(cause), why);
         Ok(())
     }
 }

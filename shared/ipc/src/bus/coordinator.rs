@@ -27,48 +27,41 @@ pub enum Received {
     Alive { agent: usize, incarnation: u32 },
 }
 
-/// The coordinator's end: creates every service of the run.
-pub struct CoordinatorBus {
-    run: RunBus,
-    key: RunKey,
-    /// Where commands and control requests are checked: MAC, run, replay.
-    gate: std::cell::RefCell<crate::codec::Gate>,
-    node: Node<ipc::Service>,
-    ticks: Vec<Outbox<TickMsg>>,
-    commands: Inbox<CommandMsg>,
-    reports: SliceSub,
-    control: Sub<ControlMsg>,
+/// Every service of a run on one host, created with its limits: the agents' inboxes
+/// and ticks, the multicast service, commands, reports, control requests and the
+/// doorbells. The coordinator's end holds them; so does a host's relay
+/// ([`super::relay`]) on a host of a run that spans machines, where the coordinator is
+/// elsewhere.
+pub(super) struct RunServices {
+    pub(super) node: Node<ipc::Service>,
+    pub(super) ticks: Vec<Outbox<TickMsg>>,
+    pub(super) commands: Inbox<CommandMsg>,
+    pub(super) reports: SliceSub,
+    pub(super) control: Sub<ControlMsg>,
     // Kept so the agents' inboxes and the multicast service exist for the whole run.
     _peers: Vec<(PubSubFactory<PeerMsg>, EventFactory)>,
     _multicast: PubSubFactory<PeerMsg>,
     /// The agents' wake-up counters, mapped for the run's length (the file is removed
     /// with the run's other objects).
-    _bells: Doorbells,
-    seq: std::cell::Cell<u64>,
-    /// Command messages dropped: other run, unknown sender, not finite.
-    pub dropped_commands: std::cell::Cell<usize>,
-    /// Commands, reports and control requests not sealed under the run's key:
-    /// dropped unread.
-    pub unauthenticated: std::cell::Cell<usize>,
-    /// Sealed commands and requests refused as copies of ones already taken.
-    pub replayed: std::cell::Cell<usize>,
+    pub(super) bells: Doorbells,
 }
 
-impl CoordinatorBus {
-    /// Creates the run's services; every message is sealed and checked under `key`.
-    pub fn create(run: &RunBus, key: &RunKey) -> Result<Self, BusError> {
-        let node = run.node("coordinator", Cleaning::Nothing)?;
+impl RunServices {
+    /// Creates them, on a node named `node_name`.
+    pub(super) fn create(run: &RunBus, node_name: &str) -> Result<Self, BusError> {
+        let node = run.node(node_name, Cleaning::Nothing)?;
         let bells = Doorbells::create(&run.prefix(), run.agents)?;
         let n = run.agents;
         let nodes = run.max_nodes();
-        // Every agent twice, plus tools, may publish into any inbox or to the coordinator.
+        // Every agent twice, plus tools and a relay, may publish into any inbox or to
+        // the coordinator.
         let many = 2 * n + 4;
         let peers = (0..n)
             .map(|i| channel::<PeerMsg>(&node, &format!("peer.{i}"), Some(((many, 4), nodes))))
             .collect::<Result<Vec<_>, _>>()?;
         // After the inboxes: a tick wakes its agent on the inbox's event. Publishers:
-        // the coordinator and a tool; subscribers: the agent twice while a dead one
-        // awaits cleanup, and two tools.
+        // the coordinator (or a relay) and a tool; subscribers: the agent twice while a
+        // dead one awaits cleanup, and two tools (or a relay).
         let ticks = (0..n)
             .map(|i| tick_outbox(&node, i, Some((2, 2 + 2, nodes))))
             .collect::<Result<Vec<_>, _>>()?;
@@ -82,10 +75,7 @@ impl CoordinatorBus {
             .subscriber_builder()
             .create()
             .map_err(ipc("control subscriber"))?;
-        Ok(CoordinatorBus {
-            run: run.clone(),
-            key: key.clone(),
-            gate: std::cell::RefCell::new(crate::codec::Gate::new(run.id(), key.clone())),
+        Ok(RunServices {
             node,
             ticks,
             commands,
@@ -93,7 +83,36 @@ impl CoordinatorBus {
             control,
             _peers: peers,
             _multicast: multicast,
-            _bells: bells,
+            bells,
+        })
+    }
+}
+
+/// The coordinator's end: creates every service of the run.
+pub struct CoordinatorBus {
+    run: RunBus,
+    key: RunKey,
+    /// Where commands and control requests are checked: MAC, run, replay.
+    gate: std::cell::RefCell<crate::codec::Gate>,
+    services: RunServices,
+    seq: std::cell::Cell<u64>,
+    /// Command messages dropped: other run, unknown sender, not finite.
+    pub dropped_commands: std::cell::Cell<usize>,
+    /// Commands, reports and control requests not sealed under the run's key:
+    /// dropped unread.
+    pub unauthenticated: std::cell::Cell<usize>,
+    /// Sealed commands and requests refused as copies of ones already taken.
+    pub replayed: std::cell::Cell<usize>,
+}
+
+impl CoordinatorBus {
+    /// Creates the run's services; every message is sealed and checked under `key`.
+    pub fn create(run: &RunBus, key: &RunKey) -> Result<Self, BusError> {
+        Ok(CoordinatorBus {
+            run: run.clone(),
+            key: key.clone(),
+            gate: std::cell::RefCell::new(crate::codec::Gate::new(run.id(), key.clone())),
+            services: RunServices::create(run, "coordinator")?,
             seq: std::cell::Cell::new(0),
             dropped_commands: std::cell::Cell::new(0),
             unauthenticated: std::cell::Cell::new(0),
@@ -103,7 +122,7 @@ impl CoordinatorBus {
 
     /// The coordinator node's id, for agents to check it is alive.
     pub fn node_id(&self) -> u128 {
-        self.node.id().value()
+        self.services.node.id().value()
     }
 
     fn header(&self, tick: u64) -> Header {
@@ -165,7 +184,7 @@ impl CoordinatorBus {
     /// is [`BusError::Damaged`], so the world can declare the agent dead and go on.
     fn send_to(&self, agent: usize, msg: TickMsg) -> Result<(), BusError> {
         let msg = msg.seal(&self.key);
-        let outbox = &self.ticks[agent];
+        let outbox = &self.services.ticks[agent];
         std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| outbox.send(msg))).unwrap_or_else(
             |panic| {
                 Err(BusError::Damaged {
@@ -181,7 +200,7 @@ impl CoordinatorBus {
     /// counted in `unauthenticated` or `dropped_commands`.
     pub fn receive_commands(&self) -> Result<Vec<Received>, BusError> {
         let mut buf = Vec::new();
-        self.commands.drain(&mut buf)?;
+        self.services.commands.drain(&mut buf)?;
         let mut out = Vec::with_capacity(buf.len());
         for m in &buf {
             match self.through_gate(m) {
@@ -229,14 +248,14 @@ impl CoordinatorBus {
     /// Sleeps until a command arrives or `slice` passes; fails on SIGINT/SIGTERM.
     pub fn wait_commands(&self, slice: Duration) -> Result<(), BusError> {
         crate::guard::pet();
-        check_termination(&self.node)?;
-        self.commands.sleep(slice.min(WAIT_SLICE))
+        check_termination(&self.services.node)?;
+        self.services.commands.sleep(slice.min(WAIT_SLICE))
     }
 
     /// Fails on SIGINT/SIGTERM.
     pub fn check_termination(&self) -> Result<(), BusError> {
         crate::guard::pet();
-        check_termination(&self.node)
+        check_termination(&self.services.node)
     }
 
     /// Every step report waiting and sealed under the run's key, decoded (or why not);
@@ -245,7 +264,12 @@ impl CoordinatorBus {
         &self,
     ) -> Result<Vec<Result<coverage_link::traffic::StepTraffic, DecodeError>>, BusError> {
         let mut out = Vec::new();
-        while let Some(s) = self.reports.receive().map_err(ipc("receive report"))? {
+        while let Some(s) = self
+            .services
+            .reports
+            .receive()
+            .map_err(ipc("receive report"))?
+        {
             match crate::codec::decode(s.payload(), &self.key) {
                 Err(DecodeError::Unauthenticated) => self.count_unauthenticated(),
                 r => out.push(r),
@@ -257,7 +281,12 @@ impl CoordinatorBus {
     /// Every control request of this run waiting, as link events.
     pub fn receive_control(&self) -> Result<Vec<LinkEvent>, BusError> {
         let mut out = Vec::new();
-        while let Some(s) = self.control.receive().map_err(ipc("receive control"))? {
+        while let Some(s) = self
+            .services
+            .control
+            .receive()
+            .map_err(ipc("receive control"))?
+        {
             match self.through_gate(&*s) {
                 Ok(()) => {}
                 Err(None) => continue,

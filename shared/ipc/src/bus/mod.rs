@@ -39,6 +39,7 @@ use std::time::Duration;
 mod agent;
 mod coordinator;
 mod doorbell;
+pub mod relay;
 
 use crate::codec::{CommandMsg, ControlMsg, PeerMsg, TickMsg};
 pub use agent::{AgentBus, AgentEndpoint, HEARTBEAT, PeerRoute};
@@ -375,9 +376,15 @@ pub struct Cleanup {
 pub const CLEANUP_LIMIT: Duration = Duration::from_secs(3);
 
 /// Where iceoryx2 keeps a run's objects with the defaults every process of a run uses
-/// (see [`RunBus::config`]): files named under the run's prefix (in the node folder,
-/// its nodes' monitors), and node folders (named by node id) holding such files.
-const OBJECT_DIRS: [&str; 3] = ["/dev/shm", "/tmp/iceoryx2/services", NODE_DIR];
+/// (see [`RunBus::config`]): files named under the run's prefix (in its root folder,
+/// the sockets of event listeners; in the node folder, its nodes' monitors), and node
+/// folders (named by node id) holding such files.
+const OBJECT_DIRS: [&str; 4] = [
+    "/dev/shm",
+    "/tmp/iceoryx2",
+    "/tmp/iceoryx2/services",
+    NODE_DIR,
+];
 const NODE_DIR: &str = "/tmp/iceoryx2/nodes";
 
 /// Removes what iceoryx2 leaves of a run once no process of it is alive: stale

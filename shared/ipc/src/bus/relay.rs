@@ -1,0 +1,673 @@
+//! The shared-memory end of a bridge between hosts, for a run that spans machines.
+//! On each host a relay stands in, on that host's services, for the processes that run
+//! elsewhere: [`Egress`] takes off the host's services what its processes send to
+//! processes on other hosts, as [`Frame`]s; [`Ingress`] puts frames from other hosts
+//! into the host's services as their senders would if they were local. The other end,
+//! over the network, is `coverage_hosts`; nothing here knows of it.
+//!
+//! Contract:
+//! - A frame is one wire message, byte for byte as its sender sealed it: relaying
+//!   neither decodes nor re-seals it, so receivers judge it exactly as they judge a
+//!   local message (7.3 of the design), and a run across hosts is the same run.
+//! - On the coordinator's host ([`Side::World`]) every agent runs elsewhere: the relay
+//!   forwards every tick, and delivers commands and reports. On an agents' host
+//!   ([`Side::Host`]) the relay creates the run's services (the coordinator is
+//!   elsewhere), forwards what local agents send to agents elsewhere, their commands
+//!   and their reports, and delivers ticks and peer messages to local agents.
+//! - A frame is checked at the door: its MAC under the run's key, and that its
+//!   recipient runs on this host. What fails is counted ([`Ingress::refused`]) and never
+//!   delivered.
+//! - Wake-ups follow the doorbells' contract ([`super::doorbell`]): for every agent it
+//!   stands in for, the egress asks to be woken at the next arrival, so local senders
+//!   notify it once per message they put into that agent's inbox, and it sleeps
+//!   otherwise (an iceoryx2 wait set over its listeners, in slices of
+//!   [`WAIT_SLICE`](super::WAIT_SLICE)).
+//! - A report is forwarded before the command taken in the same drain (an agent sends
+//!   its report first), so the coordinator has a step's report once it has its command.
+
+use super::coordinator::RunServices;
+use super::*;
+use crate::codec::Sealed;
+use coverage_link::auth::{RunKey, Tag};
+use iceoryx2::waitset::{WaitSetBuilder, WaitSetRunResult};
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// One wire message between hosts.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Frame {
+    /// Agent `to`'s tick (or the world's word to it).
+    Tick { to: u32, msg: TickMsg },
+    /// A peer message into agent `to`'s inbox.
+    Peer { to: u32, msg: PeerMsg },
+    /// A peer message on the run's multicast service (everyone hears everyone).
+    Multicast(PeerMsg),
+    /// A command, a heartbeat or a READY, to the coordinator.
+    Command(CommandMsg),
+    /// A step report's bytes (MAC last), to the coordinator.
+    Report(Vec<u8>),
+}
+
+/// Why bytes are not a frame.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum FrameError {
+    #[error("an empty frame")]
+    Empty,
+    #[error("unknown frame kind {0}")]
+    Kind(u8),
+    #[error("a frame of kind {kind} with {got} bytes (expected {want})")]
+    Length { kind: u8, got: usize, want: usize },
+}
+
+const TICK: u8 = 0;
+const PEER: u8 = 1;
+const MULTICAST: u8 = 2;
+const COMMAND: u8 = 3;
+const REPORT: u8 = 4;
+
+impl Frame {
+    /// The frame's bytes: its kind, the recipient (ticks and unicast peer messages,
+    /// little endian), then the message.
+    pub fn encode(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(5 + std::mem::size_of::<TickMsg>());
+        match self {
+            Frame::Tick { to, msg } => {
+                out.push(TICK);
+                out.extend_from_slice(&to.to_le_bytes());
+                out.extend_from_slice(bytemuck::bytes_of(msg));
+            }
+            Frame::Peer { to, msg } => {
+                out.push(PEER);
+                out.extend_from_slice(&to.to_le_bytes());
+                out.extend_from_slice(bytemuck::bytes_of(msg));
+            }
+            Frame::Multicast(msg) => {
+                out.push(MULTICAST);
+                out.extend_from_slice(bytemuck::bytes_of(msg));
+            }
+            Frame::Command(msg) => {
+                out.push(COMMAND);
+                out.extend_from_slice(bytemuck::bytes_of(msg));
+            }
+            Frame::Report(bytes) => {
+                out.push(REPORT);
+                out.extend_from_slice(bytes);
+            }
+        }
+        out
+    }
+
+    /// The frame in `bytes`; a length that is not the kind's is an error.
+    pub fn decode(bytes: &[u8]) -> Result<Frame, FrameError> {
+        let (&kind, rest) = bytes.split_first().ok_or(FrameError::Empty)?;
+        fn pod<T: bytemuck::Pod>(kind: u8, b: &[u8]) -> Result<T, FrameError> {
+            let want = std::mem::size_of::<T>();
+            if b.len() != want {
+                return Err(FrameError::Length {
+                    kind,
+                    got: b.len(),
+                    want,
+                });
+            }
+            Ok(bytemuck::pod_read_unaligned(b))
+        }
+        fn addressed(kind: u8, b: &[u8], want: usize) -> Result<(u32, &[u8]), FrameError> {
+            if b.len() != 4 + want {
+                return Err(FrameError::Length {
+                    kind,
+                    got: b.len(),
+                    want: 4 + want,
+                });
+            }
+            let (to, msg) = b.split_at(4);
+            Ok((u32::from_le_bytes(to.try_into().expect("4 bytes")), msg))
+        }
+        match kind {
+            TICK => {
+                let (to, msg) = addressed(kind, rest, std::mem::size_of::<TickMsg>())?;
+                Ok(Frame::Tick {
+                    to,
+                    msg: pod(kind, msg)?,
+                })
+            }
+            PEER => {
+                let (to, msg) = addressed(kind, rest, std::mem::size_of::<PeerMsg>())?;
+                Ok(Frame::Peer {
+                    to,
+                    msg: pod(kind, msg)?,
+                })
+            }
+            MULTICAST => Ok(Frame::Multicast(pod(kind, rest)?)),
+            COMMAND => Ok(Frame::Command(pod(kind, rest)?)),
+            REPORT => Ok(Frame::Report(rest.to_vec())),
+            k => Err(FrameError::Kind(k)),
+        }
+    }
+
+    /// Whether the message is sealed under `key`.
+    pub fn authentic(&self, key: &RunKey) -> bool {
+        match self {
+            Frame::Tick { msg, .. } => msg.authentic(key),
+            Frame::Peer { msg, .. } | Frame::Multicast(msg) => msg.authentic(key),
+            Frame::Command(msg) => msg.authentic(key),
+            Frame::Report(bytes) => {
+                let Some(split) = bytes.len().checked_sub(std::mem::size_of::<Tag>()) else {
+                    return false;
+                };
+                let (body, tag) = bytes.split_at(split);
+                key.verify(body, tag.try_into().expect("split at the tag's length"))
+            }
+        }
+    }
+
+    /// The agent the frame is for (`None`: the coordinator, or every agent).
+    pub fn recipient(&self) -> Option<u32> {
+        match self {
+            Frame::Tick { to, .. } | Frame::Peer { to, .. } => Some(*to),
+            _ => None,
+        }
+    }
+
+    /// The agent that sent it (`None`: the coordinator, or a report, whose sender is
+    /// inside its sealed bytes).
+    pub fn sender(&self) -> Option<u32> {
+        match self {
+            Frame::Peer { msg, .. } | Frame::Multicast(msg) => Some(msg.header.sender),
+            Frame::Command(msg) => Some(msg.header.sender),
+            Frame::Tick { .. } | Frame::Report(_) => None,
+        }
+    }
+}
+
+/// Which host a relay is on.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Side {
+    /// The coordinator's: no agent runs here.
+    World,
+    /// An agents' host: `local[i]` when agent `i` runs here.
+    Host { local: Vec<bool> },
+}
+
+impl Side {
+    fn is_local(&self, agent: u32) -> bool {
+        match self {
+            Side::World => false,
+            Side::Host { local } => local.get(agent as usize).copied().unwrap_or(false),
+        }
+    }
+}
+
+/// What local processes send elsewhere, taken off the host's services.
+pub struct Egress {
+    run: RunBus,
+    side: Side,
+    /// The host's services, on an agents' host (the relay made them).
+    services: Option<RunServices>,
+    _node: Option<Node<ipc::Service>>,
+    /// The world: every agent's tick service.
+    ticks: Vec<(u32, Sub<TickMsg>)>,
+    /// A host: the inboxes of the agents that run elsewhere.
+    inboxes: Vec<(u32, Sub<PeerMsg>)>,
+    multicast: Option<Sub<PeerMsg>>,
+    /// What wakes the relay: the inbox events of the agents it stands in for.
+    wakers: Vec<Listener<ipc::Service>>,
+}
+
+impl Egress {
+    /// The coordinator's host: opens the services the coordinator created.
+    pub fn world(run: &RunBus) -> Result<Egress, BusError> {
+        let node = run.node("relay-out", Cleaning::Nothing)?;
+        let mut ticks = Vec::new();
+        let mut wakers = Vec::new();
+        for i in 0..run.agents {
+            ticks.push((
+                i as u32,
+                pubsub::<TickMsg>(&node, &format!("tick.{i}"), None)?
+                    .subscriber_builder()
+                    .create()
+                    .map_err(ipc("tick subscriber"))?,
+            ));
+            wakers.push(
+                event(&node, &format!("peer.{i}.ev"), None)?
+                    .listener_builder()
+                    .create()
+                    .map_err(ipc("listener"))?,
+            );
+        }
+        Ok(Egress {
+            run: run.clone(),
+            side: Side::World,
+            services: None,
+            _node: Some(node),
+            ticks,
+            inboxes: Vec::new(),
+            multicast: None,
+            wakers,
+        })
+    }
+
+    /// An agents' host: creates the run's services here (before any agent opens them)
+    /// and stands in for the agents not in `local`.
+    pub fn host(run: &RunBus, local: Vec<bool>) -> Result<Egress, BusError> {
+        let services = RunServices::create(run, "relay-out")?;
+        let mut inboxes = Vec::new();
+        let mut wakers = Vec::new();
+        let side = Side::Host { local };
+        for j in (0..run.agents as u32).filter(|&j| !side.is_local(j)) {
+            let (svc, ev) = channel::<PeerMsg>(&services.node, &format!("peer.{j}"), None)?;
+            inboxes.push((
+                j,
+                svc.subscriber_builder()
+                    .create()
+                    .map_err(ipc("subscriber"))?,
+            ));
+            wakers.push(ev.listener_builder().create().map_err(ipc("listener"))?);
+        }
+        let multicast = pubsub::<PeerMsg>(&services.node, "peer", None)?
+            .subscriber_builder()
+            .create()
+            .map_err(ipc("multicast subscriber"))?;
+        Ok(Egress {
+            run: run.clone(),
+            side,
+            services: Some(services),
+            _node: None,
+            ticks: Vec::new(),
+            inboxes,
+            multicast: Some(multicast),
+            wakers,
+        })
+    }
+
+    /// The relay's node id (on an agents' host, the node agents watch as their
+    /// coordinator's).
+    pub fn node_id(&self) -> u128 {
+        match (&self.services, &self._node) {
+            (Some(s), _) => s.node.id().value(),
+            (None, Some(n)) => n.id().value(),
+            (None, None) => 0,
+        }
+    }
+
+    /// Forwards what comes, through `send`, until `stop` is set (checked every slice),
+    /// or SIGINT/SIGTERM ([`BusError::Terminated`]).
+    pub fn run(
+        &self,
+        stop: &AtomicBool,
+        mut send: impl FnMut(Frame) -> Result<(), BusError>,
+    ) -> Result<(), BusError> {
+        let waitset = WaitSetBuilder::new()
+            .create::<ipc::Service>()
+            .map_err(ipc("wait set"))?;
+        let mut guards = Vec::new();
+        for l in &self.wakers {
+            guards.push(waitset.attach_notification(l).map_err(ipc("attach"))?);
+        }
+        if let Some(s) = &self.services {
+            guards.push(
+                waitset
+                    .attach_notification(&s.commands.listener)
+                    .map_err(ipc("attach"))?,
+            );
+        }
+        let stand_ins: Vec<usize> = self.inboxes.iter().map(|(j, _)| *j as usize).collect();
+        let mut batch = Vec::new();
+        while !stop.load(Ordering::Relaxed) {
+            // Before the drain: whatever lands after it is counted after this.
+            let seen: Vec<u64> = match &self.services {
+                Some(s) => stand_ins.iter().map(|&j| s.bells.arrivals(j)).collect(),
+                None => Vec::new(),
+            };
+            self.drain(&mut batch)?;
+            for f in batch.drain(..) {
+                send(f)?;
+            }
+            let mut again = false;
+            if let Some(s) = &self.services {
+                for (&j, &seen) in stand_ins.iter().zip(&seen) {
+                    again |= !s.bells.wake_at(j, seen + 1);
+                }
+            }
+            if !again {
+                match waitset.wait_and_process_once_with_timeout(
+                    |_| CallbackProgression::Continue,
+                    WAIT_SLICE,
+                ) {
+                    Ok(WaitSetRunResult::TerminationRequest) => return Err(BusError::Terminated),
+                    Ok(_) => {}
+                    Err(e) => return Err(ipc("wait")(e)),
+                }
+            }
+            for l in &self.wakers {
+                let _ = l.try_wait(|_| {});
+            }
+            if let Some(s) = &self.services {
+                let _ = s.commands.listener.try_wait(|_| {});
+            }
+        }
+        Ok(())
+    }
+
+    /// Everything waiting, as frames: ticks (the world), peer messages for agents
+    /// elsewhere, then reports before commands (a host).
+    fn drain(&self, out: &mut Vec<Frame>) -> Result<(), BusError> {
+        for (i, sub) in &self.ticks {
+            while let Some(s) = sub.receive().map_err(ipc("receive tick"))? {
+                out.push(Frame::Tick { to: *i, msg: *s });
+            }
+        }
+        for (j, sub) in &self.inboxes {
+            while let Some(s) = sub.receive().map_err(ipc("receive"))? {
+                // A peer message relayed in for a local agent never goes out again.
+                if self.side.is_local(s.header.sender) {
+                    out.push(Frame::Peer { to: *j, msg: *s });
+                }
+            }
+        }
+        if let Some(m) = &self.multicast {
+            while let Some(s) = m.receive().map_err(ipc("receive"))? {
+                // What the ingress published for local agents is not sent back.
+                if self.side.is_local(s.header.sender) {
+                    out.push(Frame::Multicast(*s));
+                }
+            }
+        }
+        if let Some(s) = &self.services {
+            let mut commands = Vec::new();
+            s.commands.drain(&mut commands)?;
+            while let Some(r) = s.reports.receive().map_err(ipc("receive report"))? {
+                out.push(Frame::Report(r.payload().to_vec()));
+            }
+            out.extend(commands.into_iter().map(Frame::Command));
+            // Tools on an agents' host have no coordinator here to ask.
+            while s
+                .control
+                .receive()
+                .map_err(ipc("receive control"))?
+                .is_some()
+            {}
+        }
+        Ok(())
+    }
+
+    /// The run it relays for.
+    pub fn run_bus(&self) -> &RunBus {
+        &self.run
+    }
+}
+
+/// What became of a frame at the door.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Delivery {
+    Delivered,
+    /// Not delivered, and why.
+    Refused(String),
+}
+
+/// Frames from elsewhere, put into the host's services.
+pub struct Ingress {
+    side: Side,
+    key: RunKey,
+    node: Node<ipc::Service>,
+    ticks: std::collections::BTreeMap<usize, Outbox<TickMsg>>,
+    peers: std::collections::BTreeMap<usize, Outbox<PeerMsg>>,
+    multicast: Option<Pub<PeerMsg>>,
+    bells: Option<super::doorbell::Doorbells>,
+    cmd: Option<Outbox<CommandMsg>>,
+    report: Option<SlicePub>,
+    agents: usize,
+    /// Frames refused at the door.
+    pub refused: u64,
+}
+
+impl Ingress {
+    /// Opens the host's services (made by its coordinator, or by its [`Egress`]) to
+    /// deliver into, checking every frame under `key`.
+    pub fn open(run: &RunBus, side: Side, key: &RunKey) -> Result<Ingress, BusError> {
+        let node = run.node("relay-in", Cleaning::Nothing)?;
+        let mut ingress = Ingress {
+            side: side.clone(),
+            key: key.clone(),
+            ticks: Default::default(),
+            peers: Default::default(),
+            multicast: None,
+            bells: None,
+            cmd: None,
+            report: None,
+            agents: run.agents,
+            refused: 0,
+            node,
+        };
+        match &side {
+            Side::World => {
+                ingress.cmd = Some(outbox::<CommandMsg>(&ingress.node, "cmd", None)?);
+                ingress.report = Some(
+                    report_service(&ingress.node, None)?
+                        .publisher_builder()
+                        .initial_max_slice_len(max_report_len(run.agents))
+                        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+                        .create()
+                        .map_err(ipc("report publisher"))?,
+                );
+            }
+            Side::Host { .. } => {
+                for i in (0..run.agents).filter(|&i| side.is_local(i as u32)) {
+                    ingress
+                        .ticks
+                        .insert(i, tick_outbox(&ingress.node, i, None)?);
+                    ingress.peers.insert(i, peer_outbox(&ingress.node, i)?);
+                }
+                ingress.multicast = Some(
+                    pubsub::<PeerMsg>(&ingress.node, "peer", None)?
+                        .publisher_builder()
+                        .create()
+                        .map_err(ipc("multicast publisher"))?,
+                );
+                ingress.bells = Some(super::doorbell::Doorbells::open(&run.prefix(), run.agents)?);
+            }
+        }
+        Ok(ingress)
+    }
+
+    /// Checks `frame` and puts it into the host's services, waking its recipient.
+    pub fn deliver(&mut self, frame: &Frame) -> Result<Delivery, BusError> {
+        if !frame.authentic(&self.key) {
+            return Ok(self.refuse("not sealed under the run's key"));
+        }
+        if let Some(to) = frame.recipient()
+            && !(self.side.is_local(to) && (to as usize) < self.agents)
+        {
+            return Ok(self.refuse(&format!("for agent {to}, which does not run here")));
+        }
+        match (frame, &self.side) {
+            (Frame::Tick { to, msg }, Side::Host { .. }) => {
+                self.ticks[&(*to as usize)].send(*msg)?
+            }
+            (Frame::Peer { to, msg }, Side::Host { .. }) => {
+                let to = *to as usize;
+                self.peers[&to].publish(*msg)?;
+                if self.bells.as_ref().is_some_and(|b| b.ring(to)) {
+                    self.peers[&to].notify()?;
+                }
+            }
+            (Frame::Multicast(msg), Side::Host { .. }) => {
+                if self.side.is_local(msg.header.sender) {
+                    return Ok(self.refuse("a multicast message from a local agent"));
+                }
+                let publisher = self.multicast.as_ref().expect("a host's ingress has it");
+                publisher.send_copy(*msg).map_err(ipc("send"))?;
+                let bells = self.bells.as_ref().expect("a host's ingress has them");
+                for (&i, outbox) in &self.peers {
+                    if i as u32 != msg.header.sender && bells.ring(i) {
+                        outbox.notify()?;
+                    }
+                }
+            }
+            (Frame::Command(msg), Side::World) => self
+                .cmd
+                .as_ref()
+                .expect("the world's ingress has it")
+                .send(*msg)?,
+            (Frame::Report(bytes), Side::World) => send_bytes(
+                self.report.as_ref().expect("the world's ingress has it"),
+                bytes,
+            )?,
+            (f, _) => {
+                let what = match f {
+                    Frame::Tick { .. } => "a tick",
+                    Frame::Peer { .. } | Frame::Multicast(_) => "a peer message",
+                    Frame::Command(_) => "a command",
+                    Frame::Report(_) => "a report",
+                };
+                return Ok(self.refuse(&format!("{what}, which is not for this side")));
+            }
+        }
+        Ok(Delivery::Delivered)
+    }
+
+    fn refuse(&mut self, why: &str) -> Delivery {
+        self.refused += 1;
+        Delivery::Refused(why.to_string())
+    }
+
+    /// Fails on SIGINT/SIGTERM.
+    pub fn check_termination(&self) -> Result<(), BusError> {
+        check_termination(&self.node)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::codec::Header;
+
+    fn key() -> RunKey {
+        RunKey::derive(&RunKey::fresh().unwrap(), "relay-test", 7)
+    }
+
+    fn peer_msg(sender: u32, key: &RunKey) -> PeerMsg {
+        let msg = PeerMsg {
+            header: Header {
+                run: 42,
+                tick: 3,
+                seq: 9,
+                sender,
+                incarnation: 1,
+                mac: [0; 32],
+            },
+            ..PeerMsg::default()
+        };
+        msg.seal(key)
+    }
+
+    #[test]
+    fn frames_round_trip_byte_for_byte_and_refuse_bad_lengths() {
+        let k = key();
+        let frames = [
+            Frame::Tick {
+                to: 5,
+                msg: TickMsg::stop(Header::default(), 8).seal(&k),
+            },
+            Frame::Peer {
+                to: 2,
+                msg: peer_msg(1, &k),
+            },
+            Frame::Multicast(peer_msg(3, &k)),
+            Frame::Command(CommandMsg::alive(Header::default()).seal(&k)),
+            Frame::Report(vec![1, 2, 3]),
+        ];
+        for f in &frames {
+            let bytes = f.encode();
+            assert_eq!(&Frame::decode(&bytes).unwrap(), f);
+            if !matches!(f, Frame::Report(_)) {
+                assert!(matches!(
+                    Frame::decode(&bytes[..bytes.len() - 1]),
+                    Err(FrameError::Length { .. })
+                ));
+                assert!(f.authentic(&k));
+                assert!(!f.authentic(&key()));
+            }
+        }
+        assert_eq!(Frame::decode(&[]), Err(FrameError::Empty));
+        assert_eq!(Frame::decode(&[9, 0]), Err(FrameError::Kind(9)));
+        let report = coverage_link::traffic::StepTraffic::default();
+        let sealed = Frame::Report(crate::codec::encode(&report, &k));
+        assert!(sealed.authentic(&k) && !sealed.authentic(&key()));
+    }
+
+    fn bus(tag: &str, agents: usize) -> RunBus {
+        RunBus {
+            name: format!("t{tag}{}", std::process::id()),
+            agents,
+        }
+    }
+
+    /// A host relay for agents {0, 1} of 3: a peer message agent 0 sends to agent 2
+    /// (elsewhere) comes out of the egress; one for agent 1 from agent 2 goes into
+    /// agent 1's inbox and rings its doorbell; a forged one and one for agent 2 are
+    /// refused.
+    #[test]
+    fn a_host_relay_forwards_what_leaves_and_delivers_what_comes() {
+        let run = bus("hr", 3);
+        let k = key();
+        let egress = Egress::host(&run, vec![true, true, false]).unwrap();
+        let mut ingress = Ingress::open(
+            &run,
+            Side::Host {
+                local: vec![true, true, false],
+            },
+            &k,
+        )
+        .unwrap();
+        // Agent 0's side: it sends into agent 2's inbox as it would locally.
+        let node = run.node("agent-0", Cleaning::Nothing).unwrap();
+        let to_two = peer_outbox(&node, 2).unwrap();
+        to_two.send(peer_msg(0, &k)).unwrap();
+        let inbox_one = channel::<PeerMsg>(&node, "peer.1", None)
+            .unwrap()
+            .0
+            .subscriber_builder()
+            .create()
+            .unwrap();
+        let mut out = Vec::new();
+        egress.drain(&mut out).unwrap();
+        assert_eq!(
+            out,
+            [Frame::Peer {
+                to: 2,
+                msg: peer_msg(0, &k)
+            }]
+        );
+        let bells = super::super::doorbell::Doorbells::open(&run.prefix(), 3).unwrap();
+        let before = bells.arrivals(1);
+        let came = Frame::Peer {
+            to: 1,
+            msg: peer_msg(2, &k),
+        };
+        assert_eq!(ingress.deliver(&came).unwrap(), Delivery::Delivered);
+        assert_eq!(bells.arrivals(1), before + 1);
+        assert_eq!(*inbox_one.receive().unwrap().unwrap(), peer_msg(2, &k));
+        let forged = Frame::Peer {
+            to: 1,
+            msg: peer_msg(2, &key()),
+        };
+        assert!(matches!(
+            ingress.deliver(&forged).unwrap(),
+            Delivery::Refused(_)
+        ));
+        let elsewhere = Frame::Peer {
+            to: 2,
+            msg: peer_msg(0, &k),
+        };
+        assert!(matches!(
+            ingress.deliver(&elsewhere).unwrap(),
+            Delivery::Refused(_)
+        ));
+        assert_eq!(ingress.refused, 2);
+        assert!(inbox_one.receive().unwrap().is_none());
+        // Nothing relayed in goes out again.
+        egress.drain(&mut out).unwrap();
+        assert_eq!(out.len(), 1);
+        drop((to_two, inbox_one, node, ingress, egress, bells));
+        remove_run_objects(&run);
+    }
+}
