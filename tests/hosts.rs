@@ -532,3 +532,99 @@ fn a_network_fault_added_live_reaches_every_host_and_simulate_replays_it() {
         );
     }
 }
+
+#[test]
+fn a_placement_by_name_puts_each_agent_where_it_says_and_admits_only_those_hosts() {
+    let tmp = tempfile::tempdir().unwrap();
+    let lab = lab("pl", 3);
+    let key = key(tmp.path(), "base.key");
+    let s = scenario_copy(tmp.path(), "ideal-fast.toml", 60);
+    let out = tmp.path().join("run");
+    let endpoint = format!("tcp/{}:{}", lab.coordinator_ip(), free_port(&lab));
+    // A placement that does not fit the run is refused before anything listens.
+    let mut bad = run_args(&lab, &s, &endpoint, &key, &out);
+    bad.extend(["--place".into(), "h0,h1,h0".into()]);
+    let bad: Vec<&str> = bad.iter().map(String::as_str).collect();
+    let o = coordinator(&bad, "", DEADLINE);
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("--place: 3 host names for the run's 4 agents"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    // h2 is there too, with the right key, but the placement does not name it.
+    let mut hosts: Vec<Child> = (0..3)
+        .map(|k| host(&lab, k, &endpoint, &key, tmp.path()))
+        .collect();
+    let mut args = run_args(&lab, &s, &endpoint, &key, &out);
+    args[5] = "2".into();
+    args.extend(["--place".into(), "h1,h1,h0,h1".into()]);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let o = coordinator(&args, "", DEADLINE);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let placed: Vec<String> = read_json(&out.join("agents.json"))
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| a["host"].as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(placed, ["h1", "h1", "h0", "h1"]);
+    assert!(!wait(&mut hosts[2], Duration::from_secs(30)).success());
+    let log = std::fs::read_to_string(tmp.path().join("host-2.log")).unwrap();
+    assert!(
+        log.contains("not one of the hosts the placement names"),
+        "{log}"
+    );
+    for h in &mut hosts[..2] {
+        assert!(wait(h, Duration::from_secs(30)).success());
+    }
+    let sim = tmp.path().join("sim");
+    coordinator_ok("simulate", &s, None, &sim);
+    assert_eq!(first_difference(&sim, &out), None);
+}
+
+#[test]
+fn twelve_agents_on_two_hosts_more_than_a_queue_holds_are_exact() {
+    let tmp = tempfile::tempdir().unwrap();
+    let lab = lab("tw", 2);
+    let key = key(tmp.path(), "base.key");
+    let s = scenario_copy(tmp.path(), "ideal-fast.toml", 100);
+    let sim = tmp.path().join("sim");
+    let o = coordinator(
+        &[
+            "simulate",
+            s.to_str().unwrap(),
+            "--agents",
+            "12",
+            "--out",
+            sim.to_str().unwrap(),
+        ],
+        "",
+        DEADLINE,
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Each agent hears 6 remote peers a phase, 12 reports and READYs cross at once.
+    let out = tmp.path().join("run");
+    let endpoint = format!("tcp/{}:{}", lab.coordinator_ip(), free_port(&lab));
+    let mut hosts: Vec<Child> = (0..2)
+        .map(|k| host(&lab, k, &endpoint, &key, tmp.path()))
+        .collect();
+    let mut args = run_args(&lab, &s, &endpoint, &key, &out);
+    args.extend(["--agents".into(), "12".into()]);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let o = coordinator(&args, "", DEADLINE);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for h in &mut hosts {
+        assert!(wait(h, Duration::from_secs(30)).success());
+    }
+    assert_eq!(first_difference(&sim, &out), None);
+    let summary = read_json(&out.join("summary.json"));
+    assert_eq!(summary["exact"], true, "{summary}");
+    assert_eq!(
+        read_csv(&sim.join("agents.csv")),
+        read_csv(&out.join("agents.csv"))
+    );
+    // Every step's report came: one traffic row per agent and step.
+    let (_, traffic) = read_csv(&out.join("traffic.csv"));
+    assert_eq!(traffic.len(), 12 * 100, "traffic rows");
+}

@@ -180,6 +180,11 @@ enum Command {
         /// How long to wait for the hosts, in seconds.
         #[arg(long, default_value_t = 60, value_name = "S")]
         host_wait_s: u64,
+        /// The host of each agent, by name, in id order (e.g. rover-1,rover-2,rover-1);
+        /// only the hosts named are admitted. Default: round-robin over the hosts
+        /// sorted by name.
+        #[arg(long, value_delimiter = ',', value_name = "NAMES", requires = "listen")]
+        place: Option<Vec<String>>,
         #[command(flatten)]
         chaos: ChaosArgs,
     },
@@ -374,6 +379,7 @@ fn run(cli: Cli) -> Result<()> {
             listen,
             hosts,
             host_wait_s,
+            place,
             chaos,
         } => {
             if clock == ClockArg::Wall && strict {
@@ -411,6 +417,7 @@ fn run(cli: Cli) -> Result<()> {
                     listen: listen.clone(),
                     count,
                     wait: std::time::Duration::from_secs(host_wait_s),
+                    place: place.clone(),
                 }),
             };
             let (summary, dir) = run::run(&effective.scenario, &effective.text, &opts)?;

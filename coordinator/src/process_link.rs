@@ -251,6 +251,13 @@ impl CoordinatorLink for ProcessLink {
         // is left to wait for.
         coverage_ipc::guard::pet();
         self.bus.check_termination()?;
+        // Across machines, every agent is reached through the coordinator's relay.
+        if let Some(why) = self.fleet.hosts().and_then(|h| h.relay_failure()) {
+            return Err(LinkError::Transport {
+                what: "the relay between this machine and the hosts stopped".into(),
+                source: why.into(),
+            });
+        }
         let mut events = self.bus.receive_control()?;
         for j in std::mem::take(&mut self.joins) {
             if is_agent_process(j.pid, j.agent) {

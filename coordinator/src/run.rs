@@ -54,6 +54,9 @@ pub struct HostsOptions {
     pub count: usize,
     /// How long to wait for them.
     pub wait: Duration,
+    /// `--place`: the host of each agent, by name (default: round-robin over the hosts
+    /// sorted by name).
+    pub place: Option<Vec<String>>,
 }
 
 /// The hosts of a run, joined, and where each agent runs.
@@ -120,6 +123,11 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
     if n > MAX_BUS_AGENTS {
         bail!("{} agents: the bus addresses at most {MAX_BUS_AGENTS}", n);
     }
+    // Across hosts: the options checked before anything is made.
+    let named = match &opts.hosts {
+        Some(h) => Some(check_hosts(h, opts, n)?),
+        None => None,
+    };
     let name = run_name();
     let out = opts.out.clone().unwrap_or_else(|| {
         PathBuf::from("runs").join(format!("{}-{controller}-{name}", scenario.name))
@@ -135,9 +143,9 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
     crate::run_dir::prepare(&out, opts.force)?;
     std::fs::write(out.join(RunFile::SCENARIO), text).context("cannot write scenario.toml")?;
     key.save(&out.join(RunKey::FILE))?;
-    let joined = match &opts.hosts {
-        None => None,
-        Some(h) => Some(join_hosts(h, opts, n)?),
+    let joined = match (&opts.hosts, named) {
+        (Some(h), Some(named)) => Some(join_hosts(h, opts, n, named)?),
+        _ => None,
     };
 
     let bus_id = RunBus {
@@ -183,14 +191,18 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
     result.map(|s| (s, out))
 }
 
-/// Listens for the run's hosts and waits until `h.count` have joined; the agents
-/// placed round-robin on them.
-fn join_hosts(h: &HostsOptions, opts: &RunOptions, agents: usize) -> Result<Joined> {
-    let Some(path) = &opts.base_key else {
+/// Checks the options of a run across hosts: a key, a count that fits the run, and a
+/// `--place` that names one host per agent (its host names, if given).
+fn check_hosts(
+    h: &HostsOptions,
+    opts: &RunOptions,
+    agents: usize,
+) -> Result<Option<std::collections::BTreeSet<String>>> {
+    if opts.base_key.is_none() {
         bail!(
             "--hosts needs --key FILE: hosts prove they belong to the run with that key (make one with `coordinator key new FILE` and give it to every host)"
         );
-    };
+    }
     if h.count == 0 {
         bail!("--hosts 0: give the number of hosts to wait for (at least 1)");
     }
@@ -200,6 +212,21 @@ fn join_hosts(h: &HostsOptions, opts: &RunOptions, agents: usize) -> Result<Join
             h.count
         );
     }
+    match &h.place {
+        None => Ok(None),
+        Some(place) => check_place(place, agents, h.count).map(Some),
+    }
+}
+
+/// Listens for the run's hosts and waits until `h.count` have joined (only those
+/// `named`, if given); the agents placed as `--place` says, or round-robin.
+fn join_hosts(
+    h: &HostsOptions,
+    opts: &RunOptions,
+    agents: usize,
+    named: Option<std::collections::BTreeSet<String>>,
+) -> Result<Joined> {
+    let path = opts.base_key.as_ref().context("--hosts needs --key FILE")?;
     let base = RunKey::load(path).context("--key")?;
     let mut hosts =
         coverage_hosts::world::Hosts::listen(&h.listen, base, coverage_hosts::net::LEASE)?;
@@ -208,8 +235,14 @@ fn join_hosts(h: &HostsOptions, opts: &RunOptions, agents: usize) -> Result<Join
         h.count,
         h.listen.join(", ")
     );
+    if let Some(names) = named {
+        hosts.expect(names);
+    }
     hosts.wait_for(h.count, h.wait, &h.listen[0])?;
-    let placement = hosts.round_robin(agents);
+    let placement = match &h.place {
+        Some(place) => place.clone(),
+        None => hosts.round_robin(agents),
+    };
     Ok(Joined { hosts, placement })
 }
 
@@ -226,6 +259,32 @@ struct Plan<'a> {
     /// The scenario's text (the run's `scenario.toml`).
     text: &'a str,
     joined: Option<Joined>,
+}
+
+/// The host names of `--place` (one per agent, `count` different ones).
+fn check_place(
+    place: &[String],
+    agents: usize,
+    count: usize,
+) -> Result<std::collections::BTreeSet<String>> {
+    if place.len() != agents {
+        bail!(
+            "--place: {} host names for the run's {agents} agents; give one per agent, in id order",
+            place.len()
+        );
+    }
+    for name in place {
+        coverage_hosts::net::check_host_name(name).map_err(|e| anyhow::anyhow!("--place: {e}"))?;
+    }
+    let names: std::collections::BTreeSet<String> = place.iter().cloned().collect();
+    if names.len() != count {
+        bail!(
+            "--place names {} hosts ({}) but --hosts is {count}",
+            names.len(),
+            names.iter().cloned().collect::<Vec<_>>().join(", ")
+        );
+    }
+    Ok(names)
 }
 
 /// The run itself, between creating its services and removing them.

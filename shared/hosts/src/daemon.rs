@@ -123,25 +123,31 @@ fn connect(opts: &HostOptions) -> Result<Option<zenoh::Session>> {
     }
 }
 
-/// What the daemon publishes within a run, sealed under the run's key.
+/// What the daemon publishes within a run, sealed under the run's key on its routes.
 struct Outbox {
     events: zenoh::pubsub::Publisher<'static>,
     logs: zenoh::pubsub::Publisher<'static>,
     key: RunKey,
+    /// `<host>>coordinator:ev` and `...:log`.
+    routes: (String, String),
     seq: AtomicU64,
 }
 
 impl Outbox {
     fn event(&self, e: &FromHost) {
         let seq = self.seq.fetch_add(1, Ordering::Relaxed) + 1;
-        if let Err(err) = self.events.put(wire::seal(e, seq, &self.key)).wait() {
+        let bytes = wire::seal(e, seq, &self.routes.0, &self.key);
+        if let Err(err) = self.events.put(bytes).wait() {
             tracing::warn!("cannot tell the coordinator {e:?}: {err}");
         }
     }
 
     fn log(&self, line: &LogLine) {
         let seq = self.seq.fetch_add(1, Ordering::Relaxed) + 1;
-        let _ = self.logs.put(wire::seal(line, seq, &self.key)).wait();
+        let _ = self
+            .logs
+            .put(wire::seal(line, seq, &self.routes.1, &self.key))
+            .wait();
     }
 }
 
@@ -150,6 +156,13 @@ struct Agent {
     incarnation: u32,
     child: Child,
     log: Option<std::thread::JoinHandle<()>>,
+}
+
+/// How the coordinator's liveliness token stands, as seen by the daemon.
+#[derive(Default)]
+struct Watch {
+    seen: std::sync::atomic::AtomicBool,
+    gone: std::sync::atomic::AtomicBool,
 }
 
 fn serve_one(session: &zenoh::Session, opts: &HostOptions, base: &RunKey) -> Result<Served> {
@@ -165,10 +178,32 @@ fn serve_one(session: &zenoh::Session, opts: &HostOptions, base: &RunKey) -> Res
     let Some(welcome) = join(session, opts, base, &control)? else {
         return Ok(Served::Terminated);
     };
+    if welcome.placement.len() != welcome.agents {
+        bail!(
+            "the coordinator's welcome places {} agents of {}",
+            welcome.placement.len(),
+            welcome.agents
+        );
+    }
     let run_key = RunKey::derive(base, &welcome.run, welcome.salt);
     let run = RunBus {
         name: welcome.run.clone(),
         agents: welcome.agents,
+    };
+    // At once: a coordinator that goes while this host sets up is seen going.
+    let watch = Arc::new(Watch::default());
+    let _watch = {
+        let watch = watch.clone();
+        session
+            .liveliness()
+            .declare_subscriber(keys::coordinator(&run.name))
+            .history(true)
+            .callback(move |s| match s.kind() {
+                zenoh::sample::SampleKind::Put => watch.seen.store(true, Ordering::Relaxed),
+                zenoh::sample::SampleKind::Delete => watch.gone.store(true, Ordering::Relaxed),
+            })
+            .wait()
+            .map_err(net("watch the coordinator"))?
     };
     let here: Vec<u32> = (0..welcome.agents as u32)
         .filter(|&i| welcome.placement[i as usize] == opts.name)
@@ -180,62 +215,66 @@ fn serve_one(session: &zenoh::Session, opts: &HostOptions, base: &RunKey) -> Res
         opts.name,
         std::process::id()
     ));
+    let outbox = Arc::new(Outbox {
+        // Never dropped when congested, sent at once: the coordinator waits for them.
+        events: session
+            .declare_publisher(keys::events(&run.name, &opts.name))
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .express(true)
+            .wait()
+            .map_err(net("declare the events publisher"))?,
+        logs: session
+            .declare_publisher(keys::logs(&run.name, &opts.name))
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+            .map_err(net("declare the logs publisher"))?,
+        key: run_key.clone(),
+        routes: (
+            wire::route(&opts.name, "coordinator", "ev"),
+            wire::route(&opts.name, "coordinator", "log"),
+        ),
+        seq: AtomicU64::new(0),
+    });
     let outcome = (|| {
-        let bridge = Bridge::start(
-            session,
-            BridgeSpec {
-                run: run.clone(),
-                key: run_key.clone(),
-                placement: welcome.placement.clone(),
-                host: Some(opts.name.clone()),
-            },
-        )?;
-        write_run_folder(&dir, &welcome, &run_key, bridge.node_id())?;
-        let outbox = Arc::new(Outbox {
-            // Never dropped when congested, sent at once: the coordinator waits for them.
-            events: session
-                .declare_publisher(keys::events(&run.name, &opts.name))
-                .congestion_control(zenoh::qos::CongestionControl::Block)
-                .express(true)
-                .wait()
-                .map_err(net("declare the events publisher"))?,
-            logs: session
-                .declare_publisher(keys::logs(&run.name, &opts.name))
-                .congestion_control(zenoh::qos::CongestionControl::Block)
-                .wait()
-                .map_err(net("declare the logs publisher"))?,
-            key: run_key.clone(),
-            seq: AtomicU64::new(0),
-        });
+        let set_up = || -> Result<Bridge> {
+            let bridge = Bridge::start(
+                session,
+                BridgeSpec {
+                    run: run.clone(),
+                    key: run_key.clone(),
+                    placement: welcome.placement.clone(),
+                    host: Some(opts.name.clone()),
+                },
+            )?;
+            write_run_folder(&dir, &welcome, &run_key, bridge.node_id())?;
+            Ok(bridge)
+        };
+        let bridge = match set_up() {
+            Ok(b) => b,
+            Err(e) => {
+                // The coordinator hears why, and the host keeps nothing of the run.
+                outbox.event(&FromHost::Unready {
+                    why: format!("{e:#}"),
+                });
+                coverage_ipc::bus::remove_run_objects(&run);
+                return Err(e);
+            }
+        };
         let _token = session
             .liveliness()
             .declare_token(keys::alive(&run.name, &opts.name))
             .wait()
             .map_err(net("declare the liveliness token"))?;
-        let (lost_tx, lost) = mpsc::channel::<()>();
-        let _watch = session
-            .liveliness()
-            .declare_subscriber(keys::coordinator(&run.name))
-            .history(true)
-            .callback(move |s| {
-                if s.kind() == zenoh::sample::SampleKind::Delete {
-                    let _ = lost_tx.send(());
-                }
-            })
-            .wait()
-            .map_err(net("watch the coordinator"))?;
         outbox.event(&FromHost::Ready);
         let mut agents: BTreeMap<u32, Agent> = BTreeMap::new();
-        let served = run_agents(
+        let here = Here {
             opts,
-            &dir,
-            &run_key,
-            &control,
-            &lost,
-            &outbox,
-            &bridge,
-            &mut agents,
-        );
+            dir: &dir,
+            key: &run_key,
+            placement: &welcome.placement,
+            outbox: &outbox,
+        };
+        let served = run_agents(&here, &control, &watch, &bridge, &mut agents);
         let killed = stop_agents(&mut agents, STOP_GRACE);
         let relay = bridge.stop();
         let removed = coverage_ipc::bus::remove_run_objects(&run);
@@ -256,6 +295,10 @@ fn serve_one(session: &zenoh::Session, opts: &HostOptions, base: &RunKey) -> Res
     outcome
 }
 
+/// How long a long-lived daemon waits after a refusal before saying hello again (a
+/// refusal is sent in the clear: anyone can forge one, so it ends only a `--once` host).
+const AFTER_REFUSAL: Duration = Duration::from_secs(5);
+
 /// Says hello until welcomed; `None` on SIGINT/SIGTERM.
 fn join(
     session: &zenoh::Session,
@@ -272,8 +315,10 @@ fn join(
             version: env!("CARGO_PKG_VERSION").to_string(),
         },
         nonce,
+        &wire::route(&opts.name, "coordinator", "hello"),
         base,
     );
+    let welcome_route = wire::route("coordinator", &opts.name, "welcome");
     loop {
         if coverage_ipc::guard::termination_requested() {
             return Ok(None);
@@ -289,15 +334,19 @@ fn join(
             };
             if wire::is_plain(&bytes) {
                 if let Ok(ToHost::Refused { why }) = wire::open_plain::<ToHost>(&bytes) {
-                    bail!(
+                    let said = format!(
                         "the coordinator at {} refused host `{}`: {why}",
-                        opts.connect,
-                        opts.name
+                        opts.connect, opts.name
                     );
+                    if opts.once {
+                        bail!(said);
+                    }
+                    tracing::warn!("{said}; saying hello again in {AFTER_REFUSAL:?}");
+                    std::thread::sleep(AFTER_REFUSAL);
                 }
                 continue;
             }
-            match wire::open::<ToHost>(&bytes, base) {
+            match wire::open::<ToHost>(&bytes, &welcome_route, base) {
                 Ok((_, ToHost::Welcome(w))) if w.nonce == nonce => return Ok(Some(*w)),
                 // An old welcome, or a word within a run this host is not in yet.
                 Ok(_) | Err(_) => {}
@@ -325,19 +374,53 @@ fn write_run_folder(dir: &std::path::Path, w: &Welcome, key: &RunKey, node: u128
     Ok(())
 }
 
+/// A run as this host serves it.
+struct Here<'a> {
+    opts: &'a HostOptions,
+    dir: &'a std::path::Path,
+    key: &'a RunKey,
+    /// The host of each agent.
+    placement: &'a [String],
+    outbox: &'a Arc<Outbox>,
+}
+
+/// Kills and reaps `a`, telling the coordinator how it ended if it had not.
+fn end_agent(id: u32, mut a: Agent, outbox: &Outbox) -> bool {
+    let running = matches!(a.child.try_wait(), Ok(None));
+    let _ = a.child.kill();
+    let status = a.child.wait();
+    coverage_ipc::guard::unregister_child(a.child.id());
+    if let Some(t) = a.log.take() {
+        let _ = t.join();
+    }
+    if let Ok(status) = status {
+        outbox.event(&FromHost::Exited {
+            id,
+            incarnation: a.incarnation,
+            status: status.to_string(),
+        });
+    }
+    running
+}
+
 /// The run: requests from the coordinator, agents' exits, until the run ends.
-#[allow(clippy::too_many_arguments)]
 fn run_agents(
-    opts: &HostOptions,
-    dir: &std::path::Path,
-    key: &RunKey,
+    here: &Here<'_>,
     control: &mpsc::Receiver<Vec<u8>>,
-    lost: &mpsc::Receiver<()>,
-    outbox: &Arc<Outbox>,
+    watch: &Watch,
     bridge: &Bridge,
     agents: &mut BTreeMap<u32, Agent>,
 ) -> Result<Served> {
+    let Here {
+        opts,
+        dir,
+        key,
+        placement,
+        outbox,
+    } = *here;
+    let route = wire::route("coordinator", &opts.name, "ctl");
     let mut replay = Replay::default();
+    let since = Instant::now();
     loop {
         if coverage_ipc::guard::termination_requested() || bridge.terminated() {
             return Ok(Served::Terminated);
@@ -345,27 +428,26 @@ fn run_agents(
         if let Some(why) = bridge.failure() {
             bail!("the relay failed: {why}");
         }
-        if lost.try_recv().is_ok() {
+        let seen = watch.seen.load(Ordering::Relaxed);
+        if watch.gone.load(Ordering::Relaxed) || (!seen && since.elapsed() > 2 * opts.lease) {
             tracing::warn!("the coordinator is lost");
             return Ok(Served::CoordinatorLost);
         }
-        for (&id, a) in agents.iter_mut() {
-            if let Ok(Some(status)) = a.child.try_wait() {
-                coverage_ipc::guard::unregister_child(a.child.id());
-                outbox.event(&FromHost::Exited {
-                    id,
-                    incarnation: a.incarnation,
-                    status: status.to_string(),
-                });
-            }
+        // Each exit once: taken out of the map as it is seen.
+        let exited: Vec<u32> = agents
+            .iter_mut()
+            .filter_map(|(&id, a)| matches!(a.child.try_wait(), Ok(Some(_))).then_some(id))
+            .collect();
+        for id in exited {
+            let a = agents.remove(&id).expect("listed above");
+            end_agent(id, a, outbox);
         }
-        agents.retain(|_, a| !matches!(a.child.try_wait(), Ok(Some(_))));
         let bytes = match control.recv_timeout(Duration::from_millis(20)) {
             Ok(b) => b,
             Err(mpsc::RecvTimeoutError::Timeout) => continue,
             Err(mpsc::RecvTimeoutError::Disconnected) => return Ok(Served::CoordinatorLost),
         };
-        let msg = match wire::open::<ToHost>(&bytes, key) {
+        let msg = match wire::open::<ToHost>(&bytes, &route, key) {
             Ok((seq, msg)) => match replay.check("coordinator", seq) {
                 Ok(()) => msg,
                 Err(e) => {
@@ -381,9 +463,17 @@ fn run_agents(
         };
         match msg {
             ToHost::Start { id, incarnation } => {
-                if let Some(mut old) = agents.remove(&id) {
-                    let _ = old.child.kill();
-                    let _ = old.child.wait();
+                if placement.get(id as usize) != Some(&opts.name) {
+                    tracing::warn!(agent = id, "a start for an agent not placed here refused");
+                    outbox.event(&FromHost::Failed {
+                        id,
+                        incarnation,
+                        why: format!("agent {id} is not placed on host `{}`", opts.name),
+                    });
+                    continue;
+                }
+                if let Some(old) = agents.remove(&id) {
+                    end_agent(id, old, outbox);
                 }
                 match spawn(opts, dir, id, incarnation, outbox) {
                     Ok(a) => {
@@ -402,19 +492,7 @@ fn run_agents(
                 }
             }
             ToHost::Kill { id } => {
-                let was_running = match agents.remove(&id) {
-                    Some(mut a) => {
-                        let running = matches!(a.child.try_wait(), Ok(None));
-                        let _ = a.child.kill();
-                        let _ = a.child.wait();
-                        coverage_ipc::guard::unregister_child(a.child.id());
-                        if let Some(t) = a.log.take() {
-                            let _ = t.join();
-                        }
-                        running
-                    }
-                    None => false,
-                };
+                let was_running = agents.remove(&id).is_some_and(|a| end_agent(id, a, outbox));
                 outbox.event(&FromHost::Killed { id, was_running });
             }
             ToHost::Network { epoch, json } => {

@@ -10,8 +10,11 @@
 //! - A refusal is the one message sent in the clear (a host with the wrong key could
 //!   check nothing else): it only tells the host to give up, which is what anyone who
 //!   can drop its traffic could make it do anyway.
-//! - Every sealed message carries a sequence number that rises; a receiver takes only
-//!   numbers above the last it took from that sender (no replays).
+//! - Every sealed message carries a sequence number that rises, and its route (who
+//!   sent it to whom, [`route`]); a receiver takes only its own route, and numbers
+//!   above the last it took on it (no replays, and no message copied onto another
+//!   host's key).
+//! - Nothing is decoded beyond [`LIMIT`] bytes, whatever a length on the wire says.
 
 use coverage_link::auth::{RunKey, Tag};
 use serde::{Deserialize, Serialize, de::DeserializeOwned};
@@ -76,6 +79,10 @@ pub enum ToHost {
 pub enum FromHost {
     /// The run's services exist on the host and its relay runs: agents may start.
     Ready,
+    /// The host could not set up the run (why); it keeps nothing of it.
+    Unready {
+        why: String,
+    },
     Started {
         id: u32,
         incarnation: u32,
@@ -136,11 +143,26 @@ pub struct LogLine {
     pub line: String,
 }
 
+/// The route of a message from `from` to `to` (host names, or `coordinator`), with
+/// its kind (`ctl`, `ev`, `log`, `hello`).
+pub fn route(from: &str, to: &str, kind: &str) -> String {
+    format!("{from}>{to}:{kind}")
+}
+
+/// The largest value decoded: a welcome carries a scenario file and a run file.
+pub const LIMIT: usize = 4 << 20;
+
+fn config() -> impl bincode::config::Config {
+    bincode::config::standard().with_limit::<LIMIT>()
+}
+
 /// Why bytes were not taken.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum WireError {
     #[error("not sealed under the key")]
     Unauthenticated,
+    #[error("for {got}, not {want}")]
+    Misrouted { got: String, want: String },
     #[error("a copy of a message already taken (sequence {0})")]
     Replayed(u64),
     #[error("malformed: {0}")]
@@ -150,11 +172,11 @@ pub enum WireError {
 const SEALED: u8 = 0;
 const PLAIN: u8 = 1;
 
-/// `msg` with sequence number `seq`, sealed under `key`.
-pub fn seal<T: Serialize>(msg: &T, seq: u64, key: &RunKey) -> Vec<u8> {
+/// `msg` with sequence number `seq` on `route`, sealed under `key`.
+pub fn seal<T: Serialize>(msg: &T, seq: u64, route: &str, key: &RunKey) -> Vec<u8> {
     let mut bytes = vec![SEALED];
     bytes.extend(
-        bincode::serde::encode_to_vec((seq, msg), bincode::config::standard())
+        bincode::serde::encode_to_vec((seq, route, msg), config())
             .expect("wire values always encode"),
     );
     let tag = key.tag(&bytes);
@@ -166,7 +188,7 @@ pub fn seal<T: Serialize>(msg: &T, seq: u64, key: &RunKey) -> Vec<u8> {
 pub fn plain<T: Serialize>(msg: &T) -> Vec<u8> {
     let mut bytes = vec![PLAIN];
     bytes.extend(
-        bincode::serde::encode_to_vec((0u64, msg), bincode::config::standard())
+        bincode::serde::encode_to_vec((0u64, "", msg), config())
             .expect("wire values always encode"),
     );
     bytes
@@ -177,9 +199,9 @@ pub fn is_plain(bytes: &[u8]) -> bool {
     bytes.first() == Some(&PLAIN)
 }
 
-fn decode<T: DeserializeOwned>(body: &[u8]) -> Result<(u64, T), WireError> {
-    let ((seq, msg), used): ((u64, T), usize) =
-        bincode::serde::decode_from_slice(body, bincode::config::standard())
+fn decode<T: DeserializeOwned>(body: &[u8]) -> Result<(u64, String, T), WireError> {
+    let ((seq, route, msg), used): ((u64, String, T), usize) =
+        bincode::serde::decode_from_slice(body, config())
             .map_err(|e| WireError::Malformed(e.to_string()))?;
     if used != body.len() {
         return Err(WireError::Malformed(format!(
@@ -187,11 +209,15 @@ fn decode<T: DeserializeOwned>(body: &[u8]) -> Result<(u64, T), WireError> {
             body.len() - used
         )));
     }
-    Ok((seq, msg))
+    Ok((seq, route, msg))
 }
 
-/// The message in `bytes` sealed under `key`, and its sequence number.
-pub fn open<T: DeserializeOwned>(bytes: &[u8], key: &RunKey) -> Result<(u64, T), WireError> {
+/// The message in `bytes` sealed under `key` on `route`, and its sequence number.
+pub fn open<T: DeserializeOwned>(
+    bytes: &[u8],
+    route: &str,
+    key: &RunKey,
+) -> Result<(u64, T), WireError> {
     let split = bytes
         .len()
         .checked_sub(std::mem::size_of::<Tag>())
@@ -201,13 +227,27 @@ pub fn open<T: DeserializeOwned>(bytes: &[u8], key: &RunKey) -> Result<(u64, T),
     if !key.verify(body, tag.try_into().expect("split at the tag's length")) {
         return Err(WireError::Unauthenticated);
     }
-    decode(&body[1..])
+    let (seq, got, msg) = decode(&body[1..])?;
+    if got != route {
+        return Err(WireError::Misrouted {
+            got,
+            want: route.to_string(),
+        });
+    }
+    Ok((seq, msg))
+}
+
+/// What a message not sealed under the key says it is (a hello's name, to answer it),
+/// if it decodes at all; never believed.
+pub fn peek<T: DeserializeOwned>(bytes: &[u8]) -> Option<T> {
+    let body = bytes.get(1..bytes.len().checked_sub(std::mem::size_of::<Tag>())?)?;
+    decode(body).ok().map(|(_, _, m)| m)
 }
 
 /// A message sent in the clear.
 pub fn open_plain<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, WireError> {
     match bytes.split_first() {
-        Some((&PLAIN, body)) => decode(body).map(|(_, m)| m),
+        Some((&PLAIN, body)) => decode(body).map(|(_, _, m)| m),
         _ => Err(WireError::Malformed("not a plain message".into())),
     }
 }
@@ -236,25 +276,40 @@ mod tests {
     }
 
     #[test]
-    fn sealed_messages_open_only_under_their_key_and_once() {
+    fn sealed_messages_open_only_under_their_key_on_their_route_and_once() {
         let k = key();
         let msg = ToHost::Start {
             id: 3,
             incarnation: 1,
         };
-        let bytes = seal(&msg, 5, &k);
-        assert_eq!(open::<ToHost>(&bytes, &k), Ok((5, msg.clone())));
+        let to_h1 = route("coordinator", "h1", "ctl");
+        let bytes = seal(&msg, 5, &to_h1, &k);
+        assert_eq!(open::<ToHost>(&bytes, &to_h1, &k), Ok((5, msg.clone())));
         assert_eq!(
-            open::<ToHost>(&bytes, &key()),
+            open::<ToHost>(&bytes, &to_h1, &key()),
             Err(WireError::Unauthenticated)
         );
+        // Copied onto another host's key: refused.
+        assert!(matches!(
+            open::<ToHost>(&bytes, &route("coordinator", "h0", "ctl"), &k),
+            Err(WireError::Misrouted { .. })
+        ));
         let mut flipped = bytes.clone();
         flipped[3] ^= 1;
         assert_eq!(
-            open::<ToHost>(&flipped, &k),
+            open::<ToHost>(&flipped, &to_h1, &k),
             Err(WireError::Unauthenticated)
         );
-        assert_eq!(open::<ToHost>(&[], &k), Err(WireError::Unauthenticated));
+        assert_eq!(
+            open::<ToHost>(&[], &to_h1, &k),
+            Err(WireError::Unauthenticated)
+        );
+        // A length on the wire far beyond the limit is an error, not an allocation.
+        let mut huge = vec![PLAIN, 0, 0];
+        huge.extend([0xfd, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0x3f, 0x00]);
+        huge.extend([0u8; 40]);
+        assert!(open_plain::<ToHost>(&huge).is_err());
+        assert!(peek::<Hello>(&huge).is_none());
         let mut r = Replay::default();
         assert!(r.check("h", 5).is_ok());
         assert_eq!(r.check("h", 5), Err(WireError::Replayed(5)));
@@ -263,6 +318,9 @@ mod tests {
         let p = plain(&refusal);
         assert!(is_plain(&p) && !is_plain(&bytes));
         assert_eq!(open_plain::<ToHost>(&p), Ok(refusal));
-        assert_eq!(open::<ToHost>(&p, &k), Err(WireError::Unauthenticated));
+        assert_eq!(
+            open::<ToHost>(&p, &to_h1, &k),
+            Err(WireError::Unauthenticated)
+        );
     }
 }

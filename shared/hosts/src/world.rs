@@ -63,6 +63,8 @@ pub struct Hosts {
     subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
     joined: Vec<Joined>,
     refused: Vec<Refusal>,
+    /// The only host names admitted, when the placement names them.
+    expected: Option<BTreeSet<String>>,
     run: Option<InRun>,
 }
 
@@ -71,8 +73,13 @@ struct InRun {
     name: String,
     key: RunKey,
     placement: Vec<String>,
-    seq: u64,
+    /// Per host, the last sequence number sent to it.
+    seq: HashMap<String, u64>,
     replay: Replay,
+    /// The run is ending: hosts leave in order.
+    stopping: bool,
+    /// Hosts that could not set up the run, and why.
+    unready: BTreeMap<String, String>,
     bridge: Option<Bridge>,
     /// What the bridge carried, once stopped.
     final_relay: wire::RelayStats,
@@ -115,8 +122,14 @@ impl Hosts {
             subscribers: vec![hello],
             joined: Vec::new(),
             refused: Vec::new(),
+            expected: None,
             run: None,
         })
+    }
+
+    /// Admits only hosts named in `names` (a placement given by name).
+    pub fn expect(&mut self, names: BTreeSet<String>) {
+        self.expected = Some(names);
     }
 
     /// The hosts that joined, in the order they did.
@@ -179,12 +192,22 @@ impl Hosts {
     }
 
     fn hello(&mut self, bytes: &[u8]) {
-        let (nonce, hello) = match wire::open::<Hello>(bytes, &self.base) {
-            Ok(h) => h,
-            Err(e) => {
-                // The name in an unsealed hello is only used to answer it.
-                let name = unsealed_name(bytes).unwrap_or_else(|| "?".into());
+        // The name in a hello is only believed once it opens under the base key on its
+        // route; before, it is only used to answer it.
+        let claimed = wire::peek::<Hello>(bytes).map(|h| h.name);
+        let route = |name: &str| wire::route(name, "coordinator", "hello");
+        let opened = claimed
+            .as_deref()
+            .map(|name| wire::open::<Hello>(bytes, &route(name), &self.base));
+        let (nonce, hello) = match opened {
+            Some(Ok(h)) => h,
+            Some(Err(e)) => {
+                let name = claimed.unwrap_or_default();
                 self.refuse(&name, &format!("its hello is {e} (the run's base key)"));
+                return;
+            }
+            None => {
+                tracing::warn!("a hello that does not decode ignored");
                 return;
             }
         };
@@ -200,14 +223,31 @@ impl Hosts {
             self.refuse(&hello.name, &why);
             return;
         }
-        match self.joined.iter().find(|j| j.name == hello.name) {
+        if let Some(names) = &self.expected
+            && !names.contains(&hello.name)
+        {
+            let why = format!(
+                "`{}` is not one of the hosts the placement names ({})",
+                hello.name,
+                names.iter().cloned().collect::<Vec<_>>().join(", ")
+            );
+            self.refuse(&hello.name, &why);
+            return;
+        }
+        let before_the_run = self.run.is_none();
+        match self.joined.iter_mut().find(|j| j.name == hello.name) {
             // The same daemon saying hello again.
             Some(j) if j.pid == hello.pid && j.nonce == nonce => {}
-            Some(_) => {
-                let why = format!("a host named `{}` has joined already", hello.name);
-                self.refuse(&hello.name, &why);
+            // A daemon of that name started again (or a copy of an older hello): the
+            // newest hello stands, and the daemon that sent it keeps saying it until
+            // welcomed, so its own stands at the welcome.
+            Some(j) if before_the_run => {
+                tracing::info!(host = %hello.name, pid = hello.pid, "host said hello again");
+                j.pid = hello.pid;
+                j.nonce = nonce;
             }
-            None if self.run.is_some() => {
+            Some(_) => {}
+            None if !before_the_run => {
                 self.refuse(&hello.name, "the run has started");
             }
             None => {
@@ -225,12 +265,14 @@ impl Hosts {
         if self.refused.iter().any(|r| r.name == name && r.why == why) {
             return;
         }
+        // Never to a host that has joined: a forged hello must not turn it away.
+        let answer = !self.joined.iter().any(|j| j.name == name);
         tracing::warn!(host = %name, "host refused: {why}");
         self.refused.push(Refusal {
             name: name.to_string(),
             why: why.to_string(),
         });
-        if net::check_host_name(name).is_ok() {
+        if answer && net::check_host_name(name).is_ok() {
             let refusal = ToHost::Refused {
                 why: why.to_string(),
             };
@@ -295,7 +337,12 @@ impl Hosts {
             .session
             .declare_subscriber(keys::all_logs(&run.name))
             .callback(move |s| {
-                let Ok((_, line)) = wire::open::<LogLine>(&s.payload().to_bytes(), &log_key) else {
+                let Some(host) = keys::host_of(s.key_expr().as_str()) else {
+                    return;
+                };
+                let route = wire::route(host, "coordinator", "log");
+                let bytes = s.payload().to_bytes();
+                let Ok((_, line)) = wire::open::<LogLine>(&bytes, &route, &log_key) else {
                     return;
                 };
                 let mut files = log_files.lock().unwrap();
@@ -347,8 +394,10 @@ impl Hosts {
             name: run.name.clone(),
             key: key.clone(),
             placement: placement.clone(),
-            seq: 0,
+            seq: HashMap::new(),
             replay: Replay::default(),
+            stopping: false,
+            unready: BTreeMap::new(),
             bridge: Some(bridge),
             final_relay: wire::RelayStats::default(),
             _token: token,
@@ -373,7 +422,15 @@ impl Hosts {
                 scenario: scenario.clone(),
             }));
             self.session
-                .put(keys::control(&j.name), wire::seal(&w, j.nonce, &self.base))
+                .put(
+                    keys::control(&j.name),
+                    wire::seal(
+                        &w,
+                        j.nonce,
+                        &wire::route("coordinator", &j.name, "welcome"),
+                        &self.base,
+                    ),
+                )
                 .wait()
                 .map_err(net(format!("welcome host {}", j.name)))?;
         }
@@ -382,6 +439,9 @@ impl Hosts {
         loop {
             self.poll(Duration::from_millis(50));
             let r = self.run.as_ref().expect("welcomed");
+            if let Some((h, why)) = r.unready.iter().next() {
+                bail!("host `{h}` could not set up the run: {why}");
+            }
             if let Some(h) = r.lost.iter().next() {
                 bail!("host `{h}` was lost before its relay was up");
             }
@@ -414,7 +474,12 @@ impl Hosts {
                 Incoming::Event { host, bytes } => self.event(&host, &bytes),
                 Incoming::Alive { host, alive } => {
                     let Some(r) = self.run.as_mut() else { continue };
-                    if !alive && r.placement.contains(&host) && !r.byes.contains_key(&host) {
+                    // At the end a host's token goes as it leaves, maybe before its word.
+                    if !alive
+                        && !r.stopping
+                        && r.placement.contains(&host)
+                        && !r.byes.contains_key(&host)
+                    {
                         tracing::warn!(host = %host, "host lost");
                         r.lost.insert(host);
                     }
@@ -425,7 +490,8 @@ impl Hosts {
 
     fn event(&mut self, host: &str, bytes: &[u8]) {
         let Some(r) = self.run.as_mut() else { return };
-        let (seq, e) = match wire::open::<FromHost>(bytes, &r.key) {
+        let route = wire::route(host, "coordinator", "ev");
+        let (seq, e) = match wire::open::<FromHost>(bytes, &route, &r.key) {
             Ok(m) => m,
             Err(e) => {
                 tracing::warn!(host, "a host's message refused: {e}");
@@ -438,6 +504,9 @@ impl Hosts {
         match e {
             FromHost::Ready => {
                 r.ready.insert(host.to_string());
+            }
+            FromHost::Unready { why } => {
+                r.unready.insert(host.to_string(), why);
             }
             FromHost::Started {
                 id,
@@ -467,8 +536,14 @@ impl Hosts {
                 r.exits.insert((id, incarnation), status);
             }
             FromHost::Bye(b) => {
-                // It left in order: its token may have gone just before its word came.
-                r.lost.remove(host);
+                if r.stopping {
+                    // It left in order: its token may have gone just before its word.
+                    r.lost.remove(host);
+                } else {
+                    // It left mid-run (stopped, or its relay failed): its agents are gone.
+                    tracing::warn!(host, "host left mid-run");
+                    r.lost.insert(host.to_string());
+                }
                 r.byes.insert(host.to_string(), b);
             }
         }
@@ -476,8 +551,9 @@ impl Hosts {
 
     fn send(&mut self, host: &str, msg: &ToHost) -> Result<()> {
         let r = self.run.as_mut().context("no run")?;
-        r.seq += 1;
-        let bytes = wire::seal(msg, r.seq, &r.key);
+        let seq = r.seq.entry(host.to_string()).or_insert(0);
+        *seq += 1;
+        let bytes = wire::seal(msg, *seq, &wire::route("coordinator", host, "ctl"), &r.key);
         self.session
             .put(keys::control(host), bytes)
             .congestion_control(zenoh::qos::CongestionControl::Block)
@@ -603,9 +679,10 @@ impl Hosts {
     /// Ends the run on every host that is not lost and waits up to `grace` (plus a
     /// second per host) for their last word; the agents they had to kill.
     pub fn stop(&mut self, grace: Duration) -> Vec<usize> {
-        let Some(r) = self.run.as_ref() else {
+        let Some(r) = self.run.as_mut() else {
             return Vec::new();
         };
+        r.stopping = true;
         let hosts: BTreeSet<String> = r.placement.iter().cloned().collect();
         let live: Vec<String> = hosts.difference(&r.lost).cloned().collect();
         for h in &live {
@@ -615,15 +692,16 @@ impl Hosts {
         loop {
             self.poll(Duration::from_millis(20));
             let r = self.run.as_ref().expect("in a run");
-            let waiting = live
-                .iter()
-                .filter(|h| !r.byes.contains_key(*h) && !r.lost.contains(*h))
-                .count();
+            let waiting = live.iter().filter(|h| !r.byes.contains_key(*h)).count();
             if waiting == 0 || Instant::now() >= deadline {
                 break;
             }
         }
         let r = self.run.as_mut().expect("in a run");
+        for h in live.iter().filter(|h| !r.byes.contains_key(*h)) {
+            tracing::warn!(host = %h, "host left without a last word");
+            r.lost.insert(h.clone());
+        }
         if let Some(b) = r.bridge.take() {
             r.final_relay = b.stop();
         }
@@ -650,18 +728,15 @@ impl Hosts {
         self.run.as_ref().map(|r| r.placement.as_slice())
     }
 
+    /// Why the coordinator's own relay stopped, if it did.
+    pub fn relay_failure(&self) -> Option<String> {
+        self.run.as_ref()?.bridge.as_ref()?.failure()
+    }
+
     /// The run's name, once welcomed.
     pub fn run_name(&self) -> Option<&str> {
         self.run.as_ref().map(|r| r.name.as_str())
     }
-}
-
-/// The name in a hello that is not sealed under the key, if it decodes at all.
-fn unsealed_name(bytes: &[u8]) -> Option<String> {
-    let body = bytes.get(1..bytes.len().checked_sub(32)?)?;
-    let ((_, h), _): ((u64, Hello), usize) =
-        bincode::serde::decode_from_slice(body, bincode::config::standard()).ok()?;
-    Some(h.name)
 }
 
 /// Where a log line goes when its file cannot be opened: nowhere.

@@ -807,6 +807,15 @@ pub fn encode(t: &StepTraffic, key: &RunKey) -> Vec<u8> {
     bytes
 }
 
+/// The agent a step report says it is from, read off its first fields without its MAC
+/// checked (for routing only: whoever acts on a report decodes it with [`decode`]).
+pub fn report_sender(bytes: &[u8]) -> Option<u32> {
+    let cfg = bincode::config::standard().with_limit::<64>();
+    let ((_step, agent), _): ((u64, u32), usize) =
+        bincode::serde::decode_from_slice(bytes, cfg).ok()?;
+    Some(agent)
+}
+
 /// Decodes a report after checking its MAC; trailing bytes or a truncated report are
 /// an error.
 pub fn decode(bytes: &[u8], key: &RunKey) -> Result<StepTraffic, DecodeError> {

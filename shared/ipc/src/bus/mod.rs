@@ -297,9 +297,9 @@ fn peer_outbox(node: &Node<ipc::Service>, to: usize) -> Result<Outbox<PeerMsg>, 
 }
 
 /// `map[key]`, opened with `open` the first time.
-fn open_once<T>(
-    map: &mut std::collections::BTreeMap<usize, T>,
-    key: usize,
+fn open_once<K: Ord, T>(
+    map: &mut std::collections::BTreeMap<K, T>,
+    key: K,
     open: impl FnOnce() -> Result<T, BusError>,
 ) -> Result<(), BusError> {
     if let std::collections::btree_map::Entry::Vacant(v) = map.entry(key) {

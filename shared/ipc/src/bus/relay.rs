@@ -24,6 +24,10 @@
 //!   [`WAIT_SLICE`](super::WAIT_SLICE)).
 //! - A report is forwarded before the command taken in the same drain (an agent sends
 //!   its report first), so the coordinator has a step's report once it has its command.
+//! - The ingress delivers each remote sender's messages through a publisher of its own
+//!   (opened at its first message), as that sender would locally: iceoryx2 queues are
+//!   per publisher and subscriber (8 deep), so one publisher for every remote sender
+//!   would overwrite all but the last 8 messages of a phase.
 
 use super::coordinator::RunServices;
 use super::*;
@@ -408,12 +412,20 @@ pub struct Ingress {
     side: Side,
     key: RunKey,
     node: Node<ipc::Service>,
+    /// Local agents' tick services (the coordinator is their one sender).
     ticks: std::collections::BTreeMap<usize, Outbox<TickMsg>>,
-    peers: std::collections::BTreeMap<usize, Outbox<PeerMsg>>,
-    multicast: Option<Pub<PeerMsg>>,
+    /// Notifiers of local agents' inbox events.
+    wakers: std::collections::BTreeMap<usize, Notifier<ipc::Service>>,
+    /// Per (remote sender, local recipient): a publisher into the recipient's inbox.
+    peers: std::collections::BTreeMap<(u32, usize), Pub<PeerMsg>>,
+    /// Per remote sender: a publisher on the multicast service.
+    multicast: std::collections::BTreeMap<u32, Pub<PeerMsg>>,
     bells: Option<super::doorbell::Doorbells>,
-    cmd: Option<Outbox<CommandMsg>>,
-    report: Option<SlicePub>,
+    /// The world: per remote agent, a publisher of commands (and the command service's
+    /// event), and one of reports.
+    cmd: std::collections::BTreeMap<u32, Pub<CommandMsg>>,
+    cmd_waker: Option<Notifier<ipc::Service>>,
+    reports: std::collections::BTreeMap<u32, SlicePub>,
     agents: usize,
     /// Frames refused at the door.
     pub refused: u64,
@@ -428,44 +440,51 @@ impl Ingress {
             side: side.clone(),
             key: key.clone(),
             ticks: Default::default(),
+            wakers: Default::default(),
             peers: Default::default(),
-            multicast: None,
+            multicast: Default::default(),
             bells: None,
-            cmd: None,
-            report: None,
+            cmd: Default::default(),
+            cmd_waker: None,
+            reports: Default::default(),
             agents: run.agents,
             refused: 0,
             node,
         };
+        let notifier = |node: &Node<ipc::Service>, name: &str| {
+            event(node, name, None)?
+                .notifier_builder()
+                .create()
+                .map_err(ipc("notifier"))
+        };
         match &side {
-            Side::World => {
-                ingress.cmd = Some(outbox::<CommandMsg>(&ingress.node, "cmd", None)?);
-                ingress.report = Some(
-                    report_service(&ingress.node, None)?
-                        .publisher_builder()
-                        .initial_max_slice_len(max_report_len(run.agents))
-                        .allocation_strategy(AllocationStrategy::PowerOfTwo)
-                        .create()
-                        .map_err(ipc("report publisher"))?,
-                );
-            }
+            Side::World => ingress.cmd_waker = Some(notifier(&ingress.node, "cmd.ev")?),
             Side::Host { .. } => {
                 for i in (0..run.agents).filter(|&i| side.is_local(i as u32)) {
-                    ingress
-                        .ticks
-                        .insert(i, tick_outbox(&ingress.node, i, None)?);
-                    ingress.peers.insert(i, peer_outbox(&ingress.node, i)?);
+                    let tick = tick_outbox(&ingress.node, i, None)?;
+                    ingress.ticks.insert(i, tick);
+                    let waker = notifier(&ingress.node, &format!("peer.{i}.ev"))?;
+                    ingress.wakers.insert(i, waker);
                 }
-                ingress.multicast = Some(
-                    pubsub::<PeerMsg>(&ingress.node, "peer", None)?
-                        .publisher_builder()
-                        .create()
-                        .map_err(ipc("multicast publisher"))?,
-                );
                 ingress.bells = Some(super::doorbell::Doorbells::open(&run.prefix(), run.agents)?);
             }
         }
         Ok(ingress)
+    }
+
+    /// `map[key]`, a publisher on service `name` opened the first time.
+    fn publisher<K: Ord, T: std::fmt::Debug + ZeroCopySend + 'static>(
+        node: &Node<ipc::Service>,
+        map: &mut std::collections::BTreeMap<K, Pub<T>>,
+        key: K,
+        name: &str,
+    ) -> Result<(), BusError> {
+        open_once(map, key, || {
+            pubsub::<T>(node, name, None)?
+                .publisher_builder()
+                .create()
+                .map_err(ipc("publisher"))
+        })
     }
 
     /// Checks `frame` and puts it into the host's services, waking its recipient.
@@ -478,39 +497,68 @@ impl Ingress {
         {
             return Ok(self.refuse(&format!("for agent {to}, which does not run here")));
         }
+        if let Some(from) = frame.sender()
+            && (from as usize >= self.agents || self.side.is_local(from))
+        {
+            return Ok(self.refuse(&format!("from agent {from}, which does not run elsewhere")));
+        }
+        let notify = |n: &Notifier<ipc::Service>| -> Result<(), BusError> {
+            n.notify().map_err(ipc("notify"))?;
+            Ok(())
+        };
         match (frame, &self.side) {
             (Frame::Tick { to, msg }, Side::Host { .. }) => {
                 self.ticks[&(*to as usize)].send(*msg)?
             }
             (Frame::Peer { to, msg }, Side::Host { .. }) => {
-                let to = *to as usize;
-                self.peers[&to].publish(*msg)?;
+                let (from, to) = (msg.header.sender, *to as usize);
+                Self::publisher(
+                    &self.node,
+                    &mut self.peers,
+                    (from, to),
+                    &format!("peer.{to}"),
+                )?;
+                self.peers[&(from, to)]
+                    .send_copy(*msg)
+                    .map_err(ipc("send"))?;
                 if self.bells.as_ref().is_some_and(|b| b.ring(to)) {
-                    self.peers[&to].notify()?;
+                    notify(&self.wakers[&to])?;
                 }
             }
             (Frame::Multicast(msg), Side::Host { .. }) => {
-                if self.side.is_local(msg.header.sender) {
-                    return Ok(self.refuse("a multicast message from a local agent"));
-                }
-                let publisher = self.multicast.as_ref().expect("a host's ingress has it");
-                publisher.send_copy(*msg).map_err(ipc("send"))?;
+                let from = msg.header.sender;
+                Self::publisher(&self.node, &mut self.multicast, from, "peer")?;
+                self.multicast[&from].send_copy(*msg).map_err(ipc("send"))?;
                 let bells = self.bells.as_ref().expect("a host's ingress has them");
-                for (&i, outbox) in &self.peers {
-                    if i as u32 != msg.header.sender && bells.ring(i) {
-                        outbox.notify()?;
+                for (&i, waker) in &self.wakers {
+                    if bells.ring(i) {
+                        notify(waker)?;
                     }
                 }
             }
-            (Frame::Command(msg), Side::World) => self
-                .cmd
-                .as_ref()
-                .expect("the world's ingress has it")
-                .send(*msg)?,
-            (Frame::Report(bytes), Side::World) => send_bytes(
-                self.report.as_ref().expect("the world's ingress has it"),
-                bytes,
-            )?,
+            (Frame::Command(msg), Side::World) => {
+                let from = msg.header.sender;
+                Self::publisher(&self.node, &mut self.cmd, from, "cmd")?;
+                self.cmd[&from].send_copy(*msg).map_err(ipc("send"))?;
+                notify(self.cmd_waker.as_ref().expect("the world's ingress has it"))?;
+            }
+            (Frame::Report(bytes), Side::World) => {
+                let Some(from) =
+                    crate::codec::report_sender(bytes).filter(|&a| (a as usize) < self.agents)
+                else {
+                    return Ok(self.refuse("a report that names no agent of the run"));
+                };
+                let agents = self.agents;
+                open_once(&mut self.reports, from, || {
+                    report_service(&self.node, None)?
+                        .publisher_builder()
+                        .initial_max_slice_len(max_report_len(agents))
+                        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+                        .create()
+                        .map_err(ipc("report publisher"))
+                })?;
+                send_bytes(&self.reports[&from], bytes)?
+            }
             (f, _) => {
                 let what = match f {
                     Frame::Tick { .. } => "a tick",
@@ -668,6 +716,51 @@ mod tests {
         egress.drain(&mut out).unwrap();
         assert_eq!(out.len(), 1);
         drop((to_two, inbox_one, node, ingress, egress, bells));
+        remove_run_objects(&run);
+    }
+
+    /// Twelve remote senders in one phase: each through a publisher of its own, so the
+    /// recipient's 8-deep queues lose none of them; and a report is routed by the agent
+    /// it names.
+    #[test]
+    fn more_remote_senders_than_a_queue_holds_lose_nothing() {
+        let run = bus("many", 13);
+        let k = key();
+        let mut local = vec![false; 13];
+        local[0] = true;
+        let _egress = Egress::host(&run, local.clone()).unwrap();
+        let mut ingress = Ingress::open(&run, Side::Host { local }, &k).unwrap();
+        let node = run.node("agent-0", Cleaning::Nothing).unwrap();
+        let inbox = channel::<PeerMsg>(&node, "peer.0", None)
+            .unwrap()
+            .0
+            .subscriber_builder()
+            .create()
+            .unwrap();
+        for from in 1..13 {
+            let f = Frame::Peer {
+                to: 0,
+                msg: peer_msg(from, &k),
+            };
+            assert_eq!(ingress.deliver(&f).unwrap(), Delivery::Delivered);
+        }
+        let mut got = Vec::new();
+        while let Some(m) = inbox.receive().unwrap() {
+            got.push(m.header.sender);
+        }
+        got.sort_unstable();
+        assert_eq!(got, (1..13).collect::<Vec<u32>>());
+        let t = coverage_link::traffic::StepTraffic {
+            step: 9,
+            agent: 7,
+            ..Default::default()
+        };
+        assert_eq!(
+            crate::codec::report_sender(&crate::codec::encode(&t, &k)),
+            Some(7)
+        );
+        assert_eq!(crate::codec::report_sender(&[]), None);
+        drop((inbox, node, ingress));
         remove_run_objects(&run);
     }
 }
