@@ -135,13 +135,7 @@ fn a_scheduled_kill_and_restart_match_the_reference_and_are_logged() {
     let settle = f["settle"]["steps"].as_u64().unwrap();
     assert!(settle < 150, "{settle}");
     // Two incarnations of agent 4, the first gone.
-    let agents = read_json(&dist.join("agents.json"));
-    let four: Vec<&serde_json::Value> = agents
-        .as_array()
-        .unwrap()
-        .iter()
-        .filter(|a| a["id"] == 4)
-        .collect();
+    let four = incarnations(&dist, 4);
     assert_eq!(four.len(), 2);
     assert_eq!(four[1]["incarnation"], 1);
     assert_eq!(four[0]["left_step"], 150);

@@ -218,14 +218,8 @@ fn a_kill_and_restart_across_hosts_equals_simulate() {
             .collect()
     };
     assert_eq!(without_detail(&sim), without_detail(&dist));
-    let agents = read_json(&dist.join("agents.json"));
-    let four: Vec<&serde_json::Value> = agents
-        .as_array()
-        .unwrap()
-        .iter()
-        .filter(|a| a["id"] == 4)
-        .collect();
-    assert_eq!(four.len(), 2, "agent 4 twice (killed, restarted): {agents}");
+    let four = incarnations(&dist, 4);
+    assert_eq!(four.len(), 2, "agent 4 twice (killed, restarted): {four:?}");
     assert_eq!(four[1]["incarnation"], 1);
     assert_eq!(four[0]["host"], four[1]["host"]);
     assert!(dist.join("logs/agent-4.1.log").exists());
@@ -433,13 +427,7 @@ fn remote_agents_die_by_kill_9_and_by_coordinator_kill_like_local_ones() {
     let restart = of("restart", "2");
     let (k, r): (usize, usize) = (kill[0].parse().unwrap(), restart[0].parse().unwrap());
     assert_eq!(r, k + 50, "{kill:?} {restart:?}");
-    let agents = read_json(&out.join("agents.json"));
-    let two: Vec<&serde_json::Value> = agents
-        .as_array()
-        .unwrap()
-        .iter()
-        .filter(|a| a["id"] == 2)
-        .collect();
+    let two = incarnations(&out, 2);
     assert_eq!(two.len(), 2);
     assert_eq!(two[1]["host"], "h0");
     assert_eq!(read_json(&out.join("summary.json"))["completed_steps"], 400);

@@ -491,11 +491,12 @@ impl CoordinatorLink for ProcessLink {
         epoch: u32,
     ) -> Result<(), LinkError> {
         let path = self.out.join(coverage_ipc::runfile::RunFile::NETWORK);
-        write_json_atomically(&path, faults.as_ref()).map_err(Self::fleet_err)?;
-        // Agents on other machines read their host's copy.
+        let json = serde_json::to_string_pretty(faults.as_ref())
+            .map_err(LinkError::transport("cannot state the network faults"))?
+            + "\n";
+        crate::output::write_atomically(&path, json.as_bytes()).map_err(Self::fleet_err)?;
+        // Agents on other machines read their host's copy: the same text.
         if let Some(hosts) = self.fleet.hosts_mut() {
-            let json = serde_json::to_string(faults.as_ref())
-                .map_err(LinkError::transport("cannot state the network faults"))?;
             hosts.set_network(epoch, &json).map_err(Self::fleet_err)?;
         }
         // The scenario as played: its own faults, then those added live, so

@@ -226,6 +226,17 @@ pub fn coordinator_ok(subcommand: &str, scenario: &Path, controller: Option<&str
     );
 }
 
+/// Every incarnation of agent `id` in a run's `agents.json`, oldest first.
+pub fn incarnations(run_dir: &Path, id: u64) -> Vec<serde_json::Value> {
+    read_json(&run_dir.join("agents.json"))
+        .as_array()
+        .expect("agents.json is an array")
+        .iter()
+        .filter(|a| a["id"] == id)
+        .cloned()
+        .collect()
+}
+
 /// The first row at which two run folders' `trajectories.csv` differ, if any.
 pub fn first_difference(a: &Path, b: &Path) -> Option<String> {
     let (_, ra) = read_csv(&a.join("trajectories.csv"));

@@ -385,22 +385,30 @@ struct Here<'a> {
 }
 
 /// Kills and reaps `a`, telling the coordinator how it ended if it had not.
-fn end_agent(id: u32, mut a: Agent, outbox: &Outbox) -> bool {
-    let running = matches!(a.child.try_wait(), Ok(None));
-    let _ = a.child.kill();
-    let status = a.child.wait();
-    coverage_ipc::guard::unregister_child(a.child.id());
-    if let Some(t) = a.log.take() {
-        let _ = t.join();
-    }
-    if let Ok(status) = status {
+fn end_agent(id: u32, a: Agent, outbox: &Outbox) -> bool {
+    let incarnation = a.incarnation;
+    let (running, status) = reap(a);
+    if let Some(status) = status {
         outbox.event(&FromHost::Exited {
             id,
-            incarnation: a.incarnation,
+            incarnation,
             status: status.to_string(),
         });
     }
     running
+}
+
+/// Kills and reaps `a` if it still runs, and waits for the last line of its log:
+/// whether it was still running, and how it ended.
+fn reap(mut a: Agent) -> (bool, Option<std::process::ExitStatus>) {
+    let running = matches!(a.child.try_wait(), Ok(None));
+    let _ = a.child.kill();
+    let status = a.child.wait().ok();
+    coverage_ipc::guard::unregister_child(a.child.id());
+    if let Some(t) = a.log.take() {
+        let _ = t.join();
+    }
+    (running, status)
 }
 
 /// The run: requests from the coordinator, agents' exits, until the run ends.
@@ -549,25 +557,15 @@ fn spawn(
 /// killed.
 fn stop_agents(agents: &mut BTreeMap<u32, Agent>, grace: Duration) -> Vec<u32> {
     let end = Instant::now() + grace;
-    let mut killed = Vec::new();
-    for (&id, a) in agents.iter_mut() {
-        loop {
-            match a.child.try_wait() {
-                Ok(Some(_)) | Err(_) => break,
-                Ok(None) if Instant::now() < end => std::thread::sleep(Duration::from_millis(5)),
-                Ok(None) => {
-                    let _ = a.child.kill();
-                    let _ = a.child.wait();
-                    killed.push(id);
-                    break;
-                }
-            }
-        }
-        coverage_ipc::guard::unregister_child(a.child.id());
-        if let Some(t) = a.log.take() {
-            let _ = t.join();
-        }
+    while Instant::now() < end
+        && agents
+            .values_mut()
+            .any(|a| matches!(a.child.try_wait(), Ok(None)))
+    {
+        std::thread::sleep(Duration::from_millis(5));
     }
-    agents.clear();
-    killed
+    std::mem::take(agents)
+        .into_iter()
+        .filter_map(|(id, a)| reap(a).0.then_some(id))
+        .collect()
 }

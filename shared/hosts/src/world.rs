@@ -70,7 +70,6 @@ pub struct Hosts {
 
 /// What the hosts of a run have said.
 struct InRun {
-    name: String,
     key: RunKey,
     placement: Vec<String>,
     /// Per host, the last sequence number sent to it.
@@ -94,6 +93,18 @@ struct InRun {
     network: HashMap<String, u32>,
     exits: HashMap<(u32, u32), String>,
     byes: BTreeMap<String, Bye>,
+}
+
+impl InRun {
+    /// The run's hosts not lost, by name.
+    fn live_hosts(&self) -> Vec<String> {
+        let hosts: BTreeSet<&String> = self.placement.iter().collect();
+        hosts
+            .into_iter()
+            .filter(|h| !self.lost.contains(*h))
+            .cloned()
+            .collect()
+    }
 }
 
 impl Hosts {
@@ -130,11 +141,6 @@ impl Hosts {
     /// Admits only hosts named in `names` (a placement given by name).
     pub fn expect(&mut self, names: BTreeSet<String>) {
         self.expected = Some(names);
-    }
-
-    /// The hosts that joined, in the order they did.
-    pub fn joined(&self) -> &[Joined] {
-        &self.joined
     }
 
     /// The hosts refused at the door.
@@ -391,7 +397,6 @@ impl Hosts {
             },
         )?;
         self.run = Some(InRun {
-            name: run.name.clone(),
             key: key.clone(),
             placement: placement.clone(),
             seq: HashMap::new(),
@@ -434,26 +439,43 @@ impl Hosts {
                 .wait()
                 .map_err(net(format!("welcome host {}", j.name)))?;
         }
-        let deadline = Instant::now() + ANSWER;
         let names: BTreeSet<String> = self.joined.iter().map(|j| j.name.clone()).collect();
-        loop {
-            self.poll(Duration::from_millis(50));
-            let r = self.run.as_ref().expect("welcomed");
+        let settled = self.await_answer(Instant::now() + ANSWER, |r| {
             if let Some((h, why)) = r.unready.iter().next() {
-                bail!("host `{h}` could not set up the run: {why}");
+                return Some(Err(format!("host `{h}` could not set up the run: {why}")));
             }
             if let Some(h) = r.lost.iter().next() {
-                bail!("host `{h}` was lost before its relay was up");
+                return Some(Err(format!("host `{h}` was lost before its relay was up")));
             }
-            if r.ready == names {
-                return Ok(());
-            }
-            if Instant::now() >= deadline {
+            (r.ready == names).then_some(Ok(()))
+        });
+        match settled {
+            Some(result) => result.map_err(anyhow::Error::msg),
+            None => {
+                let r = self.run.as_ref().expect("welcomed");
                 let missing: Vec<&String> = names.difference(&r.ready).collect();
                 bail!(
                     "hosts {missing:?} did not set up the run within {}s",
                     ANSWER.as_secs()
-                );
+                )
+            }
+        }
+    }
+
+    /// Takes what the hosts say until `answer` finds what it waits for in it (and
+    /// takes it), or `deadline` passes (`None`).
+    fn await_answer<T>(
+        &mut self,
+        deadline: Instant,
+        mut answer: impl FnMut(&mut InRun) -> Option<T>,
+    ) -> Option<T> {
+        loop {
+            self.poll(Duration::from_millis(20));
+            if let Some(t) = answer(self.run.as_mut().expect("in a run")) {
+                return Some(t);
+            }
+            if Instant::now() >= deadline {
+                return None;
             }
         }
     }
@@ -582,22 +604,20 @@ impl Hosts {
                 incarnation,
             },
         )?;
-        let deadline = Instant::now() + ANSWER;
-        loop {
-            self.poll(Duration::from_millis(20));
-            let r = self.run.as_mut().expect("in a run");
-            if let Some(answer) = r.started.remove(&key) {
-                return answer.map_err(|why| anyhow::anyhow!("host `{host}`: {why}"));
-            }
-            if r.lost.contains(&host) {
-                bail!("host `{host}` is lost");
-            }
-            if Instant::now() >= deadline {
-                bail!(
-                    "host `{host}` did not start agent {id} within {}s",
-                    ANSWER.as_secs()
-                );
-            }
+        // Its answer, or `None` once its host is lost.
+        let answer = self.await_answer(Instant::now() + ANSWER, |r| {
+            r.started
+                .remove(&key)
+                .map(Some)
+                .or_else(|| r.lost.contains(&host).then_some(None))
+        });
+        match answer {
+            Some(Some(started)) => started.map_err(|why| anyhow::anyhow!("host `{host}`: {why}")),
+            Some(None) => bail!("host `{host}` is lost"),
+            None => bail!(
+                "host `{host}` did not start agent {id} within {}s",
+                ANSWER.as_secs()
+            ),
         }
     }
 
@@ -610,26 +630,19 @@ impl Hosts {
         if self.is_lost(&host) || self.send(&host, &ToHost::Kill { id: id as u32 }).is_err() {
             return false;
         }
-        let deadline = Instant::now() + ANSWER;
-        loop {
-            self.poll(Duration::from_millis(20));
-            let r = self.run.as_mut().expect("in a run");
-            if let Some(was) = r.killed.remove(&(id as u32)) {
-                return was;
-            }
-            if r.lost.contains(&host) || Instant::now() >= deadline {
-                return false;
-            }
-        }
+        self.await_answer(Instant::now() + ANSWER, |r| {
+            r.killed
+                .remove(&(id as u32))
+                .or_else(|| r.lost.contains(&host).then_some(false))
+        })
+        .unwrap_or(false)
     }
 
     /// Hands every host not lost the run's network faults of `epoch` (`json`, the
     /// run's `network.json`), and waits until each has written them: its agents read
     /// them when a tick names the new epoch.
     pub fn set_network(&mut self, epoch: u32, json: &str) -> Result<()> {
-        let r = self.run.as_ref().context("no run")?;
-        let hosts: BTreeSet<String> = r.placement.iter().cloned().collect();
-        let live: Vec<String> = hosts.difference(&r.lost).cloned().collect();
+        let live = self.run.as_ref().context("no run")?.live_hosts();
         let msg = ToHost::Network {
             epoch,
             json: json.to_string(),
@@ -637,24 +650,23 @@ impl Hosts {
         for h in &live {
             self.send(h, &msg)?;
         }
-        let deadline = Instant::now() + ANSWER;
-        loop {
-            self.poll(Duration::from_millis(20));
-            let r = self.run.as_ref().expect("in a run");
-            let waiting: Vec<&String> = live
-                .iter()
+        let waiting = |r: &InRun| -> Vec<String> {
+            live.iter()
                 .filter(|h| !r.lost.contains(*h) && r.network.get(*h) != Some(&epoch))
-                .collect();
-            if waiting.is_empty() {
-                return Ok(());
-            }
-            if Instant::now() >= deadline {
-                bail!(
-                    "hosts {waiting:?} did not take the network faults within {}s",
-                    ANSWER.as_secs()
-                );
-            }
+                .cloned()
+                .collect()
+        };
+        let took = self.await_answer(Instant::now() + ANSWER, |r| {
+            waiting(r).is_empty().then_some(())
+        });
+        if took.is_none() {
+            bail!(
+                "hosts {:?} did not take the network faults within {}s",
+                waiting(self.run.as_ref().expect("in a run")),
+                ANSWER.as_secs()
+            );
         }
+        Ok(())
     }
 
     fn is_lost(&self, host: &str) -> bool {
@@ -683,20 +695,14 @@ impl Hosts {
             return Vec::new();
         };
         r.stopping = true;
-        let hosts: BTreeSet<String> = r.placement.iter().cloned().collect();
-        let live: Vec<String> = hosts.difference(&r.lost).cloned().collect();
+        let live = r.live_hosts();
         for h in &live {
             let _ = self.send(h, &ToHost::Stop);
         }
         let deadline = Instant::now() + grace + Duration::from_secs(1 + live.len() as u64);
-        loop {
-            self.poll(Duration::from_millis(20));
-            let r = self.run.as_ref().expect("in a run");
-            let waiting = live.iter().filter(|h| !r.byes.contains_key(*h)).count();
-            if waiting == 0 || Instant::now() >= deadline {
-                break;
-            }
-        }
+        self.await_answer(deadline, |r| {
+            live.iter().all(|h| r.byes.contains_key(h)).then_some(())
+        });
         let r = self.run.as_mut().expect("in a run");
         for h in live.iter().filter(|h| !r.byes.contains_key(*h)) {
             tracing::warn!(host = %h, "host left without a last word");
@@ -731,11 +737,6 @@ impl Hosts {
     /// Why the coordinator's own relay stopped, if it did.
     pub fn relay_failure(&self) -> Option<String> {
         self.run.as_ref()?.bridge.as_ref()?.failure()
-    }
-
-    /// The run's name, once welcomed.
-    pub fn run_name(&self) -> Option<&str> {
-        self.run.as_ref().map(|r| r.name.as_str())
     }
 }
 

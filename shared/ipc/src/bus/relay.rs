@@ -202,7 +202,6 @@ impl Side {
 
 /// What local processes send elsewhere, taken off the host's services.
 pub struct Egress {
-    run: RunBus,
     side: Side,
     /// The host's services, on an agents' host (the relay made them).
     services: Option<RunServices>,
@@ -238,7 +237,6 @@ impl Egress {
             );
         }
         Ok(Egress {
-            run: run.clone(),
             side: Side::World,
             services: None,
             _node: Some(node),
@@ -271,7 +269,6 @@ impl Egress {
             .create()
             .map_err(ipc("multicast subscriber"))?;
         Ok(Egress {
-            run: run.clone(),
             side,
             services: Some(services),
             _node: None,
@@ -391,11 +388,6 @@ impl Egress {
             {}
         }
         Ok(())
-    }
-
-    /// The run it relays for.
-    pub fn run_bus(&self) -> &RunBus {
-        &self.run
     }
 }
 
@@ -575,11 +567,6 @@ impl Ingress {
     fn refuse(&mut self, why: &str) -> Delivery {
         self.refused += 1;
         Delivery::Refused(why.to_string())
-    }
-
-    /// Fails on SIGINT/SIGTERM.
-    pub fn check_termination(&self) -> Result<(), BusError> {
-        check_termination(&self.node)
     }
 }
 
