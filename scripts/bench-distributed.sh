@@ -58,13 +58,12 @@ hosts_case() {
     ip -n "$lab$k" addr add "10.79.0.$((k + 1))/24" dev eth0
     ip -n "$lab$k" link set eth0 up && ip -n "$lab$k" link set lo up
   done
-  mkdir -p /tmp/iceoryx2
   "$bin" key new "$work/base.key" > /dev/null
   across() { # SCENARIO CONTROLLER OUT
     local port=$((17000 + RANDOM % 1000))
     for k in 1 2; do
       ip netns exec "$lab$k" unshare --mount --propagation private sh -c \
-        "mount -t tmpfs tmpfs /dev/shm && mount -t tmpfs tmpfs /tmp/iceoryx2 && exec $agent host --connect tcp/10.79.0.1:$port --key $work/base.key --name h$k --once" \
+        "mount -t tmpfs tmpfs /dev/shm && exec $agent host --connect tcp/10.79.0.1:$port --key $work/base.key --name h$k --once" \
         2> "$3.h$k.log" &
     done
     "$bin" run "$1" --controller "$2" --listen "tcp/10.79.0.1:$port" --hosts 2 --key "$work/base.key" --out "$3" > /dev/null 2>"$3.log"

@@ -31,6 +31,14 @@ const STOP_GRACE: Duration = Duration::from_secs(2);
 const COMMAND_BYTES: usize = std::mem::size_of::<CommandMsg>();
 const TICK_BYTES: usize = std::mem::size_of::<TickMsg>();
 
+/// Why an awaited agent is out, before it is acted on (see `ProcessLink::out_of_run`).
+enum Verdict {
+    Damaged,
+    HostLost(String),
+    Exited(String),
+    Hung,
+}
+
 pub struct ProcessLink {
     bus: CoordinatorBus,
     fleet: Fleet,
@@ -131,38 +139,58 @@ impl ProcessLink {
                 }));
                 return Ok(failed);
             }
-            self.bus.wait_commands(deadline - now)?;
+            // READYs wake the coordinator each (commands are not awaited here).
+            self.bus.wait_commands(u64::MAX, deadline - now)?;
         }
     }
 
     /// Whether agent `a`, silent for `silent`, is out of the run, and why: its channel
-    /// damaged (it was killed), its process exited, or no sign of life for `health`
-    /// (hung: killed now).
+    /// damaged (it was killed), its host lost, its process exited, or no sign of life
+    /// for `health` (hung: killed now). Fails instead on SIGINT/SIGTERM: an interrupted
+    /// run's agents stop with it and are not declared out.
     fn out_of_run(
         &mut self,
         a: AgentId,
         silent: Duration,
         health: Duration,
         step: u64,
-    ) -> Option<Missing> {
-        if let Some(k) = self.damaged.iter().position(|(d, _)| *d == a) {
-            let (_, what) = self.damaged.swap_remove(k);
-            Some(Missing::Exited(format!(
-                "its channel is damaged ({what}); killed"
-            )))
+    ) -> Result<Option<Missing>, LinkError> {
+        let verdict = if self.damaged.iter().any(|(d, _)| *d == a) {
+            Verdict::Damaged
         } else if let Some(host) = self.fleet.lost_host(a) {
-            self.fleet.kill(a, step as usize);
-            self.changed = true;
-            Some(Missing::HostLost(host))
+            Verdict::HostLost(host)
         } else if let Some(status) = self.fleet.exit_status(a) {
-            Some(Missing::Exited(status))
+            Verdict::Exited(status)
         } else if silent >= health {
-            self.fleet.kill(a, step as usize);
-            self.changed = true;
-            Some(Missing::Hung(silent))
+            Verdict::Hung
         } else {
-            None
-        }
+            return Ok(None);
+        };
+        // Interrupted: the agents stop because the run does (Ctrl-C reaches them too),
+        // not because they failed; nobody is declared out for it.
+        self.bus.check_termination()?;
+        Ok(Some(match verdict {
+            Verdict::Damaged => {
+                let k = self
+                    .damaged
+                    .iter()
+                    .position(|(d, _)| *d == a)
+                    .expect("found above");
+                let (_, what) = self.damaged.swap_remove(k);
+                Missing::Exited(format!("its channel is damaged ({what}); killed"))
+            }
+            Verdict::HostLost(host) => {
+                self.fleet.kill(a, step as usize);
+                self.changed = true;
+                Missing::HostLost(host)
+            }
+            Verdict::Exited(status) => Missing::Exited(status),
+            Verdict::Hung => {
+                self.fleet.kill(a, step as usize);
+                self.changed = true;
+                Missing::Hung(silent)
+            }
+        }))
     }
 
     /// Takes the step reports waiting and hands each valid one's detections and
@@ -336,6 +364,8 @@ impl CoordinatorLink for ProcessLink {
         };
         loop {
             let now = Instant::now();
+            // Before the drain: a command still awaited after it is counted after this.
+            let seen = self.bus.commands_arrived();
             for m in self.bus.receive_commands()? {
                 match m {
                     Received::Ready(j) => self.joins.push(j),
@@ -376,7 +406,7 @@ impl CoordinatorLink for ProcessLink {
                     .iter()
                     .find(|(b, _)| *b == a)
                     .map_or(Duration::ZERO, |(_, t)| now.saturating_duration_since(*t));
-                if let Some(why) = self.out_of_run(a, silent, health, step) {
+                if let Some(why) = self.out_of_run(a, silent, health, step)? {
                     out.missing.push((a, why));
                     gone.push(a);
                 }
@@ -405,8 +435,11 @@ impl CoordinatorLink for ProcessLink {
                 progress = now;
                 continue;
             }
-            self.bus
-                .wait_commands(health.min(Duration::from_millis(100)))?;
+            // Woken once, by the last awaited command (or a heartbeat, a READY, the slice).
+            self.bus.wait_commands(
+                seen + waiting.len() as u64,
+                health.min(Duration::from_millis(100)),
+            )?;
         }
         self.attach_reports(&mut got, None)?;
         out.from = got
@@ -437,6 +470,7 @@ impl CoordinatorLink for ProcessLink {
         }
         loop {
             let now = Instant::now();
+            let seen = self.bus.commands_arrived();
             for m in self.bus.receive_commands()? {
                 match m {
                     Received::Ready(j) => self.joins.push(j),
@@ -464,15 +498,16 @@ impl CoordinatorLink for ProcessLink {
                 }
                 let silent =
                     self.signs[a].map_or(Duration::ZERO, |(_, t)| now.saturating_duration_since(t));
-                if let Some(why) = self.out_of_run(a, silent, health, step) {
+                if let Some(why) = self.out_of_run(a, silent, health, step)? {
                     out.missing.push((a, why));
                 }
             }
             if now >= until {
                 break;
             }
+            // The wall clock takes each command as it comes.
             self.bus
-                .wait_commands((until - now).min(Duration::from_millis(100)))?;
+                .wait_commands(seen + 1, (until - now).min(Duration::from_millis(100)))?;
         }
         // Reports: onto their outputs when these came now, else counted on their own.
         out.reports = self.attach_reports(&mut got, Some(expected))?;

@@ -5,7 +5,7 @@
 use crate::events::{EventLog, EventRow};
 use crate::output::RunWriter;
 use crate::traffic_log::TrafficLog;
-use anyhow::Result;
+use anyhow::{Context, Result};
 use coverage_link::link::LinkStats;
 use coverage_link::traffic::{DropReason, TrafficTotals};
 use coverage_sim::engine::RunTotals;
@@ -204,4 +204,130 @@ fn count_dropped(t: &TrafficTotals, reason: DropReason) -> u64 {
         .values()
         .filter_map(|a| a.dropped.get(reason.name()))
         .sum()
+}
+
+/// A [`Recorder`] on a thread of its own: the step loop hands it each step's record and
+/// goes on to the next step's ticks, so writing the files overlaps the agents' work
+/// instead of lying between one step's commands and the next step's ticks.
+///
+/// Contract: records are written in the order handed over, as they come (a crash of
+/// the coordinator loses at most the records in flight, never what was written); the
+/// first failure stops the writing, is told by the next [`Behind::record`] (or by
+/// [`Behind::finish`]) and is the one returned; [`Behind::finish`] writes what is
+/// still queued and gives the recorder back.
+pub struct Behind {
+    queue: Option<std::sync::mpsc::SyncSender<StepRecord>>,
+    thread: Option<std::thread::JoinHandle<(Recorder, Result<()>)>>,
+    failed: std::sync::Arc<std::sync::atomic::AtomicBool>,
+}
+
+/// How many steps may wait for the writer before the step loop waits for it.
+const BEHIND_STEPS: usize = 256;
+
+impl Behind {
+    pub fn start(mut rec: Recorder) -> Result<Behind> {
+        let (queue, steps) = std::sync::mpsc::sync_channel::<StepRecord>(BEHIND_STEPS);
+        let failed = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let flag = failed.clone();
+        let thread = std::thread::Builder::new()
+            .name("recorder".into())
+            .spawn(move || {
+                for r in steps {
+                    if let Err(e) = rec.record(&r) {
+                        flag.store(true, std::sync::atomic::Ordering::SeqCst);
+                        return (rec, Err(e));
+                    }
+                }
+                (rec, Ok(()))
+            })
+            .context("cannot start the recorder's thread")?;
+        Ok(Behind {
+            queue: Some(queue),
+            thread: Some(thread),
+            failed,
+        })
+    }
+
+    /// Hands `r` over; `false` once the writing has failed (see [`Behind::finish`]).
+    pub fn record(&self, r: StepRecord) -> bool {
+        !self.failed.load(std::sync::atomic::Ordering::SeqCst)
+            && self.queue.as_ref().is_some_and(|q| q.send(r).is_ok())
+    }
+
+    /// Waits until everything handed over is written; the recorder, and the first
+    /// failure if there was one.
+    pub fn finish(mut self) -> (Recorder, Result<()>) {
+        drop(self.queue.take());
+        let thread = self.thread.take().expect("finish is called once, by value");
+        // A panic of the writer is a bug, as it was when the step loop wrote: raised again here.
+        thread
+            .join()
+            .unwrap_or_else(|p| std::panic::resume_unwind(p))
+    }
+}
+
+impl Drop for Behind {
+    /// Dropped without [`Behind::finish`] (the step loop gave up): the queued records
+    /// are still written before the coordinator goes on.
+    fn drop(&mut self) {
+        drop(self.queue.take());
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use coverage_core::controller::Controller;
+    use coverage_sim::engine::Engine;
+
+    /// Past the scenario's kill (step 400) and restart (step 700).
+    const STEPS: usize = 720;
+
+    /// A scenario with membership events (a kill and a restart) within its steps.
+    fn scenario() -> Scenario {
+        let path =
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/faults-kill-restart.toml");
+        let mut s = Scenario::load(&path).unwrap();
+        s.steps = s.steps.min(STEPS);
+        s
+    }
+
+    /// The files a recorder wrote, by name.
+    fn files(dir: &Path) -> Vec<(String, String)> {
+        let mut out: Vec<_> = ["costs.csv", "trajectories.csv", "agents.csv", "events.csv"]
+            .iter()
+            .map(|f| (f.to_string(), std::fs::read_to_string(dir.join(f)).unwrap()))
+            .collect();
+        out.sort();
+        out
+    }
+
+    #[test]
+    fn behind_writes_what_the_step_loop_would_have_written_in_order() {
+        let s = scenario();
+        let (inline, beside) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+        let mut rec = Recorder::create(inline.path(), &s, false, false).unwrap();
+        let behind =
+            Behind::start(Recorder::create(beside.path(), &s, false, false).unwrap()).unwrap();
+        let mut engine = Engine::new(&s, Controller::TvdD(1));
+        while !engine.is_done() {
+            let r = engine.step().unwrap();
+            rec.record(&r).unwrap();
+            assert!(behind.record(r));
+        }
+        let (back, written) = behind.finish();
+        written.unwrap();
+        assert!(
+            !rec.events.rows.is_empty(),
+            "the scenario's kill and restart are recorded"
+        );
+        assert_eq!(back.events.rows.len(), rec.events.rows.len());
+        assert_eq!(back.totals.h_tot, rec.totals.h_tot);
+        let lines = files(inline.path());
+        assert!(lines.iter().all(|(_, text)| !text.is_empty()));
+        assert_eq!(files(beside.path()), lines);
+    }
 }

@@ -12,7 +12,7 @@
 use crate::fleet::{Fleet, agent_binary};
 use crate::output::{Summary, write_json_atomically};
 use crate::process_link::ProcessLink;
-use crate::recorder::Recorder;
+use crate::recorder::{Behind, Recorder};
 use crate::simulate::{ProgressLines, finish_run, progress};
 use anyhow::{Context, Result, bail};
 use coverage_core::controller::Controller;
@@ -368,7 +368,7 @@ fn drive(plan: Plan<'_>) -> Result<Summary> {
         }),
     };
     let mut stepper = WorldStepper::new(scenario, controller, link, clock);
-    let mut rec = Recorder::create(out, scenario, true, true)?;
+    let rec = Recorder::create(out, scenario, true, true)?;
     if let Err(e) = stepper.start() {
         let _ = stepper.shut_down();
         return Err(e).context("the run could not start");
@@ -380,15 +380,19 @@ fn drive(plan: Plan<'_>) -> Result<Summary> {
     let stepping = Instant::now();
     let mut failure = None;
     let mut interrupted = false;
+    // The files are written beside the step loop (see `Behind`).
+    let behind = Behind::start(rec)?;
+    let mut events = 0;
     while !stepper.is_done() {
         match stepper.step() {
             Ok(r) => {
-                if let Err(e) = rec.record(&r) {
-                    failure = Some(e);
+                let step = r.step;
+                events += r.events.len();
+                if !behind.record(r) {
                     break;
                 }
                 bar.inc(1);
-                lines.step(r.step + 1, rec.events.rows.len());
+                lines.step(step + 1, events);
             }
             Err(e) if e.is_termination() => {
                 interrupted = true;
@@ -399,6 +403,10 @@ fn drive(plan: Plan<'_>) -> Result<Summary> {
                 break;
             }
         }
+    }
+    let (mut rec, written) = behind.finish();
+    if let Err(e) = written {
+        failure.get_or_insert(e);
     }
     let step_seconds = stepping.elapsed().as_secs_f64();
     let startup_seconds = stepping.duration_since(started).as_secs_f64();

@@ -164,30 +164,26 @@ pub fn wait_gone(pids: &[u32], deadline: Duration) -> Duration {
     start.elapsed()
 }
 
-/// Files iceoryx2 left for the run named `name` in shared memory, its root folder
-/// (event listeners' sockets), its service folder or a node folder.
+/// What the run named `name` left in shared memory: its segments, its iceoryx2 root
+/// folder and what that holds (records of nodes and services, listeners' sockets).
 pub fn leftovers(name: &str) -> Vec<String> {
     let prefix = format!("cov_{name}_");
-    let mut dirs: Vec<PathBuf> = [
-        "/dev/shm",
-        "/tmp/iceoryx2",
-        "/tmp/iceoryx2/services",
-        "/tmp/iceoryx2/nodes",
-    ]
-    .iter()
-    .map(PathBuf::from)
-    .collect();
-    if let Ok(nodes) = std::fs::read_dir("/tmp/iceoryx2/nodes") {
-        dirs.extend(nodes.flatten().map(|n| n.path()).filter(|p| p.is_dir()));
-    }
     let mut found = Vec::new();
-    for dir in dirs {
-        if let Ok(entries) = std::fs::read_dir(&dir) {
-            for e in entries.flatten() {
-                let n = e.file_name().to_string_lossy().into_owned();
-                if n.starts_with(&prefix) {
-                    found.push(format!("{}/{n}", dir.display()));
+    let mut dirs = vec![PathBuf::from("/dev/shm")];
+    while let Some(dir) = dirs.pop() {
+        let Ok(entries) = std::fs::read_dir(&dir) else {
+            continue;
+        };
+        for e in entries.flatten() {
+            let path = e.path();
+            // In the run's root folder everything is the run's.
+            let ours = dir != Path::new("/dev/shm")
+                || e.file_name().to_string_lossy().starts_with(&prefix);
+            if ours {
+                if path.is_dir() {
+                    dirs.push(path.clone());
                 }
+                found.push(path.display().to_string());
             }
         }
     }

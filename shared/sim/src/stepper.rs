@@ -2,10 +2,11 @@
 //! the true cost, the ticks, the collection of every live agent's output, and the
 //! physics, over any [`CoordinatorLink`] and on any [`Clock`].
 //!
-//! Contract: step `n` is (1) membership ([`Membership::start_step`]), (2) the true cost
-//! `H(p_n, t_n)` over the live agents with the true density, (3) each live agent's tick
-//! (its own pose and reading, and the live agents within range by the poses handed
-//! out: the scenario's radius, or the ranges the agents asked for), (4) under `tvd-central` only, the centralised law solved from
+//! Contract: step `n` is (1) membership ([`Membership::start_step`]), (2) each live
+//! agent's tick (its own pose and reading, and the live agents within range by the
+//! poses handed out: the scenario's radius, or the ranges the agents asked for), (3) the
+//! true cost `H(p_n, t_n)` over the live agents with the true density (once the ticks
+//! are out, so that agents in processes work meanwhile), (4) under `tvd-central` only, the centralised law solved from
 //! the agents' requests, (5) the outputs collected until the clock says stop, an agent
 //! that sent nothing declared out (`dead`, or `hung`), (6) physics to `p_{n+1}`. A killed agent's robot
 //! stops where it is; the centralised filter fuses only live agents' readings.
@@ -520,8 +521,8 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
         let alive = self.members.alive().to_vec();
         let t = self.scenario.time(n);
         let positions = self.world.points();
-        let cost = true_cost(&self.scenario, n, &live(&positions, &alive))?;
-        if cost.is_nan() && self.had_agents {
+        let covering = live(&positions, &alive);
+        if covering.is_empty() && self.had_agents {
             // The swarm just emptied: said once per stretch, under the last to leave.
             let last = self.members.last_to_leave().unwrap_or_default();
             self.members.event(
@@ -533,7 +534,7 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
                 "no live agent: the cost is undefined until one comes back".into(),
             );
         }
-        self.had_agents = !cost.is_nan();
+        self.had_agents = !covering.is_empty();
         self.add_live_faults(n)?;
         for (k, f, starts) in self.network.edges(n as u64) {
             let agent = f
@@ -576,6 +577,9 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
                 world_traffic.ticks.push((i, bytes));
             }
         }
+        // Computed once the ticks are out, so that over processes the agents work
+        // while the world does: the cost is only logged, nothing in the step uses it.
+        let cost = true_cost(&self.scenario, n, &covering)?;
         let expected: Vec<(AgentId, u32)> = (0..alive.len())
             .filter(|&i| alive[i])
             .map(|i| (i, self.members.incarnation(i)))

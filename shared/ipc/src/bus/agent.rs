@@ -356,7 +356,10 @@ impl AgentBus {
     fn beat_if_due(&mut self) -> Result<(), BusError> {
         if self.last_beat.elapsed() >= HEARTBEAT {
             let beat = CommandMsg::alive(self.header(self.step)).seal(&self.key);
-            self.cmd.send(beat)?;
+            // Not woken for: the coordinator reads heartbeats at least every wait slice,
+            // well within the health timeout (256 waiting agents would otherwise wake it
+            // 256 times a second, each a check of every awaited process).
+            self.cmd.publish(beat)?;
             self.last_beat = Instant::now();
         }
         Ok(())
@@ -473,7 +476,13 @@ impl AgentLink for AgentBus {
         let header = self.header(out.step);
         self.last_beat = Instant::now();
         self.cmd
-            .send(CommandMsg::encode(header, out, std::process::id()).seal(&self.key))
+            .publish(CommandMsg::encode(header, out, std::process::id()).seal(&self.key))?;
+        // The coordinator is woken once, by the last command it awaits (see
+        // `super::doorbell`); heartbeats and READYs wake it each.
+        if self.bells.ring(self.bells.world()) {
+            self.cmd.notify()?;
+        }
+        Ok(())
     }
 
     fn recv(&mut self, wait: Wait<'_>) -> Result<Option<Inbound>, BusError> {

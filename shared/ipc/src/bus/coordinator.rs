@@ -245,11 +245,25 @@ impl CoordinatorBus {
         Ok(out)
     }
 
-    /// Sleeps until a command arrives or `slice` passes; fails on SIGINT/SIGTERM.
-    pub fn wait_commands(&self, slice: Duration) -> Result<(), BusError> {
+    /// Commands counted into the coordinator's doorbell so far: read before
+    /// [`CoordinatorBus::receive_commands`], so that a command still awaited after it
+    /// is counted later (see [`super::doorbell`]).
+    pub fn commands_arrived(&self) -> u64 {
+        let bells = &self.services.bells;
+        bells.arrivals(bells.world())
+    }
+
+    /// Sleeps until the command count reaches `wake_at` (the count read before the
+    /// last drain plus the commands still awaited), a READY arrives, or `slice` passes
+    /// (heartbeats wake nobody: they are read after the slice); fails on SIGINT/SIGTERM.
+    pub fn wait_commands(&self, wake_at: u64, slice: Duration) -> Result<(), BusError> {
         crate::guard::pet();
         check_termination(&self.services.node)?;
-        self.services.commands.sleep(slice.min(WAIT_SLICE))
+        let bells = &self.services.bells;
+        if bells.wake_at(bells.world(), wake_at) {
+            self.services.commands.sleep(slice.min(WAIT_SLICE))?;
+        }
+        Ok(())
     }
 
     /// Fails on SIGINT/SIGTERM.

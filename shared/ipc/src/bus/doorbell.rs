@@ -1,7 +1,9 @@
 //! Doorbells: a waiting agent is woken once, when the last message it waits for has
 //! landed, not once per message.
 //!
-//! Every agent has a slot of two counters in one shared-memory file of the run
+//! Every agent has a slot of two counters in one shared-memory file of the run, and so
+//! has the world (the coordinator, waiting for the step's commands: the last slot,
+//! [`Doorbells::world`])
 //! (`/dev/shm/<prefix>doorbells`, created by the coordinator, removed with the run's
 //! other objects): `arrivals`, counted up by every sender after each message it puts
 //! into the agent's inbox, and `target`, the count at which the agent asks to be
@@ -55,7 +57,7 @@ impl Doorbells {
     pub fn create(prefix: &str, agents: usize) -> Result<Self, BusError> {
         let flags = libc::O_RDWR | libc::O_CREAT;
         let fd = shm_open(prefix, flags)?;
-        let bytes = agents.max(1) * SLOT;
+        let bytes = (agents + 1) * SLOT;
         // Safety: `fd` is a file descriptor this function owns.
         let sized = unsafe { libc::ftruncate(fd, bytes as libc::off_t) };
         if sized != 0 {
@@ -69,7 +71,7 @@ impl Doorbells {
     /// Opens the run's doorbells (an agent), checking they hold `agents` slots.
     pub fn open(prefix: &str, agents: usize) -> Result<Self, BusError> {
         let fd = shm_open(prefix, libc::O_RDWR)?;
-        let bytes = agents.max(1) * SLOT;
+        let bytes = (agents + 1) * SLOT;
         // Safety: `st` is written by fstat for a descriptor this function owns.
         let mut st: libc::stat = unsafe { std::mem::zeroed() };
         if unsafe { libc::fstat(fd, &mut st) } != 0 || (st.st_size as usize) < bytes {
@@ -108,8 +110,14 @@ impl Doorbells {
     }
 
     fn slot(&self, agent: usize) -> Option<&Slot> {
-        // Safety: the mapping holds `agents` slots, page-aligned, for as long as self.
-        (agent < self.agents).then(|| unsafe { &*self.slots.add(agent) })
+        // Safety: the mapping holds `agents + 1` slots, page-aligned, for as long as self.
+        (agent <= self.agents).then(|| unsafe { &*self.slots.add(agent) })
+    }
+
+    /// The world's slot: agents count their commands into it, and the coordinator asks
+    /// to be woken when the last command it awaits lands.
+    pub fn world(&self) -> usize {
+        self.agents
     }
 
     /// A sender, after putting a message into `agent`'s inbox: counts it, and says
@@ -211,6 +219,12 @@ mod tests {
         // An agent beyond the slots is always rung, and never sleeps on a count.
         assert!(bells.ring(7));
         assert!(bells.wake_at(7, 1));
+        // The world's slot is the last, its own.
+        assert_eq!(bells.world(), 2);
+        let seen = bells.arrivals(bells.world());
+        assert!(bells.wake_at(bells.world(), seen + 2));
+        assert_eq!([bells.ring(2), bells.ring(2)], [false, true]);
+        assert_eq!(bells.arrivals(0), 2, "agent 0's count is untouched");
     }
 
     #[test]

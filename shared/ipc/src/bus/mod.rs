@@ -80,8 +80,19 @@ impl RunBus {
         format!("cov_{}_", self.name)
     }
 
+    /// The folder that holds the run's iceoryx2 records (its nodes, its services, its
+    /// listeners' sockets): `/dev/shm/<prefix>iox/`, on the shared-memory file system
+    /// beside the run's segments and named under its prefix, so the run's end removes it
+    /// with them. Not under iceoryx2's default `/tmp/iceoryx2`: a run creates and removes
+    /// a file there for every port it opens, and on a disk file system (ext4 here) each
+    /// creation scans the inodes deleted in the last half minute: a 64-agent run spent
+    /// 1.5 s of its start-up there instead of 0.3 s, and its steps twice the time.
+    pub fn root(&self) -> PathBuf {
+        PathBuf::from(format!("{SHM_DIR}/{}iox/", self.prefix()))
+    }
+
     /// The iceoryx2 configuration every process of the run uses. Built from defaults,
-    /// never from a config file on the machine.
+    /// never from a config file on the machine; its root is [`RunBus::root`].
     ///
     /// Dead nodes are cleaned when a node is created (a restarted agent cleans up after
     /// its predecessor) and when the run ends, not each time a service is opened: an
@@ -90,6 +101,23 @@ impl RunBus {
     pub fn config(&self) -> Result<Config, BusError> {
         let mut cfg = Config::default();
         cfg.global.prefix = FileName::new(self.prefix().as_bytes()).map_err(ipc("run prefix"))?;
+        let root = self.root();
+        // A listener's socket is named `<root><prefix><u128 id>.event`: it must fit a
+        // Unix socket's path (107 bytes and a NUL).
+        let longest_socket = root.as_os_str().len() + self.prefix().len() + 39 + ".event".len();
+        if longest_socket > 107 {
+            return Err(BusError::Transport {
+                what: format!("run name {:?}", self.name),
+                source: format!(
+                    "too long: its event sockets' paths would reach {longest_socket} bytes, more than a Unix socket's 107"
+                )
+                .into(),
+            });
+        }
+        cfg.global.set_root_path(
+            &iceoryx2::prelude::Path::new(root.as_os_str().as_encoded_bytes())
+                .map_err(ipc("run root"))?,
+        );
         cfg.global.service.cleanup_dead_nodes_on_open = false;
         Ok(cfg)
     }
@@ -375,17 +403,9 @@ pub struct Cleanup {
 /// the run's files by name: its waits on a damaged segment never end.
 pub const CLEANUP_LIMIT: Duration = Duration::from_secs(3);
 
-/// Where iceoryx2 keeps a run's objects with the defaults every process of a run uses
-/// (see [`RunBus::config`]): files named under the run's prefix (in its root folder,
-/// the sockets of event listeners; in the node folder, its nodes' monitors), and node
-/// folders (named by node id) holding such files.
-const OBJECT_DIRS: [&str; 4] = [
-    "/dev/shm",
-    "/tmp/iceoryx2",
-    "/tmp/iceoryx2/services",
-    NODE_DIR,
-];
-const NODE_DIR: &str = "/tmp/iceoryx2/nodes";
+/// Where a run's objects are: its shared-memory segments, named under its prefix, and
+/// its iceoryx2 records in its root folder ([`RunBus::root`]), named so too.
+const SHM_DIR: &str = "/dev/shm";
 
 /// Removes what iceoryx2 leaves of a run once no process of it is alive: stale
 /// resources of dead nodes, the per-prefix node counter, and then every file still
@@ -448,62 +468,99 @@ fn remove_dead_nodes(cfg: &Config) -> Result<(usize, usize), BusError> {
     Ok((alive, removed))
 }
 
-/// Every object named `prefix...`: in the run's object folders, and in each node
-/// folder (with that folder). One listing of each folder.
-fn objects_named(prefix: &str) -> Vec<(PathBuf, Option<PathBuf>)> {
-    let named = |dir: &Path| -> Vec<PathBuf> {
-        std::fs::read_dir(dir).map_or_else(
-            |_| Vec::new(),
-            |es| {
-                es.flatten()
-                    .filter(|e| e.file_name().to_string_lossy().starts_with(prefix))
-                    .map(|e| e.path())
-                    .collect()
-            },
-        )
-    };
-    let mut found: Vec<(PathBuf, Option<PathBuf>)> = OBJECT_DIRS
-        .iter()
-        .flat_map(|dir| named(Path::new(dir)))
-        .map(|p| (p, None))
-        .collect();
-    if let Ok(nodes) = std::fs::read_dir(NODE_DIR) {
-        for dir in nodes.flatten().map(|n| n.path()).filter(|p| p.is_dir()) {
-            found.extend(named(&dir).into_iter().map(|p| (p, Some(dir.clone()))));
-        }
-    }
-    found
+/// Every entry of the shared-memory folder named `prefix...` (the run's segments and
+/// its root folder): one listing.
+fn objects_named(prefix: &str) -> Vec<PathBuf> {
+    std::fs::read_dir(SHM_DIR).map_or_else(
+        |_| Vec::new(),
+        |es| {
+            es.flatten()
+                .filter(|e| e.file_name().to_string_lossy().starts_with(prefix))
+                .map(|e| e.path())
+                .collect()
+        },
+    )
 }
 
-/// Removes every object named `prefix...` (see [`objects_named`]), then each node
-/// folder that held one, if that emptied it; how many objects.
+/// The objects at `path`: a file, or a folder and everything within it.
+fn files_at(path: &Path) -> usize {
+    match std::fs::read_dir(path) {
+        Ok(es) => 1 + es.flatten().map(|e| files_at(&e.path())).sum::<usize>(),
+        Err(_) => 1,
+    }
+}
+
+/// Removes every object named `prefix...` (see [`objects_named`]), a folder with what
+/// it holds; how many files.
 fn sweep(prefix: &str) -> usize {
     let mut removed = 0;
-    let mut node_dirs = std::collections::BTreeSet::new();
-    for (path, node) in objects_named(prefix) {
-        let gone = if path.is_dir() {
-            std::fs::remove_dir_all(&path)
-        } else {
-            std::fs::remove_file(&path)
-        };
-        if gone.is_ok() {
+    for path in objects_named(prefix) {
+        if path.is_dir() {
+            let files = files_at(&path);
+            if std::fs::remove_dir_all(&path).is_ok() {
+                removed += files;
+            }
+        } else if std::fs::remove_file(&path).is_ok() {
             removed += 1;
-            node_dirs.extend(node);
         }
-    }
-    for dir in node_dirs {
-        // Only if empty: another run's node is never touched.
-        let _ = std::fs::remove_dir(&dir);
     }
     removed
 }
 
-/// How many objects of run `name` exist (its files in the object and node folders).
+/// How many objects of run `name` exist (its segments, its root folder and what that holds).
 pub fn objects_of(name: &str) -> usize {
     let prefix = RunBus {
         name: name.to_string(),
         agents: 0,
     }
     .prefix();
-    objects_named(&prefix).len()
+    objects_named(&prefix).iter().map(|p| files_at(p)).sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run(name: &str) -> RunBus {
+        RunBus {
+            name: name.into(),
+            agents: 2,
+        }
+    }
+
+    #[test]
+    fn a_runs_iceoryx2_records_live_in_a_folder_of_its_own_in_shared_memory() {
+        let bus = run("rootcheck");
+        let root = bus.root();
+        assert_eq!(root, Path::new("/dev/shm/cov_rootcheck_iox/"));
+        let cfg = bus.config().unwrap();
+        assert_eq!(cfg.global.root_path().to_string(), root.to_string_lossy());
+    }
+
+    #[test]
+    fn a_run_name_too_long_for_a_sockets_path_is_refused_naming_it() {
+        let long = "r".repeat(40);
+        let Err(e) = run(&long).config() else {
+            panic!("a {}-byte run name was taken", long.len())
+        };
+        let e = e.to_string();
+        assert!(e.contains(&long), "{e}");
+        // The names `coordinator run` makes fit.
+        assert!(run("r3fffff0ffffff").config().is_ok());
+    }
+
+    #[test]
+    fn the_sweep_removes_the_root_folder_with_what_it_holds_and_counts_it() {
+        let bus = run(&format!("sweep{}", std::process::id()));
+        let root = bus.root();
+        std::fs::create_dir_all(root.join("nodes/42")).unwrap();
+        std::fs::write(root.join("nodes/42/x.details"), b"").unwrap();
+        let segment = PathBuf::from(format!("{SHM_DIR}/{}seg", bus.prefix()));
+        std::fs::write(&segment, b"").unwrap();
+        // The folder, `nodes`, `nodes/42`, its file, and the segment.
+        assert_eq!(objects_of(&bus.name), 5);
+        assert_eq!(remove_run_objects(&bus), 5);
+        assert!(!root.exists() && !segment.exists());
+        assert_eq!(objects_of(&bus.name), 0);
+    }
 }

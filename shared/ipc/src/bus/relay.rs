@@ -318,6 +318,11 @@ impl Egress {
                 Some(s) => stand_ins.iter().map(|&j| s.bells.arrivals(j)).collect(),
                 None => Vec::new(),
             };
+            // The commands of local agents, for the coordinator elsewhere.
+            let commands_seen = self
+                .services
+                .as_ref()
+                .map(|s| s.bells.arrivals(s.bells.world()));
             self.drain(&mut batch)?;
             for f in batch.drain(..) {
                 send(f)?;
@@ -326,6 +331,9 @@ impl Egress {
             if let Some(s) = &self.services {
                 for (&j, &seen) in stand_ins.iter().zip(&seen) {
                     again |= !s.bells.wake_at(j, seen + 1);
+                }
+                if let Some(c) = commands_seen {
+                    again |= !s.bells.wake_at(s.bells.world(), c + 1);
                 }
             }
             if !again {
@@ -450,7 +458,10 @@ impl Ingress {
                 .map_err(ipc("notifier"))
         };
         match &side {
-            Side::World => ingress.cmd_waker = Some(notifier(&ingress.node, "cmd.ev")?),
+            Side::World => {
+                ingress.cmd_waker = Some(notifier(&ingress.node, "cmd.ev")?);
+                ingress.bells = Some(super::doorbell::Doorbells::open(&run.prefix(), run.agents)?);
+            }
             Side::Host { .. } => {
                 for i in (0..run.agents).filter(|&i| side.is_local(i as u32)) {
                     let tick = tick_outbox(&ingress.node, i, None)?;
@@ -532,7 +543,17 @@ impl Ingress {
                 let from = msg.header.sender;
                 Self::publisher(&self.node, &mut self.cmd, from, "cmd")?;
                 self.cmd[&from].send_copy(*msg).map_err(ipc("send"))?;
-                notify(self.cmd_waker.as_ref().expect("the world's ingress has it"))?;
+                // As a local agent would: a command rings the world's doorbell, a READY
+                // wakes the coordinator each time, a heartbeat never.
+                let bells = self.bells.as_ref().expect("the world's ingress has them");
+                let wakes = match crate::codec::CommandKind::try_from(msg.kind) {
+                    Ok(crate::codec::CommandKind::Command) => bells.ring(bells.world()),
+                    Ok(crate::codec::CommandKind::Alive) => false,
+                    _ => true,
+                };
+                if wakes {
+                    notify(self.cmd_waker.as_ref().expect("the world's ingress has it"))?;
+                }
             }
             (Frame::Report(bytes), Side::World) => {
                 let Some(from) =
