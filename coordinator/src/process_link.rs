@@ -435,7 +435,7 @@ impl CoordinatorLink for ProcessLink {
                 progress = now;
                 continue;
             }
-            // Woken once, by the last awaited command (or a heartbeat, a READY, the slice).
+            // Woken once, by the last awaited command (or a READY, or the slice's end).
             self.bus.wait_commands(
                 seen + waiting.len() as u64,
                 health.min(Duration::from_millis(100)),

@@ -1,6 +1,8 @@
 //! A run's files from its step records, the same for `simulate` and `run`: the
 //! per-step CSVs, the events, the traffic (for a run over a transport), the running
-//! totals. Written as the run goes, so a crash keeps every completed step.
+//! totals. Written as the run goes, so a crash keeps every completed step (`run` writes
+//! on a thread of its own, [`Behind`]: a coordinator killed outright loses the few
+//! records still queued for it).
 
 use crate::events::{EventLog, EventRow};
 use crate::output::RunWriter;
@@ -248,10 +250,16 @@ impl Behind {
         })
     }
 
-    /// Hands `r` over; `false` once the writing has failed (see [`Behind::finish`]).
-    pub fn record(&self, r: StepRecord) -> bool {
-        !self.failed.load(std::sync::atomic::Ordering::SeqCst)
-            && self.queue.as_ref().is_some_and(|q| q.send(r).is_ok())
+    /// Hands `r` over; gives it back once the writing has failed (see
+    /// [`Behind::finish`]).
+    pub fn record(&self, r: StepRecord) -> Result<(), Box<StepRecord>> {
+        if self.failed.load(std::sync::atomic::Ordering::SeqCst) {
+            return Err(Box::new(r));
+        }
+        match &self.queue {
+            Some(q) => q.send(r).map_err(|e| Box::new(e.0)),
+            None => Err(Box::new(r)),
+        }
     }
 
     /// Waits until everything handed over is written; the recorder, and the first
@@ -316,7 +324,7 @@ mod tests {
         while !engine.is_done() {
             let r = engine.step().unwrap();
             rec.record(&r).unwrap();
-            assert!(behind.record(r));
+            assert!(behind.record(r).is_ok());
         }
         let (back, written) = behind.finish();
         written.unwrap();

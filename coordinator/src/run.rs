@@ -383,12 +383,16 @@ fn drive(plan: Plan<'_>) -> Result<Summary> {
     // The files are written beside the step loop (see `Behind`).
     let behind = Behind::start(rec)?;
     let mut events = 0;
+    let mut refused_events = Vec::new();
     while !stepper.is_done() {
         match stepper.step() {
             Ok(r) => {
                 let step = r.step;
                 events += r.events.len();
-                if !behind.record(r) {
+                if let Err(refused) = behind.record(r) {
+                    // The writer failed: this step's events (its kills and restarts did
+                    // happen) are still logged below, as an unfinished step's are.
+                    refused_events = refused.events;
                     break;
                 }
                 bar.inc(1);
@@ -406,14 +410,16 @@ fn drive(plan: Plan<'_>) -> Result<Summary> {
     }
     let (mut rec, written) = behind.finish();
     if let Err(e) = written {
-        failure.get_or_insert(e);
+        // The writer's failure is about an earlier step than any of the loop's.
+        failure = Some(e);
     }
     let step_seconds = stepping.elapsed().as_secs_f64();
     let startup_seconds = stepping.duration_since(started).as_secs_f64();
     let stepped = Instant::now();
     bar.finish_and_clear();
     // What the unfinished step had already changed (kills, restarts, joins) is logged.
-    let pending = stepper.take_pending_events();
+    let mut pending = refused_events;
+    pending.extend(stepper.take_pending_events());
     if let Err(e) = rec.record_events(&pending, None) {
         failure.get_or_insert(e);
     }
@@ -444,7 +450,7 @@ fn drive(plan: Plan<'_>) -> Result<Summary> {
     let network_faults = stepper.network().faults.len();
     let wall_report = stepper.wall_report();
     // Every agent process is gone (the fleet reaped or killed each one), and the run's
-    // objects go by name, in one pass over each folder. iceoryx2's own tear-down of the
+    // objects go by name, in one listing of /dev/shm. iceoryx2's own tear-down of the
     // coordinator's node is skipped (the link is forgotten, not dropped): with the
     // agents' nodes gone unannounced it would clean each dead node's ports from every
     // service, minutes at 256 agents.

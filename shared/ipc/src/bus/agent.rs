@@ -478,7 +478,7 @@ impl AgentLink for AgentBus {
         self.cmd
             .publish(CommandMsg::encode(header, out, std::process::id()).seal(&self.key))?;
         // The coordinator is woken once, by the last command it awaits (see
-        // `super::doorbell`); heartbeats and READYs wake it each.
+        // `super::doorbell`); a READY wakes it each time, a heartbeat never.
         if self.bells.ring(self.bells.world()) {
             self.cmd.notify()?;
         }

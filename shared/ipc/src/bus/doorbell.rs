@@ -68,7 +68,8 @@ impl Doorbells {
         Self::map(fd, agents, bytes)
     }
 
-    /// Opens the run's doorbells (an agent), checking they hold `agents` slots.
+    /// Opens the run's doorbells (an agent, a relay), checking they hold the slots of
+    /// `agents` agents and the world's.
     pub fn open(prefix: &str, agents: usize) -> Result<Self, BusError> {
         let fd = shm_open(prefix, libc::O_RDWR)?;
         let bytes = (agents + 1) * SLOT;
@@ -77,7 +78,9 @@ impl Doorbells {
         if unsafe { libc::fstat(fd, &mut st) } != 0 || (st.st_size as usize) < bytes {
             unsafe { libc::close(fd) };
             return Err(BusError::Transport {
-                what: format!("doorbells of the run: fewer than the {agents} agents' slots"),
+                what: format!(
+                    "doorbells of the run: fewer than the slots of {agents} agents and the world"
+                ),
                 source: "the shared-memory file is too small".into(),
             });
         }

@@ -209,7 +209,15 @@ impl<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> Inbox<T> {
     /// Sleeps until notified or `slice` passes; consumes the notifications. A signal
     /// ends the sleep early; the caller's next termination check sees a SIGINT/SIGTERM.
     fn sleep(&self, slice: Duration) -> Result<(), BusError> {
-        match self.listener.timed_wait(|_| {}, slice) {
+        // iceoryx2 waits through the socket's receive timeout, in whole microseconds,
+        // and a timeout of zero means no timeout: a slice under a microsecond (the end
+        // of a deadline) would sleep until a notification, maybe forever.
+        let waited = if slice < Duration::from_micros(1) {
+            self.listener.try_wait(|_| {})
+        } else {
+            self.listener.timed_wait(|_| {}, slice)
+        };
+        match waited {
             Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
             Err(e) => Err(ipc("wait")(e)),
         }
@@ -437,7 +445,7 @@ pub fn clean_up_run(run: &RunBus) -> Result<Cleanup, BusError> {
     })
 }
 
-/// Removes every object of `run` by name, in one pass over each folder, without
+/// Removes every object of `run` by name, in one listing of `/dev/shm`, without
 /// asking iceoryx2 which of its nodes are alive: for the end of a run whose every
 /// process is known gone (its coordinator's node dropped, its agents reaped). How many.
 pub fn remove_run_objects(run: &RunBus) -> usize {
@@ -535,6 +543,29 @@ mod tests {
         assert_eq!(root, Path::new("/dev/shm/cov_rootcheck_iox/"));
         let cfg = bus.config().unwrap();
         assert_eq!(cfg.global.root_path().to_string(), root.to_string_lossy());
+    }
+
+    #[test]
+    fn a_sleep_shorter_than_a_microsecond_returns_at_once() {
+        let bus = run(&format!("sleep{}", std::process::id()));
+        let (done, finished) = std::sync::mpsc::channel();
+        let sleeper = bus.clone();
+        std::thread::spawn(move || {
+            let node = sleeper.node("sleeper", Cleaning::Nothing).unwrap();
+            let inbox = inbox::<CommandMsg>(&node, "cmd", Some(((2, 2), 4))).unwrap();
+            for slice in [
+                Duration::ZERO,
+                Duration::from_nanos(500),
+                Duration::from_micros(1),
+            ] {
+                inbox.sleep(slice).unwrap();
+            }
+            done.send(()).unwrap();
+        });
+        // Without a notification, a zero socket timeout would block for good.
+        let slept = finished.recv_timeout(Duration::from_secs(20));
+        remove_run_objects(&bus);
+        assert!(slept.is_ok(), "a sleep of less than a microsecond blocked");
     }
 
     #[test]

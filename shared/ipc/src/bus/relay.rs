@@ -727,6 +727,63 @@ mod tests {
         remove_run_objects(&run);
     }
 
+    /// The world's ingress wakes the coordinator as local agents would: a command is
+    /// counted into the world's doorbell and notifies only at the coordinator's target,
+    /// a heartbeat is not counted and wakes nobody.
+    #[test]
+    fn the_worlds_ingress_rings_the_coordinators_doorbell_for_commands_only() {
+        let run = bus("wd", 2);
+        let k = key();
+        let world = crate::bus::CoordinatorBus::create(&run, &k).unwrap();
+        let mut ingress = Ingress::open(&run, Side::World, &k).unwrap();
+        let command = |kind: crate::codec::CommandKind, seq: u64| {
+            let mut m = CommandMsg::alive(Header {
+                run: run.id(),
+                tick: 3,
+                seq,
+                sender: 1,
+                incarnation: 0,
+                mac: [0; 32],
+            });
+            m.kind = kind as u32;
+            Frame::Command(m.seal(&k))
+        };
+        // A listener of its own on the coordinator's event: it sees every notification.
+        let node = run.node("watcher", Cleaning::Nothing).unwrap();
+        let watcher = event(&node, "cmd.ev", None)
+            .unwrap()
+            .listener_builder()
+            .create()
+            .unwrap();
+        let woken = || {
+            let mut n = 0;
+            watcher.try_wait(|_| n += 1).unwrap();
+            n > 0
+        };
+        let seen = world.commands_arrived();
+        let beat = command(crate::codec::CommandKind::Alive, 1);
+        assert_eq!(ingress.deliver(&beat).unwrap(), Delivery::Delivered);
+        assert_eq!(world.commands_arrived(), seen, "a heartbeat is not counted");
+        assert!(!woken(), "a heartbeat woke the coordinator");
+        // The coordinator awaits two commands: asks to be woken at the second (a zero
+        // slice: it only sets the target).
+        world.wait_commands(seen + 2, Duration::ZERO).unwrap();
+        let cmd = command(crate::codec::CommandKind::Command, 2);
+        assert_eq!(ingress.deliver(&cmd).unwrap(), Delivery::Delivered);
+        assert_eq!(world.commands_arrived(), seen + 1);
+        assert!(!woken(), "woken before the last awaited command");
+        let cmd = command(crate::codec::CommandKind::Command, 3);
+        assert_eq!(ingress.deliver(&cmd).unwrap(), Delivery::Delivered);
+        assert!(woken(), "the last awaited command woke nobody");
+        let ready = command(crate::codec::CommandKind::Ready, 4);
+        assert_eq!(ingress.deliver(&ready).unwrap(), Delivery::Delivered);
+        assert!(woken(), "a READY wakes the coordinator each time");
+        let taken = world.receive_commands().unwrap();
+        assert_eq!(taken.len(), 4, "all were delivered: {taken:?}");
+        drop((watcher, node, ingress, world));
+        remove_run_objects(&run);
+    }
+
     /// Twelve remote senders in one phase: each through a publisher of its own, so the
     /// recipient's 8-deep queues lose none of them; and a report is routed by the agent
     /// it names.
