@@ -31,14 +31,6 @@ const STOP_GRACE: Duration = Duration::from_secs(2);
 const COMMAND_BYTES: usize = std::mem::size_of::<CommandMsg>();
 const TICK_BYTES: usize = std::mem::size_of::<TickMsg>();
 
-/// Why an awaited agent is out, before it is acted on (see `ProcessLink::out_of_run`).
-enum Verdict {
-    Damaged,
-    HostLost(String),
-    Exited(String),
-    Hung,
-}
-
 pub struct ProcessLink {
     bus: CoordinatorBus,
     fleet: Fleet,
@@ -155,42 +147,30 @@ impl ProcessLink {
         health: Duration,
         step: u64,
     ) -> Result<Option<Missing>, LinkError> {
-        let verdict = if self.damaged.iter().any(|(d, _)| *d == a) {
-            Verdict::Damaged
+        let damaged = self.damaged.iter().position(|(d, _)| *d == a);
+        let why = if let Some(k) = damaged {
+            let what = &self.damaged[k].1;
+            Missing::Exited(format!("its channel is damaged ({what}); killed"))
         } else if let Some(host) = self.fleet.lost_host(a) {
-            Verdict::HostLost(host)
+            Missing::HostLost(host)
         } else if let Some(status) = self.fleet.exit_status(a) {
-            Verdict::Exited(status)
+            Missing::Exited(status)
         } else if silent >= health {
-            Verdict::Hung
+            Missing::Hung(silent)
         } else {
             return Ok(None);
         };
         // Interrupted: the agents stop because the run does (Ctrl-C reaches them too),
         // not because they failed; nobody is declared out for it.
         self.bus.check_termination()?;
-        Ok(Some(match verdict {
-            Verdict::Damaged => {
-                let k = self
-                    .damaged
-                    .iter()
-                    .position(|(d, _)| *d == a)
-                    .expect("found above");
-                let (_, what) = self.damaged.swap_remove(k);
-                Missing::Exited(format!("its channel is damaged ({what}); killed"))
-            }
-            Verdict::HostLost(host) => {
-                self.fleet.kill(a, step as usize);
-                self.changed = true;
-                Missing::HostLost(host)
-            }
-            Verdict::Exited(status) => Missing::Exited(status),
-            Verdict::Hung => {
-                self.fleet.kill(a, step as usize);
-                self.changed = true;
-                Missing::Hung(silent)
-            }
-        }))
+        if let Some(k) = damaged {
+            self.damaged.swap_remove(k);
+        }
+        if matches!(why, Missing::HostLost(_) | Missing::Hung(_)) {
+            self.fleet.kill(a, step as usize);
+            self.changed = true;
+        }
+        Ok(Some(why))
     }
 
     /// Takes the step reports waiting and hands each valid one's detections and

@@ -214,13 +214,12 @@ fn count_dropped(t: &TrafficTotals, reason: DropReason) -> u64 {
 ///
 /// Contract: records are written in the order handed over, as they come (a crash of
 /// the coordinator loses at most the records in flight, never what was written); the
-/// first failure stops the writing, is told by the next [`Behind::record`] (or by
-/// [`Behind::finish`]) and is the one returned; [`Behind::finish`] writes what is
-/// still queued and gives the recorder back.
+/// first failure ends the writer's thread, so the next [`Behind::record`] gives its
+/// record back, and is the one [`Behind::finish`] returns; [`Behind::finish`] writes
+/// what is still queued and gives the recorder back.
 pub struct Behind {
     queue: Option<std::sync::mpsc::SyncSender<StepRecord>>,
     thread: Option<std::thread::JoinHandle<(Recorder, Result<()>)>>,
-    failed: std::sync::Arc<std::sync::atomic::AtomicBool>,
 }
 
 /// How many steps may wait for the writer before the step loop waits for it.
@@ -229,14 +228,12 @@ const BEHIND_STEPS: usize = 256;
 impl Behind {
     pub fn start(mut rec: Recorder) -> Result<Behind> {
         let (queue, steps) = std::sync::mpsc::sync_channel::<StepRecord>(BEHIND_STEPS);
-        let failed = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let flag = failed.clone();
         let thread = std::thread::Builder::new()
             .name("recorder".into())
             .spawn(move || {
+                // Returning drops the queue's end: later hand-overs fail at once.
                 for r in steps {
                     if let Err(e) = rec.record(&r) {
-                        flag.store(true, std::sync::atomic::Ordering::SeqCst);
                         return (rec, Err(e));
                     }
                 }
@@ -246,16 +243,12 @@ impl Behind {
         Ok(Behind {
             queue: Some(queue),
             thread: Some(thread),
-            failed,
         })
     }
 
     /// Hands `r` over; gives it back once the writing has failed (see
     /// [`Behind::finish`]).
     pub fn record(&self, r: StepRecord) -> Result<(), Box<StepRecord>> {
-        if self.failed.load(std::sync::atomic::Ordering::SeqCst) {
-            return Err(Box::new(r));
-        }
         match &self.queue {
             Some(q) => q.send(r).map_err(|e| Box::new(e.0)),
             None => Err(Box::new(r)),

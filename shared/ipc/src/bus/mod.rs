@@ -491,25 +491,26 @@ fn objects_named(prefix: &str) -> Vec<PathBuf> {
 }
 
 /// The objects at `path`: a file, or a folder and everything within it.
-fn files_at(path: &Path) -> usize {
+fn objects_at(path: &Path) -> usize {
     match std::fs::read_dir(path) {
-        Ok(es) => 1 + es.flatten().map(|e| files_at(&e.path())).sum::<usize>(),
+        Ok(es) => 1 + es.flatten().map(|e| objects_at(&e.path())).sum::<usize>(),
         Err(_) => 1,
     }
 }
 
 /// Removes every object named `prefix...` (see [`objects_named`]), a folder with what
-/// it holds; how many files.
+/// it holds; how many objects (see [`objects_at`]).
 fn sweep(prefix: &str) -> usize {
     let mut removed = 0;
     for path in objects_named(prefix) {
-        if path.is_dir() {
-            let files = files_at(&path);
-            if std::fs::remove_dir_all(&path).is_ok() {
-                removed += files;
-            }
-        } else if std::fs::remove_file(&path).is_ok() {
-            removed += 1;
+        let objects = objects_at(&path);
+        let gone = if path.is_dir() {
+            std::fs::remove_dir_all(&path)
+        } else {
+            std::fs::remove_file(&path)
+        };
+        if gone.is_ok() {
+            removed += objects;
         }
     }
     removed
@@ -522,7 +523,7 @@ pub fn objects_of(name: &str) -> usize {
         agents: 0,
     }
     .prefix();
-    objects_named(&prefix).iter().map(|p| files_at(p)).sum()
+    objects_named(&prefix).iter().map(|p| objects_at(p)).sum()
 }
 
 #[cfg(test)]
