@@ -32,7 +32,9 @@ scenario() { # N STEPS
 }
 step_seconds() { python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['step_seconds'])" "$1/summary.json"; }
 # One table row from a simulate folder and a run folder: steps per second of each, their
-# ratio, the peer messages each agent sent per step, and the run's start-up and shut-down.
+# ratio, the same ratio without the first step (where a run opens most of its links), the
+# run's first step, the peer messages each agent sent per step, and the run's start-up and
+# shut-down.
 row() { # LABEL SIM RUN
   python3 - "$@" <<'PY'
 import json, sys
@@ -40,11 +42,13 @@ label, sim, run = sys.argv[1:]
 a, b = (json.load(open(f"{d}/summary.json")) for d in (sim, run))
 steps = b["completed_steps"]
 per = b["traffic"]["peer_messages_sent"] / (b["agents"] * steps)
+later = lambda s: s["step_seconds"] - s["first_step_seconds"]
 print(f"{label:>17} {steps:6d} {steps / a['step_seconds']:11.1f} {steps / b['step_seconds']:9.1f} "
-      f"{b['step_seconds'] / a['step_seconds']:6.2f} {per:9.1f} {b['startup_seconds']:8.2f} {b['shutdown_seconds']:8.2f}")
+      f"{b['step_seconds'] / a['step_seconds']:6.2f} {later(b) / later(a):7.2f} {b['first_step_seconds']:7.2f} "
+      f"{per:9.1f} {b['startup_seconds']:8.2f} {b['shutdown_seconds']:8.2f}")
 PY
 }
-header() { printf '%17s %6s %11s %9s %6s %9s %8s %8s\n' case steps "simulate/s" "run/s" ratio "msgs/a/s" "start s" "stop s"; }
+header() { printf '%17s %6s %11s %9s %6s %7s %7s %9s %8s %8s\n' case steps "simulate/s" "run/s" ratio "after 1" "1st s" "msgs/a/s" "start s" "stop s"; }
 
 # Across hosts: `run` on one host against `run --listen --hosts 2` with every agent on one
 # of two namespaces; steps/s of each, and one message round from TVD-D3 - TVD-D1.

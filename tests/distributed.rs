@@ -57,6 +57,14 @@ fn run_reproduces_simulate_bit_for_bit_for_every_controller() {
             assert!(b[phase].as_f64().is_some_and(|s| s > 0.0), "{phase}: {b}");
         }
         assert!(a.get("startup_seconds").is_none() && a.get("shutdown_seconds").is_none());
+        // Both name the first step's part of the step loop.
+        for s in [&a, &b] {
+            let (first, all) = (s["first_step_seconds"].as_f64(), s["step_seconds"].as_f64());
+            assert!(
+                first.zip(all).is_some_and(|(f, t)| f > 0.0 && f <= t),
+                "first_step_seconds: {s}"
+            );
+        }
         // The per-agent quantities the agents reported match the engine's too.
         assert_eq!(
             read_csv(&sim.join("agents.csv")),

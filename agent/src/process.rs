@@ -57,9 +57,9 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
             dir.join(RunFile::NAME).display(),
         );
     };
-    // When everyone hears everyone: multicast, and connect to all of them before the
-    // first step. With a radius or adaptive discovery, unicast to the linked agents,
-    // connecting as neighbours appear.
+    // When everyone hears everyone: multicast (one publish reaches them all). With a
+    // radius or adaptive discovery, unicast to the linked agents, connecting as
+    // neighbours appear.
     let route = match scenario.discovery {
         Discovery::Everyone => PeerRoute::Multicast,
         Discovery::Radius(_) | Discovery::Adaptive { .. } => PeerRoute::Unicast,
@@ -105,9 +105,6 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
         })),
     }
     .start();
-    if route == PeerRoute::Multicast {
-        link.open_outboxes(0..file.agents)?;
-    }
     link.announce()?;
     tracing::info!(agent = id, incarnation, run = %file.name, "joined");
     let driver_config = DriverConfig {

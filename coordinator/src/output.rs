@@ -310,6 +310,11 @@ pub struct Summary {
     pub wall_seconds: f64,
     /// Time spent stepping (the step loop only: no start-up, no final plot).
     pub step_seconds: f64,
+    /// The first step's part of `step_seconds`. A distributed run opens most of its
+    /// links there (a publisher and a notifier per pair of linked agents, about a
+    /// millisecond each), so the steps after it show what a step costs once running.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub first_step_seconds: Option<f64>,
     /// A distributed run: from its start to the first step (services created, every
     /// agent process started and announced).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -587,6 +592,7 @@ impl Summary {
             steps_without_agents: totals.steps_without_agents,
             wall_seconds: wall,
             step_seconds: wall,
+            first_step_seconds: None,
             startup_seconds: None,
             shutdown_seconds: None,
             min_separation: f64::INFINITY,

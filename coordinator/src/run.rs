@@ -384,9 +384,11 @@ fn drive(plan: Plan<'_>) -> Result<Summary> {
     let behind = Behind::start(rec)?;
     let mut events = 0;
     let mut refused_events = Vec::new();
+    let mut first_step = None;
     while !stepper.is_done() {
         match stepper.step() {
             Ok(r) => {
+                first_step.get_or_insert_with(|| stepping.elapsed().as_secs_f64());
                 let step = r.step;
                 events += r.events.len();
                 if let Err(refused) = behind.record(r) {
@@ -473,6 +475,7 @@ fn drive(plan: Plan<'_>) -> Result<Summary> {
     );
     summary.completed_steps = steps_done;
     summary.step_seconds = step_seconds;
+    summary.first_step_seconds = first_step;
     summary.startup_seconds = Some(startup_seconds);
     summary.shutdown_seconds = Some(shutdown_seconds);
     summary.steps = scenario.steps;

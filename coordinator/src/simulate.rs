@@ -84,10 +84,12 @@ pub fn simulate(
     let mut engine = Engine::new(scenario, controller);
     let mut lines =
         ProgressLines::new(scenario.steps, &format!("{} / {controller}", scenario.name));
+    let mut first_step = None;
     while !engine.is_done() {
         let r = engine
             .step()
             .with_context(|| format!("{} with {controller}", scenario.name))?;
+        first_step.get_or_insert_with(|| started.elapsed().as_secs_f64());
         rec.record(&r)?;
         bar.inc(1);
         lines.step(r.step + 1, rec.events.rows.len());
@@ -106,6 +108,7 @@ pub fn simulate(
         started.elapsed().as_secs_f64(),
     );
     summary.step_seconds = step_seconds;
+    summary.first_step_seconds = first_step;
     rec.judge(&mut summary);
     finish_run(out, scenario, &controller.to_string(), &rec, &mut summary)?;
     Ok(summary)

@@ -35,8 +35,6 @@ pub enum PeerRoute {
 struct Multicast {
     publisher: Pub<PeerMsg>,
     subscriber: Sub<PeerMsg>,
-    /// Notifiers of other agents' inbox events, opened as needed.
-    notifiers: std::collections::BTreeMap<usize, Notifier<ipc::Service>>,
 }
 
 /// How long without a tick before the agent checks that the coordinator is alive.
@@ -63,9 +61,13 @@ pub struct AgentBus {
     /// Ticks; they wake the agent on its inbox's event (see `tick_outbox`).
     tick: Sub<TickMsg>,
     inbox: Inbox<PeerMsg>,
-    /// Outboxes into other agents' inboxes, opened the first time they are needed
+    /// Publishers into other agents' inboxes, opened the first time they are needed
     /// (unicast).
-    outboxes: std::collections::BTreeMap<usize, Outbox<PeerMsg>>,
+    outboxes: std::collections::BTreeMap<usize, Pub<PeerMsg>>,
+    /// Notifiers of the inbox events of the agents a relay stands in for (on another
+    /// host), opened the first time one is woken: every other agent sleeps on its
+    /// doorbell, which needs no port (see [`super::doorbell`]).
+    notifiers: std::collections::BTreeMap<usize, Notifier<ipc::Service>>,
     multicast: Option<Multicast>,
     /// Every agent's wake-up counters: a peer is notified once per wait of its, not
     /// once per message (see [`super::doorbell`]).
@@ -135,7 +137,6 @@ impl AgentBus {
                         .subscriber_builder()
                         .create()
                         .map_err(ipc("subscriber"))?,
-                    notifiers: Default::default(),
                 })
             }
         };
@@ -152,6 +153,7 @@ impl AgentBus {
                 .map_err(ipc("tick subscriber"))?,
             inbox: inbox::<PeerMsg>(&node, &format!("peer.{id}"), None)?,
             outboxes: Default::default(),
+            notifiers: Default::default(),
             multicast,
             bells: Doorbells::open(&run.prefix(), run.agents)?,
             cmd: outbox::<CommandMsg>(&node, "cmd", None)?,
@@ -231,27 +233,28 @@ impl AgentBus {
         alive
     }
 
-    /// Opens the ways to `peers` now rather than at their first message: opening one
-    /// creates shared-memory connections, milliseconds that would otherwise land in the
-    /// first step.
-    pub fn open_outboxes(
-        &mut self,
-        peers: impl IntoIterator<Item = usize>,
-    ) -> Result<(), BusError> {
+    /// Opens the publishers into the inboxes of `peers` not opened yet (unicast).
+    fn open_outboxes(&mut self, peers: &[AgentId]) -> Result<(), BusError> {
         let me = self.id as usize;
-        for to in peers.into_iter().filter(|&to| to != me) {
-            // Opening takes milliseconds each, and a first step may open dozens on a
-            // busy machine: keep telling the coordinator this agent is alive.
-            self.beat_if_due()?;
-            match &mut self.multicast {
-                Some(m) => open_once(&mut m.notifiers, to, || {
-                    event(&self.node, &format!("peer.{to}.ev"), None)?
-                        .notifier_builder()
-                        .create()
-                        .map_err(ipc("notifier"))
-                })?,
-                None => open_once(&mut self.outboxes, to, || peer_outbox(&self.node, to))?,
+        for &to in peers.iter().filter(|&&to| to != me) {
+            if self.outboxes.contains_key(&to) {
+                continue;
             }
+            // Opening takes most of a millisecond each, and a first step may open dozens
+            // on a busy machine: keep telling the coordinator this agent is alive.
+            self.beat_if_due()?;
+            self.outboxes.insert(to, peer_publisher(&self.node, to)?);
+        }
+        Ok(())
+    }
+
+    /// Wakes agent `j`, whose doorbell said this message was the last it waits for: on
+    /// its doorbell, and through its inbox event too when a relay stands in for it.
+    fn wake(&mut self, j: AgentId) -> Result<(), BusError> {
+        self.bells.wake(j);
+        if self.bells.by_event(j) {
+            open_once(&mut self.notifiers, j, || notifier_of(&self.node, j))?;
+            self.notifiers[&j].notify().map_err(ipc("notify"))?;
         }
         Ok(())
     }
@@ -384,9 +387,10 @@ impl AgentBus {
             }
             self.step = step;
             self.stay_in_touch()?;
-            if self.bells.wake_at(me, seen + missing.max(1) as u64) {
-                self.inbox.sleep(WAIT_SLICE)?;
-            }
+            // On the doorbell: the sender of the last awaited message wakes it, and the
+            // world with its word (a peer gone, the run stopped).
+            self.bells
+                .sleep_until(me, seen + missing.max(1) as u64, WAIT_SLICE);
         }
     }
 
@@ -436,26 +440,22 @@ impl AgentBus {
 impl AgentLink for AgentBus {
     fn send_peers(&mut self, to: &[AgentId], msg: &PeerMessage) -> Result<(), BusError> {
         self.step = msg.step;
-        self.open_outboxes(to.iter().copied())?;
         let wire = PeerMsg::encode(self.header(msg.step), msg).seal(&self.key);
         match &self.multicast {
-            Some(m) => {
-                if !to.is_empty() {
-                    m.publisher.send_copy(wire).map_err(ipc("send"))?;
-                }
+            Some(m) if !to.is_empty() => {
+                m.publisher.send_copy(wire).map_err(ipc("send"))?;
+            }
+            Some(_) => {}
+            None => {
+                self.open_outboxes(to)?;
                 for &j in to {
-                    if self.bells.ring(j) {
-                        m.notifiers[&j].notify().map_err(ipc("notify"))?;
-                    }
+                    self.outboxes[&j].send_copy(wire).map_err(ipc("send"))?;
                 }
             }
-            None => {
-                for &j in to {
-                    self.outboxes[&j].publish(wire)?;
-                    if self.bells.ring(j) {
-                        self.outboxes[&j].notify()?;
-                    }
-                }
+        }
+        for &j in to {
+            if self.bells.ring(j) {
+                self.wake(j)?;
             }
         }
         Ok(())

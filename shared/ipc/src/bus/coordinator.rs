@@ -166,17 +166,22 @@ impl CoordinatorBus {
         Ok(std::mem::size_of::<TickMsg>())
     }
 
-    /// Tells agent `agent`, within step `step`, that `peers` are out of the run.
+    /// Tells agent `agent`, within step `step`, that `peers` are out of the run; wakes
+    /// it on its doorbell too, where it sleeps while it waits for its peers.
     pub fn send_gone(&self, agent: usize, step: u64, peers: &[usize]) -> Result<(), BusError> {
         self.send_to(
             agent,
             TickMsg::gone(self.header(step), peers, self.run.agents),
-        )
+        )?;
+        self.services.bells.wake(agent);
+        Ok(())
     }
 
-    /// Sends agent `agent` the stop tick.
+    /// Sends agent `agent` the stop tick (and wakes it on its doorbell, as `send_gone`).
     pub fn send_stop(&self, agent: usize) -> Result<(), BusError> {
-        self.send_to(agent, TickMsg::stop(self.header(u64::MAX), self.run.agents))
+        self.send_to(agent, TickMsg::stop(self.header(u64::MAX), self.run.agents))?;
+        self.services.bells.wake(agent);
+        Ok(())
     }
 
     /// Seals `msg` and sends it on agent `agent`'s tick channel. iceoryx2 asserts (it

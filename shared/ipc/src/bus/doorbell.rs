@@ -7,9 +7,21 @@
 //! (`/dev/shm/<prefix>doorbells`, created by the coordinator, removed with the run's
 //! other objects): `arrivals`, counted up by every sender after each message it puts
 //! into the agent's inbox, and `target`, the count at which the agent asks to be
-//! woken. A sender notifies the agent's event only when its own count hits the target
-//! exactly ([`Doorbells::ring`]), so each wait costs one notification and one wake-up
-//! however many peers the agent hears.
+//! woken. A sender wakes the agent only when its own count hits the target exactly
+//! ([`Doorbells::ring`]), so each wait costs one wake-up however many peers the agent
+//! hears.
+//!
+//! How it is woken: an agent waiting for its peers sleeps on the doorbell itself, a
+//! futex on its `arrivals` count ([`Doorbells::sleep_until`], [`Doorbells::wake`]),
+//! so a sender needs no port to wake it. (A notifier per pair of linked agents, with
+//! the event service it opens, cost about a third of a millisecond each to open, a
+//! third of the cost of a new link: at 256 agents, seconds of the first step.) The
+//! world wakes it there too when it has word for it (a peer gone, the run stopped).
+//! Whoever waits on several inboxes at once (a relay standing in for agents on another
+//! host) waits on their events instead, and marks their slots so
+//! ([`Doorbells::wait_by_event`]): senders then notify the event as well. The
+//! coordinator waits for the step's commands on its command event, woken at the
+//! world's slot's target by the last agent's notification.
 //!
 //! Contract (why no wake-up is lost, all operations sequentially consistent): the
 //! recipient reads `arrivals` as `seen` *before* draining its inbox; any message it
@@ -19,8 +31,9 @@
 //! target either counted before that second read (the recipient does not sleep) or
 //! after the store (it sees the target and notifies). Counts from messages the
 //! recipient does not wait for (a later phase) only make it wake early; a wake is
-//! never late. The event's own notifications (ticks, the world's word) are untouched,
-//! and every sleep still ends after a slice, so a damaged counter costs time, never a
+//! never late. On the futex the second read is the value the sleep waits on: a sender
+//! counting between the read and the sleep changes it, and the sleep returns at once.
+//! Every sleep still ends after a slice, so a damaged counter costs time, never a
 //! hang.
 
 use super::BusError;
@@ -29,8 +42,13 @@ use std::sync::atomic::{AtomicU64, Ordering::SeqCst};
 /// One agent's counters, a cache line each so that agents do not contend.
 #[repr(C, align(64))]
 struct Slot {
+    /// Also the futex word an agent sleeps on (its low 32 bits).
     arrivals: AtomicU64,
     target: AtomicU64,
+    /// Non-zero: whoever waits on this slot sleeps on the agent's inbox event, not on
+    /// the doorbell (a relay standing in for an agent on another host, which waits on
+    /// many inboxes at once).
+    by_event: AtomicU64,
 }
 
 const SLOT: usize = std::mem::size_of::<Slot>();
@@ -146,6 +164,82 @@ impl Doorbells {
             s.arrivals.load(SeqCst) < count
         })
     }
+
+    /// The recipient, sleeping on the doorbell itself: asks to be woken when the count
+    /// reaches `count` ([`Doorbells::wake_at`]) and, unless it has, sleeps until a
+    /// sender wakes it ([`Doorbells::wake`]), `slice` passes or a signal comes. A count
+    /// made between the check and the sleep ends the sleep at once (the futex's word
+    /// is the count), so the sender that reaches the target cannot be missed.
+    pub fn sleep_until(&self, agent: usize, count: u64, slice: std::time::Duration) {
+        let Some(s) = self.slot(agent) else {
+            return;
+        };
+        s.target.store(count, SeqCst);
+        let now = s.arrivals.load(SeqCst);
+        if now < count {
+            futex_wait(futex_word(&s.arrivals), now as u32, slice);
+        }
+    }
+
+    /// Wakes whoever sleeps on `agent`'s doorbell ([`Doorbells::sleep_until`]): a
+    /// sender whose [`Doorbells::ring`] said so, or the world with word for the agent.
+    pub fn wake(&self, agent: usize) {
+        if let Some(s) = self.slot(agent) {
+            futex_wake(futex_word(&s.arrivals));
+        }
+    }
+
+    /// Marks `agent`'s slot as waited on through its inbox event (a relay standing in
+    /// for it): senders then notify that event as well.
+    pub fn wait_by_event(&self, agent: usize) {
+        if let Some(s) = self.slot(agent) {
+            s.by_event.store(1, SeqCst);
+        }
+    }
+
+    /// Whether `agent`'s slot is waited on through its inbox event (or has no slot).
+    pub fn by_event(&self, agent: usize) -> bool {
+        self.slot(agent)
+            .is_none_or(|s| s.by_event.load(SeqCst) != 0)
+    }
+}
+
+/// The 32 bits of `count` a futex waits on: its low half.
+fn futex_word(count: &AtomicU64) -> *const u32 {
+    let at = count as *const AtomicU64 as *const u32;
+    // Safety: within the 8 bytes of the count, 4-byte aligned.
+    if cfg!(target_endian = "little") {
+        at
+    } else {
+        unsafe { at.add(1) }
+    }
+}
+
+/// Sleeps while `*word == expected`, at most `slice` (a shared futex: the word is in a
+/// mapping shared between processes, so not FUTEX_PRIVATE).
+fn futex_wait(word: *const u32, expected: u32, slice: std::time::Duration) {
+    let timeout = libc::timespec {
+        tv_sec: slice.as_secs().min(i32::MAX as u64) as libc::time_t,
+        tv_nsec: slice.subsec_nanos() as libc::c_long,
+    };
+    // Safety: `word` points into the live mapping; the kernel only reads it and the
+    // timeout. Its result (woken, timed out, interrupted, value changed) needs no
+    // handling: the caller drains and checks again either way.
+    unsafe {
+        libc::syscall(
+            libc::SYS_futex,
+            word,
+            libc::FUTEX_WAIT,
+            expected,
+            &timeout as *const libc::timespec,
+        )
+    };
+}
+
+/// Wakes every sleeper on `word`.
+fn futex_wake(word: *const u32) {
+    // Safety: as in `futex_wait`; waking touches no memory.
+    unsafe { libc::syscall(libc::SYS_futex, word, libc::FUTEX_WAKE, i32::MAX) };
 }
 
 impl Drop for Doorbells {
@@ -249,6 +343,55 @@ mod tests {
             });
             assert_eq!(rung, 1, "round {round}");
         }
+    }
+
+    #[test]
+    fn a_sleeper_on_the_doorbell_wakes_at_its_target_and_not_before() {
+        let (p, _u) = prefix("futex");
+        let me = Doorbells::create(&p, 2).unwrap();
+        let slice = std::time::Duration::from_secs(20);
+        // Reached already: no sleep at all.
+        me.ring(1);
+        let t = std::time::Instant::now();
+        me.sleep_until(1, 1, slice);
+        assert!(t.elapsed() < slice / 4);
+        // Two senders in another thread; the sleeper wakes at the second's word.
+        let seen = me.arrivals(1);
+        let t = std::time::Instant::now();
+        std::thread::scope(|s| {
+            s.spawn(|| {
+                let peer = Doorbells::open(&p, 2).unwrap();
+                std::thread::sleep(std::time::Duration::from_millis(50));
+                assert!(!peer.ring(1));
+                std::thread::sleep(std::time::Duration::from_millis(50));
+                assert!(peer.ring(1));
+                peer.wake(1);
+            });
+            while me.arrivals(1) < seen + 2 {
+                me.sleep_until(1, seen + 2, slice);
+            }
+        });
+        assert!(
+            t.elapsed() < slice / 4,
+            "woken, not timed out: {:?}",
+            t.elapsed()
+        );
+        // Nobody rings: the slice ends the sleep.
+        let t = std::time::Instant::now();
+        me.sleep_until(1, me.arrivals(1) + 1, std::time::Duration::from_millis(30));
+        assert!(t.elapsed() >= std::time::Duration::from_millis(25));
+        // A zero slice never blocks.
+        me.sleep_until(1, me.arrivals(1) + 1, std::time::Duration::ZERO);
+    }
+
+    #[test]
+    fn a_slot_a_relay_stands_in_for_is_woken_by_event() {
+        let (p, _u) = prefix("byevent");
+        let bells = Doorbells::create(&p, 2).unwrap();
+        assert!(!bells.by_event(0) && !bells.by_event(1));
+        Doorbells::open(&p, 2).unwrap().wait_by_event(1);
+        assert!(!bells.by_event(0) && bells.by_event(1));
+        assert!(bells.by_event(9), "no slot: by event");
     }
 
     #[test]

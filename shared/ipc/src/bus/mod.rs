@@ -1,9 +1,9 @@
 //! The transport of a distributed run: fixed-size messages over iceoryx2 shared
 //! memory, each publish-subscribe service paired with an event service so waits
 //! sleep until something arrives (no busy polling, which starves a 2-core machine
-//! running many processes); an agent's ticks and inbox share its one event service,
-//! `peer.i.ev`, and peers notify it only when the last message it waits for lands
-//! (see [`doorbell`]). Every wait has a deadline.
+//! running many processes); an agent waits for its tick on its one event service,
+//! `peer.i.ev`, and for its peers on its doorbell, where the sender of the last
+//! message it waits for wakes it (see [`doorbell`]). Every wait has a deadline.
 //!
 //! Contract:
 //! - Every message starts with a [`Header`]: run id, tick, sequence number, sender and
@@ -17,8 +17,9 @@
 //!   and the agents it is linked to this tick: alive and, with a communication radius,
 //!   within it). Agent `i`'s inbox is `peer.i`: with a radius, peer messages are
 //!   unicast to each linked agent, so what an agent receives grows with its neighbours,
-//!   not with N; without one they are published once on `peer` and each linked agent
-//!   is notified on its inbox's event (see [`PeerRoute`]). Either way the sender knows
+//!   not with N; without one they are published once on `peer`, which every agent
+//!   reads (see [`PeerRoute`]). Either way each recipient's doorbell is rung, and the
+//!   sender knows
 //!   its recipients, for the traffic counts. Commands go back on `cmd`,
 //!   step traffic reports (bincode bytes) on `report`, and tools ask the coordinator
 //!   for kills on `ctl`.
@@ -330,6 +331,22 @@ fn tick_outbox(
 /// Agent `to`'s inbox, to send into.
 fn peer_outbox(node: &Node<ipc::Service>, to: usize) -> Result<Outbox<PeerMsg>, BusError> {
     outbox::<PeerMsg>(node, &format!("peer.{to}"), None)
+}
+
+/// A publisher into agent `to`'s inbox.
+fn peer_publisher(node: &Node<ipc::Service>, to: usize) -> Result<Pub<PeerMsg>, BusError> {
+    pubsub::<PeerMsg>(node, &format!("peer.{to}"), None)?
+        .publisher_builder()
+        .create()
+        .map_err(ipc("publisher"))
+}
+
+/// The notifier of agent `to`'s inbox event.
+fn notifier_of(node: &Node<ipc::Service>, to: usize) -> Result<Notifier<ipc::Service>, BusError> {
+    event(node, &format!("peer.{to}.ev"), None)?
+        .notifier_builder()
+        .create()
+        .map_err(ipc("notifier"))
 }
 
 /// `map[key]`, opened with `open` the first time.

@@ -255,6 +255,9 @@ impl Egress {
         let mut wakers = Vec::new();
         let side = Side::Host { local };
         for j in (0..run.agents as u32).filter(|&j| !side.is_local(j)) {
+            // This relay waits on many inboxes at once, through their events: local
+            // senders notify the event of an agent it stands in for, not its doorbell.
+            services.bells.wait_by_event(j as usize);
             let (svc, ev) = channel::<PeerMsg>(&services.node, &format!("peer.{j}"), None)?;
             inboxes.push((
                 j,
@@ -414,8 +417,6 @@ pub struct Ingress {
     node: Node<ipc::Service>,
     /// Local agents' tick services (the coordinator is their one sender).
     ticks: std::collections::BTreeMap<usize, Outbox<TickMsg>>,
-    /// Notifiers of local agents' inbox events.
-    wakers: std::collections::BTreeMap<usize, Notifier<ipc::Service>>,
     /// Per (remote sender, local recipient): a publisher into the recipient's inbox.
     peers: std::collections::BTreeMap<(u32, usize), Pub<PeerMsg>>,
     /// Per remote sender: a publisher on the multicast service.
@@ -440,7 +441,6 @@ impl Ingress {
             side: side.clone(),
             key: key.clone(),
             ticks: Default::default(),
-            wakers: Default::default(),
             peers: Default::default(),
             multicast: Default::default(),
             bells: None,
@@ -466,8 +466,6 @@ impl Ingress {
                 for i in (0..run.agents).filter(|&i| side.is_local(i as u32)) {
                     let tick = tick_outbox(&ingress.node, i, None)?;
                     ingress.ticks.insert(i, tick);
-                    let waker = notifier(&ingress.node, &format!("peer.{i}.ev"))?;
-                    ingress.wakers.insert(i, waker);
                 }
                 ingress.bells = Some(super::doorbell::Doorbells::open(&run.prefix(), run.agents)?);
             }
@@ -511,7 +509,12 @@ impl Ingress {
         };
         match (frame, &self.side) {
             (Frame::Tick { to, msg }, Side::Host { .. }) => {
-                self.ticks[&(*to as usize)].send(*msg)?
+                self.ticks[&(*to as usize)].send(*msg)?;
+                // A local agent waiting for its peers sleeps on its doorbell: the world's
+                // word (a peer gone, the run stopped) wakes it there too.
+                if let Some(b) = &self.bells {
+                    b.wake(*to as usize);
+                }
             }
             (Frame::Peer { to, msg }, Side::Host { .. }) => {
                 let (from, to) = (msg.header.sender, *to as usize);
@@ -524,8 +527,10 @@ impl Ingress {
                 self.peers[&(from, to)]
                     .send_copy(*msg)
                     .map_err(ipc("send"))?;
-                if self.bells.as_ref().is_some_and(|b| b.ring(to)) {
-                    notify(&self.wakers[&to])?;
+                // As a local sender would: the last awaited message wakes the agent on
+                // its doorbell.
+                if let Some(b) = self.bells.as_ref().filter(|b| b.ring(to)) {
+                    b.wake(to);
                 }
             }
             (Frame::Multicast(msg), Side::Host { .. }) => {
@@ -533,9 +538,9 @@ impl Ingress {
                 Self::publisher(&self.node, &mut self.multicast, from, "peer")?;
                 self.multicast[&from].send_copy(*msg).map_err(ipc("send"))?;
                 let bells = self.bells.as_ref().expect("a host's ingress has them");
-                for (&i, waker) in &self.wakers {
+                for &i in self.ticks.keys() {
                     if bells.ring(i) {
-                        notify(waker)?;
+                        bells.wake(i);
                     }
                 }
             }
@@ -657,23 +662,23 @@ mod tests {
         }
     }
 
+    /// A host's two relays for agents {0, 1} of a run of 3, and the run's key.
+    fn host_of_two_of_three(tag: &str) -> (RunBus, RunKey, Egress, Ingress) {
+        let run = bus(tag, 3);
+        let k = key();
+        let local = vec![true, true, false];
+        let egress = Egress::host(&run, local.clone()).unwrap();
+        let ingress = Ingress::open(&run, Side::Host { local }, &k).unwrap();
+        (run, k, egress, ingress)
+    }
+
     /// A host relay for agents {0, 1} of 3: a peer message agent 0 sends to agent 2
     /// (elsewhere) comes out of the egress; one for agent 1 from agent 2 goes into
     /// agent 1's inbox and rings its doorbell; a forged one and one for agent 2 are
     /// refused.
     #[test]
     fn a_host_relay_forwards_what_leaves_and_delivers_what_comes() {
-        let run = bus("hr", 3);
-        let k = key();
-        let egress = Egress::host(&run, vec![true, true, false]).unwrap();
-        let mut ingress = Ingress::open(
-            &run,
-            Side::Host {
-                local: vec![true, true, false],
-            },
-            &k,
-        )
-        .unwrap();
+        let (run, k, egress, mut ingress) = host_of_two_of_three("hr");
         // Agent 0's side: it sends into agent 2's inbox as it would locally.
         let node = run.node("agent-0", Cleaning::Nothing).unwrap();
         let to_two = peer_outbox(&node, 2).unwrap();
@@ -724,6 +729,65 @@ mod tests {
         egress.drain(&mut out).unwrap();
         assert_eq!(out.len(), 1);
         drop((to_two, inbox_one, node, ingress, egress, bells));
+        remove_run_objects(&run);
+    }
+
+    /// A host's ingress wakes a local agent sleeping on its doorbell as a local sender
+    /// would: at the last peer message it awaits; and at any frame on its tick service
+    /// (the world's word). The agents it stands in for are marked as woken by event.
+    #[test]
+    fn a_hosts_ingress_wakes_a_local_agent_on_its_doorbell() {
+        let (run, k, _egress, mut ingress) = host_of_two_of_three("hw");
+        let bells = super::super::doorbell::Doorbells::open(&run.prefix(), 3).unwrap();
+        assert!(bells.by_event(2) && !bells.by_event(0) && !bells.by_event(1));
+        let slice = Duration::from_secs(20);
+        // Agent `i` sleeps, in a thread of its own, until `count` messages have come;
+        // how long it slept.
+        let sleeper = |i: usize, count: u64| {
+            let prefix = run.prefix();
+            std::thread::spawn(move || {
+                let mine = super::super::doorbell::Doorbells::open(&prefix, 3).unwrap();
+                let started = std::time::Instant::now();
+                mine.sleep_until(i, count, slice);
+                started.elapsed()
+            })
+        };
+        // Agent 1 awaits one message: the ingress delivers it.
+        let asleep = sleeper(1, bells.arrivals(1) + 1);
+        std::thread::sleep(Duration::from_millis(50));
+        let frame = Frame::Peer {
+            to: 1,
+            msg: peer_msg(2, &k),
+        };
+        assert_eq!(ingress.deliver(&frame).unwrap(), Delivery::Delivered);
+        let slept = asleep.join().unwrap();
+        assert!(
+            slept < slice / 4,
+            "not woken by its peer message: {slept:?}"
+        );
+        // Agent 0 awaits a peer; a frame on its tick service (the world's word) wakes it.
+        let asleep = sleeper(0, bells.arrivals(0) + 1);
+        std::thread::sleep(Duration::from_millis(50));
+        let tick = TickMsg::stop(
+            Header {
+                run: run.id(),
+                tick: u64::MAX,
+                seq: 1,
+                sender: crate::codec::COORDINATOR,
+                incarnation: 0,
+                mac: [0; 32],
+            },
+            3,
+        )
+        .seal(&k);
+        let frame = Frame::Tick { to: 0, msg: tick };
+        assert_eq!(ingress.deliver(&frame).unwrap(), Delivery::Delivered);
+        let slept = asleep.join().unwrap();
+        assert!(
+            slept < slice / 4,
+            "not woken by the world's word: {slept:?}"
+        );
+        drop((ingress, bells));
         remove_run_objects(&run);
     }
 
