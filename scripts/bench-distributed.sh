@@ -42,9 +42,9 @@ label, sim, run = sys.argv[1:]
 a, b = (json.load(open(f"{d}/summary.json")) for d in (sim, run))
 steps = b["completed_steps"]
 per = b["traffic"]["peer_messages_sent"] / (b["agents"] * steps)
-later = lambda s: s["step_seconds"] - s["first_step_seconds"]
+later = lambda s: s["step_seconds"] - s.get("first_step_seconds", 0.0)
 print(f"{label:>17} {steps:6d} {steps / a['step_seconds']:11.1f} {steps / b['step_seconds']:9.1f} "
-      f"{b['step_seconds'] / a['step_seconds']:6.2f} {later(b) / later(a):7.2f} {b['first_step_seconds']:7.2f} "
+      f"{b['step_seconds'] / a['step_seconds']:6.2f} {later(b) / later(a):7.2f} {b.get('first_step_seconds', 0.0):7.2f} "
       f"{per:9.1f} {b['startup_seconds']:8.2f} {b['shutdown_seconds']:8.2f}")
 PY
 }

@@ -311,8 +311,8 @@ pub struct Summary {
     /// Time spent stepping (the step loop only: no start-up, no final plot).
     pub step_seconds: f64,
     /// The first step's part of `step_seconds`. A distributed run opens most of its
-    /// links there (a publisher and a notifier per pair of linked agents, about a
-    /// millisecond each), so the steps after it show what a step costs once running.
+    /// links there (a publisher per pair of linked agents, about half a millisecond
+    /// each), so the steps after it show what a step costs once running.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub first_step_seconds: Option<f64>,
     /// A distributed run: from its start to the first step (services created, every

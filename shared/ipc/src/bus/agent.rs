@@ -27,8 +27,8 @@ pub enum PeerRoute {
     /// Into each recipient's inbox `peer.j`: what an agent receives grows with the
     /// agents it is linked to. For runs with a communication radius.
     Unicast,
-    /// One publish on `peer` reaches every agent, and each linked recipient is
-    /// notified: N - 1 times cheaper to send when everyone is linked anyway (no radius).
+    /// One publish on `peer` reaches every agent, and each linked recipient's doorbell
+    /// is rung: N - 1 times cheaper to send when everyone is linked anyway (no radius).
     Multicast,
 }
 
@@ -500,5 +500,92 @@ impl AgentLink for AgentBus {
             Kind::State | Kind::Round => PEER_BYTES,
             Kind::Command => COMMAND_BYTES,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bus::CoordinatorBus;
+    use coverage_core::agent::RoundMsg;
+    use coverage_core::geom::Vec2;
+    use coverage_link::proto::PeerBody;
+    use std::sync::mpsc;
+
+    /// An agent waiting for the last message of a phase is woken by its sender, on its
+    /// doorbell, not by the end of its wait slice: with the sender pausing 30 ms before
+    /// each message, a lost wake-up delivers it tens of milliseconds late (the rest of
+    /// the 100 ms slice: a median of 49 ms, measured with the wake taken out), a
+    /// wake-up within tens of microseconds here.
+    #[test]
+    fn a_peer_waiting_for_its_last_message_is_woken_by_the_sender_not_by_its_slice() {
+        let run = RunBus {
+            name: format!("aw{}", std::process::id()),
+            agents: 2,
+        };
+        let key = RunKey::derive(&RunKey::fresh().unwrap(), "agent-wake", 1);
+        let world = CoordinatorBus::create(&run, &key).unwrap();
+        let endpoint = |id| AgentEndpoint {
+            id,
+            incarnation: 0,
+            coordinator_node: world.node_id(),
+            parent: None,
+            route: PeerRoute::Unicast,
+            key: key.clone(),
+            network_file: None,
+        };
+        let rounds = 9;
+        let (sent_at, sent) = mpsc::channel::<Instant>();
+        let (ready, up) = mpsc::channel::<()>();
+        let receiver = {
+            let (run, at) = (run.clone(), endpoint(1));
+            std::thread::spawn(move || {
+                let mut bus = AgentBus::open(&run, &at).unwrap();
+                ready.send(()).unwrap();
+                let mut late = Vec::new();
+                for round in 0..rounds {
+                    let wait = Wait::Peers {
+                        step: 0,
+                        phase: round,
+                        expected: &[0],
+                    };
+                    let got = bus.recv(wait).unwrap();
+                    let came = Instant::now();
+                    assert!(matches!(got, Some(Inbound::Peer(..))), "{got:?}");
+                    late.push(came - sent.recv().unwrap());
+                }
+                late.sort();
+                late[late.len() / 2]
+            })
+        };
+        let sender = {
+            let (run, at) = (run.clone(), endpoint(0));
+            std::thread::spawn(move || {
+                let mut bus = AgentBus::open(&run, &at).unwrap();
+                up.recv().unwrap();
+                for round in 0..rounds {
+                    std::thread::sleep(Duration::from_millis(30));
+                    let msg = PeerMessage {
+                        step: 0,
+                        incarnation: 0,
+                        body: PeerBody::Round(RoundMsg {
+                            sender: 0,
+                            round,
+                            value: Vec2::new(0.1, 0.2),
+                        }),
+                    };
+                    bus.send_peers(&[1], &msg).unwrap();
+                    sent_at.send(Instant::now()).unwrap();
+                }
+            })
+        };
+        sender.join().unwrap();
+        let median = receiver.join().unwrap();
+        drop(world);
+        remove_run_objects(&run);
+        assert!(
+            median < Duration::from_millis(15),
+            "messages came {median:?} after they were sent (median): the sender did not wake the agent"
+        );
     }
 }

@@ -173,14 +173,14 @@ impl CoordinatorBus {
             agent,
             TickMsg::gone(self.header(step), peers, self.run.agents),
         )?;
-        self.services.bells.wake(agent);
+        self.services.bells.nudge(agent);
         Ok(())
     }
 
     /// Sends agent `agent` the stop tick (and wakes it on its doorbell, as `send_gone`).
     pub fn send_stop(&self, agent: usize) -> Result<(), BusError> {
         self.send_to(agent, TickMsg::stop(self.header(u64::MAX), self.run.agents))?;
-        self.services.bells.wake(agent);
+        self.services.bells.nudge(agent);
         Ok(())
     }
 

@@ -1,7 +1,7 @@
 //! Doorbells: a waiting agent is woken once, when the last message it waits for has
 //! landed, not once per message.
 //!
-//! Every agent has a slot of two counters in one shared-memory file of the run, and so
+//! Every agent has a slot of counters in one shared-memory file of the run, and so
 //! has the world (the coordinator, waiting for the step's commands: the last slot,
 //! [`Doorbells::world`])
 //! (`/dev/shm/<prefix>doorbells`, created by the coordinator, removed with the run's
@@ -15,11 +15,13 @@
 //! futex on its `arrivals` count ([`Doorbells::sleep_until`], [`Doorbells::wake`]),
 //! so a sender needs no port to wake it. (A notifier per pair of linked agents, with
 //! the event service it opens, cost about a third of a millisecond each to open, a
-//! third of the cost of a new link: at 256 agents, seconds of the first step.) The
-//! world wakes it there too when it has word for it (a peer gone, the run stopped).
+//! third of the cost of a new link: at 256 agents, seconds of the first step.)
 //! Whoever waits on several inboxes at once (a relay standing in for agents on another
 //! host) waits on their events instead, and marks their slots so
-//! ([`Doorbells::wait_by_event`]): senders then notify the event as well. The
+//! ([`Doorbells::wait_by_event`]): senders then notify the event as well. The world
+//! wakes an agent there too when it has word for it (a peer gone, the run stopped):
+//! that is no counted message, so it counts once and wakes ([`Doorbells::nudge`]),
+//! and a sleep about to start on the count read before it returns at once. The
 //! coordinator waits for the step's commands on its command event, woken at the
 //! world's slot's target by the last agent's notification.
 //!
@@ -69,9 +71,9 @@ pub fn object_name(prefix: &str) -> String {
 }
 
 impl Doorbells {
-    /// Creates the run's doorbells for `agents` agents (the coordinator). A file left
-    /// by an earlier run of the same name is taken over: stale counts can only cause
-    /// early wake-ups.
+    /// Creates the run's doorbells for `agents` agents (the coordinator), zeroed: a
+    /// file left by an earlier run of the same name is taken over and cleared (a stale
+    /// mark of a slot waited on by event would cost notifications for good).
     pub fn create(prefix: &str, agents: usize) -> Result<Self, BusError> {
         let flags = libc::O_RDWR | libc::O_CREAT;
         let fd = shm_open(prefix, flags)?;
@@ -83,7 +85,14 @@ impl Doorbells {
             unsafe { libc::close(fd) };
             return Err(os_error("size the doorbells", e));
         }
-        Self::map(fd, agents, bytes)
+        let bells = Self::map(fd, agents, bytes)?;
+        for i in 0..=agents {
+            let s = bells.slot(i).expect("a slot of the mapping");
+            for word in [&s.arrivals, &s.target, &s.by_event] {
+                word.store(0, SeqCst);
+            }
+        }
+        Ok(bells)
     }
 
     /// Opens the run's doorbells (an agent, a relay), checking they hold the slots of
@@ -182,9 +191,20 @@ impl Doorbells {
     }
 
     /// Wakes whoever sleeps on `agent`'s doorbell ([`Doorbells::sleep_until`]): a
-    /// sender whose [`Doorbells::ring`] said so, or the world with word for the agent.
+    /// sender whose [`Doorbells::ring`] said so (its count made the sleep's word stale).
     pub fn wake(&self, agent: usize) {
         if let Some(s) = self.slot(agent) {
+            futex_wake(futex_word(&s.arrivals));
+        }
+    }
+
+    /// Wakes `agent` on its doorbell for something that is not a counted message (the
+    /// world's word: a peer gone, the run stopped): counts once, so a sleep about to
+    /// start on the count read before returns at once, then wakes. An extra count can
+    /// only wake the agent early.
+    pub fn nudge(&self, agent: usize) {
+        if let Some(s) = self.slot(agent) {
+            s.arrivals.fetch_add(1, SeqCst);
             futex_wake(futex_word(&s.arrivals));
         }
     }
@@ -382,6 +402,31 @@ mod tests {
         assert!(t.elapsed() >= std::time::Duration::from_millis(25));
         // A zero slice never blocks.
         me.sleep_until(1, me.arrivals(1) + 1, std::time::Duration::ZERO);
+    }
+
+    #[test]
+    fn a_nudge_before_the_sleep_is_not_lost() {
+        let (p, _u) = prefix("nudge");
+        let me = Doorbells::create(&p, 1).unwrap();
+        let target = me.arrivals(0) + 1;
+        // The world's word lands between the agent's drain and its sleep: the sleep
+        // must not wait for the slice.
+        Doorbells::open(&p, 1).unwrap().nudge(0);
+        let t = std::time::Instant::now();
+        me.sleep_until(0, target, std::time::Duration::from_secs(20));
+        assert!(t.elapsed() < std::time::Duration::from_secs(5));
+    }
+
+    #[test]
+    fn a_file_left_by_a_run_of_the_same_name_is_cleared() {
+        let (p, _u) = prefix("stale");
+        let old = Doorbells::create(&p, 2).unwrap();
+        old.ring(1);
+        old.wait_by_event(1);
+        drop(old);
+        let new = Doorbells::create(&p, 2).unwrap();
+        assert_eq!(new.arrivals(1), 0);
+        assert!(!new.by_event(1));
     }
 
     #[test]

@@ -310,9 +310,9 @@ fn inbox<T: std::fmt::Debug + ZeroCopySend + 'static>(
 }
 
 /// Agent `to`'s tick channel, to send into: the service `tick.<to>`, whose messages
-/// wake the agent on its inbox's event `peer.<to>.ev` (which must exist), so an agent
-/// has one source of wake-ups, whatever it waits for, and a run one event service per
-/// agent fewer. `limits` creates the service (publishers, subscribers, nodes).
+/// wake the agent waiting for its tick on its inbox's event `peer.<to>.ev` (which must
+/// exist), so a run has one event service per agent fewer. `limits` creates the
+/// service (publishers, subscribers, nodes).
 fn tick_outbox(
     node: &Node<ipc::Service>,
     to: usize,

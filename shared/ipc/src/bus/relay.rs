@@ -18,10 +18,12 @@
 //!   recipient runs on this host. What fails is counted ([`Ingress::refused`]) and never
 //!   delivered.
 //! - Wake-ups follow the doorbells' contract ([`super::doorbell`]): for every agent it
-//!   stands in for, the egress asks to be woken at the next arrival, so local senders
-//!   notify it once per message they put into that agent's inbox, and it sleeps
-//!   otherwise (an iceoryx2 wait set over its listeners, in slices of
-//!   [`WAIT_SLICE`](super::WAIT_SLICE)).
+//!   stands in for, the egress marks the agent's slot as waited on by event and asks
+//!   to be woken at the next arrival, so local senders notify that agent's inbox event
+//!   once per message they put into its inbox, and it sleeps otherwise (an iceoryx2
+//!   wait set over those events, in slices of [`WAIT_SLICE`](super::WAIT_SLICE)). The
+//!   ingress wakes a local agent on its doorbell as a local sender would, and after
+//!   every frame on its tick service (the world's word).
 //! - A report is forwarded before the command taken in the same drain (an agent sends
 //!   its report first), so the coordinator has a step's report once it has its command.
 //! - The ingress delivers each remote sender's messages through a publisher of its own
@@ -513,7 +515,7 @@ impl Ingress {
                 // A local agent waiting for its peers sleeps on its doorbell: the world's
                 // word (a peer gone, the run stopped) wakes it there too.
                 if let Some(b) = &self.bells {
-                    b.wake(*to as usize);
+                    b.nudge(*to as usize);
                 }
             }
             (Frame::Peer { to, msg }, Side::Host { .. }) => {
