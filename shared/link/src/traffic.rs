@@ -286,6 +286,14 @@ impl TrafficCounter {
         }
     }
 
+    /// A message the transport refused before any driver saw it (see
+    /// [`Inbound::Rejected`](crate::link::Inbound::Rejected)): received, and dropped
+    /// for `reason`.
+    pub fn rejected(&mut self, peer: u32, kind: Kind, reason: DropReason, bytes: usize) {
+        self.received(peer, kind, bytes);
+        self.dropped(peer, reason);
+    }
+
     /// The step's counts, leaving the counter empty for the next step.
     pub fn take(&mut self, step: u64, agent: u32, incarnation: u32) -> StepTraffic {
         StepTraffic {

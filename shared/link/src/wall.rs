@@ -190,10 +190,7 @@ impl WallDriver {
                 kind,
                 reason,
                 bytes,
-            } => {
-                self.traffic.received(from, kind, bytes);
-                self.traffic.dropped(from, reason);
-            }
+            } => self.traffic.rejected(from, kind, reason, bytes),
             Inbound::Gone(peers) => self.peers_gone(&peers),
         }
         Ok(())

@@ -168,10 +168,7 @@ impl Doorbells {
     /// The recipient: asks to be woken when the count reaches `count`; whether it
     /// should sleep (false: it has been reached already, drain again).
     pub fn wake_at(&self, agent: usize, count: u64) -> bool {
-        self.slot(agent).is_none_or(|s| {
-            s.target.store(count, SeqCst);
-            s.arrivals.load(SeqCst) < count
-        })
+        self.slot(agent).is_none_or(|s| ask(s, count).is_some())
     }
 
     /// The recipient, sleeping on the doorbell itself: asks to be woken when the count
@@ -180,12 +177,9 @@ impl Doorbells {
     /// made between the check and the sleep ends the sleep at once (the futex's word
     /// is the count), so the sender that reaches the target cannot be missed.
     pub fn sleep_until(&self, agent: usize, count: u64, slice: std::time::Duration) {
-        let Some(s) = self.slot(agent) else {
-            return;
-        };
-        s.target.store(count, SeqCst);
-        let now = s.arrivals.load(SeqCst);
-        if now < count {
+        if let Some(s) = self.slot(agent)
+            && let Some(now) = ask(s, count)
+        {
             futex_wait(futex_word(&s.arrivals), now as u32, slice);
         }
     }
@@ -222,6 +216,14 @@ impl Doorbells {
         self.slot(agent)
             .is_none_or(|s| s.by_event.load(SeqCst) != 0)
     }
+}
+
+/// The recipient's half of the contract: stores `target = count`, then reads the count
+/// again; the count read if it is still below the target (sleep), else `None`.
+fn ask(s: &Slot, count: u64) -> Option<u64> {
+    s.target.store(count, SeqCst);
+    let now = s.arrivals.load(SeqCst);
+    (now < count).then_some(now)
 }
 
 /// The 32 bits of `count` a futex waits on: its low half.

@@ -23,7 +23,7 @@
 //!   once per message they put into its inbox, and it sleeps otherwise (an iceoryx2
 //!   wait set over those events, in slices of [`WAIT_SLICE`](super::WAIT_SLICE)). The
 //!   ingress wakes a local agent on its doorbell as a local sender would, and after
-//!   every frame on its tick service (the world's word).
+//!   the world's word on its tick service (a `Gone`, the `Stop`).
 //! - A report is forwarded before the command taken in the same drain (an agent sends
 //!   its report first), so the coordinator has a step's report once it has its command.
 //! - The ingress delivers each remote sender's messages through a publisher of its own
@@ -513,8 +513,11 @@ impl Ingress {
             (Frame::Tick { to, msg }, Side::Host { .. }) => {
                 self.ticks[&(*to as usize)].send(*msg)?;
                 // A local agent waiting for its peers sleeps on its doorbell: the world's
-                // word (a peer gone, the run stopped) wakes it there too.
-                if let Some(b) = &self.bells {
+                // word (a peer gone, the run stopped) wakes it there too, as the
+                // coordinator's `send_gone` and `send_stop` do; a step's tick finds it
+                // waiting on its event, not there.
+                let word = msg.kind != crate::codec::TickKind::Step as u32;
+                if let Some(b) = self.bells.as_ref().filter(|_| word) {
                     b.nudge(*to as usize);
                 }
             }
@@ -735,8 +738,8 @@ mod tests {
     }
 
     /// A host's ingress wakes a local agent sleeping on its doorbell as a local sender
-    /// would: at the last peer message it awaits; and at any frame on its tick service
-    /// (the world's word). The agents it stands in for are marked as woken by event.
+    /// would: at the last peer message it awaits; and at the world's word on its tick
+    /// service (here the `Stop`). The agents it stands in for are marked as woken by event.
     #[test]
     fn a_hosts_ingress_wakes_a_local_agent_on_its_doorbell() {
         let (run, k, _egress, mut ingress) = host_of_two_of_three("hw");

@@ -247,8 +247,7 @@ impl AgentDriver {
                 reason,
                 bytes,
             } => {
-                self.traffic.received(from, kind, bytes);
-                self.traffic.dropped(from, reason);
+                self.traffic.rejected(from, kind, reason, bytes);
                 Ok(())
             }
             Inbound::Gone(peers) => self.peers_gone(None, peers, link),
