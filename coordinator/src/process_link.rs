@@ -295,7 +295,10 @@ impl CoordinatorLink for ProcessLink {
     fn send(&mut self, agent: AgentId, msg: &ToAgent) -> Result<usize, LinkError> {
         let sent = match msg {
             ToAgent::Tick(t) => self.bus.send_tick(agent, t),
-            ToAgent::Stop => self.bus.send_stop(agent).map(|()| 0),
+            ToAgent::Stop => self.bus.send_stop(agent).map(|()| {
+                self.bus.wake_ticked();
+                0
+            }),
             ToAgent::Gone { step, peers } => self.bus.send_gone(agent, *step, peers).map(|()| 0),
             ToAgent::Central(_) => Err(LinkError::Unsupported("the centralised law's velocities")),
         };
@@ -547,6 +550,11 @@ impl CoordinatorLink for ProcessLink {
         Ok(())
     }
 
+    fn ticks_sent(&mut self) -> Result<(), LinkError> {
+        self.bus.wake_ticked();
+        Ok(())
+    }
+
     fn stats(&self) -> LinkStats {
         LinkStats {
             stale_commands: self.stale + self.bus.dropped_commands.get(),
@@ -561,6 +569,8 @@ impl CoordinatorLink for ProcessLink {
         for (agent, _) in self.fleet.info().iter().map(|m| (m.id, ())) {
             let _ = self.bus.send_stop(agent);
         }
+        // Whoever waits for its tick: on the ticks' doorbell, all at once.
+        self.bus.wake_ticked();
         let _ = write_json_atomically(&self.out.join("agents.json"), &self.fleet.info());
         Ok(self.fleet.shut_down(STOP_GRACE))
     }

@@ -303,10 +303,17 @@ fn run_ingress(
 ) -> Result<(), String> {
     let mut ingress = Ingress::open(run, side, key).map_err(|e| format!("{e}"))?;
     while !stop.load(Ordering::Relaxed) {
-        let bytes = match frames.recv_timeout(SLICE) {
+        let bytes = match frames.try_recv() {
             Ok(b) => b,
-            Err(mpsc::RecvTimeoutError::Timeout) => continue,
-            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+            Err(_) => {
+                // The frames at hand are delivered: wake the agents ticked, together.
+                ingress.wake_ticked();
+                match frames.recv_timeout(SLICE) {
+                    Ok(b) => b,
+                    Err(mpsc::RecvTimeoutError::Timeout) => continue,
+                    Err(mpsc::RecvTimeoutError::Disconnected) => break,
+                }
+            }
         };
         counters.frames_in.fetch_add(1, Ordering::Relaxed);
         counters

@@ -268,6 +268,11 @@ pub trait CoordinatorLink {
     fn flush(&mut self) -> Result<(), LinkError> {
         Ok(())
     }
+    /// A step's ticks are all sent: a link that wakes the agents in one go (rather
+    /// than one by one as each tick goes) does it now.
+    fn ticks_sent(&mut self) -> Result<(), LinkError> {
+        Ok(())
+    }
     /// The run's network faults changed (the `epoch`-th time): from the next ticks on,
     /// the agents must hold `faults` (every tick says the epoch; the link gets the
     /// faults to an agent that has not seen it).

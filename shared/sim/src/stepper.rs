@@ -577,6 +577,7 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
                 world_traffic.ticks.push((i, bytes));
             }
         }
+        self.link.ticks_sent().map_err(link_err)?;
         // Computed once the ticks are out, so that over processes the agents work
         // while the world does: the cost is only logged, nothing in the step uses it.
         let cost = true_cost(&self.scenario, n, &covering)?;

@@ -58,21 +58,20 @@ pub struct AgentBus {
     /// Where every message received is checked: MAC, run, replay.
     gate: codec::Gate,
     node: Node<ipc::Service>,
-    /// Ticks; they wake the agent on its inbox's event (see `tick_outbox`).
+    /// Ticks, and the inbox; the agent sleeps on its doorbell, whatever it waits for.
     tick: Sub<TickMsg>,
-    inbox: Inbox<PeerMsg>,
+    inbox: Sub<PeerMsg>,
     /// Publishers into other agents' inboxes, opened the first time they are needed
     /// (unicast).
     outboxes: std::collections::BTreeMap<usize, Pub<PeerMsg>>,
-    /// Notifiers of the inbox events of the agents a relay stands in for (on another
-    /// host), opened the first time one is woken: every other agent sleeps on its
-    /// doorbell, which needs no port (see [`super::doorbell`]).
-    notifiers: std::collections::BTreeMap<usize, Notifier<ipc::Service>>,
+    /// Wakes peers and the coordinator on their doorbells, and through their events
+    /// the ones a relay stands in for (on another host; see [`super::doorbell`]).
+    waker: Waker,
     multicast: Option<Multicast>,
     /// Every agent's wake-up counters: a peer is notified once per wait of its, not
     /// once per message (see [`super::doorbell`]).
     bells: Doorbells,
-    cmd: Outbox<CommandMsg>,
+    cmd: Pub<CommandMsg>,
     report: SlicePub,
     coordinator_node: u128,
     /// The parent process at start, when the coordinator started this agent.
@@ -151,12 +150,12 @@ impl AgentBus {
                 .subscriber_builder()
                 .create()
                 .map_err(ipc("tick subscriber"))?,
-            inbox: inbox::<PeerMsg>(&node, &format!("peer.{id}"), None)?,
+            inbox: inbox_subscriber(&node, id)?,
             outboxes: Default::default(),
-            notifiers: Default::default(),
+            waker: Waker::default(),
             multicast,
             bells: Doorbells::open(&run.prefix(), run.agents)?,
-            cmd: outbox::<CommandMsg>(&node, "cmd", None)?,
+            cmd: command_publisher(&node)?,
             report,
             run: run.clone(),
             id: id as u32,
@@ -198,7 +197,9 @@ impl AgentBus {
     /// Tells the coordinator this process is up and takes ticks.
     pub fn announce(&mut self) -> Result<(), BusError> {
         let msg = CommandMsg::ready(self.header(0), std::process::id()).seal(&self.key);
-        self.cmd.send(msg)
+        self.cmd.send_copy(msg).map_err(ipc("send ready"))?;
+        let world = self.bells.world();
+        self.waker.nudge(&self.node, &self.bells, world)
     }
 
     /// Termination requested, or the coordinator that started us is gone.
@@ -244,17 +245,6 @@ impl AgentBus {
             // on a busy machine: keep telling the coordinator this agent is alive.
             self.beat_if_due()?;
             self.outboxes.insert(to, peer_publisher(&self.node, to)?);
-        }
-        Ok(())
-    }
-
-    /// Wakes agent `j`, whose doorbell said this message was the last it waits for: on
-    /// its doorbell, and through its inbox event too when a relay stands in for it.
-    fn wake(&mut self, j: AgentId) -> Result<(), BusError> {
-        self.bells.wake(j);
-        if self.bells.by_event(j) {
-            open_once(&mut self.notifiers, j, || notifier_of(&self.node, j))?;
-            self.notifiers[&j].notify().map_err(ipc("notify"))?;
         }
         Ok(())
     }
@@ -307,7 +297,7 @@ impl AgentBus {
     /// Drains the peer inbox (and the multicast service) into `pending`, decoded.
     fn drain_peers(&mut self) -> Result<(), BusError> {
         self.buf_peers.clear();
-        self.inbox.drain(&mut self.buf_peers)?;
+        drain(&self.inbox, &mut self.buf_peers)?;
         if let Some(m) = &self.multicast {
             while let Some(sample) = m.subscriber.receive().map_err(ipc("receive"))? {
                 // Multicast echoes the agent's own messages back: not traffic.
@@ -330,11 +320,15 @@ impl AgentBus {
         Ok(())
     }
 
-    /// Waits for a tick; gives up with `CoordinatorGone` when none came for a while and
-    /// the coordinator's node is not alive.
+    /// Waits for a tick, asleep on the ticks' doorbell (the world nudges it once a
+    /// step's ticks are all out); gives up with `CoordinatorGone` when none came for a
+    /// while and the coordinator's node is not alive.
     fn wait_tick(&mut self) -> Result<Inbound, BusError> {
+        let ticks = self.bells.ticks();
         let mut quiet_since = Instant::now();
         loop {
+            // Before the drain: a tick sent after it is counted after this.
+            let seen = self.bells.arrivals(ticks);
             self.drain_ticks()?;
             if let Some(m) = self.pending.pop_front() {
                 // A step begins: the coordinator counts silence from here.
@@ -351,7 +345,8 @@ impl AgentBus {
                 }
                 quiet_since = Instant::now();
             }
-            self.inbox.sleep(WAIT_SLICE.min(TICK_PATIENCE))?;
+            self.bells
+                .sleep_while(ticks, seen, WAIT_SLICE.min(TICK_PATIENCE));
         }
     }
 
@@ -362,7 +357,7 @@ impl AgentBus {
             // Not woken for: the coordinator reads heartbeats at least every wait slice,
             // well within the health timeout (256 waiting agents would otherwise wake it
             // 256 times a second, each a check of every awaited process).
-            self.cmd.publish(beat)?;
+            self.cmd.send_copy(beat).map_err(ipc("send heartbeat"))?;
             self.last_beat = Instant::now();
         }
         Ok(())
@@ -454,9 +449,7 @@ impl AgentLink for AgentBus {
             }
         }
         for &j in to {
-            if self.bells.ring(j) {
-                self.wake(j)?;
-            }
+            self.waker.ring(&self.node, &self.bells, j)?;
         }
         Ok(())
     }
@@ -475,14 +468,12 @@ impl AgentLink for AgentBus {
         }
         let header = self.header(out.step);
         self.last_beat = Instant::now();
-        self.cmd
-            .publish(CommandMsg::encode(header, out, std::process::id()).seal(&self.key))?;
+        let command = CommandMsg::encode(header, out, std::process::id()).seal(&self.key);
+        self.cmd.send_copy(command).map_err(ipc("send command"))?;
         // The coordinator is woken once, by the last command it awaits (see
         // `super::doorbell`); a READY wakes it each time, a heartbeat never.
-        if self.bells.ring(self.bells.world()) {
-            self.cmd.notify()?;
-        }
-        Ok(())
+        let world = self.bells.world();
+        self.waker.ring(&self.node, &self.bells, world)
     }
 
     fn recv(&mut self, wait: Wait<'_>) -> Result<Option<Inbound>, BusError> {
@@ -512,20 +503,20 @@ mod tests {
     use coverage_link::proto::PeerBody;
     use std::sync::mpsc;
 
-    /// An agent waiting for the last message of a phase is woken by its sender, on its
-    /// doorbell, not by the end of its wait slice: with the sender pausing 30 ms before
-    /// each message, a lost wake-up delivers it tens of milliseconds late (the rest of
-    /// the 100 ms slice: a median of 49 ms, measured with the wake taken out), a
-    /// wake-up within tens of microseconds here.
-    #[test]
-    fn a_peer_waiting_for_its_last_message_is_woken_by_the_sender_not_by_its_slice() {
+    /// A run of `agents` agents named after `tag`, its key, and its coordinator's end.
+    fn world_of(tag: &str, agents: usize) -> (RunBus, RunKey, CoordinatorBus) {
         let run = RunBus {
-            name: format!("aw{}", std::process::id()),
-            agents: 2,
+            name: format!("{tag}{}", std::process::id()),
+            agents,
         };
-        let key = RunKey::derive(&RunKey::fresh().unwrap(), "agent-wake", 1);
+        let key = RunKey::derive(&RunKey::fresh().unwrap(), tag, 1);
         let world = CoordinatorBus::create(&run, &key).unwrap();
-        let endpoint = |id| AgentEndpoint {
+        (run, key, world)
+    }
+
+    /// Where agent `id` (unicast, first incarnation, started by hand) joins `world`.
+    fn endpoint(world: &CoordinatorBus, key: &RunKey, id: usize) -> AgentEndpoint {
+        AgentEndpoint {
             id,
             incarnation: 0,
             coordinator_node: world.node_id(),
@@ -533,7 +524,80 @@ mod tests {
             route: PeerRoute::Unicast,
             key: key.clone(),
             network_file: None,
+        }
+    }
+
+    /// An agent waiting for its tick sleeps on the ticks' doorbell and is woken once
+    /// the coordinator's ticks are out, not by the end of its slice (100 ms): with the
+    /// coordinator pausing 30 ms before each tick, a lost wake-up delivers it tens of
+    /// milliseconds late.
+    #[test]
+    fn an_agent_waiting_for_its_tick_is_woken_by_the_tick_not_by_its_slice() {
+        let (run, key, world) = world_of("tw", 1);
+        let at = endpoint(&world, &key, 0);
+        let steps = 9;
+        let (sent_at, sent) = mpsc::channel::<Instant>();
+        let (ready, up) = mpsc::channel::<()>();
+        let agent = {
+            let run = run.clone();
+            std::thread::spawn(move || {
+                let mut bus = AgentBus::open(&run, &at).unwrap();
+                ready.send(()).unwrap();
+                let mut late = Vec::new();
+                for step in 0..steps {
+                    let got = bus.recv(Wait::Tick).unwrap();
+                    let came = Instant::now();
+                    match got {
+                        Some(Inbound::World(ToAgent::Tick(t), _)) => assert_eq!(t.step, step),
+                        other => panic!("not a tick: {other:?}"),
+                    }
+                    late.push(came - sent.recv().unwrap());
+                }
+                late.sort();
+                late[late.len() / 2]
+            })
         };
+        up.recv().unwrap();
+        for step in 0..steps {
+            std::thread::sleep(Duration::from_millis(30));
+            let tick = coverage_link::proto::Tick {
+                step,
+                t: step as f64 * 0.033,
+                pose: coverage_core::agent::OwnPose {
+                    point: Vec2::new(0.1, -0.2),
+                    heading: 1.5,
+                },
+                reading: coverage_core::agent::Reading::Sensor(None),
+                linked: vec![],
+                range: None,
+                incarnation: 0,
+                pid: 0,
+                newest_incarnation: 0,
+                network_epoch: 0,
+                network: None,
+            };
+            world.send_tick(0, &tick).unwrap();
+            world.wake_ticked();
+            sent_at.send(Instant::now()).unwrap();
+        }
+        let median = agent.join().unwrap();
+        drop(world);
+        remove_run_objects(&run);
+        assert!(
+            median < Duration::from_millis(15),
+            "ticks came {median:?} after they were sent (median): the tick did not wake the agent"
+        );
+    }
+
+    /// An agent waiting for the last message of a phase is woken by its sender, on its
+    /// doorbell, not by the end of its wait slice: with the sender pausing 30 ms before
+    /// each message, a lost wake-up delivers it tens of milliseconds late (the rest of
+    /// the 100 ms slice: a median of 49 ms, measured with the wake taken out), a
+    /// wake-up within tens of microseconds here.
+    #[test]
+    fn a_peer_waiting_for_its_last_message_is_woken_by_the_sender_not_by_its_slice() {
+        let (run, key, world) = world_of("aw", 2);
+        let endpoint = |id| endpoint(&world, &key, id);
         let rounds = 9;
         let (sent_at, sent) = mpsc::channel::<Instant>();
         let (ready, up) = mpsc::channel::<()>();

@@ -34,7 +34,7 @@ pub enum Received {
 /// elsewhere.
 pub(super) struct RunServices {
     pub(super) node: Node<ipc::Service>,
-    pub(super) ticks: Vec<Outbox<TickMsg>>,
+    pub(super) ticks: Vec<Pub<TickMsg>>,
     pub(super) commands: Inbox<CommandMsg>,
     pub(super) reports: SliceSub,
     pub(super) control: Sub<ControlMsg>,
@@ -59,11 +59,10 @@ impl RunServices {
         let peers = (0..n)
             .map(|i| channel::<PeerMsg>(&node, &format!("peer.{i}"), Some(((many, 4), nodes))))
             .collect::<Result<Vec<_>, _>>()?;
-        // After the inboxes: a tick wakes its agent on the inbox's event. Publishers:
-        // the coordinator (or a relay) and a tool; subscribers: the agent twice while a
-        // dead one awaits cleanup, and two tools (or a relay).
+        // Publishers: the coordinator (or a relay) and a tool; subscribers: the agent
+        // twice while a dead one awaits cleanup, and two tools (or a relay).
         let ticks = (0..n)
-            .map(|i| tick_outbox(&node, i, Some((2, 2 + 2, nodes))))
+            .map(|i| tick_publisher(&node, i, Some((2, 2 + 2, nodes))))
             .collect::<Result<Vec<_>, _>>()?;
         let multicast = pubsub::<PeerMsg>(&node, "peer", Some((many, many, nodes)))?;
         let commands = inbox::<CommandMsg>(&node, "cmd", Some(((many, 4), nodes)))?;
@@ -95,6 +94,8 @@ pub struct CoordinatorBus {
     /// Where commands and control requests are checked: MAC, run, replay.
     gate: std::cell::RefCell<crate::codec::Gate>,
     services: RunServices,
+    /// Wakes agents whose ticks a relay forwards (it waits on their events).
+    waker: std::cell::RefCell<Waker>,
     seq: std::cell::Cell<u64>,
     /// Command messages dropped: other run, unknown sender, not finite.
     pub dropped_commands: std::cell::Cell<usize>,
@@ -113,6 +114,7 @@ impl CoordinatorBus {
             key: key.clone(),
             gate: std::cell::RefCell::new(crate::codec::Gate::new(run.id(), key.clone())),
             services: RunServices::create(run, "coordinator")?,
+            waker: Default::default(),
             seq: std::cell::Cell::new(0),
             dropped_commands: std::cell::Cell::new(0),
             unauthenticated: std::cell::Cell::new(0),
@@ -159,15 +161,23 @@ impl CoordinatorBus {
         }
     }
 
-    /// Sends agent `agent` its tick; returns its size on the wire.
+    /// Sends agent `agent` its tick; returns its size on the wire. The agent is woken
+    /// once the step's ticks are all out ([`CoordinatorBus::wake_ticked`]).
     pub fn send_tick(&self, agent: usize, tick: &Tick) -> Result<usize, BusError> {
         let msg = TickMsg::encode(self.header(tick.step), tick, self.run.agents);
         self.send_to(agent, msg)?;
         Ok(std::mem::size_of::<TickMsg>())
     }
 
+    /// Wakes every agent waiting for its tick, with one call: the step's ticks (or the
+    /// stop ticks) are all out (see [`super::doorbell::Doorbells::ticks`]).
+    pub fn wake_ticked(&self) {
+        let bells = &self.services.bells;
+        bells.nudge(bells.ticks());
+    }
+
     /// Tells agent `agent`, within step `step`, that `peers` are out of the run; wakes
-    /// it on its doorbell too, where it sleeps while it waits for its peers.
+    /// it on its own doorbell, where it sleeps while it waits for its peers.
     pub fn send_gone(&self, agent: usize, step: u64, peers: &[usize]) -> Result<(), BusError> {
         self.send_to(
             agent,
@@ -177,27 +187,35 @@ impl CoordinatorBus {
         Ok(())
     }
 
-    /// Sends agent `agent` the stop tick (and wakes it on its doorbell, as `send_gone`).
+    /// Sends agent `agent` the stop tick, and wakes it on its own doorbell (as
+    /// `send_gone`); one waiting for its tick is woken by
+    /// [`CoordinatorBus::wake_ticked`].
     pub fn send_stop(&self, agent: usize) -> Result<(), BusError> {
         self.send_to(agent, TickMsg::stop(self.header(u64::MAX), self.run.agents))?;
         self.services.bells.nudge(agent);
         Ok(())
     }
 
-    /// Seals `msg` and sends it on agent `agent`'s tick channel. iceoryx2 asserts (it
-    /// panics) on a damaged connection segment: that is this agent's channel only, and
-    /// is [`BusError::Damaged`], so the world can declare the agent dead and go on.
+    /// Seals `msg` and sends it on agent `agent`'s tick channel (notifying its event
+    /// when a relay forwards its ticks). iceoryx2 asserts (it panics) on a damaged
+    /// connection segment: that is this agent's channel only, and is
+    /// [`BusError::Damaged`], so the world can declare the agent dead and go on.
     fn send_to(&self, agent: usize, msg: TickMsg) -> Result<(), BusError> {
         let msg = msg.seal(&self.key);
-        let outbox = &self.services.ticks[agent];
-        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| outbox.send(msg))).unwrap_or_else(
-            |panic| {
-                Err(BusError::Damaged {
-                    agent,
-                    what: crate::guard::panic_text(&*panic),
-                })
-            },
-        )
+        let publisher = &self.services.ticks[agent];
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            publisher.send_copy(msg).map_err(ipc("send tick"))
+        }))
+        .unwrap_or_else(|panic| {
+            Err(BusError::Damaged {
+                agent,
+                what: crate::guard::panic_text(&*panic),
+            })
+        })?;
+        let bells = &self.services.bells;
+        self.waker
+            .borrow_mut()
+            .notify_if_by_event(&self.services.node, bells, agent)
     }
 
     /// Every command message waiting that is sealed under the run's key, of this run,
@@ -265,9 +283,7 @@ impl CoordinatorBus {
         crate::guard::pet();
         check_termination(&self.services.node)?;
         let bells = &self.services.bells;
-        if bells.wake_at(bells.world(), wake_at) {
-            self.services.commands.sleep(slice.min(WAIT_SLICE))?;
-        }
+        bells.sleep_until(bells.world(), wake_at, slice.min(WAIT_SLICE));
         Ok(())
     }
 
@@ -353,10 +369,7 @@ impl ControlSender {
     /// Opens the run's control service; requests are sealed under `key`.
     pub fn open(run: &RunBus, key: &RunKey) -> Result<Self, BusError> {
         let node = run.node("tool", Cleaning::DeadNodes)?;
-        let publisher = pubsub::<ControlMsg>(&node, "ctl", None)?
-            .publisher_builder()
-            .create()
-            .map_err(ipc("control publisher"))?;
+        let publisher = publisher::<ControlMsg>(&node, "ctl", None)?;
         Ok(ControlSender {
             _node: node,
             publisher,
@@ -409,10 +422,13 @@ impl ControlSender {
 pub struct Injector {
     node: Node<ipc::Service>,
     report: SlicePub,
-    peers: std::collections::BTreeMap<usize, Outbox<PeerMsg>>,
-    ticks: std::collections::BTreeMap<usize, Outbox<TickMsg>>,
-    cmd: Outbox<CommandMsg>,
+    peers: std::collections::BTreeMap<usize, Pub<PeerMsg>>,
+    ticks: std::collections::BTreeMap<usize, Pub<TickMsg>>,
+    cmd: Pub<CommandMsg>,
     ctl: Pub<ControlMsg>,
+    /// Whoever it sends to is woken there, as by a real sender.
+    bells: Doorbells,
+    waker: Waker,
 }
 
 /// A subscriber on one of a live run's services: copies of what its members send.
@@ -444,11 +460,8 @@ impl Injector {
             .initial_max_slice_len(4096)
             .create()
             .map_err(ipc("report publisher"))?;
-        let cmd = outbox::<CommandMsg>(&node, "cmd", None)?;
-        let ctl = pubsub::<ControlMsg>(&node, "ctl", None)?
-            .publisher_builder()
-            .create()
-            .map_err(ipc("control publisher"))?;
+        let cmd = command_publisher(&node)?;
+        let ctl = publisher::<ControlMsg>(&node, "ctl", None)?;
         Ok(Injector {
             node,
             report,
@@ -456,24 +469,32 @@ impl Injector {
             ticks: Default::default(),
             cmd,
             ctl,
+            bells: Doorbells::open(&run.prefix(), run.agents)?,
+            waker: Waker::default(),
         })
     }
 
-    /// Sends `msg` into agent `to`'s inbox as is.
+    /// Sends `msg` into agent `to`'s inbox as is, and wakes the agent.
     pub fn send_peer(&mut self, to: usize, msg: PeerMsg) -> Result<(), BusError> {
-        open_once(&mut self.peers, to, || peer_outbox(&self.node, to))?;
-        self.peers[&to].send(msg)
+        open_once(&mut self.peers, to, || peer_publisher(&self.node, to))?;
+        self.peers[&to].send_copy(msg).map_err(ipc("send"))?;
+        self.waker.nudge(&self.node, &self.bells, to)
     }
 
-    /// Sends `msg` on agent `to`'s tick service as is.
+    /// Sends `msg` on agent `to`'s tick service as is, and wakes the agent, whether it
+    /// waits for its tick or for its peers.
     pub fn send_tick(&mut self, to: usize, msg: TickMsg) -> Result<(), BusError> {
-        open_once(&mut self.ticks, to, || tick_outbox(&self.node, to, None))?;
-        self.ticks[&to].send(msg)
+        open_once(&mut self.ticks, to, || tick_publisher(&self.node, to, None))?;
+        self.ticks[&to].send_copy(msg).map_err(ipc("send tick"))?;
+        self.bells.nudge(self.bells.ticks());
+        self.waker.nudge(&self.node, &self.bells, to)
     }
 
-    /// Sends `msg` to the coordinator's command service as is.
-    pub fn send_command(&self, msg: CommandMsg) -> Result<(), BusError> {
-        self.cmd.send(msg)
+    /// Sends `msg` to the coordinator's command service as is, and wakes it.
+    pub fn send_command(&mut self, msg: CommandMsg) -> Result<(), BusError> {
+        self.cmd.send_copy(msg).map_err(ipc("send command"))?;
+        let world = self.bells.world();
+        self.waker.nudge(&self.node, &self.bells, world)
     }
 
     /// Sends `msg` to the coordinator's control service as is.

@@ -21,9 +21,11 @@
 //! ([`Doorbells::wait_by_event`]): senders then notify the event as well. The world
 //! wakes an agent there too when it has word for it (a peer gone, the run stopped):
 //! that is no counted message, so it counts once and wakes ([`Doorbells::nudge`]),
-//! and a sleep about to start on the count read before it returns at once. The
-//! coordinator waits for the step's commands on its command event, woken at the
-//! world's slot's target by the last agent's notification.
+//! and a sleep about to start on the count read before returns at once. The
+//! coordinator waits for the step's commands on the world's slot, woken at its target
+//! by the last agent's command. Agents waiting for their ticks share one more slot,
+//! [`Doorbells::ticks`]: the world nudges it once a step's ticks are all out, waking
+//! them with one call ([`Doorbells::sleep_while`]).
 //!
 //! Contract (why no wake-up is lost, all operations sequentially consistent): the
 //! recipient reads `arrivals` as `seen` *before* draining its inbox; any message it
@@ -65,6 +67,11 @@ pub struct Doorbells {
 // The mapping is shared memory used only through atomics.
 unsafe impl Send for Doorbells {}
 
+/// Slots of a run of `agents` agents: theirs, the world's and the ticks'.
+fn slots(agents: usize) -> usize {
+    agents + 2
+}
+
 /// The shared-memory object's name for a run's `prefix`.
 pub fn object_name(prefix: &str) -> String {
     format!("/{prefix}doorbells")
@@ -77,7 +84,7 @@ impl Doorbells {
     pub fn create(prefix: &str, agents: usize) -> Result<Self, BusError> {
         let flags = libc::O_RDWR | libc::O_CREAT;
         let fd = shm_open(prefix, flags)?;
-        let bytes = (agents + 1) * SLOT;
+        let bytes = slots(agents) * SLOT;
         // Safety: `fd` is a file descriptor this function owns.
         let sized = unsafe { libc::ftruncate(fd, bytes as libc::off_t) };
         if sized != 0 {
@@ -86,7 +93,7 @@ impl Doorbells {
             return Err(os_error("size the doorbells", e));
         }
         let bells = Self::map(fd, agents, bytes)?;
-        for i in 0..=agents {
+        for i in 0..slots(agents) {
             let s = bells.slot(i).expect("a slot of the mapping");
             for word in [&s.arrivals, &s.target, &s.by_event] {
                 word.store(0, SeqCst);
@@ -99,14 +106,14 @@ impl Doorbells {
     /// `agents` agents and the world's.
     pub fn open(prefix: &str, agents: usize) -> Result<Self, BusError> {
         let fd = shm_open(prefix, libc::O_RDWR)?;
-        let bytes = (agents + 1) * SLOT;
+        let bytes = slots(agents) * SLOT;
         // Safety: `st` is written by fstat for a descriptor this function owns.
         let mut st: libc::stat = unsafe { std::mem::zeroed() };
         if unsafe { libc::fstat(fd, &mut st) } != 0 || (st.st_size as usize) < bytes {
             unsafe { libc::close(fd) };
             return Err(BusError::Transport {
                 what: format!(
-                    "doorbells of the run: fewer than the slots of {agents} agents and the world"
+                    "doorbells of the run: fewer than the slots of {agents} agents, the world and the ticks"
                 ),
                 source: "the shared-memory file is too small".into(),
             });
@@ -140,14 +147,23 @@ impl Doorbells {
     }
 
     fn slot(&self, agent: usize) -> Option<&Slot> {
-        // Safety: the mapping holds `agents + 1` slots, page-aligned, for as long as self.
-        (agent <= self.agents).then(|| unsafe { &*self.slots.add(agent) })
+        // Safety: the mapping holds `slots(agents)` slots, page-aligned, for as long as
+        // self.
+        (agent < slots(self.agents)).then(|| unsafe { &*self.slots.add(agent) })
     }
 
     /// The world's slot: agents count their commands into it, and the coordinator asks
     /// to be woken when the last command it awaits lands.
     pub fn world(&self) -> usize {
         self.agents
+    }
+
+    /// The ticks' slot, one for every agent: agents waiting for their tick sleep on
+    /// it, and the world, once a step's ticks are all out, counts once and wakes them
+    /// all with one call ([`Doorbells::nudge`]). A peer's message, counted on the
+    /// recipient's own slot, does not wake an agent that waits for its tick.
+    pub fn ticks(&self) -> usize {
+        self.agents + 1
     }
 
     /// A sender, after putting a message into `agent`'s inbox: counts it, and says
@@ -181,6 +197,18 @@ impl Doorbells {
             && let Some(now) = ask(s, count)
         {
             futex_wait(futex_word(&s.arrivals), now as u32, slice);
+        }
+    }
+
+    /// Sleeps on `slot` while its count is still `seen` (read before draining what it
+    /// counts), until a nudge wakes it, `slice` passes or a signal comes; asks for no
+    /// target (the slot is shared: [`Doorbells::ticks`]). A count made after `seen` was
+    /// read ends the sleep at once.
+    pub fn sleep_while(&self, slot: usize, seen: u64, slice: std::time::Duration) {
+        if let Some(s) = self.slot(slot)
+            && s.arrivals.load(SeqCst) == seen
+        {
+            futex_wait(futex_word(&s.arrivals), seen as u32, slice);
         }
     }
 
@@ -439,6 +467,48 @@ mod tests {
         Doorbells::open(&p, 2).unwrap().wait_by_event(1);
         assert!(!bells.by_event(0) && bells.by_event(1));
         assert!(bells.by_event(9), "no slot: by event");
+    }
+
+    /// Agents waiting for their ticks sleep on the ticks' slot and are all woken by
+    /// one nudge; a sleep on a count already passed returns at once.
+    #[test]
+    fn one_nudge_of_the_ticks_slot_wakes_every_agent_waiting_for_its_tick() {
+        let (p, _u) = prefix("ticks");
+        let world = Doorbells::create(&p, 3).unwrap();
+        let slice = std::time::Duration::from_secs(20);
+        let seen = world.arrivals(world.ticks());
+        let sleepers: Vec<_> = (0..3)
+            .map(|_| {
+                let p = p.clone();
+                std::thread::spawn(move || {
+                    let mine = Doorbells::open(&p, 3).unwrap();
+                    let started = std::time::Instant::now();
+                    mine.sleep_while(mine.ticks(), seen, slice);
+                    started.elapsed()
+                })
+            })
+            .collect();
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        // A peer's message, on an agent's own slot, wakes none of them.
+        world.nudge(0);
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        assert!(
+            sleepers.iter().all(|s| !s.is_finished()),
+            "a peer's count woke a sleeper"
+        );
+        world.nudge(world.ticks());
+        for s in sleepers {
+            assert!(
+                s.join().unwrap() < slice / 4,
+                "not woken by the ticks' nudge"
+            );
+        }
+        let started = std::time::Instant::now();
+        world.sleep_while(world.ticks(), seen, slice);
+        assert!(
+            started.elapsed() < slice / 4,
+            "slept on a count already passed"
+        );
     }
 
     #[test]

@@ -1,9 +1,11 @@
 //! The transport of a distributed run: fixed-size messages over iceoryx2 shared
-//! memory, each publish-subscribe service paired with an event service so waits
-//! sleep until something arrives (no busy polling, which starves a 2-core machine
-//! running many processes); an agent waits for its tick on its one event service,
-//! `peer.i.ev`, and for its peers on its doorbell, where the sender of the last
-//! message it waits for wakes it (see [`doorbell`]). Every wait has a deadline.
+//! memory; every wait sleeps until something arrives (no busy polling, which starves a
+//! 2-core machine running many processes), on the run's doorbells (see [`doorbell`]):
+//! an agent waits for its tick on the ticks' slot, which the world rings once a step's
+//! ticks are out, and for its peers on its own, where the sender of the last message
+//! it waits for wakes it; the coordinator waits for the step's commands on the world's.
+//! The paired event services (`<name>.ev`) wake a relay, which waits on many channels
+//! at once ([`relay`]). Every wait has a deadline.
 //!
 //! Contract:
 //! - Every message starts with a [`Header`]: run id, tick, sequence number, sender and
@@ -29,7 +31,7 @@
 //! ends (the agent's implements [`coverage_link::link::AgentLink`]); this module holds
 //! the run's identity, the service builders both ends use, and the clean-up.
 
-use iceoryx2::port::listener::{Listener, ListenerWaitError};
+use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -48,6 +50,13 @@ pub use coordinator::{ControlSender, CoordinatorBus, Eavesdropper, Injector, Rec
 
 /// How long one wait sleeps before checking for termination and liveness.
 pub const WAIT_SLICE: Duration = Duration::from_millis(100);
+
+/// How many connections to publishers that have gone (with messages still unread) a
+/// subscriber keeps until they are read: a few agents die at once at most. iceoryx2's
+/// default, 128, makes every subscriber walk 128 more slots on each receive (an agent
+/// receives dozens of messages a round, each a walk over every connection) and write
+/// them at its creation.
+const EXPIRED_CONNECTIONS: usize = 8;
 
 pub use coverage_link::link::LinkError as BusError;
 
@@ -120,6 +129,9 @@ impl RunBus {
                 .map_err(ipc("run root"))?,
         );
         cfg.global.service.cleanup_dead_nodes_on_open = false;
+        cfg.defaults
+            .publish_subscribe
+            .subscriber_expired_connection_buffer = EXPIRED_CONNECTIONS;
         Ok(cfg)
     }
 
@@ -168,31 +180,8 @@ type SliceFactory =
 type EventFactory = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
 type Sub<T> = Subscriber<ipc::Service, T, ()>;
 
-/// One direction of a channel: publisher plus notifier.
-struct Outbox<T: std::fmt::Debug + ZeroCopySend + 'static> {
-    publisher: Pub<T>,
-    notifier: Notifier<ipc::Service>,
-}
-
-impl<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> Outbox<T> {
-    fn send(&self, msg: T) -> Result<(), BusError> {
-        self.publish(msg)?;
-        self.notify()
-    }
-
-    /// Into the recipient's queue, without waking it.
-    fn publish(&self, msg: T) -> Result<(), BusError> {
-        self.publisher.send_copy(msg).map_err(ipc("send"))?;
-        Ok(())
-    }
-
-    fn notify(&self) -> Result<(), BusError> {
-        self.notifier.notify().map_err(ipc("notify"))?;
-        Ok(())
-    }
-}
-
-/// The other direction: subscriber plus listener.
+/// A channel's receiving end: subscriber plus listener (for whoever waits on many
+/// channels at once through a wait set, a relay).
 struct Inbox<T: std::fmt::Debug + ZeroCopySend + 'static> {
     subscriber: Sub<T>,
     listener: Listener<ipc::Service>,
@@ -201,27 +190,7 @@ struct Inbox<T: std::fmt::Debug + ZeroCopySend + 'static> {
 impl<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> Inbox<T> {
     /// Every message waiting, copied out (each shared-memory slot released at once).
     fn drain(&self, out: &mut Vec<T>) -> Result<(), BusError> {
-        while let Some(s) = self.subscriber.receive().map_err(ipc("receive"))? {
-            out.push(*s);
-        }
-        Ok(())
-    }
-
-    /// Sleeps until notified or `slice` passes; consumes the notifications. A signal
-    /// ends the sleep early; the caller's next termination check sees a SIGINT/SIGTERM.
-    fn sleep(&self, slice: Duration) -> Result<(), BusError> {
-        // iceoryx2 waits through the socket's receive timeout, in whole microseconds,
-        // and a timeout of zero means no timeout: a slice under a microsecond (the end
-        // of a deadline) would sleep until a notification, maybe forever.
-        let waited = if slice < Duration::from_micros(1) {
-            self.listener.try_wait(|_| {})
-        } else {
-            self.listener.timed_wait(|_| {}, slice)
-        };
-        match waited {
-            Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
-            Err(e) => Err(ipc("wait")(e)),
-        }
+        drain(&self.subscriber, out)
     }
 }
 
@@ -282,18 +251,6 @@ fn channel<T: std::fmt::Debug + ZeroCopySend + 'static>(
     ))
 }
 
-fn outbox<T: std::fmt::Debug + ZeroCopySend + 'static>(
-    node: &Node<ipc::Service>,
-    name: &str,
-    limits: Limits,
-) -> Result<Outbox<T>, BusError> {
-    let (svc, ev) = channel::<T>(node, name, limits)?;
-    Ok(Outbox {
-        publisher: svc.publisher_builder().create().map_err(ipc("publisher"))?,
-        notifier: ev.notifier_builder().create().map_err(ipc("notifier"))?,
-    })
-}
-
 fn inbox<T: std::fmt::Debug + ZeroCopySend + 'static>(
     node: &Node<ipc::Service>,
     name: &str,
@@ -309,44 +266,122 @@ fn inbox<T: std::fmt::Debug + ZeroCopySend + 'static>(
     })
 }
 
-/// Agent `to`'s tick channel, to send into: the service `tick.<to>`, whose messages
-/// wake the agent waiting for its tick on its inbox's event `peer.<to>.ev` (which must
-/// exist), so a run has one event service per agent fewer. `limits` creates the
-/// service (publishers, subscribers, nodes).
-fn tick_outbox(
+/// A publisher on agent `to`'s tick service `tick.<to>`; `limits` creates the service
+/// (publishers, subscribers, nodes). A tick wakes its agent on the doorbells, so the
+/// service has no event of its own.
+fn tick_publisher(
     node: &Node<ipc::Service>,
     to: usize,
     limits: Option<(usize, usize, usize)>,
-) -> Result<Outbox<TickMsg>, BusError> {
-    let svc = pubsub::<TickMsg>(node, &format!("tick.{to}"), limits)?;
-    Ok(Outbox {
-        publisher: svc.publisher_builder().create().map_err(ipc("publisher"))?,
-        notifier: event(node, &format!("peer.{to}.ev"), None)?
-            .notifier_builder()
-            .create()
-            .map_err(ipc("notifier"))?,
-    })
+) -> Result<Pub<TickMsg>, BusError> {
+    publisher(node, &format!("tick.{to}"), limits)
 }
 
-/// Agent `to`'s inbox, to send into.
-fn peer_outbox(node: &Node<ipc::Service>, to: usize) -> Result<Outbox<PeerMsg>, BusError> {
-    outbox::<PeerMsg>(node, &format!("peer.{to}"), None)
-}
-
-/// A publisher into agent `to`'s inbox.
-fn peer_publisher(node: &Node<ipc::Service>, to: usize) -> Result<Pub<PeerMsg>, BusError> {
-    pubsub::<PeerMsg>(node, &format!("peer.{to}"), None)?
+/// A publisher on service `name` (created with `limits`, else opened).
+fn publisher<T: std::fmt::Debug + ZeroCopySend + 'static>(
+    node: &Node<ipc::Service>,
+    name: &str,
+    limits: Option<(usize, usize, usize)>,
+) -> Result<Pub<T>, BusError> {
+    pubsub::<T>(node, name, limits)?
         .publisher_builder()
         .create()
         .map_err(ipc("publisher"))
 }
 
-/// The notifier of agent `to`'s inbox event.
-fn notifier_of(node: &Node<ipc::Service>, to: usize) -> Result<Notifier<ipc::Service>, BusError> {
-    event(node, &format!("peer.{to}.ev"), None)?
-        .notifier_builder()
+/// Agent `to`'s inbox, to read (the agent's end: it sleeps on its doorbell, not on the
+/// inbox's event).
+fn inbox_subscriber(node: &Node<ipc::Service>, to: usize) -> Result<Sub<PeerMsg>, BusError> {
+    pubsub::<PeerMsg>(node, &format!("peer.{to}"), None)?
+        .subscriber_builder()
         .create()
-        .map_err(ipc("notifier"))
+        .map_err(ipc("inbox subscriber"))
+}
+
+/// Every message waiting on `subscriber`, copied out (each shared-memory slot released
+/// at once).
+fn drain<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(
+    subscriber: &Sub<T>,
+    out: &mut Vec<T>,
+) -> Result<(), BusError> {
+    while let Some(s) = subscriber.receive().map_err(ipc("receive"))? {
+        out.push(*s);
+    }
+    Ok(())
+}
+
+/// Wakes whoever waits on a doorbell slot: on the doorbell itself, and through the
+/// slot's event too (`peer.<j>.ev`, or `cmd.ev` for the world's slot) when a relay
+/// waits there by event ([`doorbell::Doorbells::wait_by_event`]); each event's
+/// notifier is opened the first time it is needed.
+#[derive(Default)]
+struct Waker {
+    notifiers: std::collections::BTreeMap<usize, Notifier<ipc::Service>>,
+}
+
+impl Waker {
+    /// A sender after putting a message into `slot`'s inbox: counts it, and wakes the
+    /// recipient if it was the last it waits for.
+    fn ring(
+        &mut self,
+        node: &Node<ipc::Service>,
+        bells: &doorbell::Doorbells,
+        slot: usize,
+    ) -> Result<(), BusError> {
+        if bells.ring(slot) {
+            bells.wake(slot);
+            self.notify_if_by_event(node, bells, slot)?;
+        }
+        Ok(())
+    }
+
+    /// For what is not a counted message (a tick, the world's word, a READY, an
+    /// injected message): counts once and wakes (see [`doorbell::Doorbells::nudge`]).
+    fn nudge(
+        &mut self,
+        node: &Node<ipc::Service>,
+        bells: &doorbell::Doorbells,
+        slot: usize,
+    ) -> Result<(), BusError> {
+        bells.nudge(slot);
+        self.notify_if_by_event(node, bells, slot)
+    }
+
+    /// Notifies `slot`'s event if a relay waits there by event.
+    fn notify_if_by_event(
+        &mut self,
+        node: &Node<ipc::Service>,
+        bells: &doorbell::Doorbells,
+        slot: usize,
+    ) -> Result<(), BusError> {
+        if !bells.by_event(slot) {
+            return Ok(());
+        }
+        let name = if slot == bells.world() {
+            "cmd.ev".to_string()
+        } else {
+            format!("peer.{slot}.ev")
+        };
+        open_once(&mut self.notifiers, slot, || {
+            event(node, &name, None)?
+                .notifier_builder()
+                .create()
+                .map_err(ipc("notifier"))
+        })?;
+        self.notifiers[&slot].notify().map_err(ipc("notify"))?;
+        Ok(())
+    }
+}
+
+/// A publisher on the coordinator's command service `cmd` (it sleeps on the world's
+/// doorbell, not on the service's event).
+fn command_publisher(node: &Node<ipc::Service>) -> Result<Pub<CommandMsg>, BusError> {
+    publisher(node, "cmd", None)
+}
+
+/// A publisher into agent `to`'s inbox.
+fn peer_publisher(node: &Node<ipc::Service>, to: usize) -> Result<Pub<PeerMsg>, BusError> {
+    publisher(node, &format!("peer.{to}"), None)
 }
 
 /// `map[key]`, opened with `open` the first time.
@@ -563,24 +598,29 @@ mod tests {
         assert_eq!(cfg.global.root_path().to_string(), root.to_string_lossy());
     }
 
+    /// The coordinator's wait for commands, with nothing coming, returns at once for a
+    /// slice under a microsecond (the end of a wall-clock deadline), as for zero.
     #[test]
     fn a_sleep_shorter_than_a_microsecond_returns_at_once() {
         let bus = run(&format!("sleep{}", std::process::id()));
         let (done, finished) = std::sync::mpsc::channel();
         let sleeper = bus.clone();
         std::thread::spawn(move || {
-            let node = sleeper.node("sleeper", Cleaning::Nothing).unwrap();
-            let inbox = inbox::<CommandMsg>(&node, "cmd", Some(((2, 2), 4))).unwrap();
+            let key = coverage_link::auth::RunKey::derive(
+                &coverage_link::auth::RunKey::fresh().unwrap(),
+                "sleep",
+                1,
+            );
+            let world = CoordinatorBus::create(&sleeper, &key).unwrap();
             for slice in [
                 Duration::ZERO,
                 Duration::from_nanos(500),
                 Duration::from_micros(1),
             ] {
-                inbox.sleep(slice).unwrap();
+                world.wait_commands(u64::MAX, slice).unwrap();
             }
             done.send(()).unwrap();
         });
-        // Without a notification, a zero socket timeout would block for good.
         let slept = finished.recv_timeout(Duration::from_secs(20));
         remove_run_objects(&bus);
         assert!(slept.is_ok(), "a sleep of less than a microsecond blocked");

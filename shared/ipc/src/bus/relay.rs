@@ -21,9 +21,13 @@
 //!   stands in for, the egress marks the agent's slot as waited on by event and asks
 //!   to be woken at the next arrival, so local senders notify that agent's inbox event
 //!   once per message they put into its inbox, and it sleeps otherwise (an iceoryx2
-//!   wait set over those events, in slices of [`WAIT_SLICE`](super::WAIT_SLICE)). The
-//!   ingress wakes a local agent on its doorbell as a local sender would, and after
-//!   the world's word on its tick service (a `Gone`, the `Stop`).
+//!   wait set over those events, in slices of [`WAIT_SLICE`](super::WAIT_SLICE)); on an
+//!   agents' host it marks the world's slot too (it waits for local commands on the
+//!   command event), and on the coordinator's host every agent's (it waits for their
+//!   ticks). The ingress wakes a local agent on its doorbell as a local sender would,
+//!   after the world's word on its tick service (a `Gone`, the `Stop`), and the agents
+//!   waiting for their ticks together once the frames at hand are delivered
+//!   ([`Ingress::wake_ticked`]).
 //! - A report is forwarded before the command taken in the same drain (an agent sends
 //!   its report first), so the coordinator has a step's report once it has its command.
 //! - The ingress delivers each remote sender's messages through a publisher of its own
@@ -223,7 +227,11 @@ impl Egress {
         let node = run.node("relay-out", Cleaning::Nothing)?;
         let mut ticks = Vec::new();
         let mut wakers = Vec::new();
+        // Every agent runs elsewhere, and this relay waits for their ticks on their
+        // events: the coordinator notifies those as well as the doorbells.
+        let bells = super::doorbell::Doorbells::open(&run.prefix(), run.agents)?;
         for i in 0..run.agents {
+            bells.wait_by_event(i);
             ticks.push((
                 i as u32,
                 pubsub::<TickMsg>(&node, &format!("tick.{i}"), None)?
@@ -256,6 +264,8 @@ impl Egress {
         let mut inboxes = Vec::new();
         let mut wakers = Vec::new();
         let side = Side::Host { local };
+        // It waits for local agents' commands on the command event too.
+        services.bells.wait_by_event(services.bells.world());
         for j in (0..run.agents as u32).filter(|&j| !side.is_local(j)) {
             // This relay waits on many inboxes at once, through their events: local
             // senders notify the event of an agent it stands in for, not its doorbell.
@@ -418,7 +428,7 @@ pub struct Ingress {
     key: RunKey,
     node: Node<ipc::Service>,
     /// Local agents' tick services (the coordinator is their one sender).
-    ticks: std::collections::BTreeMap<usize, Outbox<TickMsg>>,
+    ticks: std::collections::BTreeMap<usize, Pub<TickMsg>>,
     /// Per (remote sender, local recipient): a publisher into the recipient's inbox.
     peers: std::collections::BTreeMap<(u32, usize), Pub<PeerMsg>>,
     /// Per remote sender: a publisher on the multicast service.
@@ -427,9 +437,11 @@ pub struct Ingress {
     /// The world: per remote agent, a publisher of commands (and the command service's
     /// event), and one of reports.
     cmd: std::collections::BTreeMap<u32, Pub<CommandMsg>>,
-    cmd_waker: Option<Notifier<ipc::Service>>,
+    waker: Waker,
     reports: std::collections::BTreeMap<u32, SlicePub>,
     agents: usize,
+    /// Ticks delivered whose agents are not woken yet.
+    ticked: bool,
     /// Frames refused at the door.
     pub refused: u64,
 }
@@ -447,26 +459,20 @@ impl Ingress {
             multicast: Default::default(),
             bells: None,
             cmd: Default::default(),
-            cmd_waker: None,
+            waker: Waker::default(),
             reports: Default::default(),
             agents: run.agents,
+            ticked: false,
             refused: 0,
             node,
         };
-        let notifier = |node: &Node<ipc::Service>, name: &str| {
-            event(node, name, None)?
-                .notifier_builder()
-                .create()
-                .map_err(ipc("notifier"))
-        };
         match &side {
             Side::World => {
-                ingress.cmd_waker = Some(notifier(&ingress.node, "cmd.ev")?);
                 ingress.bells = Some(super::doorbell::Doorbells::open(&run.prefix(), run.agents)?);
             }
             Side::Host { .. } => {
                 for i in (0..run.agents).filter(|&i| side.is_local(i as u32)) {
-                    let tick = tick_outbox(&ingress.node, i, None)?;
+                    let tick = tick_publisher(&ingress.node, i, None)?;
                     ingress.ticks.insert(i, tick);
                 }
                 ingress.bells = Some(super::doorbell::Doorbells::open(&run.prefix(), run.agents)?);
@@ -482,12 +488,7 @@ impl Ingress {
         key: K,
         name: &str,
     ) -> Result<(), BusError> {
-        open_once(map, key, || {
-            pubsub::<T>(node, name, None)?
-                .publisher_builder()
-                .create()
-                .map_err(ipc("publisher"))
-        })
+        open_once(map, key, || publisher(node, name, None))
     }
 
     /// Checks `frame` and puts it into the host's services, waking its recipient.
@@ -505,21 +506,18 @@ impl Ingress {
         {
             return Ok(self.refuse(&format!("from agent {from}, which does not run elsewhere")));
         }
-        let notify = |n: &Notifier<ipc::Service>| -> Result<(), BusError> {
-            n.notify().map_err(ipc("notify"))?;
-            Ok(())
-        };
         match (frame, &self.side) {
             (Frame::Tick { to, msg }, Side::Host { .. }) => {
-                self.ticks[&(*to as usize)].send(*msg)?;
-                // A local agent waiting for its peers sleeps on its doorbell: the world's
-                // word (a peer gone, the run stopped) wakes it there too, as the
-                // coordinator's `send_gone` and `send_stop` do; a step's tick finds it
-                // waiting on its event, not there.
-                let word = msg.kind != crate::codec::TickKind::Step as u32;
-                if let Some(b) = self.bells.as_ref().filter(|_| word) {
-                    b.nudge(*to as usize);
+                let to = *to as usize;
+                self.ticks[&to].send_copy(*msg).map_err(ipc("send tick"))?;
+                // As the coordinator would: agents waiting for their ticks are woken
+                // together once the frames at hand are delivered (`wake_ticked`); the
+                // world's word wakes one waiting for its peers on its own doorbell.
+                let bells = self.bells.as_ref().expect("a host's ingress has them");
+                if msg.kind != crate::codec::TickKind::Step as u32 {
+                    bells.nudge(to);
                 }
+                self.ticked = true;
             }
             (Frame::Peer { to, msg }, Side::Host { .. }) => {
                 let (from, to) = (msg.header.sender, *to as usize);
@@ -534,9 +532,8 @@ impl Ingress {
                     .map_err(ipc("send"))?;
                 // As a local sender would: the last awaited message wakes the agent on
                 // its doorbell.
-                if let Some(b) = self.bells.as_ref().filter(|b| b.ring(to)) {
-                    b.wake(to);
-                }
+                let bells = self.bells.as_ref().expect("a host's ingress has them");
+                self.waker.ring(&self.node, bells, to)?;
             }
             (Frame::Multicast(msg), Side::Host { .. }) => {
                 let from = msg.header.sender;
@@ -544,9 +541,7 @@ impl Ingress {
                 self.multicast[&from].send_copy(*msg).map_err(ipc("send"))?;
                 let bells = self.bells.as_ref().expect("a host's ingress has them");
                 for &i in self.ticks.keys() {
-                    if bells.ring(i) {
-                        bells.wake(i);
-                    }
+                    self.waker.ring(&self.node, bells, i)?;
                 }
             }
             (Frame::Command(msg), Side::World) => {
@@ -556,13 +551,13 @@ impl Ingress {
                 // As a local agent would: a command rings the world's doorbell, a READY
                 // wakes the coordinator each time, a heartbeat never.
                 let bells = self.bells.as_ref().expect("the world's ingress has them");
-                let wakes = match crate::codec::CommandKind::try_from(msg.kind) {
-                    Ok(crate::codec::CommandKind::Command) => bells.ring(bells.world()),
-                    Ok(crate::codec::CommandKind::Alive) => false,
-                    _ => true,
-                };
-                if wakes {
-                    notify(self.cmd_waker.as_ref().expect("the world's ingress has it"))?;
+                let (node, world) = (&self.node, bells.world());
+                match crate::codec::CommandKind::try_from(msg.kind) {
+                    Ok(crate::codec::CommandKind::Command) => {
+                        self.waker.ring(node, bells, world)?
+                    }
+                    Ok(crate::codec::CommandKind::Alive) => {}
+                    _ => self.waker.nudge(node, bells, world)?,
                 }
             }
             (Frame::Report(bytes), Side::World) => {
@@ -593,6 +588,17 @@ impl Ingress {
             }
         }
         Ok(Delivery::Delivered)
+    }
+
+    /// Wakes every local agent waiting for its tick, with one call, if ticks were
+    /// delivered since the last call: after the frames at hand (as the coordinator does
+    /// once a step's ticks are out).
+    pub fn wake_ticked(&mut self) {
+        if std::mem::take(&mut self.ticked)
+            && let Some(b) = &self.bells
+        {
+            b.nudge(b.ticks());
+        }
     }
 
     fn refuse(&mut self, why: &str) -> Delivery {
@@ -667,6 +673,34 @@ mod tests {
         }
     }
 
+    /// How a sleeper sleeps on a doorbell slot.
+    enum Sleep {
+        /// Until the count reaches this (an agent awaiting its peers, the coordinator).
+        Until(u64),
+        /// While the count is still this (an agent awaiting its tick).
+        While(u64),
+    }
+
+    /// A sleeper on doorbell slot `slot` of `run`, in a thread of its own (as an agent
+    /// or the coordinator would be); joining it says how long it slept.
+    fn asleep_on(
+        run: &RunBus,
+        slot: usize,
+        how: Sleep,
+        slice: Duration,
+    ) -> std::thread::JoinHandle<Duration> {
+        let (prefix, agents) = (run.prefix(), run.agents);
+        std::thread::spawn(move || {
+            let bells = super::super::doorbell::Doorbells::open(&prefix, agents).unwrap();
+            let started = std::time::Instant::now();
+            match how {
+                Sleep::Until(count) => bells.sleep_until(slot, count, slice),
+                Sleep::While(seen) => bells.sleep_while(slot, seen, slice),
+            }
+            started.elapsed()
+        })
+    }
+
     /// A host's two relays for agents {0, 1} of a run of 3, and the run's key.
     fn host_of_two_of_three(tag: &str) -> (RunBus, RunKey, Egress, Ingress) {
         let run = bus(tag, 3);
@@ -686,8 +720,8 @@ mod tests {
         let (run, k, egress, mut ingress) = host_of_two_of_three("hr");
         // Agent 0's side: it sends into agent 2's inbox as it would locally.
         let node = run.node("agent-0", Cleaning::Nothing).unwrap();
-        let to_two = peer_outbox(&node, 2).unwrap();
-        to_two.send(peer_msg(0, &k)).unwrap();
+        let to_two = peer_publisher(&node, 2).unwrap();
+        to_two.send_copy(peer_msg(0, &k)).unwrap();
         let inbox_one = channel::<PeerMsg>(&node, "peer.1", None)
             .unwrap()
             .0
@@ -739,7 +773,9 @@ mod tests {
 
     /// A host's ingress wakes a local agent sleeping on its doorbell as a local sender
     /// would: at the last peer message it awaits; and at the world's word on its tick
-    /// service (here the `Stop`). The agents it stands in for are marked as woken by event.
+    /// service (here the `Stop`); and the agents waiting for their ticks, on the ticks'
+    /// doorbell, once the frames at hand are delivered. The agents it stands in for are
+    /// marked as woken by event.
     #[test]
     fn a_hosts_ingress_wakes_a_local_agent_on_its_doorbell() {
         let (run, k, _egress, mut ingress) = host_of_two_of_three("hw");
@@ -748,15 +784,7 @@ mod tests {
         let slice = Duration::from_secs(20);
         // Agent `i` sleeps, in a thread of its own, until `count` messages have come;
         // how long it slept.
-        let sleeper = |i: usize, count: u64| {
-            let prefix = run.prefix();
-            std::thread::spawn(move || {
-                let mine = super::super::doorbell::Doorbells::open(&prefix, 3).unwrap();
-                let started = std::time::Instant::now();
-                mine.sleep_until(i, count, slice);
-                started.elapsed()
-            })
-        };
+        let sleeper = |i: usize, count: u64| asleep_on(&run, i, Sleep::Until(count), slice);
         // Agent 1 awaits one message: the ingress delivers it.
         let asleep = sleeper(1, bells.arrivals(1) + 1);
         std::thread::sleep(Duration::from_millis(50));
@@ -786,19 +814,33 @@ mod tests {
         )
         .seal(&k);
         let frame = Frame::Tick { to: 0, msg: tick };
+        // Agent 1 waits for its tick, on the ticks' doorbell: woken once the frames at
+        // hand are delivered, all ticked agents at once.
+        let seen = bells.arrivals(bells.ticks());
+        let ticked = asleep_on(&run, bells.ticks(), Sleep::While(seen), slice);
         assert_eq!(ingress.deliver(&frame).unwrap(), Delivery::Delivered);
         let slept = asleep.join().unwrap();
         assert!(
             slept < slice / 4,
             "not woken by the world's word: {slept:?}"
         );
+        assert!(
+            !ticked.is_finished(),
+            "a tick-waiter woken before the frames were delivered"
+        );
+        ingress.wake_ticked();
+        let slept = ticked.join().unwrap();
+        assert!(
+            slept < slice / 4,
+            "the ticks delivered woke nobody: {slept:?}"
+        );
         drop((ingress, bells));
         remove_run_objects(&run);
     }
 
-    /// The world's ingress wakes the coordinator as local agents would: a command is
-    /// counted into the world's doorbell and notifies only at the coordinator's target,
-    /// a heartbeat is not counted and wakes nobody.
+    /// The world's ingress wakes the coordinator as local agents would, on the world's
+    /// doorbell: a command is counted and wakes only at the coordinator's target, a
+    /// heartbeat is not counted and wakes nobody, a READY wakes it each time.
     #[test]
     fn the_worlds_ingress_rings_the_coordinators_doorbell_for_commands_only() {
         let run = bus("wd", 2);
@@ -817,39 +859,39 @@ mod tests {
             m.kind = kind as u32;
             Frame::Command(m.seal(&k))
         };
-        // A listener of its own on the coordinator's event: it sees every notification.
-        let node = run.node("watcher", Cleaning::Nothing).unwrap();
-        let watcher = event(&node, "cmd.ev", None)
-            .unwrap()
-            .listener_builder()
-            .create()
-            .unwrap();
-        let woken = || {
-            let mut n = 0;
-            watcher.try_wait(|_| n += 1).unwrap();
-            n > 0
-        };
+        let slice = Duration::from_secs(20);
+        // The coordinator, in a thread of its own, asleep on the world's slot until
+        // `count` commands have come; how long it slept.
+        let sleeper = |count: u64| asleep_on(&run, run.agents, Sleep::Until(count), slice);
         let seen = world.commands_arrived();
         let beat = command(crate::codec::CommandKind::Alive, 1);
         assert_eq!(ingress.deliver(&beat).unwrap(), Delivery::Delivered);
         assert_eq!(world.commands_arrived(), seen, "a heartbeat is not counted");
-        assert!(!woken(), "a heartbeat woke the coordinator");
-        // The coordinator awaits two commands: asks to be woken at the second (a zero
-        // slice: it only sets the target).
-        world.wait_commands(seen + 2, Duration::ZERO).unwrap();
+        // It awaits two commands: the first leaves it asleep, the second wakes it.
+        let asleep = sleeper(seen + 2);
+        std::thread::sleep(Duration::from_millis(50));
         let cmd = command(crate::codec::CommandKind::Command, 2);
         assert_eq!(ingress.deliver(&cmd).unwrap(), Delivery::Delivered);
         assert_eq!(world.commands_arrived(), seen + 1);
-        assert!(!woken(), "woken before the last awaited command");
+        std::thread::sleep(Duration::from_millis(50));
+        assert!(
+            !asleep.is_finished(),
+            "woken before the last awaited command"
+        );
         let cmd = command(crate::codec::CommandKind::Command, 3);
         assert_eq!(ingress.deliver(&cmd).unwrap(), Delivery::Delivered);
-        assert!(woken(), "the last awaited command woke nobody");
+        let slept = asleep.join().unwrap();
+        assert!(slept < slice / 4, "the last awaited command woke nobody");
+        // A READY wakes it whatever it awaits.
+        let asleep = sleeper(world.commands_arrived() + 5);
+        std::thread::sleep(Duration::from_millis(50));
         let ready = command(crate::codec::CommandKind::Ready, 4);
         assert_eq!(ingress.deliver(&ready).unwrap(), Delivery::Delivered);
-        assert!(woken(), "a READY wakes the coordinator each time");
+        let slept = asleep.join().unwrap();
+        assert!(slept < slice / 4, "a READY did not wake the coordinator");
         let taken = world.receive_commands().unwrap();
         assert_eq!(taken.len(), 4, "all were delivered: {taken:?}");
-        drop((watcher, node, ingress, world));
+        drop((ingress, world));
         remove_run_objects(&run);
     }
 
