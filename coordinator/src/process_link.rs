@@ -91,6 +91,8 @@ impl ProcessLink {
     ) -> Result<Vec<(AgentId, String)>, LinkError> {
         let mut missing: Vec<(AgentId, u32)> = wanted.to_vec();
         loop {
+            // Before the drain: a READY that comes after it is counted after this.
+            let seen = self.bus.commands_arrived();
             for m in self.bus.receive_commands()? {
                 match m {
                     Received::Ready(j) => {
@@ -131,8 +133,9 @@ impl ProcessLink {
                 }));
                 return Ok(failed);
             }
-            // READYs wake the coordinator each (commands are not awaited here).
-            self.bus.wait_commands(u64::MAX, deadline - now)?;
+            // READYs wake the coordinator each (commands are not awaited here): any
+            // count past the one read before the drain.
+            self.bus.wait_commands(seen + 1, deadline - now)?;
         }
     }
 

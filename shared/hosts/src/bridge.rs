@@ -302,12 +302,20 @@ fn run_ingress(
     counters: &Counters,
 ) -> Result<(), String> {
     let mut ingress = Ingress::open(run, side, key).map_err(|e| format!("{e}"))?;
+    let mut since_wake = 0;
     while !stop.load(Ordering::Relaxed) {
+        // Agents ticked are woken together once the frames at hand are delivered, and
+        // at least every few frames under a steady stream.
+        since_wake += 1;
+        if since_wake > FRAMES_PER_WAKE {
+            ingress.wake_ticked();
+            since_wake = 0;
+        }
         let bytes = match frames.try_recv() {
             Ok(b) => b,
             Err(_) => {
-                // The frames at hand are delivered: wake the agents ticked, together.
                 ingress.wake_ticked();
+                since_wake = 0;
                 match frames.recv_timeout(SLICE) {
                     Ok(b) => b,
                     Err(mpsc::RecvTimeoutError::Timeout) => continue,
@@ -328,5 +336,11 @@ fn run_ingress(
             tracing::warn!(why, "a frame refused at the door");
         }
     }
+    // The last frames (the stop ticks) wake whoever waits for them.
+    ingress.wake_ticked();
     Ok(())
 }
+
+/// At most how many frames a host's ingress delivers before it wakes the agents whose
+/// ticks it delivered (see `run_ingress`).
+const FRAMES_PER_WAKE: usize = 32;

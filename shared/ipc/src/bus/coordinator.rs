@@ -35,12 +35,13 @@ pub enum Received {
 pub(super) struct RunServices {
     pub(super) node: Node<ipc::Service>,
     pub(super) ticks: Vec<Pub<TickMsg>>,
-    pub(super) commands: Inbox<CommandMsg>,
+    pub(super) commands: Sub<CommandMsg>,
     pub(super) reports: SliceSub,
     pub(super) control: Sub<ControlMsg>,
     // Kept so the agents' inboxes and the multicast service exist for the whole run.
     _peers: Vec<(PubSubFactory<PeerMsg>, EventFactory)>,
     _multicast: PubSubFactory<PeerMsg>,
+    _commands_event: EventFactory,
     /// The agents' wake-up counters, mapped for the run's length (the file is removed
     /// with the run's other objects).
     pub(super) bells: Doorbells,
@@ -65,7 +66,13 @@ impl RunServices {
             .map(|i| tick_publisher(&node, i, Some((2, 2 + 2, nodes))))
             .collect::<Result<Vec<_>, _>>()?;
         let multicast = pubsub::<PeerMsg>(&node, "peer", Some((many, many, nodes)))?;
-        let commands = inbox::<CommandMsg>(&node, "cmd", Some(((many, 4), nodes)))?;
+        // The event `cmd.ev` is for a relay (on an agents' host) to wait on.
+        let (commands, commands_event) =
+            channel::<CommandMsg>(&node, "cmd", Some(((many, 4), nodes)))?;
+        let commands = commands
+            .subscriber_builder()
+            .create()
+            .map_err(ipc("command subscriber"))?;
         let reports = report_service(&node, Some((many, 4, nodes)))?
             .subscriber_builder()
             .create()
@@ -81,6 +88,7 @@ impl RunServices {
             reports,
             control,
             _peers: peers,
+            _commands_event: commands_event,
             _multicast: multicast,
             bells,
         })
@@ -203,19 +211,19 @@ impl CoordinatorBus {
     fn send_to(&self, agent: usize, msg: TickMsg) -> Result<(), BusError> {
         let msg = msg.seal(&self.key);
         let publisher = &self.services.ticks[agent];
+        let (node, bells) = (&self.services.node, &self.services.bells);
         std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            publisher.send_copy(msg).map_err(ipc("send tick"))
+            publisher.send_copy(msg).map_err(ipc("send tick"))?;
+            self.waker
+                .borrow_mut()
+                .notify_if_by_event(node, bells, agent)
         }))
         .unwrap_or_else(|panic| {
             Err(BusError::Damaged {
                 agent,
                 what: crate::guard::panic_text(&*panic),
             })
-        })?;
-        let bells = &self.services.bells;
-        self.waker
-            .borrow_mut()
-            .notify_if_by_event(&self.services.node, bells, agent)
+        })
     }
 
     /// Every command message waiting that is sealed under the run's key, of this run,
@@ -223,7 +231,7 @@ impl CoordinatorBus {
     /// counted in `unauthenticated` or `dropped_commands`.
     pub fn receive_commands(&self) -> Result<Vec<Received>, BusError> {
         let mut buf = Vec::new();
-        self.services.commands.drain(&mut buf)?;
+        drain(&self.services.commands, &mut buf)?;
         let mut out = Vec::with_capacity(buf.len());
         for m in &buf {
             match self.through_gate(m) {

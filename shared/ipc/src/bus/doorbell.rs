@@ -2,8 +2,8 @@
 //! landed, not once per message.
 //!
 //! Every agent has a slot of counters in one shared-memory file of the run, and so
-//! has the world (the coordinator, waiting for the step's commands: the last slot,
-//! [`Doorbells::world`])
+//! has the world (the coordinator, waiting for the step's commands: the slot after the
+//! agents', [`Doorbells::world`]; the last, [`Doorbells::ticks`], is the ticks')
 //! (`/dev/shm/<prefix>doorbells`, created by the coordinator, removed with the run's
 //! other objects): `arrivals`, counted up by every sender after each message it puts
 //! into the agent's inbox, and `target`, the count at which the agent asks to be
@@ -49,9 +49,9 @@ struct Slot {
     /// Also the futex word an agent sleeps on (its low 32 bits).
     arrivals: AtomicU64,
     target: AtomicU64,
-    /// Non-zero: whoever waits on this slot sleeps on the agent's inbox event, not on
-    /// the doorbell (a relay standing in for an agent on another host, which waits on
-    /// many inboxes at once).
+    /// Non-zero: whoever waits on this slot sleeps on its event (an agent's inbox
+    /// event, the world's command event), not on the doorbell: a relay, which waits on
+    /// many channels at once.
     by_event: AtomicU64,
 }
 
@@ -103,7 +103,7 @@ impl Doorbells {
     }
 
     /// Opens the run's doorbells (an agent, a relay), checking they hold the slots of
-    /// `agents` agents and the world's.
+    /// `agents` agents, the world's and the ticks'.
     pub fn open(prefix: &str, agents: usize) -> Result<Self, BusError> {
         let fd = shm_open(prefix, libc::O_RDWR)?;
         let bytes = slots(agents) * SLOT;

@@ -180,20 +180,6 @@ type SliceFactory =
 type EventFactory = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
 type Sub<T> = Subscriber<ipc::Service, T, ()>;
 
-/// A channel's receiving end: subscriber plus listener (for whoever waits on many
-/// channels at once through a wait set, a relay).
-struct Inbox<T: std::fmt::Debug + ZeroCopySend + 'static> {
-    subscriber: Sub<T>,
-    listener: Listener<ipc::Service>,
-}
-
-impl<T: std::fmt::Debug + ZeroCopySend + Copy + 'static> Inbox<T> {
-    /// Every message waiting, copied out (each shared-memory slot released at once).
-    fn drain(&self, out: &mut Vec<T>) -> Result<(), BusError> {
-        drain(&self.subscriber, out)
-    }
-}
-
 fn pubsub<T: std::fmt::Debug + ZeroCopySend + 'static>(
     node: &Node<ipc::Service>,
     name: &str,
@@ -249,21 +235,6 @@ fn channel<T: std::fmt::Debug + ZeroCopySend + 'static>(
         pubsub::<T>(node, name, flat)?,
         event(node, &format!("{name}.ev"), flat)?,
     ))
-}
-
-fn inbox<T: std::fmt::Debug + ZeroCopySend + 'static>(
-    node: &Node<ipc::Service>,
-    name: &str,
-    limits: Limits,
-) -> Result<Inbox<T>, BusError> {
-    let (svc, ev) = channel::<T>(node, name, limits)?;
-    Ok(Inbox {
-        subscriber: svc
-            .subscriber_builder()
-            .create()
-            .map_err(ipc("subscriber"))?,
-        listener: ev.listener_builder().create().map_err(ipc("listener"))?,
-    })
 }
 
 /// A publisher on agent `to`'s tick service `tick.<to>`; `limits` creates the service

@@ -266,6 +266,12 @@ impl Egress {
         let side = Side::Host { local };
         // It waits for local agents' commands on the command event too.
         services.bells.wait_by_event(services.bells.world());
+        wakers.push(
+            event(&services.node, "cmd.ev", None)?
+                .listener_builder()
+                .create()
+                .map_err(ipc("command listener"))?,
+        );
         for j in (0..run.agents as u32).filter(|&j| !side.is_local(j)) {
             // This relay waits on many inboxes at once, through their events: local
             // senders notify the event of an agent it stands in for, not its doorbell.
@@ -318,13 +324,6 @@ impl Egress {
         for l in &self.wakers {
             guards.push(waitset.attach_notification(l).map_err(ipc("attach"))?);
         }
-        if let Some(s) = &self.services {
-            guards.push(
-                waitset
-                    .attach_notification(&s.commands.listener)
-                    .map_err(ipc("attach"))?,
-            );
-        }
         let stand_ins: Vec<usize> = self.inboxes.iter().map(|(j, _)| *j as usize).collect();
         let mut batch = Vec::new();
         while !stop.load(Ordering::Relaxed) {
@@ -364,9 +363,6 @@ impl Egress {
             for l in &self.wakers {
                 let _ = l.try_wait(|_| {});
             }
-            if let Some(s) = &self.services {
-                let _ = s.commands.listener.try_wait(|_| {});
-            }
         }
         Ok(())
     }
@@ -397,7 +393,7 @@ impl Egress {
         }
         if let Some(s) = &self.services {
             let mut commands = Vec::new();
-            s.commands.drain(&mut commands)?;
+            drain(&s.commands, &mut commands)?;
             while let Some(r) = s.reports.receive().map_err(ipc("receive report"))? {
                 out.push(Frame::Report(r.payload().to_vec()));
             }
@@ -434,9 +430,9 @@ pub struct Ingress {
     /// Per remote sender: a publisher on the multicast service.
     multicast: std::collections::BTreeMap<u32, Pub<PeerMsg>>,
     bells: Option<super::doorbell::Doorbells>,
-    /// The world: per remote agent, a publisher of commands (and the command service's
-    /// event), and one of reports.
+    /// The world: per remote agent, a publisher of commands, and one of reports.
     cmd: std::collections::BTreeMap<u32, Pub<CommandMsg>>,
+    /// Wakes local recipients as their senders would (see [`Waker`]).
     waker: Waker,
     reports: std::collections::BTreeMap<u32, SlicePub>,
     agents: usize,
