@@ -525,10 +525,10 @@ pub struct TrafficSummary {
 impl TrafficSummary {
     pub fn of(t: &coverage_link::traffic::TrafficTotals) -> Self {
         use coverage_link::traffic::Kind;
-        let peer = |m: &std::collections::BTreeMap<&'static str, coverage_link::traffic::Count>| {
+        let peer = |m: &coverage_link::traffic::ByKind| {
             [Kind::State, Kind::Round]
                 .iter()
-                .filter_map(|k| m.get(k.name()))
+                .map(|k| m.get(*k))
                 .fold((0, 0), |(a, b), c| (a + c.messages, b + c.bytes))
         };
         let (sent, sent_bytes) = t

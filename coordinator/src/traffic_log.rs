@@ -6,7 +6,7 @@
 use crate::csv_file::CsvFile;
 use crate::output::write_json_atomically;
 use anyhow::Result;
-use coverage_link::traffic::{Count, DropReason, Kind, StepTraffic, TrafficTotals};
+use coverage_link::traffic::{AgentTotals, Count, DropReason, Kind, StepTraffic, TrafficTotals};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -70,23 +70,25 @@ impl TrafficLog {
 
     /// The coordinator sent agent `agent` a tick of `bytes`.
     pub fn tick_sent(&mut self, agent: usize, bytes: usize) {
-        add(
-            &mut self.totals.coordinator.sent_to,
-            &mut self.totals.coordinator.sent,
-            agent,
+        let c = &mut self.totals.coordinator;
+        AgentTotals::count(
+            &mut c.sent,
+            &mut c.sent_to,
+            agent as u32,
             Kind::Tick,
-            bytes,
+            one(bytes),
         );
     }
 
     /// The coordinator took agent `agent`'s command of `bytes`.
     pub fn command_received(&mut self, agent: usize, bytes: usize) {
-        add(
-            &mut self.totals.coordinator.received_from,
-            &mut self.totals.coordinator.received,
-            agent,
+        let c = &mut self.totals.coordinator;
+        AgentTotals::count(
+            &mut c.received,
+            &mut c.received_from,
+            agent as u32,
             Kind::Command,
-            bytes,
+            one(bytes),
         );
     }
 
@@ -95,7 +97,7 @@ impl TrafficLog {
     pub fn command_dropped(&mut self, agent: usize) {
         let c = &mut self.totals.coordinator;
         *c.dropped.entry(DropReason::Late.name()).or_default() += 1;
-        *c.dropped_from.entry(agent.to_string()).or_default() += 1;
+        *c.dropped_from.entry(agent as u32) += 1;
     }
 
     /// One agent's step report: a row, and into the totals.
@@ -136,25 +138,10 @@ impl TrafficLog {
     }
 }
 
-fn add(
-    by_peer: &mut std::collections::BTreeMap<
-        String,
-        std::collections::BTreeMap<&'static str, Count>,
-    >,
-    by_kind: &mut std::collections::BTreeMap<&'static str, Count>,
-    agent: usize,
-    kind: Kind,
-    bytes: usize,
-) {
-    let c = Count {
+/// One message of `bytes`.
+fn one(bytes: usize) -> Count {
+    Count {
         messages: 1,
         bytes: bytes as u64,
-    };
-    by_kind.entry(kind.name()).or_default().add(c);
-    by_peer
-        .entry(agent.to_string())
-        .or_default()
-        .entry(kind.name())
-        .or_default()
-        .add(c);
+    }
 }

@@ -5,9 +5,12 @@
 //!
 //! Contract: every payload starts with a [`Header`] (run id, step, sequence number,
 //! sender, the sender's incarnation, and the MAC). Every message is sealed under the
-//! run's key ([`Sealed::seal`]: keyed BLAKE3 over all its bytes with the MAC zeroed;
-//! the payloads derive `bytemuck::Pod`, which proves they have no padding the MAC would
-//! leave loose). Decoding checks the MAC before anything else (what fails is
+//! run's key ([`Sealed::seal`]: keyed BLAKE3 over its bytes but the MAC's, up to where
+//! only fields its other fields declare absent follow, such as a peer message's
+//! filter information when it carries none: never read, they need no MAC, and a round
+//! message costs one BLAKE3 block instead of five; the payloads derive
+//! `bytemuck::Pod`, which proves they have no padding the MAC would leave loose).
+//! Decoding checks the MAC before anything else (what fails is
 //! [`DropReason::Unauthenticated`] and is never read further), then what only the wire
 //! knows (the run id, the sender's kind, the message kind, the shape of the fields),
 //! and names what is wrong as a [`DropReason`]; everything else (staleness, membership,
@@ -48,34 +51,51 @@ pub struct Header {
     pub seq: u64,
     pub sender: u32,
     pub incarnation: u32,
-    /// Keyed BLAKE3 of the whole message with this field zeroed (see [`Sealed`]).
+    /// Keyed BLAKE3 of the message's covered bytes but this field's (see [`Sealed`]).
     pub mac: Tag,
 }
+
+/// Where the MAC lies in a message (its header comes first).
+const MAC_AT: std::ops::Range<usize> =
+    std::mem::offset_of!(Header, mac)..std::mem::offset_of!(Header, mac) + 32;
 
 /// A wire payload under the run's MAC.
 pub trait Sealed: bytemuck::Pod {
     fn header(&self) -> &Header;
     fn header_mut(&mut self) -> &mut Header;
 
+    /// How many of its bytes the MAC covers: beyond them lie only fields its covered
+    /// fields declare absent, which decoding never reads. All of them unless a
+    /// message's type says otherwise.
+    fn covered_len(&self) -> usize {
+        std::mem::size_of::<Self>()
+    }
+
+    /// The MAC under `key` of its covered bytes but the MAC's own.
+    fn mac_under(&self, key: &RunKey) -> Tag {
+        let bytes = &bytemuck::bytes_of(self)[..self.covered_len()];
+        key.tag_parts(&[&bytes[..MAC_AT.start], &bytes[MAC_AT.end..]])
+    }
+
     /// The message with its MAC under `key` set.
     fn seal(mut self, key: &RunKey) -> Self {
-        self.header_mut().mac = [0; 32];
-        let tag = key.tag(bytemuck::bytes_of(&self));
-        self.header_mut().mac = tag;
+        self.header_mut().mac = self.mac_under(key);
         self
     }
 
-    /// Whether its MAC is that of its bytes under `key`.
+    /// Whether its MAC is that of its covered bytes under `key` (in constant time).
     fn authentic(&self, key: &RunKey) -> bool {
-        let mut bare = *self;
-        let tag = bare.header().mac;
-        bare.header_mut().mac = [0; 32];
-        key.verify(bytemuck::bytes_of(&bare), &tag)
+        let bytes = &bytemuck::bytes_of(self)[..self.covered_len()];
+        key.verify_parts(
+            &[&bytes[..MAC_AT.start], &bytes[MAC_AT.end..]],
+            &self.header().mac,
+        )
     }
 }
 
 macro_rules! sealed {
-    ($($t:ty),+) => {$(
+    ($($t:ty $(=> $covered:expr)?),+) => {$(
+        const _: () = assert!(std::mem::offset_of!($t, header) == 0);
         impl Sealed for $t {
             fn header(&self) -> &Header {
                 &self.header
@@ -83,6 +103,10 @@ macro_rules! sealed {
             fn header_mut(&mut self) -> &mut Header {
                 &mut self.header
             }
+            $(fn covered_len(&self) -> usize {
+                let covered: fn(&Self) -> usize = $covered;
+                covered(self)
+            })?
         }
     )+};
 }
@@ -290,7 +314,19 @@ pub struct CommandMsg {
     pub state_age_mean: f64,
 }
 
-sealed!(TickMsg, PeerMsg, CommandMsg, ControlMsg);
+sealed!(
+    TickMsg,
+    CommandMsg,
+    ControlMsg,
+    // Without filter information (every round message; a state message of a run
+    // without the filter) the MAC stops before `filter`, which decoding reads only when
+    // the covered `has_filter` says it is there.
+    PeerMsg => |m| if m.has_filter != 0 {
+        std::mem::size_of::<PeerMsg>()
+    } else {
+        std::mem::offset_of!(PeerMsg, filter)
+    }
+);
 
 /// The door of one receiving end: a message passes only if it is sealed under the
 /// run's key, of this run, and newer (by its sequence number) than the last one that
@@ -872,6 +908,20 @@ mod tests {
         }
     }
 
+    /// A state message of `sender`, step 7, incarnation 2, with filter information.
+    fn state_with_filter(sender: AgentId) -> PeerMessage {
+        let numbers: [f64; 24] = std::array::from_fn(|i| 0.25 + i as f64);
+        PeerMessage {
+            step: 7,
+            incarnation: 2,
+            body: PeerBody::State(std::sync::Arc::new(StateMsg {
+                sender,
+                position: Vec2::new(0.1, -0.2),
+                filter: Some(FilterInfo::from_array(&numbers)),
+            })),
+        }
+    }
+
     /// `m` through a new door of run 42 under `k`.
     fn tick_through(k: &RunKey, m: TickMsg) -> Result<ToAgent, DropReason> {
         Gate::new(42, k.clone()).tick(&m)
@@ -920,14 +970,36 @@ mod tests {
             peer_through(&key(), sealed),
             Err(DropReason::Unauthenticated)
         );
-        // Every byte counts, the header's and the padding fields' too.
+        // Every byte counts, the header's and the padding fields' too, but those of
+        // the filter information a round message does not carry: altered, they are
+        // still not read.
+        let filter = std::mem::offset_of!(PeerMsg, filter);
         let bytes = bytemuck::bytes_of(&sealed);
         for i in 0..bytes.len() {
             let mut b = bytes.to_vec();
             b[i] ^= 0x10;
             let altered: PeerMsg = bytemuck::pod_read_unaligned(&b);
-            assert!(!altered.authentic(&k), "byte {i} is not covered");
+            if i < filter {
+                assert!(!altered.authentic(&k), "byte {i} is not covered");
+            } else {
+                assert_eq!(peer_through(&k, altered), Ok(round.clone()), "byte {i}");
+            }
         }
+        // A state message with the filter's information: every byte counts.
+        let state = state_with_filter(5);
+        let sealed = PeerMsg::encode(header(5), &state).seal(&k);
+        assert_eq!(peer_through(&k, sealed), Ok(state));
+        let bytes = bytemuck::bytes_of(&sealed);
+        for i in 0..bytes.len() {
+            let mut b = bytes.to_vec();
+            b[i] ^= 0x10;
+            let altered: PeerMsg = bytemuck::pod_read_unaligned(&b);
+            assert!(!altered.authentic(&k), "byte {i} of a state is not covered");
+        }
+        // Saying it carries none leaves the MAC short of the filter: refused.
+        let mut stripped = sealed;
+        stripped.has_filter = 0;
+        assert_eq!(peer_through(&k, stripped), Err(DropReason::Unauthenticated));
         // A real header (and its MAC) on other content: the stolen-header forgery.
         let mut forged = PeerMsg::encode(header(5), &round);
         forged.value = [1e6, 1e6];

@@ -87,6 +87,25 @@ impl RunKey {
         *blake3::keyed_hash(&self.0, bytes).as_bytes()
     }
 
+    /// The MAC of `parts` one after the other (the same as [`RunKey::tag`] of their
+    /// concatenation, without copying them together).
+    pub fn tag_parts(&self, parts: &[&[u8]]) -> Tag {
+        *self.hash_parts(parts).as_bytes()
+    }
+
+    /// Whether `tag` is the MAC of `parts` one after the other (in constant time).
+    pub fn verify_parts(&self, parts: &[&[u8]], tag: &Tag) -> bool {
+        self.hash_parts(parts) == blake3::Hash::from_bytes(*tag)
+    }
+
+    fn hash_parts(&self, parts: &[&[u8]]) -> blake3::Hash {
+        let mut h = blake3::Hasher::new_keyed(&self.0);
+        for p in parts {
+            h.update(p);
+        }
+        h.finalize()
+    }
+
     /// Whether `tag` is the MAC of `bytes` (compared in constant time).
     pub fn verify(&self, bytes: &[u8], tag: &Tag) -> bool {
         blake3::keyed_hash(&self.0, bytes) == blake3::Hash::from_bytes(*tag)
@@ -137,6 +156,9 @@ mod tests {
         assert!(k.verify(b"step 7: go north", &t));
         assert!(!k.verify(b"step 7: go south", &t));
         assert!(!other.verify(b"step 7: go north", &t));
+        assert_eq!(k.tag_parts(&[b"step 7: ", b"go north"]), t);
+        assert!(k.verify_parts(&[b"step", b" 7: go north"], &t));
+        assert!(!k.verify_parts(&[b"step 7: ", b"go south"], &t));
         let mut flipped = t;
         flipped[31] ^= 1;
         assert!(!k.verify(b"step 7: go north", &flipped));

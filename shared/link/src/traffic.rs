@@ -32,6 +32,9 @@ pub enum Kind {
 }
 
 impl Kind {
+    /// Every kind, in the order of their slots in [`ByKind`].
+    pub const ALL: [Kind; 4] = [Kind::Tick, Kind::State, Kind::Round, Kind::Command];
+
     pub fn name(self) -> &'static str {
         match self {
             Kind::Tick => "tick",
@@ -223,10 +226,9 @@ impl PerPeer {
 
     /// The flows counted, by peer then kind, leaving the counts empty.
     fn take(&mut self) -> Vec<Flow> {
-        const KINDS: [Kind; 4] = [Kind::Tick, Kind::State, Kind::Round, Kind::Command];
         let mut flows = Vec::new();
         for (peer, counts) in self.dense.iter_mut().enumerate() {
-            for (kind, count) in KINDS.iter().zip(counts.iter_mut()) {
+            for (kind, count) in Kind::ALL.iter().zip(counts.iter_mut()) {
                 if count.messages > 0 {
                     flows.push(Flow {
                         peer: peer as u32,
@@ -316,19 +318,80 @@ impl TrafficCounter {
     }
 }
 
+/// Counts by kind, a slot per [`Kind`] (added to once per flow of every step report,
+/// so no names or allocations); serialized as `kind name -> count`, leaving out the
+/// kinds never counted.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ByKind([Count; 4]);
+
+impl ByKind {
+    pub fn add(&mut self, kind: Kind, count: Count) {
+        self.0[kind as usize].add(count);
+    }
+
+    /// The count of `kind`.
+    pub fn get(&self, kind: Kind) -> Count {
+        self.0[kind as usize]
+    }
+
+    /// Messages of `kind` (every kind when `None`).
+    pub fn messages(&self, kind: Option<Kind>) -> u64 {
+        Kind::ALL
+            .iter()
+            .filter(|k| kind.is_none_or(|kk| kk == **k))
+            .map(|k| self.get(*k).messages)
+            .sum()
+    }
+}
+
+impl Serialize for ByKind {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_map(
+            Kind::ALL
+                .iter()
+                .map(|k| (k.name(), self.get(*k)))
+                .filter(|(_, c)| c.messages > 0),
+        )
+    }
+}
+
+/// Values by peer id, kept in id order; serialized as `peer name -> value` (see
+/// [`peer_name`]), the names made only then.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ByPeer<V>(pub BTreeMap<u32, V>);
+
+impl<V> Default for ByPeer<V> {
+    fn default() -> Self {
+        ByPeer(BTreeMap::new())
+    }
+}
+
+impl<V: Default> ByPeer<V> {
+    /// The value of `peer`, made if it has none yet.
+    pub fn entry(&mut self, peer: u32) -> &mut V {
+        self.0.entry(peer).or_default()
+    }
+}
+
+impl<V: Serialize> Serialize for ByPeer<V> {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_map(self.0.iter().map(|(p, v)| (peer_name(*p), v)))
+    }
+}
+
 /// Totals over a run, per agent: by kind, by peer and kind, drops by reason.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct AgentTotals {
     pub steps: u64,
     /// Incarnations seen.
     pub incarnations: Vec<u32>,
-    pub sent: BTreeMap<&'static str, Count>,
-    pub received: BTreeMap<&'static str, Count>,
+    pub sent: ByKind,
+    pub received: ByKind,
     /// `peer -> kind -> count` ("coordinator" for the coordinator).
-    pub sent_to: BTreeMap<String, BTreeMap<&'static str, Count>>,
-    pub received_from: BTreeMap<String, BTreeMap<&'static str, Count>>,
+    pub sent_to: ByPeer<ByKind>,
+    pub received_from: ByPeer<ByKind>,
     pub dropped: BTreeMap<&'static str, u64>,
-    pub dropped_from: BTreeMap<String, u64>,
+    pub dropped_from: ByPeer<u64>,
 }
 
 /// `traffic.json`: per-agent totals, and the coordinator's own counts.
@@ -354,20 +417,16 @@ pub fn peer_name(peer: u32) -> String {
 }
 
 impl AgentTotals {
-    fn add_flows(
-        by_kind: &mut BTreeMap<&'static str, Count>,
-        by_peer: &mut BTreeMap<String, BTreeMap<&'static str, Count>>,
-        flows: &[Flow],
+    /// Adds `count` of `kind` to or from `peer` to `by_kind` and `by_peer`.
+    pub fn count(
+        by_kind: &mut ByKind,
+        by_peer: &mut ByPeer<ByKind>,
+        peer: u32,
+        kind: Kind,
+        count: Count,
     ) {
-        for f in flows {
-            by_kind.entry(f.kind.name()).or_default().add(f.count);
-            by_peer
-                .entry(peer_name(f.peer))
-                .or_default()
-                .entry(f.kind.name())
-                .or_default()
-                .add(f.count);
-        }
+        by_kind.add(kind, count);
+        by_peer.entry(peer).add(kind, count);
     }
 
     pub fn add(&mut self, t: &StepTraffic) {
@@ -375,34 +434,34 @@ impl AgentTotals {
         if !self.incarnations.contains(&t.incarnation) {
             self.incarnations.push(t.incarnation);
         }
-        Self::add_flows(&mut self.sent, &mut self.sent_to, &t.sent);
-        Self::add_flows(&mut self.received, &mut self.received_from, &t.received);
+        for f in &t.sent {
+            Self::count(&mut self.sent, &mut self.sent_to, f.peer, f.kind, f.count);
+        }
+        for f in &t.received {
+            Self::count(
+                &mut self.received,
+                &mut self.received_from,
+                f.peer,
+                f.kind,
+                f.count,
+            );
+        }
         for d in &t.dropped {
             *self.dropped.entry(d.reason.name()).or_default() += d.messages;
-            *self.dropped_from.entry(peer_name(d.peer)).or_default() += d.messages;
+            *self.dropped_from.entry(d.peer) += d.messages;
         }
     }
 
     /// Messages of `kind` sent to `peer` (all kinds when `None`).
     pub fn sent_to(&self, peer: u32, kind: Option<Kind>) -> u64 {
-        Self::count(&self.sent_to, peer, kind)
+        self.sent_to.0.get(&peer).map_or(0, |k| k.messages(kind))
     }
 
     pub fn received_from(&self, peer: u32, kind: Option<Kind>) -> u64 {
-        Self::count(&self.received_from, peer, kind)
-    }
-
-    fn count(
-        m: &BTreeMap<String, BTreeMap<&'static str, Count>>,
-        peer: u32,
-        kind: Option<Kind>,
-    ) -> u64 {
-        m.get(&peer_name(peer)).map_or(0, |k| {
-            k.iter()
-                .filter(|(name, _)| kind.is_none_or(|kk| kk.name() == **name))
-                .map(|(_, c)| c.messages)
-                .sum()
-        })
+        self.received_from
+            .0
+            .get(&peer)
+            .map_or(0, |k| k.messages(kind))
     }
 }
 
@@ -453,5 +512,25 @@ mod tests {
         assert_eq!(a.received_from(COORDINATOR_PEER, None), 2);
         assert_eq!(a.dropped["duplicate"], 2);
         assert_eq!(a.incarnations, vec![3]);
+    }
+
+    #[test]
+    fn totals_are_written_by_peer_name_and_kind_name_leaving_out_kinds_never_counted() {
+        let mut totals = TrafficTotals::default();
+        totals.add(&sample());
+        let v = serde_json::to_value(&totals).unwrap();
+        let a = &v["agents"]["0"];
+        assert_eq!(a["sent"]["state"]["messages"], 3);
+        assert_eq!(a["sent"]["state"]["bytes"], 3 * 256);
+        assert_eq!(a["sent_to"]["2"]["state"]["messages"], 2);
+        assert_eq!(a["sent_to"]["coordinator"]["command"]["bytes"], 200);
+        assert_eq!(a["received_from"]["coordinator"]["tick"]["messages"], 1);
+        assert_eq!(a["dropped"]["duplicate"], 1);
+        assert_eq!(a["dropped_from"]["2"], 1);
+        let kinds =
+            |m: &serde_json::Value| m.as_object().unwrap().keys().cloned().collect::<Vec<_>>();
+        assert_eq!(kinds(&a["sent"]), ["command", "state"]);
+        assert_eq!(kinds(&a["sent_to"]["1"]), ["state"]);
+        assert_eq!(kinds(&a["sent_to"]), ["1", "2", "coordinator"]);
     }
 }
