@@ -34,6 +34,8 @@ pub struct Recorder {
     replayed: u64,
     /// Print membership changes on stderr as they happen.
     announce: bool,
+    /// For the true costs the stepper left to the recorder.
+    scenario: Scenario,
 }
 
 impl Recorder {
@@ -57,6 +59,7 @@ impl Recorder {
             promises_certain_cells: scenario.discovery.is_adaptive()
                 && scenario.faults.network.is_empty(),
             announce,
+            scenario: scenario.clone(),
         })
     }
 
@@ -86,13 +89,14 @@ impl Recorder {
                 .count();
             self.degraded.uncertain_cells += uncertain as u64;
         }
+        let cost = r.cost.resolve(&self.scenario, r.step)?;
         let positions: Vec<_> = r.positions.iter().copied().enumerate().collect();
         self.writer
-            .write_step(r.step, r.t, r.cost, r.target, &positions, &r.reports)?;
+            .write_step(r.step, r.t, cost, r.target, &positions, &r.reports)?;
         if let Some(e) = &r.estimation {
             self.writer.write_estimation(r.step, r.t, e)?;
         }
-        self.totals.add_step(r.cost, self.dt);
+        self.totals.add_step(cost, self.dt);
         Ok(())
     }
 
@@ -231,6 +235,7 @@ impl Behind {
         let thread = std::thread::Builder::new()
             .name("recorder".into())
             .spawn(move || {
+                lowest_priority();
                 // Returning drops the queue's end: later hand-overs fail at once.
                 for r in steps {
                     if let Err(e) = rec.record(&r) {
@@ -264,6 +269,23 @@ impl Behind {
         thread
             .join()
             .unwrap_or_else(|p| std::panic::resume_unwind(p))
+    }
+}
+
+/// Puts the calling thread at the lowest scheduling priority (nice 19): the recorder
+/// computes the logged true costs and writes the files, which nothing in a step waits
+/// for, so it takes what the agents leave idle rather than a core they are waiting
+/// for. The queue's bound ([`BEHIND_STEPS`]) keeps it from falling far behind: the
+/// step loop waits for it then, and the time it takes is in `step_seconds` (the loop
+/// ends when the recorder has written every step). Best effort: the thread runs at
+/// the normal priority where it cannot be lowered.
+fn lowest_priority() {
+    // SAFETY: plain system calls on the calling thread, with no pointers.
+    unsafe {
+        let thread = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        if libc::setpriority(libc::PRIO_PROCESS, thread, 19) != 0 {
+            tracing::debug!("the recorder's thread keeps the normal priority");
+        }
     }
 }
 

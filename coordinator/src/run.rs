@@ -368,6 +368,8 @@ fn drive(plan: Plan<'_>) -> Result<Summary> {
         }),
     };
     let mut stepper = WorldStepper::new(scenario, controller, link, clock);
+    // The recorder computes the true costs, at low priority (see `recorder::Behind`).
+    stepper.defer_costs();
     let rec = Recorder::create(out, scenario, true, true)?;
     if let Err(e) = stepper.start() {
         let _ = stepper.shut_down();

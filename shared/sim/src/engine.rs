@@ -48,6 +48,12 @@ impl Engine {
         self.stepper.is_done()
     }
 
+    /// Leaves each step's true cost to whoever takes the record (see
+    /// [`WorldStepper::defer_costs`]).
+    pub fn defer_costs(&mut self) {
+        self.stepper.defer_costs();
+    }
+
     /// Takes the next step and returns what it produced.
     pub fn step(&mut self) -> Result<StepRecord, StepperError> {
         self.stepper.step()
@@ -67,6 +73,7 @@ impl Engine {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::stepper::StepCost;
     use coverage_core::agent::{AgentCore, Reading, StateMsg};
     use std::path::Path;
 
@@ -93,14 +100,15 @@ mod tests {
         let mut recs = Vec::new();
         while !e.is_done() {
             let r = e.step().unwrap();
-            totals.add_step(r.cost, s.dt);
+            let cost = r.cost.resolve(s, r.step).unwrap();
+            totals.add_step(cost, s.dt);
             let reports = r
                 .reports
                 .iter()
                 .map(|(id, _)| e.agent_report(*id).unwrap().clone())
                 .collect();
             recs.push(Rec {
-                cost: r.cost,
+                cost,
                 positions: r.positions,
                 reports,
                 estimation: r.estimation,
@@ -370,6 +378,40 @@ mod tests {
             spread(330),
             spread(299)
         );
+    }
+
+    /// A deferred cost is over the step's live agents and resolves to the cost the
+    /// stepper computes, bit for bit, through a kill and a restart (and the steps
+    /// between, with one agent fewer).
+    #[test]
+    fn a_deferred_cost_is_the_cost_over_the_steps_live_agents() {
+        let body = "steps = 30\nseed = 5\n[agents]\ncount = 6\nplacement = \"random\"\n\
+                    [[faults.kill]]\nagent = 2\nstep = 10\nrestart = 20\n";
+        let s = Scenario::parse(body, Path::new("kill.toml")).unwrap();
+        let mut known = Engine::new(&s, Controller::TvdD(1));
+        let mut deferred = Engine::new(&s, Controller::TvdD(1));
+        deferred.defer_costs();
+        let mut fewer = 0;
+        while !known.is_done() {
+            let (a, b) = (known.step().unwrap(), deferred.step().unwrap());
+            let StepCost::Known(cost) = a.cost else {
+                panic!("step {}: not computed", a.step)
+            };
+            let StepCost::Deferred(covering) = &b.cost else {
+                panic!("step {}: not deferred", b.step)
+            };
+            let live: Vec<_> = (0..b.alive.len())
+                .filter(|&i| b.alive[i])
+                .map(|i| b.positions[i])
+                .collect();
+            assert_eq!(covering, &live, "step {}", b.step);
+            fewer += usize::from(live.len() < 6);
+            assert_eq!(
+                b.cost.resolve(&s, b.step).unwrap().to_bits(),
+                cost.to_bits()
+            );
+        }
+        assert!(fewer >= 9, "the kill left {fewer} steps with fewer agents");
     }
 
     #[test]

@@ -6,7 +6,8 @@
 //! agent's tick (its own pose and reading, and the live agents within range by the
 //! poses handed out: the scenario's radius, or the ranges the agents asked for), (3) the
 //! true cost `H(p_n, t_n)` over the live agents with the true density (once the ticks
-//! are out, so that agents in processes work meanwhile), (4) under `tvd-central` only, the centralised law solved from
+//! are out, so that agents in processes work meanwhile; or, [`WorldStepper::defer_costs`],
+//! left to whoever records the step, with the positions it is over), (4) under `tvd-central` only, the centralised law solved from
 //! the agents' requests, (5) the outputs collected until the clock says stop, an agent
 //! that sent nothing declared out (`dead`, or `hung`), (6) physics to `p_{n+1}`. A killed agent's robot
 //! stops where it is; the centralised filter fuses only live agents' readings.
@@ -80,7 +81,7 @@ pub struct StepRecord {
     pub step: usize,
     pub t: f64,
     /// `H(p_n, t_n)` with the true density, over the live agents.
-    pub cost: f64,
+    pub cost: StepCost,
     pub target: Vec2,
     /// `p_n`, by agent id (true coverage points).
     pub positions: Vec<Vec2>,
@@ -244,6 +245,25 @@ pub const COST_TOLERANCE: Tolerance = Tolerance {
     max_regions: coverage_core::quadrature::DEFAULT_MAX_REGIONS,
 };
 
+/// A step's true cost `H(p_n, t_n)`: computed, or left to whoever records the step
+/// ([`WorldStepper::defer_costs`]).
+#[derive(Debug, Clone, PartialEq)]
+pub enum StepCost {
+    Known(f64),
+    /// The live agents' coverage points it is over, in id order.
+    Deferred(Vec<Vec2>),
+}
+
+impl StepCost {
+    /// The cost of step `step` of `scenario`, computed now if it was deferred.
+    pub fn resolve(&self, scenario: &Scenario, step: usize) -> Result<f64, StepperError> {
+        match self {
+            StepCost::Known(cost) => Ok(*cost),
+            StepCost::Deferred(covering) => true_cost(scenario, step, covering),
+        }
+    }
+}
+
 /// True cost of `positions` at step `step` of `scenario`.
 pub fn true_cost(
     scenario: &Scenario,
@@ -386,6 +406,8 @@ pub struct WorldStepper<L, C> {
     latest: Vec<Option<(u32, Command, u64)>>,
     /// The wall clock: what the run measures about itself.
     wall: Option<crate::wall_stats::WallStats>,
+    /// Leave each step's true cost to whoever records it ([`StepCost::Deferred`]).
+    defer_costs: bool,
 }
 
 impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
@@ -411,7 +433,18 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
             network_epoch: 0,
             latest: vec![None; scenario.agents()],
             wall: None,
+            defer_costs: false,
         }
+    }
+
+    /// Leaves each step's true cost to whoever records the step: it hands over the
+    /// positions the cost is over ([`StepCost::Deferred`]) instead of computing it
+    /// between the ticks and the commands. Nothing in a step uses the cost, so a
+    /// recorder on a thread of low priority computes it where the agents leave a core
+    /// idle (at N = 4, leaving it out of the step loop altogether made a run 0.89 of
+    /// the wall time).
+    pub fn defer_costs(&mut self) {
+        self.defer_costs = true;
     }
 
     /// What the run measured about its timing (the wall clock only).
@@ -580,7 +613,11 @@ impl<L: CoordinatorLink, C: Clock> WorldStepper<L, C> {
         self.link.ticks_sent().map_err(link_err)?;
         // Computed once the ticks are out, so that over processes the agents work
         // while the world does: the cost is only logged, nothing in the step uses it.
-        let cost = true_cost(&self.scenario, n, &covering)?;
+        let cost = if self.defer_costs {
+            StepCost::Deferred(covering)
+        } else {
+            StepCost::Known(true_cost(&self.scenario, n, &covering)?)
+        };
         let expected: Vec<(AgentId, u32)> = (0..alive.len())
             .filter(|&i| alive[i])
             .map(|i| (i, self.members.incarnation(i)))

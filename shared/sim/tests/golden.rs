@@ -19,7 +19,8 @@ fn h_tot(scenario: &str, controller: Controller) -> f64 {
     let mut e = Engine::new(&s, controller);
     let mut totals = RunTotals::default();
     while !e.is_done() {
-        totals.add_step(e.step().unwrap().cost, s.dt);
+        let r = e.step().unwrap();
+        totals.add_step(r.cost.resolve(&s, r.step).unwrap(), s.dt);
     }
     totals.h_tot
 }
