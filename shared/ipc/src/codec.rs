@@ -71,25 +71,21 @@ pub trait Sealed: bytemuck::Pod {
         std::mem::size_of::<Self>()
     }
 
-    /// The MAC under `key` of its covered bytes but the MAC's own.
-    fn mac_under(&self, key: &RunKey) -> Tag {
+    /// What the MAC is over: its covered bytes but the MAC's own, in two parts.
+    fn covered_parts(&self) -> [&[u8]; 2] {
         let bytes = &bytemuck::bytes_of(self)[..self.covered_len()];
-        key.tag_parts(&[&bytes[..MAC_AT.start], &bytes[MAC_AT.end..]])
+        [&bytes[..MAC_AT.start], &bytes[MAC_AT.end..]]
     }
 
     /// The message with its MAC under `key` set.
     fn seal(mut self, key: &RunKey) -> Self {
-        self.header_mut().mac = self.mac_under(key);
+        self.header_mut().mac = key.tag_parts(&self.covered_parts());
         self
     }
 
     /// Whether its MAC is that of its covered bytes under `key` (in constant time).
     fn authentic(&self, key: &RunKey) -> bool {
-        let bytes = &bytemuck::bytes_of(self)[..self.covered_len()];
-        key.verify_parts(
-            &[&bytes[..MAC_AT.start], &bytes[MAC_AT.end..]],
-            &self.header().mac,
-        )
+        key.verify_parts(&self.covered_parts(), &self.header().mac)
     }
 }
 
