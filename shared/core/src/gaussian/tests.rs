@@ -494,7 +494,13 @@ proptest! {
     #![proptest_config(ProptestConfig { cases: 48, .. ProptestConfig::default() })]
 
     /// Random triangles within 10 sigma: closed form (or its fallback) against the
-    /// composite cubature, within the target and within the reported bound.
+    /// composite cubature, within the target and within the reported bound, both in
+    /// the contract's norm (`moment_scales`: each moment relative to
+    /// `max(|M_ij|, |M_00| s^(i+j))`, `s` the farthest vertex from the centre). A
+    /// moment that is small only by cancellation, far from the centre, is held to
+    /// that scale, not to its own size: CI once drew a 0.5-wide triangle 9.5 sigma
+    /// out whose `x y^2` moment was 1.1e-9 off its own size and 9e-12 off the
+    /// contract's (kept in `proptest-regressions/`).
     #[test]
     fn random_triangles_match_composite_cubature(
         p in prop::array::uniform6(-10.0f64..10.0),
@@ -509,12 +515,11 @@ proptest! {
         prop_assume!(cross(tri[1] - tri[0], tri[2] - tri[0]).abs() > 1e-6 * scale * scale);
         let want = triangle_reference(tri);
         let got = polygon_moments(&tri, Vec2::zeros(), Tolerance::default());
-        let e = relative_error(&got.value, &want);
-        prop_assert!(e <= TARGET, "{tri:?}: {e:e}");
         let scales = moment_scales(&want, polygon_size(&tri, Vec2::zeros()));
-        let e_bound = (0..MOMENTS)
+        let e = (0..MOMENTS)
             .map(|k| (got.value[k] - want[k]).abs() / scales[k])
             .fold(0.0, f64::max);
-        prop_assert!(e_bound <= got.error + 1e-13, "{tri:?}: {e_bound:e} above {:e}", got.error);
+        prop_assert!(e <= TARGET, "{tri:?}: {e:e}");
+        prop_assert!(e <= got.error + 1e-13, "{tri:?}: {e:e} above {:e}", got.error);
     }
 }
