@@ -8,13 +8,14 @@
 # (`--clock wall`): the physics rate achieved against 1/dt, and H_tot against lockstep;
 # and, as root, across hosts: two emulated machines (network namespaces with private shared
 # memory, veth links to the coordinator's namespace) against one host, steps/s and one round.
-# Usage: scripts/bench-distributed.sh [hosts]   (builds release binaries; takes a few
-# minutes; `hosts`: only the hosts case)
+# Usage: [PAIRS=K] scripts/bench-distributed.sh [hosts]   (builds release binaries; takes
+# about 8 minutes with the default 3 pairs per price case; `hosts`: only the hosts case)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 cargo build --release --workspace -q
 bin=target/release/coordinator
 agent=$(pwd)/target/release/agent
+pairs=${PAIRS:-3}
 work=$(mktemp -d)
 lab=covb$$
 cleanup() {
@@ -31,24 +32,49 @@ scenario() { # N STEPS
   echo "$work/n$1.toml"
 }
 step_seconds() { python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['step_seconds'])" "$1/summary.json"; }
-# One table row from a simulate folder and a run folder: steps per second of each, their
-# ratio, the same ratio without the first step (where a run opens most of its links), the
-# run's first step, the peer messages each agent sent per step, and the run's start-up and
-# shut-down.
-row() { # LABEL SIM RUN
-  python3 - "$@" <<'PY'
-import json, sys
-label, sim, run = sys.argv[1:]
-a, b = (json.load(open(f"{d}/summary.json")) for d in (sim, run))
-steps = b["completed_steps"]
-per = b["traffic"]["peer_messages_sent"] / (b["agents"] * steps)
+# One table row from the pairs of simulate and run folders of a case (PAIRS of each,
+# alternated): the median of each column over the pairs, with the ratio's range: steps
+# per second of each, their ratio, the same ratio without the first step (where a run
+# opens most of its links), the run's first step, the peer messages each agent sent per
+# step, and the run's start-up and shut-down. One run per case is noisy on a shared
+# 2-core machine (the same binary's wall time moves by +-15%); a ratio is taken within
+# a pair, run right after its simulate.
+row() { # LABEL DIR (holding sim-K and run-K for K = 1..PAIRS)
+  python3 - "$1" "$2" "$pairs" <<'PY'
+import json, statistics, sys
+label, base, pairs = sys.argv[1], sys.argv[2], int(sys.argv[3])
+med = statistics.median
 later = lambda s: s["step_seconds"] - s.get("first_step_seconds", 0.0)
-print(f"{label:>17} {steps:6d} {steps / a['step_seconds']:11.1f} {steps / b['step_seconds']:9.1f} "
-      f"{b['step_seconds'] / a['step_seconds']:6.2f} {later(b) / later(a):7.2f} {b.get('first_step_seconds', 0.0):7.2f} "
-      f"{per:9.1f} {b['startup_seconds']:8.2f} {b['shutdown_seconds']:8.2f}")
+rows = []
+for k in range(1, pairs + 1):
+    a, b = (json.load(open(f"{base}/{w}-{k}/summary.json")) for w in ("sim", "run"))
+    assert b["exact"], f"{label}: run {k} was not exact"
+    steps = b["completed_steps"]
+    rows.append(dict(steps=steps, sim=steps / a["step_seconds"], run=steps / b["step_seconds"],
+                     ratio=b["step_seconds"] / a["step_seconds"], later=later(b) / later(a),
+                     first=b.get("first_step_seconds", 0.0),
+                     per=b["traffic"]["peer_messages_sent"] / (b["agents"] * steps),
+                     start=b["startup_seconds"], stop=b["shutdown_seconds"]))
+m = {k: med(r[k] for r in rows) for k in rows[0]}
+ratios = sorted(r["ratio"] for r in rows)
+spread = f"{ratios[0]:.2f}-{ratios[-1]:.2f}"
+print(f"{label:>17} {rows[0]['steps']:6d} {m['sim']:11.1f} {m['run']:9.1f} {m['ratio']:6.2f} {spread:>11} {m['later']:7.2f} "
+      f"{m['first']:7.2f} {m['per']:9.1f} {m['start']:8.2f} {m['stop']:8.2f}")
 PY
 }
-header() { printf '%17s %6s %11s %9s %6s %7s %7s %9s %8s %8s\n' case steps "simulate/s" "run/s" ratio "after 1" "1st s" "msgs/a/s" "start s" "stop s"; }
+header() { printf '%17s %6s %11s %9s %6s %11s %7s %7s %9s %8s %8s\n' case steps "simulate/s" "run/s" ratio "ratio range" "after 1" "1st s" "msgs/a/s" "start s" "stop s"; }
+# A price case: PAIRS alternated pairs of `simulate` and `run` of SCENARIO (extra
+# arguments go to both), then its row.
+price() { # LABEL TAG SCENARIO [ARGS...]
+  local label=$1 tag=$2 scen=$3
+  shift 3
+  mkdir -p "$work/$tag"
+  for k in $(seq 1 "$pairs"); do
+    "$bin" simulate "$scen" "$@" --out "$work/$tag/sim-$k" > /dev/null
+    "$bin" run "$scen" "$@" --out "$work/$tag/run-$k" > /dev/null
+  done
+  row "$label" "$work/$tag"
+}
 
 # Across hosts: `run` on one host against `run --listen --hosts 2` with every agent on one
 # of two namespaces; steps/s of each, and one message round from TVD-D3 - TVD-D1.
@@ -99,14 +125,12 @@ PY
 
 echo "machine: $(nproc) cores, $(uname -m); $(date -u +%F)"
 if [ "${1:-all}" = hosts ]; then hosts_case; exit 0; fi
-echo "everyone hears everyone (TVD-D1; msgs/a/s: peer messages each agent sent per step):"
+echo "everyone hears everyone (TVD-D1; msgs/a/s: peer messages each agent sent per step;"
+echo "medians of $pairs alternated pairs, PAIRS=K to change):"
 header
 for spec in "4 600" "16 300" "64 60"; do
   set -- $spec
-  s=$(scenario "$1" "$2")
-  "$bin" simulate "$s" --controller tvd-d1 --out "$work/sim$1" > /dev/null
-  "$bin" run "$s" --controller tvd-d1 --out "$work/run$1" > /dev/null
-  row "N = $1" "$work/sim$1" "$work/run$1"
+  price "N = $1" "n$1" "$(scenario "$1" "$2")" --controller tvd-d1
 done
 
 echo
@@ -115,9 +139,7 @@ header
 for spec in "64 100" "256 50"; do
   set -- $spec
   sed -e "s/^steps = 300/steps = $2/" -e "s/^count = 64/count = $1/" scenarios/swarm-64.toml > "$work/swarm$1.toml"
-  "$bin" simulate "$work/swarm$1.toml" --out "$work/swsim$1" > /dev/null
-  "$bin" run "$work/swarm$1.toml" --out "$work/swrun$1" > /dev/null
-  row "swarm N = $1" "$work/swsim$1" "$work/swrun$1"
+  price "swarm N = $1" "swarm$1" "$work/swarm$1.toml"
 done
 
 echo
@@ -126,9 +148,7 @@ header
 for spec in "16 300" "64 100" "256 50"; do
   set -- $spec
   sed -e "s/^steps = 300/steps = $2/" -e "s/^count = 64/count = $1/" scenarios/swarm-64-adaptive.toml > "$work/adaptive$1.toml"
-  "$bin" simulate "$work/adaptive$1.toml" --out "$work/adsim$1" > /dev/null
-  "$bin" run "$work/adaptive$1.toml" --out "$work/adrun$1" > /dev/null
-  row "adaptive N = $1" "$work/adsim$1" "$work/adrun$1"
+  price "adaptive N = $1" "adaptive$1" "$work/adaptive$1.toml"
 done
 
 echo

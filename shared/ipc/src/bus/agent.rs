@@ -88,7 +88,6 @@ pub struct AgentBus {
     /// Where the run's network faults stand once added live, and the epoch last read.
     network_file: Option<std::path::PathBuf>,
     network_epoch: u32,
-    buf_peers: Vec<PeerMsg>,
     /// The wall clock: the turn whose last drain is done.
     drained_for: Option<Instant>,
 }
@@ -170,7 +169,6 @@ impl AgentBus {
             step: 0,
             pending: VecDeque::new(),
             buf_ticks: Vec::new(),
-            buf_peers: Vec::new(),
             drained_for: None,
             network_file: at.network_file.clone(),
             network_epoch: 0,
@@ -294,28 +292,20 @@ impl AgentBus {
         Ok(std::sync::Arc::new(faults))
     }
 
-    /// Drains the peer inbox (and the multicast service) into `pending`, decoded.
+    /// Drains the peer inbox (and the multicast service) into `pending`, each message
+    /// judged at the gate where it lies in shared memory (a state is some 300 bytes:
+    /// not copied out first).
     fn drain_peers(&mut self) -> Result<(), BusError> {
-        self.buf_peers.clear();
-        drain(&self.inbox, &mut self.buf_peers)?;
+        while let Some(sample) = self.inbox.receive().map_err(ipc("receive"))? {
+            self.pending.push_back(admit(&mut self.gate, &sample));
+        }
         if let Some(m) = &self.multicast {
             while let Some(sample) = m.subscriber.receive().map_err(ipc("receive"))? {
                 // Multicast echoes the agent's own messages back: not traffic.
                 if sample.header.sender != self.id {
-                    self.buf_peers.push(*sample);
+                    self.pending.push_back(admit(&mut self.gate, &sample));
                 }
             }
-        }
-        for m in &self.buf_peers {
-            self.pending.push_back(match self.gate.peer(m) {
-                Ok(msg) => Inbound::Peer(msg, PEER_BYTES),
-                Err(reason) => Inbound::Rejected {
-                    from: m.header.sender,
-                    kind: m.traffic_kind(),
-                    reason,
-                    bytes: PEER_BYTES,
-                },
-            });
         }
         Ok(())
     }
@@ -429,6 +419,19 @@ impl AgentBus {
                 std::thread::sleep((turn - now).min(WALL_DRAIN));
             }
         }
+    }
+}
+
+/// One peer message through the gate: decoded, or why it was refused.
+fn admit(gate: &mut codec::Gate, m: &PeerMsg) -> Inbound {
+    match gate.peer(m) {
+        Ok(msg) => Inbound::Peer(msg, PEER_BYTES),
+        Err(reason) => Inbound::Rejected {
+            from: m.header.sender,
+            kind: m.traffic_kind(),
+            reason,
+            bytes: PEER_BYTES,
+        },
     }
 }
 
