@@ -215,6 +215,48 @@ impl ProcessLink {
     }
 }
 
+/// What the world tells the agents still waiting in a step once it is irregular:
+/// once anyone of it is out (or stalled), agents may hold different pictures of the
+/// step, and one may wait for a peer that, deciding from its own, sends it nothing more
+/// (the rounds go to the agents each end finds it shares a Voronoi edge with; see
+/// `AgentCore::round_peers`). From then on every agent that has answered the step is
+/// named to those still waiting as gone from it (it sends nothing more in it), so every
+/// wait ends.
+#[derive(Debug, Default)]
+struct Irregular {
+    on: bool,
+}
+
+impl Irregular {
+    /// The word for those still waiting when `gone` are out: them, and, the first
+    /// time, every agent that has `answered` so far.
+    fn out(&mut self, gone: &[AgentId], answered: impl Iterator<Item = AgentId>) -> Vec<AgentId> {
+        let mut word = gone.to_vec();
+        if !self.on {
+            self.on = true;
+            word.extend(answered);
+        }
+        word
+    }
+
+    /// Everyone still waiting was told to go on without the others.
+    fn stalled(&mut self) {
+        self.on = true;
+    }
+
+    /// The agents to name as done after a drain in which `answered` came in: none
+    /// while the step is regular.
+    fn answered<'a>(&self, answered: &'a [AgentId]) -> Option<&'a [AgentId]> {
+        (self.on && !answered.is_empty()).then_some(answered)
+    }
+
+    /// How many more commands should wake the world while `waiting` agents have not
+    /// answered: the last of them, or, once irregular, each.
+    fn commands_to_wake(&self, waiting: usize) -> u64 {
+        if self.on { 1 } else { waiting as u64 }
+    }
+}
+
 impl CoordinatorLink for ProcessLink {
     fn start(
         &mut self,
@@ -343,6 +385,7 @@ impl CoordinatorLink for ProcessLink {
         // When an output last came in: a wait that outlives every output by the health
         // window, with the waiting agents alive, waits for a message that was lost.
         let mut progress = start;
+        let mut irregular = Irregular::default();
         let sign = |last_sign: &mut Vec<(AgentId, Instant)>, a: AgentId, at: Instant| {
             if let Some(s) = last_sign.iter_mut().find(|(b, _)| *b == a) {
                 s.1 = at;
@@ -352,6 +395,7 @@ impl CoordinatorLink for ProcessLink {
             let now = Instant::now();
             // Before the drain: a command still awaited after it is counted after this.
             let seen = self.bus.commands_arrived();
+            let mut answered = Vec::new();
             for m in self.bus.receive_commands()? {
                 match m {
                     Received::Ready(j) => self.joins.push(j),
@@ -370,6 +414,7 @@ impl CoordinatorLink for ProcessLink {
                             sign(&mut last_sign, agent, now);
                             progress = now;
                             got.push((agent, output));
+                            answered.push(agent);
                         } else {
                             out.dropped.push(agent);
                             self.stale += 1;
@@ -386,6 +431,12 @@ impl CoordinatorLink for ProcessLink {
             if waiting.is_empty() {
                 break;
             }
+            if let Some(done) = irregular.answered(&answered) {
+                for &b in &waiting {
+                    self.bus.send_gone(b, step, done)?;
+                    out.sent.push((b, TICK_BYTES));
+                }
+            }
             let mut gone = Vec::new();
             for &a in &waiting {
                 let silent = last_sign
@@ -398,8 +449,9 @@ impl CoordinatorLink for ProcessLink {
                 }
             }
             if !gone.is_empty() {
+                let word = irregular.out(&gone, got.iter().map(|(a, _)| *a));
                 for &b in waiting.iter().filter(|b| !gone.contains(b)) {
-                    self.bus.send_gone(b, step, &gone)?;
+                    self.bus.send_gone(b, step, &word)?;
                     out.sent.push((b, TICK_BYTES));
                 }
                 progress = now;
@@ -418,14 +470,15 @@ impl CoordinatorLink for ProcessLink {
                     out.sent.push((b, TICK_BYTES));
                     out.stalled.push(b);
                 }
+                irregular.stalled();
                 progress = now;
                 continue;
             }
-            // Woken once, by the last awaited command (or a READY, or the slice's end).
-            self.bus.wait_commands(
-                seen + waiting.len() as u64,
-                health.min(Duration::from_millis(100)),
-            )?;
+            // Woken once, by the last awaited command (or a READY, or the slice's end);
+            // once the step is irregular, by each command, to name its agent at once.
+            let awaited = irregular.commands_to_wake(waiting.len());
+            self.bus
+                .wait_commands(seen + awaited, health.min(Duration::from_millis(100)))?;
         }
         self.attach_reports(&mut got, None)?;
         out.from = got
@@ -576,5 +629,36 @@ impl CoordinatorLink for ProcessLink {
         self.bus.wake_ticked();
         let _ = write_json_atomically(&self.out.join("agents.json"), &self.fleet.info());
         Ok(self.fleet.shut_down(STOP_GRACE))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_regular_step_names_nobody_done_and_wakes_on_the_last_command() {
+        let w = Irregular::default();
+        assert_eq!(w.answered(&[3, 4]), None);
+        assert_eq!(w.commands_to_wake(5), 5);
+    }
+
+    #[test]
+    fn once_an_agent_is_out_every_answer_is_named_to_those_waiting() {
+        let mut w = Irregular::default();
+        // Agent 7 died while 1 and 2 had answered: the word names all three.
+        assert_eq!(w.out(&[7], [1, 2].into_iter()), vec![7, 1, 2]);
+        assert_eq!(w.commands_to_wake(5), 1);
+        // From then on each answer is named, and a later death names only itself.
+        assert_eq!(w.answered(&[4]), Some(&[4][..]));
+        assert_eq!(w.answered(&[]), None);
+        assert_eq!(w.out(&[8], [1, 2, 4].into_iter()), vec![8]);
+    }
+
+    #[test]
+    fn a_stall_makes_the_step_irregular_too() {
+        let mut w = Irregular::default();
+        w.stalled();
+        assert_eq!(w.answered(&[0]), Some(&[0][..]));
     }
 }

@@ -564,6 +564,28 @@ impl AgentCore {
         }
     }
 
+    /// Whom this step's rounds go to and are awaited from, when everyone hears
+    /// everyone and this agent took a state from each of `linked` (every live agent but
+    /// itself): the agents it shares a Voronoi edge with, decided as each of them
+    /// decides it from the same positions ([`crate::shared_edge`]), so a round value
+    /// goes exactly to those that wait for it. `None` (send to and await every linked
+    /// agent) under a radius or adaptive discovery, before the cell is built, when a
+    /// state of `linked` was not taken, or when two sites coincide.
+    pub fn round_peers(&self, linked: &[usize]) -> Option<Vec<usize>> {
+        if self.config.discovery != Discovery::Everyone {
+            return None;
+        }
+        let cell = self.cell.as_ref()?;
+        let heard: Vec<usize> = self.last_heard.iter().map(|&(j, _)| j).collect();
+        if heard != linked {
+            return None;
+        }
+        let mut sites = self.last_heard.clone();
+        let at = sites.partition_point(|&(j, _)| j < self.id);
+        sites.insert(at, (self.id, self.position));
+        crate::shared_edge::round_peers(cell, &sites, &self.config.arena)
+    }
+
     /// For the centralised reference law only: the engine solved `u` for everyone.
     pub fn set_central_velocity(&mut self, u: Vec2) {
         self.u = u;

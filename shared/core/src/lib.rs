@@ -19,5 +19,6 @@ pub mod quadrature;
 #[cfg(test)]
 mod reference;
 pub mod seed;
+pub mod shared_edge;
 pub mod target;
 pub mod unicycle;

@@ -252,7 +252,10 @@ pub struct PeerMsg {
     pub value: [f64; 2],
     /// 1 when `filter` carries the sender's consensus-filter information.
     pub has_filter: u32,
-    pub _pad: u32,
+    /// The way it was sent: [`PeerMsg::UNICAST`] into the recipient's inbox, or
+    /// [`PeerMsg::MULTICAST`] to everyone; a receiver takes it only from that way (so a
+    /// copy moved to the other is refused), and counts sequence numbers per way.
+    pub route: u32,
     /// `u` (4), `U` (16, row-major) and `xbar` (4) of the state round.
     pub filter: [f64; 24],
 }
@@ -265,7 +268,7 @@ impl Default for PeerMsg {
             round: 0,
             value: [0.0; 2],
             has_filter: 0,
-            _pad: 0,
+            route: PeerMsg::UNICAST,
             filter: [0.0; 24],
         }
     }
@@ -333,8 +336,10 @@ sealed!(
 pub struct Gate {
     run: u64,
     key: RunKey,
-    /// Per sender: the incarnation and sequence number last let through.
-    last: std::collections::HashMap<u32, (u32, u64)>,
+    /// Per sender and lane (a peer message's route; 0 for everything else): the
+    /// incarnation and sequence number last let through. A sender's messages keep
+    /// their order on each way, not across the two.
+    last: std::collections::HashMap<(u32, u32), (u32, u64)>,
 }
 
 impl Gate {
@@ -348,6 +353,11 @@ impl Gate {
 
     /// Whether `m` may be read, or why not.
     pub fn admit<T: Sealed>(&mut self, m: &T) -> Result<(), DropReason> {
+        self.admit_on(m, 0)
+    }
+
+    /// [`Gate::admit`], sequence numbers counted on `lane`.
+    fn admit_on<T: Sealed>(&mut self, m: &T, lane: u32) -> Result<(), DropReason> {
         if !m.authentic(&self.key) {
             return Err(DropReason::Unauthenticated);
         }
@@ -355,7 +365,7 @@ impl Gate {
         if h.run != self.run {
             return Err(DropReason::OtherRun);
         }
-        match self.last.get_mut(&h.sender) {
+        match self.last.get_mut(&(h.sender, lane)) {
             Some((inc, seq)) if h.incarnation == *inc => {
                 if h.seq <= *seq {
                     return Err(DropReason::Replayed);
@@ -364,7 +374,7 @@ impl Gate {
             }
             Some((inc, _)) if h.incarnation < *inc => {}
             _ => {
-                self.last.insert(h.sender, (h.incarnation, h.seq));
+                self.last.insert((h.sender, lane), (h.incarnation, h.seq));
             }
         }
         Ok(())
@@ -377,8 +387,17 @@ impl Gate {
     }
 
     /// A peer message through the door, decoded.
-    pub fn peer(&mut self, m: &PeerMsg) -> Result<PeerMessage, DropReason> {
-        self.admit(m)?;
+    pub fn peer(&mut self, m: &PeerMsg, route: u32) -> Result<PeerMessage, DropReason> {
+        if m.route != route {
+            // Its MAC covers the way it was sent: a copy moved to the other way. Judged
+            // after the seal, so that junk is counted unauthenticated.
+            return Err(if m.authentic(&self.key) {
+                DropReason::Replayed
+            } else {
+                DropReason::Unauthenticated
+            });
+        }
+        self.admit_on(m, route)?;
         m.decode_fields()
     }
 }
@@ -646,6 +665,11 @@ impl TickMsg {
 }
 
 impl PeerMsg {
+    /// Sent into the recipient's inbox (`peer.<j>`).
+    pub const UNICAST: u32 = 0;
+    /// Sent once on the run's multicast service (`peer`).
+    pub const MULTICAST: u32 = 1;
+
     /// `msg` on the wire; `header` carries the step, sender and incarnation.
     pub fn encode(header: Header, msg: &PeerMessage) -> PeerMsg {
         match &msg.body {
@@ -924,7 +948,7 @@ mod tests {
     }
 
     fn peer_through(k: &RunKey, m: PeerMsg) -> Result<PeerMessage, DropReason> {
-        Gate::new(42, k.clone()).peer(&m)
+        Gate::new(42, k.clone()).peer(&m, PeerMsg::UNICAST)
     }
 
     #[test]
@@ -1007,19 +1031,71 @@ mod tests {
     }
 
     #[test]
+    fn a_peer_message_is_taken_only_by_the_way_it_was_sent_each_way_in_order() {
+        let k = key();
+        let mut gate = Gate::new(42, k.clone());
+        let on = |seq: u64, route: u32| {
+            let mut m = PeerMsg::encode(Header { seq, ..header(5) }, &round_msg(5, 0, [0.3, 0.4]));
+            m.route = route;
+            m.seal(&k)
+        };
+        // A state by multicast, then a round value into the inbox, then the next
+        // state: drained inbox first, the later multicast one is still taken.
+        assert!(
+            gate.peer(&on(2, PeerMsg::UNICAST), PeerMsg::UNICAST)
+                .is_ok()
+        );
+        assert!(
+            gate.peer(&on(1, PeerMsg::MULTICAST), PeerMsg::MULTICAST)
+                .is_ok()
+        );
+        assert!(
+            gate.peer(&on(3, PeerMsg::MULTICAST), PeerMsg::MULTICAST)
+                .is_ok()
+        );
+        // Copied to the other way: refused, whatever its number.
+        assert_eq!(
+            gate.peer(&on(9, PeerMsg::MULTICAST), PeerMsg::UNICAST),
+            Err(DropReason::Replayed)
+        );
+        assert_eq!(
+            gate.peer(&on(9, PeerMsg::UNICAST), PeerMsg::MULTICAST),
+            Err(DropReason::Replayed)
+        );
+        // Rewriting the way breaks the seal.
+        let mut moved = on(10, PeerMsg::MULTICAST);
+        moved.route = PeerMsg::UNICAST;
+        assert_eq!(
+            gate.peer(&moved, PeerMsg::UNICAST),
+            Err(DropReason::Unauthenticated)
+        );
+        // Each way still refuses its own copies.
+        assert_eq!(
+            gate.peer(&on(2, PeerMsg::UNICAST), PeerMsg::UNICAST),
+            Err(DropReason::Replayed)
+        );
+    }
+
+    #[test]
     fn a_gate_refuses_copies_and_lets_newer_incarnations_through() {
         let k = key();
         let mut gate = Gate::new(42, k.clone());
         let round = |h: Header| PeerMsg::encode(h, &round_msg(5, 0, [0.3, 0.4])).seal(&k);
         let first = round(header(5));
-        assert!(gate.peer(&first).is_ok());
-        assert_eq!(gate.peer(&first), Err(DropReason::Replayed));
+        assert!(gate.peer(&first, PeerMsg::UNICAST).is_ok());
+        assert_eq!(
+            gate.peer(&first, PeerMsg::UNICAST),
+            Err(DropReason::Replayed)
+        );
         let next = round(Header {
             seq: 2,
             ..header(5)
         });
-        assert!(gate.peer(&next).is_ok());
-        assert_eq!(gate.peer(&first), Err(DropReason::Replayed));
+        assert!(gate.peer(&next, PeerMsg::UNICAST).is_ok());
+        assert_eq!(
+            gate.peer(&first, PeerMsg::UNICAST),
+            Err(DropReason::Replayed)
+        );
         // A restarted sender counts from 1 again; its old incarnation's messages pass
         // the door, for the driver to judge stale.
         let reborn = round(Header {
@@ -1027,15 +1103,18 @@ mod tests {
             incarnation: 3,
             ..header(5)
         });
-        assert!(gate.peer(&reborn).is_ok());
-        assert!(gate.peer(&next).is_ok());
+        assert!(gate.peer(&reborn, PeerMsg::UNICAST).is_ok());
+        assert!(gate.peer(&next, PeerMsg::UNICAST).is_ok());
         // Other senders are apart; another run is refused.
-        assert!(gate.peer(&round(header(6))).is_ok());
+        assert!(gate.peer(&round(header(6)), PeerMsg::UNICAST).is_ok());
         let other = round(Header {
             run: 41,
             ..header(7)
         });
-        assert_eq!(gate.peer(&other), Err(DropReason::OtherRun));
+        assert_eq!(
+            gate.peer(&other, PeerMsg::UNICAST),
+            Err(DropReason::OtherRun)
+        );
         // An unsealed message does not move the sequence on.
         let bare = PeerMsg::encode(
             Header {
@@ -1044,12 +1123,18 @@ mod tests {
             },
             &round_msg(6, 0, [0.0, 0.0]),
         );
-        assert_eq!(gate.peer(&bare), Err(DropReason::Unauthenticated));
+        assert_eq!(
+            gate.peer(&bare, PeerMsg::UNICAST),
+            Err(DropReason::Unauthenticated)
+        );
         assert!(
-            gate.peer(&round(Header {
-                seq: 2,
-                ..header(6)
-            }))
+            gate.peer(
+                &round(Header {
+                    seq: 2,
+                    ..header(6)
+                }),
+                PeerMsg::UNICAST
+            )
             .is_ok()
         );
     }

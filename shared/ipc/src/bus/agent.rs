@@ -81,6 +81,10 @@ pub struct AgentBus {
     last_beat: Instant,
     /// The step of the last tick taken (what a heartbeat is about).
     step: u64,
+    /// The agents that tick linked this one to: a message to all of them goes out by
+    /// multicast (when the route has it), one to fewer (the rounds of TVD-Dk, to the
+    /// Voronoi neighbours alone) into each recipient's inbox.
+    linked: Vec<AgentId>,
     /// Decoded messages not yet handed out.
     pending: VecDeque<Inbound>,
     /// Raw messages drained, reused.
@@ -167,6 +171,7 @@ impl AgentBus {
             seq: 0,
             last_beat: Instant::now(),
             step: 0,
+            linked: Vec::new(),
             pending: VecDeque::new(),
             buf_ticks: Vec::new(),
             drained_for: None,
@@ -297,13 +302,15 @@ impl AgentBus {
     /// not copied out first).
     fn drain_peers(&mut self) -> Result<(), BusError> {
         while let Some(sample) = self.inbox.receive().map_err(ipc("receive"))? {
-            self.pending.push_back(admit(&mut self.gate, &sample));
+            let m = admit(&mut self.gate, &sample, PeerMsg::UNICAST);
+            self.pending.push_back(m);
         }
         if let Some(m) = &self.multicast {
             while let Some(sample) = m.subscriber.receive().map_err(ipc("receive"))? {
                 // Multicast echoes the agent's own messages back: not traffic.
                 if sample.header.sender != self.id {
-                    self.pending.push_back(admit(&mut self.gate, &sample));
+                    let m = admit(&mut self.gate, &sample, PeerMsg::MULTICAST);
+                    self.pending.push_back(m);
                 }
             }
         }
@@ -325,6 +332,7 @@ impl AgentBus {
                 self.last_beat = Instant::now();
                 if let Inbound::World(coverage_link::proto::ToAgent::Tick(t), _) = &m {
                     self.step = t.step;
+                    self.linked.clone_from(&t.linked);
                 }
                 return Ok(m);
             }
@@ -366,7 +374,12 @@ impl AgentBus {
             // Before the drain: whatever is missing after it lands after this count.
             let seen = self.bells.arrivals(me);
             self.drain_ticks()?;
+            let word = self.pending.len();
             self.drain_peers()?;
+            // The world's word after the peers' messages drained with it: whatever a
+            // peer sent before the world said it is gone (or done with the step) is
+            // in the inbox by now, and is taken first.
+            self.pending.rotate_left(word);
             if let Some(m) = self.pending.pop_front() {
                 return Ok(m);
             }
@@ -401,6 +414,7 @@ impl AgentBus {
             if let Some(m) = self.pending.pop_front() {
                 if let Inbound::World(ToAgent::Tick(t), _) = &m {
                     self.step = t.step;
+                    self.linked.clone_from(&t.linked);
                 }
                 return Ok(Some(m));
             }
@@ -422,9 +436,10 @@ impl AgentBus {
     }
 }
 
-/// One peer message through the gate: decoded, or why it was refused.
-fn admit(gate: &mut codec::Gate, m: &PeerMsg) -> Inbound {
-    match gate.peer(m) {
+/// One peer message that came by `route` through the gate: decoded, or why it was
+/// refused.
+fn admit(gate: &mut codec::Gate, m: &PeerMsg, route: u32) -> Inbound {
+    match gate.peer(m, route) {
         Ok(msg) => Inbound::Peer(msg, PEER_BYTES),
         Err(reason) => Inbound::Rejected {
             from: m.header.sender,
@@ -438,13 +453,16 @@ fn admit(gate: &mut codec::Gate, m: &PeerMsg) -> Inbound {
 impl AgentLink for AgentBus {
     fn send_peers(&mut self, to: &[AgentId], msg: &PeerMessage) -> Result<(), BusError> {
         self.step = msg.step;
-        let wire = PeerMsg::encode(self.header(msg.step), msg).seal(&self.key);
+        let mut wire = PeerMsg::encode(self.header(msg.step), msg);
+        let everyone = !to.is_empty() && to == self.linked.as_slice();
         match &self.multicast {
-            Some(m) if !to.is_empty() => {
+            Some(m) if everyone => {
+                wire.route = PeerMsg::MULTICAST;
+                let wire = wire.seal(&self.key);
                 m.publisher.send_copy(wire).map_err(ipc("send"))?;
             }
-            Some(_) => {}
-            None => {
+            _ => {
+                let wire = wire.seal(&self.key);
                 self.open_outboxes(to)?;
                 for &j in to {
                     self.outboxes[&j].send_copy(wire).map_err(ipc("send"))?;
@@ -517,6 +535,26 @@ mod tests {
         (run, key, world)
     }
 
+    /// A tick of `step` for an agent linked to `linked`.
+    fn tick_of(step: u64, linked: Vec<AgentId>) -> coverage_link::proto::Tick {
+        coverage_link::proto::Tick {
+            step,
+            t: step as f64 * 0.033,
+            pose: coverage_core::agent::OwnPose {
+                point: Vec2::new(0.1, -0.2),
+                heading: 1.5,
+            },
+            reading: coverage_core::agent::Reading::Sensor(None),
+            linked,
+            range: None,
+            incarnation: 0,
+            pid: 0,
+            newest_incarnation: 0,
+            network_epoch: 0,
+            network: None,
+        }
+    }
+
     /// Where agent `id` (unicast, first incarnation, started by hand) joins `world`.
     fn endpoint(world: &CoordinatorBus, key: &RunKey, id: usize) -> AgentEndpoint {
         AgentEndpoint {
@@ -528,6 +566,75 @@ mod tests {
             key: key.clone(),
             network_file: None,
         }
+    }
+
+    /// On the multicast route a message to every linked agent goes out once on
+    /// `peer`, one to fewer (a round to the Voronoi neighbours alone) into each of
+    /// their inboxes; a receiver takes both ways in any order (each way's sequence
+    /// numbers counted apart), and the peers' messages drained with the world's word
+    /// before the word.
+    #[test]
+    fn fewer_than_every_linked_agent_get_it_in_their_inboxes_before_the_word() {
+        let (run, key, world) = world_of("mr", 3);
+        let open = |id| {
+            let at = AgentEndpoint {
+                route: PeerRoute::Multicast,
+                ..endpoint(&world, &key, id)
+            };
+            AgentBus::open(&run, &at).unwrap()
+        };
+        let (mut zero, mut one, mut two) = (open(0), open(1), open(2));
+        world.send_tick(0, &tick_of(0, vec![1, 2])).unwrap();
+        world.wake_ticked();
+        assert!(matches!(
+            zero.recv(Wait::Tick).unwrap(),
+            Some(Inbound::World(ToAgent::Tick(_), _))
+        ));
+        let state = PeerMessage {
+            step: 0,
+            incarnation: 0,
+            body: PeerBody::State(std::sync::Arc::new(coverage_core::agent::StateMsg {
+                sender: 0,
+                position: Vec2::new(0.1, -0.2),
+                filter: None,
+            })),
+        };
+        let round = PeerMessage {
+            step: 0,
+            incarnation: 0,
+            body: PeerBody::Round(RoundMsg {
+                sender: 0,
+                round: 0,
+                value: Vec2::new(0.3, 0.4),
+            }),
+        };
+        zero.send_peers(&[1, 2], &state).unwrap();
+        zero.send_peers(&[1], &round).unwrap();
+        // Agent 0 is done with the step: the world says so to agent 1.
+        world.send_gone(1, 0, &[0]).unwrap();
+        let expected = [0];
+        let wait = Wait::Peers {
+            step: 0,
+            phase: 0,
+            expected: &expected,
+        };
+        let got: Vec<String> = (0..3)
+            .map(|_| match one.recv(wait).unwrap() {
+                Some(Inbound::Peer(m, _)) => format!("{:?} {}", m.kind(), m.sender()),
+                Some(Inbound::World(ToAgent::Gone { peers, .. }, _)) => format!("gone {peers:?}"),
+                other => format!("{other:?}"),
+            })
+            .collect();
+        assert_eq!(got, ["Round 0", "State 0", "gone [0]"]);
+        // Agent 2 gets the state, and no round.
+        let mut theirs = Vec::new();
+        while let Some(m) = two.recv(Wait::Until(Instant::now())).unwrap() {
+            theirs.push(format!("{m:?}"));
+        }
+        assert_eq!(theirs.len(), 1, "{theirs:?}");
+        assert!(theirs[0].contains("State"), "{theirs:?}");
+        drop((zero, one, two, world));
+        remove_run_objects(&run);
     }
 
     /// An agent waiting for its tick sleeps on the ticks' doorbell and is woken once
@@ -563,23 +670,7 @@ mod tests {
         up.recv().unwrap();
         for step in 0..steps {
             std::thread::sleep(Duration::from_millis(30));
-            let tick = coverage_link::proto::Tick {
-                step,
-                t: step as f64 * 0.033,
-                pose: coverage_core::agent::OwnPose {
-                    point: Vec2::new(0.1, -0.2),
-                    heading: 1.5,
-                },
-                reading: coverage_core::agent::Reading::Sensor(None),
-                linked: vec![],
-                range: None,
-                incarnation: 0,
-                pid: 0,
-                newest_incarnation: 0,
-                network_epoch: 0,
-                network: None,
-            };
-            world.send_tick(0, &tick).unwrap();
+            world.send_tick(0, &tick_of(step, vec![])).unwrap();
             world.wake_ticked();
             sent_at.send(Instant::now()).unwrap();
         }

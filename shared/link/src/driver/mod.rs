@@ -121,6 +121,10 @@ struct StepState {
     phase: u32,
     /// Linked this step: whom it sends to and takes messages from.
     linked: Vec<AgentId>,
+    /// Whom the rounds go to and are awaited from, when both ends decide it alike
+    /// ([`AgentCore::round_peers`]: everyone hearing everyone, every state taken, no
+    /// peer gone, no network faults); `None`: every linked agent.
+    round_to: Option<Vec<AgentId>>,
     /// Whom it still waits for in this phase, ascending.
     waiting: Vec<AgentId>,
     /// Peers the link or the world said are gone this step: not awaited again.
@@ -348,6 +352,7 @@ impl AgentDriver {
                 paused: true,
                 states: Vec::new(),
                 rounds: Vec::new(),
+                round_to: None,
                 linked,
             });
             return self.take_early(link);
@@ -370,6 +375,7 @@ impl AgentDriver {
             heard: vec![false; self.config.agents],
             states: Vec::with_capacity(linked.len()),
             rounds: Vec::with_capacity(linked.len()),
+            round_to: None,
             linked,
         });
         self.take_early(link)
@@ -568,8 +574,12 @@ impl AgentDriver {
     /// for states); without network faults every linked peer not gone was heard.
     fn fill_from_memory(&mut self, s: &mut StepState) {
         let rounds = self.core.config().controller.rounds() as usize;
-        let missing: Vec<AgentId> = s
-            .linked
+        let peers = if s.phase == 0 {
+            &s.linked
+        } else {
+            s.round_to.as_ref().unwrap_or(&s.linked)
+        };
+        let missing: Vec<AgentId> = peers
             .iter()
             .copied()
             .filter(|&j| !s.heard[j] && !s.gone.contains(&j))
@@ -667,10 +677,16 @@ impl AgentDriver {
                     incarnation: self.config.incarnation,
                     body: PeerBody::Round(round),
                 };
-                self.send_peers(&s.linked.clone(), &msg, link)?;
-                // Every linked peer not gone sends every round (a fault may keep one
-                // from here, but the receiver learns that).
-                s.waiting = self.awaited(&s.linked, &s.gone, s.step);
+                if s.phase == 0 && s.gone.is_empty() && self.config.network.is_empty() {
+                    // Every peer heard, none gone: each end decides alike whom the
+                    // rounds concern (see `round_to`).
+                    s.round_to = self.core.round_peers(&s.linked);
+                }
+                let to = s.round_to.clone().unwrap_or_else(|| s.linked.clone());
+                self.send_peers(&to, &msg, link)?;
+                // Every peer the rounds concern, not gone, sends every round (a fault
+                // may keep one from here, but the receiver learns that).
+                s.waiting = self.awaited(&to, &s.gone, s.step);
                 s.heard.iter_mut().for_each(|h| *h = false);
                 s.phase += 1;
                 self.stage = Stage::Collecting(s);

@@ -188,6 +188,73 @@ fn a_peer_the_link_calls_gone_is_not_waited_for_in_later_phases() {
     );
 }
 
+/// A script of agent `me`'s tick of `step` and every other agent's state of it.
+fn every_state_in(me: AgentId, step: u64) -> Script {
+    let mut link = Script::default();
+    link.inbound.push_back(world(tick(step, me, 0)));
+    for j in (0..4).filter(|&j| j != me) {
+        link.inbound.push_back(Inbound::Peer(state(j, step), 10));
+    }
+    link
+}
+
+fn round(sender: AgentId, step: u64, r: u32) -> PeerMessage {
+    PeerMessage {
+        step,
+        incarnation: 0,
+        body: PeerBody::Round(RoundMsg {
+            sender,
+            round: r,
+            value: Vec2::new(0.01, 0.0),
+        }),
+    }
+}
+
+#[test]
+fn with_every_state_in_the_rounds_go_to_the_voronoi_neighbours_alone() {
+    // The four sites lie nearly on a line: agent 1's cell borders 0 and 2 only.
+    let mut d = driver(1, Controller::TvdD(2));
+    let mut link = every_state_in(1, 0);
+    advance(&mut d, &mut link).unwrap();
+    assert_eq!(link.peers[0].0, vec![0, 2, 3], "the state goes to everyone");
+    assert_eq!(link.peers[1].0, vec![0, 2], "round 0 to the neighbours");
+    assert_eq!(
+        d.wait(),
+        Wait::Peers {
+            step: 0,
+            phase: 1,
+            expected: &[0, 2]
+        }
+    );
+    link.inbound.extend([
+        Inbound::Peer(round(0, 0, 0), 10),
+        Inbound::Peer(round(2, 0, 0), 10),
+    ]);
+    advance(&mut d, &mut link).unwrap();
+    assert_eq!(link.peers[2].0, vec![0, 2], "round 1 too");
+    link.inbound.extend([
+        Inbound::Peer(round(2, 0, 1), 10),
+        Inbound::Peer(round(0, 0, 1), 10),
+    ]);
+    advance(&mut d, &mut link).unwrap();
+    let out = output(&link);
+    let t = out.traffic.as_ref().unwrap();
+    assert_eq!(t.sent_total(Some(Kind::Round)).messages, 4);
+    assert_eq!(t.received_total(Some(Kind::Round)).messages, 4);
+    assert!(t.dropped.is_empty(), "{:?}", t.dropped);
+    assert!(d.is_idle());
+}
+
+#[test]
+fn under_network_faults_the_rounds_go_to_every_linked_agent() {
+    // A fault that touches nobody here still makes the two ends' pictures unsure.
+    let faults = from_to_0(FaultKind::Loss, 3, [100, 200], 0);
+    let mut d = faulty_driver(1, Controller::TvdD(1), faults);
+    let mut link = every_state_in(1, 0);
+    advance(&mut d, &mut link).unwrap();
+    assert_eq!(link.peers[1].0, vec![0, 2, 3]);
+}
+
 /// The output of the one step `link` closed.
 fn output(link: &Script) -> &StepOutput {
     let Some(FromAgent::Output(out)) = link.world.last() else {
@@ -276,21 +343,16 @@ fn a_tick_for_another_incarnation_stops_the_driver_naming_both() {
 #[test]
 fn peer_messages_are_judged_and_bad_ones_named() {
     let mut d = driver(0, Controller::TvdD(2));
-    let mut link = Script::default();
-    link.inbound.extend([
-        world(tick(10, 0, 0)),
-        Inbound::Peer(state(1, 10), 10),
-        Inbound::Peer(state(2, 10), 10),
-        Inbound::Peer(state(3, 10), 10),
-    ]);
+    let mut link = every_state_in(0, 10);
     advance(&mut d, &mut link).unwrap();
-    // Now collecting round 0 of step 10.
+    // Now collecting round 0 of step 10, from agent 0's one Voronoi neighbour (a
+    // linked agent's round value is judged all the same).
     assert_eq!(
         d.wait(),
         Wait::Peers {
             step: 10,
             phase: 1,
-            expected: &[1, 2, 3]
+            expected: &[1]
         }
     );
     let round = |sender, step, round, value: [f64; 2], incarnation| PeerMessage {
