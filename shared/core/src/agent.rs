@@ -576,8 +576,12 @@ impl AgentCore {
             return None;
         }
         let cell = self.cell.as_ref()?;
-        let heard: Vec<usize> = self.last_heard.iter().map(|&(j, _)| j).collect();
-        if heard != linked {
+        if !self
+            .last_heard
+            .iter()
+            .map(|&(j, _)| j)
+            .eq(linked.iter().copied())
+        {
             return None;
         }
         let mut sites = self.last_heard.clone();

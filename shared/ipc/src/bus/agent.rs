@@ -330,10 +330,7 @@ impl AgentBus {
             if let Some(m) = self.pending.pop_front() {
                 // A step begins: the coordinator counts silence from here.
                 self.last_beat = Instant::now();
-                if let Inbound::World(coverage_link::proto::ToAgent::Tick(t), _) = &m {
-                    self.step = t.step;
-                    self.linked.clone_from(&t.linked);
-                }
+                self.note_tick(&m);
                 return Ok(m);
             }
             self.check()?;
@@ -345,6 +342,15 @@ impl AgentBus {
             }
             self.bells
                 .sleep_while(ticks, seen, WAIT_SLICE.min(TICK_PATIENCE));
+        }
+    }
+
+    /// What a tick handed out tells the bus: the step heartbeats are about, and whom
+    /// this agent is linked to (see `linked`).
+    fn note_tick(&mut self, m: &Inbound) {
+        if let Inbound::World(ToAgent::Tick(t), _) = m {
+            self.step = t.step;
+            self.linked.clone_from(&t.linked);
         }
     }
 
@@ -412,10 +418,7 @@ impl AgentBus {
     fn wait_until(&mut self, turn: Instant) -> Result<Option<Inbound>, BusError> {
         loop {
             if let Some(m) = self.pending.pop_front() {
-                if let Inbound::World(ToAgent::Tick(t), _) = &m {
-                    self.step = t.step;
-                    self.linked.clone_from(&t.linked);
-                }
+                self.note_tick(&m);
                 return Ok(Some(m));
             }
             self.stay_in_touch()?;
@@ -455,14 +458,16 @@ impl AgentLink for AgentBus {
         self.step = msg.step;
         let mut wire = PeerMsg::encode(self.header(msg.step), msg);
         let everyone = !to.is_empty() && to == self.linked.as_slice();
-        match &self.multicast {
-            Some(m) if everyone => {
-                wire.route = PeerMsg::MULTICAST;
-                let wire = wire.seal(&self.key);
+        let multicast = self.multicast.as_ref().filter(|_| everyone);
+        if multicast.is_some() {
+            wire.route = PeerMsg::MULTICAST;
+        }
+        let wire = wire.seal(&self.key);
+        match multicast {
+            Some(m) => {
                 m.publisher.send_copy(wire).map_err(ipc("send"))?;
             }
-            _ => {
-                let wire = wire.seal(&self.key);
+            None => {
                 self.open_outboxes(to)?;
                 for &j in to {
                     self.outboxes[&j].send_copy(wire).map_err(ipc("send"))?;
