@@ -15,6 +15,7 @@ use coverage_sim::membership::{Event, EventKind};
 use coverage_sim::scenario::Scenario;
 use coverage_sim::stepper::{FinalState, StepRecord};
 use std::path::Path;
+use std::sync::mpsc::TryRecvError;
 
 pub struct Recorder {
     pub writer: RunWriter,
@@ -216,8 +217,11 @@ fn count_dropped(t: &TrafficTotals, reason: DropReason) -> u64 {
 /// goes on to the next step's ticks, so writing the files overlaps the agents' work
 /// instead of lying between one step's commands and the next step's ticks.
 ///
-/// Contract: records are written in the order handed over, as they come (a crash of
-/// the coordinator loses at most the records in flight, never what was written); the
+/// Contract: records are written in the order handed over, within [`WRITE_EVERY`] of
+/// their hand-over (a crash of the coordinator loses at most the records in flight,
+/// never what was written): the writer is not woken for each record, it looks for them
+/// every [`WRITE_EVERY`] while there are none, so a step costs no wake-up of it (at
+/// N = 4 each one was 1.5 of the 16.6 context switches of a step); the
 /// first failure ends the writer's thread, so the next [`Behind::record`] gives its
 /// record back, and is the one [`Behind::finish`] returns; [`Behind::finish`] writes
 /// what is still queued and gives the recorder back.
@@ -229,6 +233,10 @@ pub struct Behind {
 /// How many steps may wait for the writer before the step loop waits for it.
 const BEHIND_STEPS: usize = 256;
 
+/// How long the writer sleeps once it has written every record handed over: the
+/// fastest runs make about 80 steps in that time, well within [`BEHIND_STEPS`].
+const WRITE_EVERY: std::time::Duration = std::time::Duration::from_millis(10);
+
 impl Behind {
     pub fn start(mut rec: Recorder) -> Result<Behind> {
         let (queue, steps) = std::sync::mpsc::sync_channel::<StepRecord>(BEHIND_STEPS);
@@ -237,12 +245,18 @@ impl Behind {
             .spawn(move || {
                 lowest_priority();
                 // Returning drops the queue's end: later hand-overs fail at once.
-                for r in steps {
-                    if let Err(e) = rec.record(&r) {
-                        return (rec, Err(e));
+                loop {
+                    match steps.try_recv() {
+                        Ok(r) => {
+                            if let Err(e) = rec.record(&r) {
+                                return (rec, Err(e));
+                            }
+                        }
+                        // Unparked at once when the queue's other end goes.
+                        Err(TryRecvError::Empty) => std::thread::park_timeout(WRITE_EVERY),
+                        Err(TryRecvError::Disconnected) => return (rec, Ok(())),
                     }
                 }
-                (rec, Ok(()))
             })
             .context("cannot start the recorder's thread")?;
         Ok(Behind {
@@ -265,6 +279,7 @@ impl Behind {
     pub fn finish(mut self) -> (Recorder, Result<()>) {
         drop(self.queue.take());
         let thread = self.thread.take().expect("finish is called once, by value");
+        thread.thread().unpark();
         // A panic of the writer is a bug, as it was when the step loop wrote: raised again here.
         thread
             .join()
@@ -295,6 +310,7 @@ impl Drop for Behind {
     fn drop(&mut self) {
         drop(self.queue.take());
         if let Some(t) = self.thread.take() {
+            t.thread().unpark();
             let _ = t.join();
         }
     }
@@ -352,5 +368,36 @@ mod tests {
         let lines = files(inline.path());
         assert!(lines.iter().all(|(_, text)| !text.is_empty()));
         assert_eq!(files(beside.path()), lines);
+    }
+
+    /// The writer is not woken for a record, yet writes it while the step loop goes on
+    /// (it looks every `WRITE_EVERY`): a crash keeps it.
+    #[test]
+    fn behind_writes_a_record_without_the_next_one_or_the_end() {
+        let s = scenario();
+        let dir = tempfile::tempdir().unwrap();
+        let behind =
+            Behind::start(Recorder::create(dir.path(), &s, false, false).unwrap()).unwrap();
+        let mut engine = Engine::new(&s, Controller::TvdD(1));
+        let rows = || {
+            std::fs::read_to_string(dir.path().join("costs.csv"))
+                .unwrap()
+                .lines()
+                .count()
+        };
+        let header = rows();
+        for step in 1..=2 {
+            assert!(behind.record(engine.step().unwrap()).is_ok());
+            let since = std::time::Instant::now();
+            while rows() < header + step {
+                assert!(
+                    since.elapsed() < std::time::Duration::from_secs(10),
+                    "record {step} not written while the run goes on"
+                );
+                std::thread::sleep(std::time::Duration::from_millis(2));
+            }
+        }
+        let (_, written) = behind.finish();
+        written.unwrap();
     }
 }
