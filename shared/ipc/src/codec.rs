@@ -16,9 +16,8 @@
 //! and names what is wrong as a [`DropReason`]; everything else (staleness, membership,
 //! finiteness) is judged by the agent's driver on the domain value.
 //!
-//! Step reports are bincode 2 (pinned `=2.0.1`: 3.0.0 on the registry is an empty
-//! release that does not build) with its standard configuration (variable-length
-//! integers, so a report of a few peers is a few dozen bytes), followed by their MAC.
+//! Step reports are variable-length, bincode 2 with their MAC after it: see
+//! [`report`].
 
 use bitflags::bitflags;
 use coverage_core::agent::{Command, OwnPose, Reading, RoundMsg, StateMsg};
@@ -31,8 +30,11 @@ use coverage_link::netfault::{FaultKind, NetFault};
 use coverage_link::proto::{
     AgentId, BarrierOutcome, Estimate, PeerBody, PeerMessage, StepOutput, StepReport, Tick, ToAgent,
 };
-use coverage_link::traffic::{DropReason, StepTraffic};
+use coverage_link::traffic::DropReason;
 use iceoryx2::prelude::*;
+
+mod report;
+pub use report::{DecodeError, decode, encode, report_sender};
 
 /// The sender id of the coordinator.
 pub const COORDINATOR: u32 = u32::MAX;
@@ -844,61 +846,9 @@ impl CommandMsg {
     }
 }
 
-/// Why a step report could not be decoded.
-#[derive(Debug, thiserror::Error)]
-pub enum DecodeError {
-    #[error("traffic report not sealed under the run's key")]
-    Unauthenticated,
-    #[error("malformed traffic report: {0}")]
-    Malformed(String),
-}
-
-/// A step report's bytes (its traffic, and whom the agent lost and saw rejoin), then
-/// their MAC under `key`.
-pub fn encode(t: &StepTraffic, key: &RunKey) -> Vec<u8> {
-    let mut bytes = bincode::serde::encode_to_vec(t, bincode::config::standard())
-        .expect("a StepTraffic always encodes");
-    let tag = key.tag(&bytes);
-    bytes.extend_from_slice(&tag);
-    bytes
-}
-
-/// The agent a step report says it is from, read off its first fields without its MAC
-/// checked (for routing only: whoever acts on a report decodes it with [`decode`]).
-pub fn report_sender(bytes: &[u8]) -> Option<u32> {
-    let cfg = bincode::config::standard().with_limit::<64>();
-    let ((_step, agent), _): ((u64, u32), usize) =
-        bincode::serde::decode_from_slice(bytes, cfg).ok()?;
-    Some(agent)
-}
-
-/// Decodes a report after checking its MAC; trailing bytes or a truncated report are
-/// an error.
-pub fn decode(bytes: &[u8], key: &RunKey) -> Result<StepTraffic, DecodeError> {
-    let Some(split) = bytes.len().checked_sub(std::mem::size_of::<Tag>()) else {
-        return Err(DecodeError::Unauthenticated);
-    };
-    let (body, tag) = bytes.split_at(split);
-    let tag: &Tag = tag.try_into().expect("split at the tag's length");
-    if !key.verify(body, tag) {
-        return Err(DecodeError::Unauthenticated);
-    }
-    let (t, used): (StepTraffic, usize) =
-        bincode::serde::decode_from_slice(body, bincode::config::standard())
-            .map_err(|e| DecodeError::Malformed(e.to_string()))?;
-    if used != body.len() {
-        return Err(DecodeError::Malformed(format!(
-            "{} trailing bytes after the report",
-            body.len() - used
-        )));
-    }
-    Ok(t)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use coverage_link::traffic::{COORDINATOR_PEER, Kind, TrafficCounter};
 
     fn header(sender: u32) -> Header {
         Header {
@@ -949,34 +899,6 @@ mod tests {
 
     fn peer_through(k: &RunKey, m: PeerMsg) -> Result<PeerMessage, DropReason> {
         Gate::new(42, k.clone()).peer(&m, PeerMsg::UNICAST)
-    }
-
-    #[test]
-    fn reports_round_trip_and_malformed_bytes_are_refused() {
-        let mut c = TrafficCounter::default();
-        c.received(COORDINATOR_PEER, Kind::Tick, 400);
-        for peer in [1, 2, 2] {
-            c.sent(peer, Kind::State, 256);
-        }
-        c.dropped(2, DropReason::Duplicate);
-        let mut t = c.take(7, 0, 3);
-        t.lost = vec![5];
-        let k = key();
-        let bytes = encode(&t, &k);
-        assert_eq!(decode(&bytes, &k).unwrap(), t);
-        assert!(decode(&bytes[..bytes.len() - 1], &k).is_err());
-        let mut longer = bytes.clone();
-        longer.push(0);
-        assert!(decode(&longer, &k).is_err());
-        assert!(decode(&[0xff; 5], &k).is_err());
-        assert!(matches!(
-            decode(&bytes, &key()),
-            Err(DecodeError::Unauthenticated)
-        ));
-        // Well sealed but not a report.
-        let mut junk = vec![0xff; 5];
-        junk.extend_from_slice(&k.tag(&junk));
-        assert!(matches!(decode(&junk, &k), Err(DecodeError::Malformed(_))));
     }
 
     #[test]

@@ -224,25 +224,28 @@ impl PerPeer {
         c.bytes += bytes as u64;
     }
 
-    /// The flows counted, by peer then kind, leaving the counts empty.
+    /// The flows counted, by kind then peer, leaving the counts empty.
     fn take(&mut self) -> Vec<Flow> {
         let mut flows = Vec::new();
-        for (peer, counts) in self.dense.iter_mut().enumerate() {
-            for (kind, count) in Kind::ALL.iter().zip(counts.iter_mut()) {
+        for kind in Kind::ALL {
+            for (peer, counts) in self.dense.iter_mut().enumerate() {
+                let count = &mut counts[kind as usize];
                 if count.messages > 0 {
                     flows.push(Flow {
                         peer: peer as u32,
-                        kind: *kind,
+                        kind,
                         count: std::mem::take(count),
                     });
                 }
             }
+            flows.extend(
+                self.other
+                    .iter()
+                    .filter(|((_, k), _)| *k == kind)
+                    .map(|(&(peer, kind), &count)| Flow { peer, kind, count }),
+            );
         }
-        flows.extend(
-            std::mem::take(&mut self.other)
-                .into_iter()
-                .map(|((peer, kind), count)| Flow { peer, kind, count }),
-        );
+        self.other.clear();
         flows
     }
 }

@@ -313,7 +313,7 @@ impl CoordinatorBus {
             .receive()
             .map_err(ipc("receive report"))?
         {
-            match crate::codec::decode(s.payload(), &self.key) {
+            match crate::codec::decode(s.payload(), &self.key, self.run.agents) {
                 Err(DecodeError::Unauthenticated) => self.count_unauthenticated(),
                 r => out.push(r),
             }
