@@ -126,17 +126,19 @@ PY
 echo "machine: $(nproc) cores, $(uname -m); $(date -u +%F)"
 if [ "${1:-all}" = hosts ]; then hosts_case; exit 0; fi
 echo "everyone hears everyone (TVD-D1; msgs/a/s: peer messages each agent sent per step;"
-echo "medians of $pairs alternated pairs, PAIRS=K to change):"
+echo "medians of $pairs alternated pairs, PAIRS=K to change; steps enough that a case's first"
+echo "step, where a run opens most of its links, weighs in as in a run of the scenario's length:"
+echo "'after 1' leaves it out, '1st s' is its time):"
 header
-for spec in "4 600" "16 300" "64 60"; do
+for spec in "4 3000" "16 600" "64 300"; do
   set -- $spec
   price "N = $1" "n$1" "$(scenario "$1" "$2")" --controller tvd-d1
 done
 
 echo
-echo "0.6 m communication radius (scenarios/swarm-64.toml, its placement with more agents):"
+echo "0.6 m communication radius (scenarios/swarm-64.toml as it is, 300 steps, and its placement with more agents):"
 header
-for spec in "64 100" "256 50"; do
+for spec in "64 300" "256 300"; do
   set -- $spec
   sed -e "s/^steps = 300/steps = $2/" -e "s/^count = 64/count = $1/" scenarios/swarm-64.toml > "$work/swarm$1.toml"
   price "swarm N = $1" "swarm$1" "$work/swarm$1.toml"
@@ -145,7 +147,7 @@ done
 echo
 echo "adaptive discovery (scenarios/swarm-64-adaptive.toml with more or fewer agents; exact cells):"
 header
-for spec in "16 300" "64 100" "256 50"; do
+for spec in "16 300" "64 300" "256 300"; do
   set -- $spec
   sed -e "s/^steps = 300/steps = $2/" -e "s/^count = 64/count = $1/" scenarios/swarm-64-adaptive.toml > "$work/adaptive$1.toml"
   price "adaptive N = $1" "adaptive$1" "$work/adaptive$1.toml"
