@@ -6,8 +6,8 @@
 //! - A report's flows go as runs: for each kind, peers of consecutive ids with the same
 //!   count make one [`PeerRun`]. With everyone hearing everyone an agent sends its
 //!   state to, and hears one from, each of the N - 1 others: 2 (N - 1) flows of one
-//!   count, here two runs or so whatever N. At N = 64 a report took 838 bytes (98 now),
-//!   4.5 us to decode and 3.6 us to encode (2.1 and 1.2 now); the coordinator decodes
+//!   count, here two runs or so whatever N. At N = 64 a report took 838 bytes (100 now),
+//!   3.9 us to decode and 4.1 us to encode (1.1 and 1.2 now); the coordinator decodes
 //!   a step's 64 between the last command and the next ticks, with every agent waiting
 //!   (about 0.3 ms of a 5.5 ms step before).
 //! - [`decode`] gives back the flows by kind, then peer, as [`TrafficCounter::take`]
