@@ -9,7 +9,7 @@
 //!   count, here two runs or so whatever N. At N = 64 a report took 838 bytes (100 now),
 //!   3.9 us to decode and 4.1 us to encode (1.1 and 1.2 now); the coordinator decodes
 //!   a step's 64 between the last command and the next ticks, with every agent waiting
-//!   (about 0.3 ms of a 5.5 ms step before).
+//!   (0.3-0.46 ms a step before, as the machine went).
 //! - [`decode`] gives back the flows by kind, then peer, as [`TrafficCounter::take`]
 //!   makes them, so a report round-trips to itself; it checks the MAC first, and refuses
 //!   (as [`DecodeError::Malformed`]) trailing bytes, a (peer, kind) twice, and more flows
@@ -58,7 +58,8 @@ struct PeerRun {
     count: Count,
 }
 
-/// `flows` (by kind, then peer, as a counter takes them) as runs.
+/// `flows` as runs: they must come by kind, then peer, as a counter takes them (a
+/// report in another order encodes, but is refused when decoded).
 fn runs(flows: &[Flow]) -> Runs {
     let mut out: Runs = Default::default();
     for f in flows {
@@ -85,7 +86,7 @@ fn expand(runs: &Runs, limit: usize) -> Result<Vec<Flow>, DecodeError> {
     let claimed = runs
         .iter()
         .flatten()
-        .fold(0u64, |n, r| n + u64::from(r.more) + 1);
+        .fold(0u64, |n, r| n.saturating_add(u64::from(r.more) + 1));
     if claimed > limit as u64 {
         return Err(DecodeError::Malformed(format!(
             "{claimed} flows, more than the {limit} a report can have"
@@ -167,8 +168,10 @@ pub fn decode(bytes: &[u8], key: &RunKey, agents: usize) -> Result<StepTraffic, 
             body.len() - used
         )));
     }
-    // Every kind with every agent and the coordinator, and each further peer (an id
-    // no agent has, counted as a drop) in a run of its own, a few bytes each.
+    // Every kind with every agent and the coordinator, and what is left: a flow with an
+    // id no agent has comes only from a peer message (a state or a round) its receiver
+    // dropped, and each such sender has a drop entry of its own in the report, at least
+    // three bytes for its two flows at most.
     let limit = Kind::ALL.len() * (agents + 1) + body.len();
     Ok(StepTraffic {
         step: w.step,
@@ -312,12 +315,23 @@ mod tests {
         assert!(err.contains("twice"), "{err}");
     }
 
+    /// A (peer, kind, times, bytes) to count: mostly one message of a usual size, so
+    /// that neighbouring peers often share a count and make runs.
+    fn flow() -> impl Strategy<Value = (u32, usize, u64, u64)> {
+        (
+            0u32..40,
+            0usize..4,
+            prop_oneof![3 => Just(1u64), 1 => 1u64..4],
+            prop_oneof![3 => Just(296u64), 1 => 0u64..600],
+        )
+    }
+
     proptest! {
         /// Any report an agent can make comes back as it went.
         #[test]
         fn any_report_round_trips(
-            sent in proptest::collection::vec((0u32..40, 0usize..4, 1u64..4, 0u64..600), 0..120),
-            received in proptest::collection::vec((0u32..40, 0usize..4, 1u64..4, 0u64..600), 0..120),
+            sent in proptest::collection::vec(flow(), 0..120),
+            received in proptest::collection::vec(flow(), 0..120),
             coordinator in any::<bool>(),
             stranger in proptest::option::of(1000u32..u32::MAX - 2),
         ) {
