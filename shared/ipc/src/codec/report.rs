@@ -48,7 +48,7 @@ struct Wire {
 
 /// One direction's flows: for each kind (in [`Kind::ALL`]'s order), its runs, peers
 /// ascending and apart.
-type Runs = [Vec<PeerRun>; 4];
+type Runs = [Vec<PeerRun>; Kind::ALL.len()];
 
 /// Peers `first ..= first + more`, each with one kind of message `count`.
 #[derive(Serialize, Deserialize)]
@@ -121,17 +121,24 @@ fn expand(runs: &Runs, limit: usize) -> Result<Vec<Flow>, DecodeError> {
 
 /// A step report's bytes, then their MAC under `key`.
 pub fn encode(t: &StepTraffic, key: &RunKey) -> Vec<u8> {
-    let wire = Wire {
-        step: t.step,
-        agent: t.agent,
-        incarnation: t.incarnation,
-        sent: runs(&t.sent),
-        received: runs(&t.received),
-        dropped: t.dropped.clone(),
-        lost: t.lost.clone(),
-        rejoined: t.rejoined.clone(),
-    };
-    let mut bytes = bincode::serde::encode_to_vec(&wire, bincode::config::standard())
+    sealed(
+        &Wire {
+            step: t.step,
+            agent: t.agent,
+            incarnation: t.incarnation,
+            sent: runs(&t.sent),
+            received: runs(&t.received),
+            dropped: t.dropped.clone(),
+            lost: t.lost.clone(),
+            rejoined: t.rejoined.clone(),
+        },
+        key,
+    )
+}
+
+/// `wire`'s bytes, then their MAC under `key`.
+fn sealed(wire: &Wire, key: &RunKey) -> Vec<u8> {
+    let mut bytes = bincode::serde::encode_to_vec(wire, bincode::config::standard())
         .expect("a report always encodes");
     let tag = key.tag(&bytes);
     bytes.extend_from_slice(&tag);
@@ -244,10 +251,10 @@ mod tests {
         ));
     }
 
-    /// The flows of everyone hearing everyone go as a few groups: the report's size
-    /// no longer grows with the peers.
+    /// The flows of everyone hearing everyone go as a few runs: the report's size no
+    /// longer grows with the peers.
     #[test]
-    fn a_report_of_everyone_is_a_few_groups_whatever_n() {
+    fn a_report_of_everyone_is_a_few_runs_whatever_n() {
         let k = key();
         let (small, large) = (everyone(8), everyone(256));
         assert_eq!(large.sent.len(), 255 + 3 + 1);
@@ -263,12 +270,7 @@ mod tests {
     #[test]
     fn a_sealed_report_claiming_too_much_is_refused() {
         let k = key();
-        let sealed = |w: &Wire| {
-            let mut b = bincode::serde::encode_to_vec(w, bincode::config::standard()).unwrap();
-            let tag = k.tag(&b);
-            b.extend_from_slice(&tag);
-            b
-        };
+        let sealed = |w: &Wire| sealed(w, &k);
         let with = |peers: Vec<PeerRun>| Wire {
             step: 1,
             agent: 0,
