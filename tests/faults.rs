@@ -664,14 +664,27 @@ fn per_agent_traffic_follows_neighbour_count_with_a_radius() {
     let (header, rows) = read_csv(&out.join("traffic.csv"));
     let col = |name: &str| header.iter().position(|h| h == name).unwrap();
     let (sent, peers, state_recv) = (col("sent_messages"), col("peers"), col("state_received"));
+    let (round_sent, round_recv) = (col("round_sent"), col("round_received"));
     let mut by_peers: BTreeMap<u64, u64> = BTreeMap::new();
+    let (mut rounds, mut linked) = (0, 0);
     for r in &rows {
-        let p: u64 = r[peers].parse().unwrap();
-        // TVD-D1: one state and one round message per linked peer, plus the command.
-        assert_eq!(r[sent].parse::<u64>().unwrap(), 2 * p + 1, "{r:?}");
-        assert_eq!(r[state_recv].parse::<u64>().unwrap(), p, "{r:?}");
+        let num = |c: usize| r[c].parse::<u64>().unwrap();
+        let p = num(peers);
+        // TVD-D1: one state per linked peer, one round to each linked peer the pair's
+        // edge concerns (as many come back: both ends decide alike), and the command.
+        assert!(num(round_sent) <= p, "{r:?}");
+        assert_eq!(num(round_recv), num(round_sent), "{r:?}");
+        assert_eq!(num(sent), p + num(round_sent) + 1, "{r:?}");
+        assert_eq!(num(state_recv), p, "{r:?}");
+        (rounds, linked) = (rounds + num(round_sent), linked + p);
         *by_peers.entry(p).or_default() += 1;
     }
+    // The round goes to fewer than every linked peer: to the pairs a Voronoi edge may
+    // join, not to those the radio links across the cells between them.
+    assert!(
+        4 * rounds < 3 * linked,
+        "{rounds} rounds for {linked} linked peers"
+    );
     // A grid: corners, edges and the interior have different numbers of neighbours,
     // all far fewer than 63.
     assert!(by_peers.len() >= 3, "{by_peers:?}");

@@ -564,17 +564,17 @@ impl AgentCore {
         }
     }
 
-    /// Whom this step's rounds go to and are awaited from, when everyone hears
-    /// everyone and this agent took a state from each of `linked` (every live agent but
-    /// itself): the agents it shares a Voronoi edge with, decided as each of them
-    /// decides it from the same positions ([`crate::shared_edge`]), so a round value
-    /// goes exactly to those that wait for it. `None` (send to and await every linked
-    /// agent) under a radius or adaptive discovery, before the cell is built, when a
-    /// state of `linked` was not taken, or when two sites coincide.
+    /// Whom this step's rounds go to and are awaited from, when this agent took a
+    /// state from each of `linked` (every agent its radio links it to), decided as each
+    /// of them decides it from the same positions ([`crate::shared_edge`]), so a round
+    /// value goes exactly to those that wait for it: with everyone hearing everyone,
+    /// the agents it shares a Voronoi edge with (`None` when two sites coincide); under
+    /// a radius, those it shares an edge with among the sites both ends hear (a
+    /// superset of each end's cell neighbours). `None` (send to and await every linked
+    /// agent) under adaptive discovery (an end does not know the ranges the others
+    /// asked for, so not whom they hear), before the cell is built, or when a state of
+    /// `linked` was not taken.
     pub fn round_peers(&self, linked: &[usize]) -> Option<Vec<usize>> {
-        if self.config.discovery != Discovery::Everyone {
-            return None;
-        }
         let cell = self.cell.as_ref()?;
         if !self
             .last_heard
@@ -587,7 +587,14 @@ impl AgentCore {
         let mut sites = self.last_heard.clone();
         let at = sites.partition_point(|&(j, _)| j < self.id);
         sites.insert(at, (self.id, self.position));
-        crate::shared_edge::round_peers(cell, &sites, &self.config.arena)
+        let arena = &self.config.arena;
+        match self.config.discovery {
+            Discovery::Everyone => crate::shared_edge::round_peers(cell, &sites, arena),
+            Discovery::Radius(r) => Some(crate::shared_edge::round_peers_within(
+                self.id, &sites, r, arena,
+            )),
+            Discovery::Adaptive { .. } => None,
+        }
     }
 
     /// For the centralised reference law only: the engine solved `u` for everyone.

@@ -116,6 +116,41 @@ pub fn round_peers(cell: &Cell, sites: &[(usize, Vec2)], arena: &Arena) -> Optio
     Some(peers)
 }
 
+/// Under a communication radius `r`, the agents the owner `me` exchanges round values
+/// with, among `sites` (the owner and every agent it heard, each within `r` of it,
+/// ascending by id): each `j` whose bisector with the owner keeps an edge among the
+/// sites both of them hear ([`shares_edge`] over the owner, `j`, and every other site
+/// within `r` of `j` too, by the radio's own test `|p_k - p_j| <= r`), or all of whose
+/// common sites do not stand apart (two coincide: the pair exchanges anyway).
+///
+/// Both ends of a pair compute this from the same numbers (each heard the other and
+/// every common site), so `i` sends to `j` exactly when `j` waits for `i`. Each end's
+/// cell is clipped by every common site and more, so an edge it has with the other is
+/// on that bisector within the common sites: the pairs include every pair of cell
+/// neighbours (but for edges of a few ulps, as with [`round_peers`]), and a pair they
+/// add only sends a value its receiver drops as no neighbour's.
+pub fn round_peers_within(me: usize, sites: &[(usize, Vec2)], r: f64, arena: &Arena) -> Vec<usize> {
+    let tolerance = COINCIDENT_TOLERANCE * arena.diameter();
+    // The common sites are some of these: if none of these coincide, none of theirs do.
+    let may_coincide = any_coincide(sites, tolerance);
+    let mut common = Vec::with_capacity(sites.len());
+    sites
+        .iter()
+        .filter(|&&(j, _)| j != me)
+        .filter(|&&(j, pj)| {
+            common.clear();
+            common.extend(
+                sites
+                    .iter()
+                    .copied()
+                    .filter(|&(k, pk)| k == me || k == j || (pk - pj).norm() <= r),
+            );
+            (may_coincide && any_coincide(&common, tolerance)) || shares_edge(me, j, &common, arena)
+        })
+        .map(|&(j, _)| j)
+        .collect()
+}
+
 /// Whether two of `sites` are within `dist` of each other (a sweep over x).
 fn any_coincide(sites: &[(usize, Vec2)], dist: f64) -> bool {
     let mut xs: Vec<Vec2> = sites.iter().map(|&(_, p)| p).collect();
@@ -148,7 +183,8 @@ mod tests {
 
     fn cell_of(me: usize, sites: &[(usize, Vec2)], arena: &Arena) -> Cell {
         let known: Vec<(usize, Vec2)> = sites.iter().copied().filter(|(k, _)| *k != me).collect();
-        Cell::build_canonical(me, sites[me].1, &known, arena).unwrap()
+        let own = sites.iter().find(|(k, _)| *k == me).unwrap().1;
+        Cell::build_canonical(me, own, &known, arena).unwrap()
     }
 
     #[test]
@@ -195,8 +231,91 @@ mod tests {
         );
     }
 
+    /// The sites agent `me` hears within `r` (itself included), ascending by id.
+    fn heard_within(me: usize, sites: &[(usize, Vec2)], r: f64) -> Vec<(usize, Vec2)> {
+        let pm = sites[me].1;
+        sites
+            .iter()
+            .copied()
+            .filter(|&(k, pk)| k == me || (pk - pm).norm() <= r)
+            .collect()
+    }
+
+    #[test]
+    fn under_a_radius_a_far_site_one_end_hears_does_not_cut_the_pair_off() {
+        let arena = Arena::ROBOTARIUM;
+        // On their bisector x = 0, agent 3 (heard by both) takes y < 0.9625 from 0 and
+        // 1, and agent 2, heard by 0 (0.30 m away, radius 0.95) but not by 1 (0.996 m
+        // away), takes y > 0.229: 0's cell does not border 1, but 1's, without 2, borders
+        // 0 along y > 0.9625. So 0 sends to 1 and 1 waits for it: the pair is decided on
+        // the sites both hear, not on 0's cell. Agent 4 is heard by 3 alone.
+        let sites = sites_of(&[
+            (-0.45, 0.0),
+            (0.45, 0.0),
+            (-0.5, 0.3),
+            (0.0, -0.1),
+            (0.0, -0.9),
+        ]);
+        let r = 0.95;
+        let zero = cell_of(0, &heard_within(0, &sites, r), &arena);
+        let one = cell_of(1, &heard_within(1, &sites, r), &arena);
+        assert!(zero.edge_with(1).is_none());
+        assert!(one.edge_with(0).is_some());
+        let of = |me| round_peers_within(me, &heard_within(me, &sites, r), r, &arena);
+        assert_eq!(of(0), vec![1, 2, 3]);
+        assert_eq!(of(1), vec![0, 3]);
+        assert_eq!(of(2), vec![0, 3]);
+        assert_eq!(of(3), vec![0, 1, 2, 4]);
+        assert_eq!(of(4), vec![3]);
+    }
+
+    #[test]
+    fn under_a_radius_a_pair_whose_common_sites_coincide_exchanges() {
+        let arena = Arena::ROBOTARIUM;
+        // 2 and 3 coincide between 0 and 1, cutting them apart: the pair exchanges anyway.
+        let sites = sites_of(&[(-0.5, 0.0), (0.5, 0.0), (0.0, 0.0), (0.0, 0.0)]);
+        let r = 1.5;
+        let of = |me| round_peers_within(me, &heard_within(me, &sites, r), r, &arena);
+        assert!(of(0).contains(&1));
+        assert!(of(1).contains(&0));
+        // Apart, 2 alone cuts them off.
+        let sites = sites_of(&[(-0.5, 0.0), (0.5, 0.0), (0.0, 0.0), (0.0, 0.9)]);
+        let of = |me| round_peers_within(me, &heard_within(me, &sites, r), r, &arena);
+        assert!(!of(0).contains(&1));
+        assert!(!of(1).contains(&0));
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig { cases: 64, .. ProptestConfig::default() })]
+
+        /// Under a radius: symmetric to the bit between the agents linked, and every
+        /// edge of each agent's own cell (built from what it hears) is a pair, for
+        /// random swarms and radii.
+        #[test]
+        fn under_a_radius_both_ends_agree_and_every_cell_edge_is_a_pair(
+            points in prop::collection::vec((-1.59f64..1.59, -0.99f64..0.99), 2..60),
+            r in 0.2f64..2.0,
+        ) {
+            let arena = Arena::ROBOTARIUM;
+            let sites = sites_of(&points);
+            let n = sites.len();
+            let heard: Vec<Vec<(usize, Vec2)>> = (0..n).map(|i| heard_within(i, &sites, r)).collect();
+            let peers: Vec<Vec<usize>> =
+                (0..n).map(|i| round_peers_within(i, &heard[i], r, &arena)).collect();
+            for i in 0..n {
+                for &j in &peers[i] {
+                    prop_assert!(heard[i].iter().any(|&(k, _)| k == j), "{i} sends to {j}, whom it does not hear");
+                    prop_assert!(peers[j].contains(&i), "{i} sends to {j}, who does not wait");
+                }
+                let cell = cell_of(i, &heard[i], &arena);
+                for j in cell.neighbours() {
+                    let own = cell.edge_with(j).map_or(0.0, |e| (e.b - e.a).norm());
+                    if own > 1e-9 {
+                        prop_assert!(peers[i].contains(&j), "{i} borders {j} ({own:e}) but does not send to it");
+                    }
+                }
+            }
+        }
 
         /// Symmetric to the bit, and the same pairs as the cells' own edges but for
         /// edges shorter than a nanometre, for random swarms.

@@ -240,6 +240,26 @@ mod tests {
         );
     }
 
+    #[test]
+    fn under_a_radius_rounds_to_the_pairs_that_use_them_change_nothing() {
+        // The rounds of TVD-D2 go to the pairs both ends decide alike; a network fault
+        // that touches no message makes every agent send them to every linked agent
+        // instead. The runs are the same to the bit, a kill and restart included.
+        let body = "steps = 40\nseed = 4\n[agents]\ncount = 30\nplacement = \"random\"\n\
+                    [communication]\nradius = 0.8\n\
+                    [[faults.kill]]\nagent = 5\nstep = 12\nrestart = 25\n";
+        let pairs = Scenario::parse(body, Path::new("pairs.toml")).unwrap();
+        let text = format!(
+            "{body}[[faults.network]]\nkind = \"loss\"\nfrom = [0]\nto = [1]\nsteps = [39, 40]\n\
+             probability = 1e-300\n"
+        );
+        let everyone = Scenario::parse(&text, Path::new("linked.toml")).unwrap();
+        let (a, ra) = run(&pairs, Controller::TvdD(2));
+        let (b, rb) = run(&everyone, Controller::TvdD(2));
+        assert_eq!(a.h_tot.to_bits(), b.h_tot.to_bits());
+        assert!(ra == rb, "the runs differ");
+    }
+
     /// The largest distance between the two runs' robots over every step.
     fn largest_gap(a: &[Rec], b: &[Rec]) -> f64 {
         assert_eq!(a.len(), b.len());
