@@ -42,6 +42,18 @@ pub fn edge_length(a: usize, b: usize, sites: &[(usize, Vec2)], arena: &Arena) -
     let (Some(pa), Some(pb)) = (find(a), find(b)) else {
         return 0.0;
     };
+    let others = sites
+        .iter()
+        .filter(|&&(k, _)| k != a && k != b)
+        .map(|&(_, p)| p);
+    bisector_within(pa, pb, others, arena)
+}
+
+/// The length of the bisector of `pa` and `pb` within `arena` that is closer to `pa`
+/// than to every one of `others`; `pa` is the lower id's. It stops at the first site
+/// that leaves nothing, and its answer does not depend on the order of `others` (the
+/// ends of the segment are a maximum and a minimum).
+fn bisector_within(pa: Vec2, pb: Vec2, others: impl Iterator<Item = Vec2>, arena: &Arena) -> f64 {
     let normal = pb - pa;
     let mid = (pa + pb) * 0.5;
     // q(t) = mid + t dir runs along the bisector.
@@ -70,10 +82,7 @@ pub fn edge_length(a: usize, b: usize, sites: &[(usize, Vec2)], arena: &Arena) -
         }
     }
     let base = pa.norm_squared();
-    for &(k, pk) in sites {
-        if k == a || k == b {
-            continue;
-        }
+    for pk in others {
         // |q - pa| <= |q - pk|  <=>  q . (pk - pa) <= (|pk|^2 - |pa|^2) / 2.
         let n = pk - pa;
         let c = 0.5 * (pk.norm_squared() - base);
@@ -130,22 +139,41 @@ pub fn round_peers(cell: &Cell, sites: &[(usize, Vec2)], arena: &Arena) -> Optio
 /// neighbours (but for edges of a few ulps, as with [`round_peers`]), and a pair they
 /// add only sends a value its receiver drops as no neighbour's.
 pub fn round_peers_within(me: usize, sites: &[(usize, Vec2)], r: f64, arena: &Arena) -> Vec<usize> {
+    let Some(&(_, own)) = sites.iter().find(|(k, _)| *k == me) else {
+        return Vec::new();
+    };
     let tolerance = COINCIDENT_TOLERANCE * arena.diameter();
     // The common sites are some of these: if none of these coincide, none of theirs do.
     let may_coincide = any_coincide(sites, tolerance);
-    let mut common = Vec::with_capacity(sites.len());
+    // Nearest the owner first: what cuts a pair's bisector off lies mostly between
+    // them, so the test mostly stops after a few sites.
+    let mut near: Vec<(usize, Vec2)> = sites.to_vec();
+    near.sort_by(|x, y| {
+        (x.1 - own)
+            .norm_squared()
+            .total_cmp(&(y.1 - own).norm_squared())
+    });
+    let mut common = Vec::new();
     sites
         .iter()
         .filter(|&&(j, _)| j != me)
         .filter(|&&(j, pj)| {
-            common.clear();
-            common.extend(
-                sites
-                    .iter()
-                    .copied()
-                    .filter(|&(k, pk)| k == me || k == j || (pk - pj).norm() <= r),
-            );
-            (may_coincide && any_coincide(&common, tolerance)) || shares_edge(me, j, &common, arena)
+            let shared = |&&(k, pk): &&(usize, Vec2)| k != me && k != j && (pk - pj).norm() <= r;
+            if may_coincide {
+                common.clear();
+                common.extend(near.iter().filter(shared).copied());
+                common.extend([(me, own), (j, pj)]);
+                if any_coincide(&common, tolerance) {
+                    return true;
+                }
+            }
+            let others = near.iter().filter(shared).map(|&(_, p)| p);
+            let length = if me < j {
+                bisector_within(own, pj, others, arena)
+            } else {
+                bisector_within(pj, own, others, arena)
+            };
+            length > 0.0
         })
         .map(|&(j, _)| j)
         .collect()
