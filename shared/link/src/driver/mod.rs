@@ -122,8 +122,8 @@ struct StepState {
     /// Linked this step: whom it sends to and takes messages from.
     linked: Vec<AgentId>,
     /// Whom the rounds go to and are awaited from, when both ends decide it alike
-    /// ([`AgentCore::round_peers`]: everyone hearing everyone, every state taken, no
-    /// peer gone, no network faults); `None`: every linked agent.
+    /// ([`AgentCore::round_peers`]: everyone hearing everyone or a radius, every state
+    /// taken, no peer gone, no network faults); `None`: every linked agent.
     round_to: Option<Vec<AgentId>>,
     /// Whom it still waits for in this phase, ascending.
     waiting: Vec<AgentId>,
