@@ -652,6 +652,53 @@ fn forged_stolen_and_replayed_messages_of_an_outsider_change_nothing() {
     same_trajectories_as_the_reference(tmp.path(), &out, &summary, schedule);
 }
 
+/// Under a radius the rounds go to the pairs each end decides from what it heard; an
+/// agent killed in the middle of its step leaves its neighbours with different
+/// pictures (some got its state, some did not). The coordinator then names everyone
+/// done with the step to those still waiting, so no wait outlives the step: nobody is
+/// stalled (which only the health timeout, 10 s, would end), the deaths are logged,
+/// and the run completes.
+#[test]
+fn under_a_radius_agents_killed_mid_step_leave_no_wait_hanging() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = edited(tmp.path(), "swarm-64.toml", |t| {
+        t.replace("steps = 300", "steps = 160")
+    });
+    let out = tmp.path().join("radius-kills");
+    let child = spawn_coordinator(&["run", s.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    // Six agents of the grid's interior, neighbours, each while the others step (a
+    // kill splits the pictures only when it lands inside a state's sending: about
+    // every other one, measured with the word taken out).
+    let killed = [27u64, 28, 36, 19, 35, 44];
+    for (k, &id) in killed.iter().enumerate() {
+        wait_for_rows(
+            &out.join("costs.csv"),
+            20 + 15 * k,
+            Duration::from_secs(120),
+        );
+        signal(current_pid(&out, id), "KILL", false);
+    }
+    let o = child.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (_, rows) = read_csv(&out.join("events.csv"));
+    for id in killed {
+        let id = id.to_string();
+        assert!(
+            rows.iter()
+                .any(|r| r[2] == "dead" && r[3] == id && r[6] == "external"),
+            "agent {id} not logged dead: {rows:?}"
+        );
+        assert!(
+            rows.iter().any(|r| r[2] == "lost" && r[4] == id),
+            "no neighbour presumed agent {id} lost: {rows:?}"
+        );
+    }
+    assert!(!rows.iter().any(|r| r[2] == "stalled"), "{rows:?}");
+    let summary = read_json(&out.join("summary.json"));
+    assert_eq!(summary["completed_steps"], 160);
+    assert_eq!(summary["exact"], false, "six unplanned deaths");
+}
+
 #[test]
 fn per_agent_traffic_follows_neighbour_count_with_a_radius() {
     let tmp = tempfile::tempdir().unwrap();
