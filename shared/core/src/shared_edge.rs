@@ -19,6 +19,11 @@
 //! whose bisector passes within [`CANDIDATE_MARGIN`] of the cell; every other pair is
 //! apart by far more than rounding), and says `None` when two sites coincide (their
 //! cells are split by a convention, not a bisector: everyone then sends to everyone).
+//!
+//! Under a communication radius the two ends of a pair hear different sites, so
+//! [`round_peers_within`] takes the same test over the sites both hear (each end
+//! holds them all, with the same numbers): a superset of each end's cell neighbours,
+//! decided alike at both ends.
 
 use crate::cell::{COINCIDENT_TOLERANCE, Cell};
 use crate::geom::{Arena, Vec2};
@@ -127,19 +132,21 @@ pub fn round_peers(cell: &Cell, sites: &[(usize, Vec2)], arena: &Arena) -> Optio
 
 /// Under a communication radius `r`, the agents the owner `me` exchanges round values
 /// with, among `sites` (the owner and every agent it heard, each within `r` of it,
-/// ascending by id): each `j` whose bisector with the owner keeps an edge among the
-/// sites both of them hear ([`shares_edge`] over the owner, `j`, and every other site
-/// within `r` of `j` too, by the radio's own test `|p_k - p_j| <= r`), or all of whose
-/// common sites do not stand apart (two coincide: the pair exchanges anyway).
+/// ascending by id): each `j` whose bisector with the owner keeps a segment of positive
+/// length among the sites both of them hear (the test of [`shares_edge`] over the
+/// owner, `j`, and every other site within `r` of `j` too, by the radio's own test
+/// `|p_k - p_j| <= r`), and each `j` two of whose common sites coincide (the pair
+/// exchanges anyway).
 ///
 /// Both ends of a pair compute this from the same numbers (each heard the other and
 /// every common site), so `i` sends to `j` exactly when `j` waits for `i`. Each end's
 /// cell is clipped by every common site and more, so an edge it has with the other is
 /// on that bisector within the common sites: the pairs include every pair of cell
 /// neighbours (but for edges of a few ulps, as with [`round_peers`]), and a pair they
-/// add only sends a value its receiver drops as no neighbour's.
+/// add only sends a value its receiver leaves out (it has no dc/dp block for it).
 pub fn round_peers_within(me: usize, sites: &[(usize, Vec2)], r: f64, arena: &Arena) -> Vec<usize> {
     let Some(&(_, own)) = sites.iter().find(|(k, _)| *k == me) else {
+        debug_assert!(false, "the owner {me} is among its sites");
         return Vec::new();
     };
     let tolerance = COINCIDENT_TOLERANCE * arena.diameter();
@@ -324,25 +331,20 @@ mod tests {
             points in prop::collection::vec((-1.59f64..1.59, -0.99f64..0.99), 2..60),
             r in 0.2f64..2.0,
         ) {
-            let arena = Arena::ROBOTARIUM;
-            let sites = sites_of(&points);
-            let n = sites.len();
-            let heard: Vec<Vec<(usize, Vec2)>> = (0..n).map(|i| heard_within(i, &sites, r)).collect();
-            let peers: Vec<Vec<usize>> =
-                (0..n).map(|i| round_peers_within(i, &heard[i], r, &arena)).collect();
-            for i in 0..n {
-                for &j in &peers[i] {
-                    prop_assert!(heard[i].iter().any(|&(k, _)| k == j), "{i} sends to {j}, whom it does not hear");
-                    prop_assert!(peers[j].contains(&i), "{i} sends to {j}, who does not wait");
-                }
-                let cell = cell_of(i, &heard[i], &arena);
-                for j in cell.neighbours() {
-                    let own = cell.edge_with(j).map_or(0.0, |e| (e.b - e.a).norm());
-                    if own > 1e-9 {
-                        prop_assert!(peers[i].contains(&j), "{i} borders {j} ({own:e}) but does not send to it");
-                    }
-                }
-            }
+            pairs_agree_and_cover_the_cells(&points, r)?;
+        }
+
+        /// The same on a coarse lattice with radii of whole lattice steps: sites that
+        /// coincide, and sites exactly at the radius of one end (by the same numbers
+        /// at both).
+        #[test]
+        fn under_a_radius_on_a_lattice_both_ends_agree_and_every_cell_edge_is_a_pair(
+            cells in prop::collection::vec((-7i32..=7, -4i32..=4), 2..50),
+            steps in 1u32..8,
+        ) {
+            let points: Vec<(f64, f64)> =
+                cells.iter().map(|&(x, y)| (0.2 * x as f64, 0.2 * y as f64)).collect();
+            pairs_agree_and_cover_the_cells(&points, 0.2 * steps as f64)?;
         }
 
         /// Symmetric to the bit, and the same pairs as the cells' own edges but for
@@ -373,5 +375,37 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Every agent's pairs (from what it hears within `r`) are symmetric, and hold
+    /// every edge of its own cell longer than a nanometre.
+    fn pairs_agree_and_cover_the_cells(points: &[(f64, f64)], r: f64) -> Result<(), TestCaseError> {
+        let arena = Arena::ROBOTARIUM;
+        let sites = sites_of(points);
+        let n = sites.len();
+        let heard: Vec<Vec<(usize, Vec2)>> = (0..n).map(|i| heard_within(i, &sites, r)).collect();
+        let peers: Vec<Vec<usize>> = (0..n)
+            .map(|i| round_peers_within(i, &heard[i], r, &arena))
+            .collect();
+        for i in 0..n {
+            for &j in &peers[i] {
+                prop_assert!(
+                    heard[i].iter().any(|&(k, _)| k == j),
+                    "{i} sends to {j}, whom it does not hear"
+                );
+                prop_assert!(peers[j].contains(&i), "{i} sends to {j}, who does not wait");
+            }
+            let cell = cell_of(i, &heard[i], &arena);
+            for j in cell.neighbours() {
+                let own = cell.edge_with(j).map_or(0.0, |e| (e.b - e.a).norm());
+                if own > 1e-9 {
+                    prop_assert!(
+                        peers[i].contains(&j),
+                        "{i} borders {j} ({own:e}) but does not send to it"
+                    );
+                }
+            }
+        }
+        Ok(())
     }
 }

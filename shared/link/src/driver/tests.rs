@@ -246,6 +246,42 @@ fn with_every_state_in_the_rounds_go_to_the_voronoi_neighbours_alone() {
 }
 
 #[test]
+fn under_a_radius_with_every_state_in_the_rounds_go_to_the_pairs_that_use_them() {
+    // Radius 1.1 m: agent 1 hears 0, 2 and 3; agent 2 stands on the midpoint of 1 and
+    // 3 and takes their whole bisector, so 1 and 3, though linked, are no pair.
+    let mut config = config(Controller::TvdD(1));
+    config.discovery = coverage_core::discovery::Discovery::Radius(1.1);
+    let mut d = AgentDriver::new(
+        DriverConfig {
+            id: 1,
+            incarnation: 0,
+            pid: 0,
+            agents: 4,
+            arena: Arena::ROBOTARIUM,
+            count_traffic: true,
+            network: std::sync::Arc::new(NetFaults::default()),
+        },
+        AgentCore::new(1, config),
+    );
+    let mut link = every_state_in(1, 0);
+    advance(&mut d, &mut link).unwrap();
+    assert_eq!(
+        link.peers[0].0,
+        vec![0, 2, 3],
+        "the state goes to every linked agent"
+    );
+    assert_eq!(link.peers[1].0, vec![0, 2], "the round to the pairs");
+    link.inbound.extend([
+        Inbound::Peer(round(2, 0, 0), 10),
+        Inbound::Peer(round(0, 0, 0), 10),
+    ]);
+    advance(&mut d, &mut link).unwrap();
+    let t = output(&link).traffic.as_ref().unwrap();
+    assert_eq!(t.sent_total(Some(Kind::Round)).messages, 2);
+    assert!(d.is_idle());
+}
+
+#[test]
 fn under_network_faults_the_rounds_go_to_every_linked_agent() {
     // A fault that touches nobody here still makes the two ends' pictures unsure.
     let faults = from_to_0(FaultKind::Loss, 3, [100, 200], 0);
