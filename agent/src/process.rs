@@ -24,6 +24,11 @@ use std::time::Duration;
 /// damaged segment never ends by itself).
 const ORPHAN_GRACE: Duration = Duration::from_secs(3);
 
+/// How long a superseded agent stays on the bus before it leaves, so that the
+/// coordinator, which drains its commands at least every wait slice (100 ms), has read
+/// its READY.
+const SUPERSEDED_LINGER: Duration = Duration::from_millis(300);
+
 /// How the loop ended.
 pub enum Exit {
     Stopped,
@@ -158,6 +163,14 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
             // agent doing the same) is what lets a large swarm stop in time.
             std::mem::forget(link);
             Ok(Exit::Stopped)
+        }
+        Err(e @ DriverError::Superseded { .. }) => {
+            // Another incarnation is the run's. The coordinator reads this process's
+            // READY, and logs the refusal, only while its publisher is up: one that
+            // left within a millisecond of it could leave no trace.
+            std::thread::sleep(SUPERSEDED_LINGER);
+            drop(link);
+            Err(e.into())
         }
         Err(DriverError::Link(LinkError::Terminated)) => Ok(Exit::Terminated),
         Err(DriverError::Link(LinkError::CoordinatorGone(_))) => Ok(gone(link, &run)),

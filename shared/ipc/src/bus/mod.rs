@@ -180,10 +180,31 @@ type SliceFactory =
 type EventFactory = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
 type Sub<T> = Subscriber<ipc::Service, T, ()>;
 
+/// How many messages a subscriber's queue holds (the oldest unread is replaced past
+/// it): a phase's message from each sender, a few phases ahead.
+const QUEUE: usize = 8;
+
+/// An agent's tick queue: its step's tick and the world's words within the step, one
+/// per answer once the step is irregular (an agent killed mid-step). Words come as
+/// fast as agents answer, faster than a busy agent among dozens drains them: with 8,
+/// words were pushed out unread and agents waited for peers already done (a kill in
+/// `swarm-64`, 2 runs of 11 stalled), with 32 none of 18.
+const TICK_QUEUE: usize = 32;
+
 fn pubsub<T: std::fmt::Debug + ZeroCopySend + 'static>(
     node: &Node<ipc::Service>,
     name: &str,
     limits: Option<(usize, usize, usize)>,
+) -> Result<PubSubFactory<T>, BusError> {
+    pubsub_queued(node, name, limits, QUEUE)
+}
+
+/// [`pubsub`], created with subscribers' queues `queue` deep.
+fn pubsub_queued<T: std::fmt::Debug + ZeroCopySend + 'static>(
+    node: &Node<ipc::Service>,
+    name: &str,
+    limits: Option<(usize, usize, usize)>,
+    queue: usize,
 ) -> Result<PubSubFactory<T>, BusError> {
     let b = node
         .service_builder(&ServiceName::new(name).map_err(ipc("service name"))?)
@@ -193,7 +214,7 @@ fn pubsub<T: std::fmt::Debug + ZeroCopySend + 'static>(
             .max_publishers(publishers)
             .max_subscribers(subscribers)
             .max_nodes(nodes)
-            .subscriber_max_buffer_size(8)
+            .subscriber_max_buffer_size(queue)
             .history_size(0)
             .create()
             .map_err(ipc("create service")),
@@ -245,7 +266,10 @@ fn tick_publisher(
     to: usize,
     limits: Option<(usize, usize, usize)>,
 ) -> Result<Pub<TickMsg>, BusError> {
-    publisher(node, &format!("tick.{to}"), limits)
+    pubsub_queued::<TickMsg>(node, &format!("tick.{to}"), limits, TICK_QUEUE)?
+        .publisher_builder()
+        .create()
+        .map_err(ipc("tick publisher"))
 }
 
 /// A publisher on service `name` (created with `limits`, else opened).
@@ -403,7 +427,7 @@ fn report_service(
             .max_publishers(publishers)
             .max_subscribers(subscribers)
             .max_nodes(nodes)
-            .subscriber_max_buffer_size(8)
+            .subscriber_max_buffer_size(QUEUE)
             .history_size(0)
             .create()
             .map_err(ipc("create report service")),
