@@ -947,7 +947,21 @@ fn with_every_agent_dead_the_cost_is_undefined_never_zero() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let summary = read_json(&out.join("summary.json"));
     let empty = summary["steps_without_agents"].as_u64().unwrap();
-    assert!(empty > 1000, "{empty} steps without agents");
+    // Every step after the one the second death was logged at (its collection found
+    // it gone) is without agents; how far the run got before the kills landed depends
+    // on the machine's load.
+    let died = events(&out)
+        .iter()
+        .filter(|r| r[1] == "dead")
+        .map(|r| r[0].parse::<u64>().unwrap())
+        .max()
+        .expect("both deaths logged");
+    let steps = summary["completed_steps"].as_u64().unwrap();
+    assert_eq!(
+        empty,
+        steps - died - 1,
+        "{empty} steps without agents, the last death at {died}"
+    );
     assert_eq!(summary["exact"], false, "two unplanned deaths");
     let (header, costs) = read_csv(&out.join("costs.csv"));
     let cost = header.iter().position(|h| h == "cost").unwrap();

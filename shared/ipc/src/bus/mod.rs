@@ -188,7 +188,7 @@ const QUEUE: usize = 8;
 /// per answer once the step is irregular (an agent killed mid-step). Words come as
 /// fast as agents answer, faster than a busy agent among dozens drains them: with 8,
 /// words were pushed out unread and agents waited for peers already done (a kill in
-/// `swarm-64`, 2 runs of 11 stalled), with 32 none of 18.
+/// `swarm-64`, 3 runs of 11 stalled), with 32 none of 8.
 const TICK_QUEUE: usize = 32;
 
 fn pubsub<T: std::fmt::Debug + ZeroCopySend + 'static>(
