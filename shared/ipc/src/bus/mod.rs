@@ -266,10 +266,7 @@ fn tick_publisher(
     to: usize,
     limits: Option<(usize, usize, usize)>,
 ) -> Result<Pub<TickMsg>, BusError> {
-    pubsub_queued::<TickMsg>(node, &format!("tick.{to}"), limits, TICK_QUEUE)?
-        .publisher_builder()
-        .create()
-        .map_err(ipc("tick publisher"))
+    publisher_queued(node, &format!("tick.{to}"), limits, TICK_QUEUE)
 }
 
 /// A publisher on service `name` (created with `limits`, else opened).
@@ -278,7 +275,17 @@ fn publisher<T: std::fmt::Debug + ZeroCopySend + 'static>(
     name: &str,
     limits: Option<(usize, usize, usize)>,
 ) -> Result<Pub<T>, BusError> {
-    pubsub::<T>(node, name, limits)?
+    publisher_queued(node, name, limits, QUEUE)
+}
+
+/// [`publisher`], on a service created with subscribers' queues `queue` deep.
+fn publisher_queued<T: std::fmt::Debug + ZeroCopySend + 'static>(
+    node: &Node<ipc::Service>,
+    name: &str,
+    limits: Option<(usize, usize, usize)>,
+    queue: usize,
+) -> Result<Pub<T>, BusError> {
+    pubsub_queued::<T>(node, name, limits, queue)?
         .publisher_builder()
         .create()
         .map_err(ipc("publisher"))

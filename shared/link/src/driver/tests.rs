@@ -33,6 +33,11 @@ fn driver(id: AgentId, controller: Controller) -> AgentDriver {
 }
 
 fn faulty_driver(id: AgentId, controller: Controller, network: NetFaults) -> AgentDriver {
+    driver_of(id, config(controller), network)
+}
+
+/// Agent `id` of 4 with `config`, under `network`, counting its traffic.
+fn driver_of(id: AgentId, config: AgentConfig, network: NetFaults) -> AgentDriver {
     AgentDriver::new(
         DriverConfig {
             id,
@@ -43,7 +48,7 @@ fn faulty_driver(id: AgentId, controller: Controller, network: NetFaults) -> Age
             count_traffic: true,
             network: std::sync::Arc::new(network),
         },
-        AgentCore::new(id, config(controller)),
+        AgentCore::new(id, config),
     )
 }
 
@@ -251,18 +256,7 @@ fn under_a_radius_with_every_state_in_the_rounds_go_to_the_pairs_that_use_them()
     // 3 and takes their whole bisector, so 1 and 3, though linked, are no pair.
     let mut config = config(Controller::TvdD(1));
     config.discovery = coverage_core::discovery::Discovery::Radius(1.1);
-    let mut d = AgentDriver::new(
-        DriverConfig {
-            id: 1,
-            incarnation: 0,
-            pid: 0,
-            agents: 4,
-            arena: Arena::ROBOTARIUM,
-            count_traffic: true,
-            network: std::sync::Arc::new(NetFaults::default()),
-        },
-        AgentCore::new(1, config),
-    );
+    let mut d = driver_of(1, config, NetFaults::default());
     let mut link = every_state_in(1, 0);
     advance(&mut d, &mut link).unwrap();
     assert_eq!(
