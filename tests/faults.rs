@@ -947,9 +947,10 @@ fn with_every_agent_dead_the_cost_is_undefined_never_zero() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let summary = read_json(&out.join("summary.json"));
     let empty = summary["steps_without_agents"].as_u64().unwrap();
-    // Every step after the one the second death was logged at (its collection found
-    // it gone) is without agents; how far the run got before the kills landed depends
-    // on the machine's load.
+    // Every step after the one the second death was logged at is without agents, and
+    // that step too when the death was found as it began (the exit seen before its
+    // ticks) rather than in its collection; how far the run got before the kills
+    // landed depends on the machine's load.
     let died = events(&out)
         .iter()
         .filter(|r| r[1] == "dead")
@@ -957,10 +958,9 @@ fn with_every_agent_dead_the_cost_is_undefined_never_zero() {
         .max()
         .expect("both deaths logged");
     let steps = summary["completed_steps"].as_u64().unwrap();
-    assert_eq!(
-        empty,
-        steps - died - 1,
-        "{empty} steps without agents, the last death at {died}"
+    assert!(
+        empty == steps - died || empty + 1 == steps - died,
+        "{empty} steps without agents of {steps}, the last death at {died}"
     );
     assert_eq!(summary["exact"], false, "two unplanned deaths");
     let (header, costs) = read_csv(&out.join("costs.csv"));
