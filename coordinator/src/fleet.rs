@@ -30,6 +30,9 @@ pub struct Member {
     pub joined: usize,
     /// The step it left the run (killed, died, or superseded), if it has.
     pub left: Option<usize>,
+    /// The count of child exits ([`coverage_ipc::guard::child_exits`]) read before the
+    /// kernel last said this child runs: while it is unchanged, it still does.
+    pub running_at: Option<u64>,
 }
 
 /// `agents.json` rows.
@@ -166,6 +169,7 @@ impl Fleet {
                 host,
                 joined: step,
                 left: None,
+                running_at: None,
             });
             return Ok(pid);
         }
@@ -195,6 +199,7 @@ impl Fleet {
             host: None,
             joined: step,
             left: None,
+            running_at: None,
         });
         Ok(pid)
     }
@@ -209,6 +214,7 @@ impl Fleet {
             host: None,
             joined: step,
             left: None,
+            running_at: None,
         });
     }
 
@@ -242,14 +248,23 @@ impl Fleet {
             return self.hosts.as_mut()?.exit_status(id, incarnation);
         }
         match &mut m.child {
-            Some(c) => match c.try_wait() {
-                Ok(Some(status)) => {
-                    coverage_ipc::guard::unregister_child(m.pid);
-                    Some(status.to_string())
+            Some(c) => {
+                let exits = coverage_ipc::guard::child_exits();
+                if exits.is_some() && m.running_at == exits {
+                    return None;
                 }
-                Ok(None) => None,
-                Err(e) => Some(format!("unknown ({e})")),
-            },
+                match c.try_wait() {
+                    Ok(Some(status)) => {
+                        coverage_ipc::guard::unregister_child(m.pid);
+                        Some(status.to_string())
+                    }
+                    Ok(None) => {
+                        m.running_at = exits;
+                        None
+                    }
+                    Err(e) => Some(format!("unknown ({e})")),
+                }
+            }
             None => (!is_agent_process(m.pid, id)).then(|| "exited".to_string()),
         }
     }

@@ -310,6 +310,7 @@ fn drive(plan: Plan<'_>) -> Result<Summary> {
     );
     // After the node: iceoryx2's termination handler exists, and ours chains to it.
     guard::install("coordinator");
+    guard::watch_children();
     guard::Watchdog {
         grace: SIGNAL_GRACE,
         stuck: Some(STUCK),

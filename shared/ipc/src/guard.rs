@@ -34,6 +34,10 @@ static PAGE: AtomicUsize = AtomicUsize::new(4096);
 /// Milliseconds since [`EPOCH`] at the last [`pet`].
 static LAST_PET: AtomicU64 = AtomicU64::new(0);
 static INSTALLED: AtomicBool = AtomicBool::new(false);
+/// SIGCHLDs received, plus one once the handler is in (0: no handler, nothing known).
+static CHILD_EXITS: AtomicU64 = AtomicU64::new(0);
+static PREVIOUS_CHLD: AtomicUsize = AtomicUsize::new(0);
+static PREVIOUS_CHLD_FLAGS: AtomicUsize = AtomicUsize::new(0);
 /// The process's name in messages (a leaked string, set once before the handlers).
 static WHO: std::sync::OnceLock<&'static str> = std::sync::OnceLock::new();
 static EPOCH: std::sync::OnceLock<Instant> = std::sync::OnceLock::new();
@@ -176,13 +180,25 @@ extern "C" fn on_fault(sig: libc::c_int, info: *mut libc::siginfo_t, _ctx: *mut 
 extern "C" fn on_termination(sig: libc::c_int, info: *mut libc::siginfo_t, ctx: *mut libc::c_void) {
     TERMINATION.store(true, Ordering::Relaxed);
     let k = usize::from(sig == libc::SIGTERM);
-    let prev = PREVIOUS[k].load(Ordering::Relaxed);
+    chain(&PREVIOUS[k], &PREVIOUS_FLAGS[k], sig, info, ctx);
+}
+
+/// Calls the handler that was installed before ours (in `prev`, with its `flags`), as
+/// it was installed; nothing for the default action or "ignore".
+fn chain(
+    prev: &AtomicUsize,
+    flags: &AtomicUsize,
+    sig: libc::c_int,
+    info: *mut libc::siginfo_t,
+    ctx: *mut libc::c_void,
+) {
+    let prev = prev.load(Ordering::Relaxed);
     if prev == libc::SIG_DFL || prev == libc::SIG_IGN {
         return;
     }
     // Safety: `prev` is the handler installed before ours, called as it was installed.
     unsafe {
-        if PREVIOUS_FLAGS[k].load(Ordering::Relaxed) & libc::SA_SIGINFO as usize != 0 {
+        if flags.load(Ordering::Relaxed) & libc::SA_SIGINFO as usize != 0 {
             let f: extern "C" fn(libc::c_int, *mut libc::siginfo_t, *mut libc::c_void) =
                 std::mem::transmute(prev);
             f(sig, info, ctx);
@@ -230,6 +246,47 @@ pub fn install(who: &str) {
     }
     set_handler(libc::SIGBUS, on_fault);
     set_handler(libc::SIGSEGV, on_fault);
+}
+
+extern "C" fn on_child(sig: libc::c_int, info: *mut libc::siginfo_t, ctx: *mut libc::c_void) {
+    CHILD_EXITS.fetch_add(1, Ordering::SeqCst);
+    chain(&PREVIOUS_CHLD, &PREVIOUS_CHLD_FLAGS, sig, info, ctx);
+}
+
+/// Counts this process's children's exits from here on ([`child_exits`]), so that a
+/// parent asks the kernel whether a child has exited only after one has: the
+/// coordinator checked every live agent at every step and every wake of its
+/// collection, one `wait4` each (in a 4-agent run 1.5% of every sample, `perf`, on
+/// the step's critical path; at 256 agents 256 calls a step and more). A SIGCHLD handler installed before is
+/// still called. Once per process; later calls do nothing.
+pub fn watch_children() {
+    if CHILD_EXITS.load(Ordering::SeqCst) != 0 {
+        return;
+    }
+    // Safety: as in `set_handler`; SA_RESTART so that no other system call of the
+    // process fails with EINTR for a child's exit, SA_NOCLDSTOP as stops are no exits.
+    let old = unsafe {
+        let mut new: libc::sigaction = std::mem::zeroed();
+        new.sa_sigaction = on_child as *const () as usize;
+        new.sa_flags = libc::SA_SIGINFO | libc::SA_ONSTACK | libc::SA_RESTART | libc::SA_NOCLDSTOP;
+        libc::sigemptyset(&mut new.sa_mask);
+        let mut old: libc::sigaction = std::mem::zeroed();
+        if libc::sigaction(libc::SIGCHLD, &new, &mut old) != 0 {
+            return;
+        }
+        old
+    };
+    PREVIOUS_CHLD.store(old.sa_sigaction, Ordering::Relaxed);
+    PREVIOUS_CHLD_FLAGS.store(old.sa_flags as usize, Ordering::Relaxed);
+    CHILD_EXITS.fetch_add(1, Ordering::SeqCst);
+}
+
+/// A count that changes whenever a child of this process exits, once
+/// [`watch_children`] is in (`None` before: then nothing is known, ask the kernel).
+/// Read it *before* asking whether a child has exited: if the answer is "running",
+/// the child cannot have exited unseen while the count is still the one read.
+pub fn child_exits() -> Option<u64> {
+    Some(CHILD_EXITS.load(Ordering::SeqCst)).filter(|&n| n != 0)
 }
 
 /// What makes the watchdog end the process.
@@ -366,6 +423,23 @@ pub fn within<T: Send + 'static>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A child's exit changes the count, so a parent that reads it before asking the
+    /// kernel never takes an exited child for a running one.
+    #[test]
+    fn a_child_exit_changes_the_count_of_child_exits() {
+        watch_children();
+        let before = child_exits().expect("the handler is in");
+        let mut child = std::process::Command::new("true").spawn().unwrap();
+        let start = Instant::now();
+        while child_exits() == Some(before) && start.elapsed() < Duration::from_secs(10) {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        assert_ne!(child_exits(), Some(before), "no SIGCHLD counted");
+        assert!(child.try_wait().unwrap().is_some());
+        watch_children();
+        assert!(child_exits().is_some(), "a second call changes nothing");
+    }
 
     #[test]
     fn hex_is_zero_padded() {

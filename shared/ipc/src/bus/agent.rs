@@ -10,7 +10,7 @@
 //! it waits it tells the coordinator, every [`HEARTBEAT`], that it is alive, so the
 //! coordinator can tell it from an agent that hangs.
 
-use super::doorbell::Doorbells;
+use super::doorbell::{Backoff, Doorbells};
 use super::*;
 use crate::codec::{self, Header, Sealed};
 use coverage_link::auth::RunKey;
@@ -71,6 +71,10 @@ pub struct AgentBus {
     /// Every agent's wake-up counters: a peer is notified once per wait of its, not
     /// once per message (see [`super::doorbell`]).
     bells: Doorbells,
+    /// How this agent's recent waits for its ticks and for its peers went: whether
+    /// the next polls before it sleeps (see [`super::doorbell::Backoff`]).
+    tick_pace: Backoff,
+    peer_pace: Backoff,
     cmd: Pub<CommandMsg>,
     report: SlicePub,
     coordinator_node: u128,
@@ -158,6 +162,8 @@ impl AgentBus {
             waker: Waker::default(),
             multicast,
             bells: Doorbells::open(&run.prefix(), run.agents)?,
+            tick_pace: Backoff::default(),
+            peer_pace: Backoff::default(),
             cmd: command_publisher(&node)?,
             report,
             run: run.clone(),
@@ -340,8 +346,12 @@ impl AgentBus {
                 }
                 quiet_since = Instant::now();
             }
-            self.bells
-                .sleep_while(ticks, seen, WAIT_SLICE.min(TICK_PATIENCE));
+            self.bells.sleep_while(
+                ticks,
+                seen,
+                WAIT_SLICE.min(TICK_PATIENCE),
+                &mut self.tick_pace,
+            );
         }
     }
 
@@ -393,8 +403,12 @@ impl AgentBus {
             self.stay_in_touch()?;
             // On the doorbell: the sender of the last awaited message wakes it, and the
             // world with its word (a peer gone, the run stopped).
-            self.bells
-                .sleep_until(me, seen + missing.max(1) as u64, WAIT_SLICE);
+            self.bells.sleep_until(
+                me,
+                seen + missing.max(1) as u64,
+                WAIT_SLICE,
+                &mut self.peer_pace,
+            );
         }
     }
 

@@ -112,6 +112,9 @@ pub struct CoordinatorBus {
     pub unauthenticated: std::cell::Cell<usize>,
     /// Sealed commands and requests refused as copies of ones already taken.
     pub replayed: std::cell::Cell<usize>,
+    /// How the recent waits for the step's commands went: whether the next polls
+    /// before it sleeps (see [`super::doorbell::Backoff`]).
+    pace: std::cell::Cell<super::doorbell::Backoff>,
 }
 
 impl CoordinatorBus {
@@ -127,6 +130,7 @@ impl CoordinatorBus {
             dropped_commands: std::cell::Cell::new(0),
             unauthenticated: std::cell::Cell::new(0),
             replayed: std::cell::Cell::new(0),
+            pace: Default::default(),
         })
     }
 
@@ -291,7 +295,9 @@ impl CoordinatorBus {
         crate::guard::pet();
         check_termination(&self.services.node)?;
         let bells = &self.services.bells;
-        bells.sleep_until(bells.world(), wake_at, slice.min(WAIT_SLICE));
+        let mut pace = self.pace.get();
+        bells.sleep_until(bells.world(), wake_at, slice.min(WAIT_SLICE), &mut pace);
+        self.pace.set(pace);
         Ok(())
     }
 

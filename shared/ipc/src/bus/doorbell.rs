@@ -39,6 +39,23 @@
 //! counting between the read and the sleep changes it, and the sleep returns at once.
 //! Every sleep still ends after a slice, so a damaged counter costs time, never a
 //! hang.
+//!
+//! How long a wait polls before it sleeps ([`Backoff`], the spin-yield-park idle
+//! strategy of low-latency middleware such as Aeron's): waking a sleeping process costs
+//! the waker a system call and, when the woken process's core has gone idle, the
+//! woken one tens of microseconds before it runs (on this project's 2-core virtual
+//! machine a futex round trip between two processes took 60 us across cores, 6 us on
+//! one). A wait that is usually that short (a few agents, whose whole step is about
+//! 100 us) first polls its count for at most [`SPIN_BUDGET`], giving its core to any
+//! process that can run there between polls (`sched_yield`), and sleeps only if the
+//! count has not moved by then; a sender wakes only sleepers (each slot counts its
+//! [`Slot::sleepers`]), so a wait that ends while polling costs no system call on
+//! either side. Every other wait (waits of hundreds of agents, hundreds of
+//! microseconds and more) sleeps at once: a waiter polls only while its recent waits
+//! ([`Backoff`]) were shorter than [`SPIN_WORTH`]. The sleeper count keeps the
+//! contract: a sleeper counts itself before it reads the count it sleeps on, and a
+//! sender reads the sleepers after it counts, so either the sleeper sees the new count
+//! (and does not sleep) or the sender sees the sleeper (and wakes it).
 
 use super::BusError;
 use std::sync::atomic::{AtomicU64, Ordering::SeqCst};
@@ -53,6 +70,9 @@ struct Slot {
     /// event, the world's command event), not on the doorbell: a relay, which waits on
     /// many channels at once.
     by_event: AtomicU64,
+    /// How many sleep on this slot's futex right now: a sender makes the wake-up
+    /// system call only when someone does.
+    sleepers: AtomicU64,
 }
 
 const SLOT: usize = std::mem::size_of::<Slot>();
@@ -95,7 +115,7 @@ impl Doorbells {
         let bells = Self::map(fd, agents, bytes)?;
         for i in 0..slots(agents) {
             let s = bells.slot(i).expect("a slot of the mapping");
-            for word in [&s.arrivals, &s.target, &s.by_event] {
+            for word in [&s.arrivals, &s.target, &s.by_event, &s.sleepers] {
                 word.store(0, SeqCst);
             }
         }
@@ -188,27 +208,40 @@ impl Doorbells {
     }
 
     /// The recipient, sleeping on the doorbell itself: asks to be woken when the count
-    /// reaches `count` ([`Doorbells::wake_at`]) and, unless it has, sleeps until a
-    /// sender wakes it ([`Doorbells::wake`]), `slice` passes or a signal comes. A count
-    /// made between the check and the sleep ends the sleep at once (the futex's word
-    /// is the count), so the sender that reaches the target cannot be missed.
-    pub fn sleep_until(&self, agent: usize, count: u64, slice: std::time::Duration) {
+    /// reaches `count` ([`Doorbells::wake_at`]) and, unless it has, waits until a
+    /// sender wakes it ([`Doorbells::wake`]), `slice` passes or a signal comes: it polls
+    /// first when `pace` says its waits are short ([`Backoff`]), then sleeps. A count
+    /// made between the check and the sleep ends the sleep at once (the futex's word is
+    /// the count), so the sender that reaches the target cannot be missed.
+    pub fn sleep_until(
+        &self,
+        agent: usize,
+        count: u64,
+        slice: std::time::Duration,
+        pace: &mut Backoff,
+    ) {
         if let Some(s) = self.slot(agent)
             && let Some(now) = ask(s, count)
         {
-            futex_wait(futex_word(&s.arrivals), now as u32, slice);
+            pace.wait(s, now, slice);
         }
     }
 
-    /// Sleeps on `slot` while its count is still `seen` (read before draining what it
-    /// counts), until a nudge wakes it, `slice` passes or a signal comes; asks for no
-    /// target (the slot is shared: [`Doorbells::ticks`]). A count made after `seen` was
-    /// read ends the sleep at once.
-    pub fn sleep_while(&self, slot: usize, seen: u64, slice: std::time::Duration) {
+    /// Waits on `slot` while its count is still `seen` (read before draining what it
+    /// counts), until a nudge wakes it, `slice` passes or a signal comes, polling first
+    /// as `pace` says; asks for no target (the slot is shared: [`Doorbells::ticks`]). A
+    /// count made after `seen` was read ends the wait at once.
+    pub fn sleep_while(
+        &self,
+        slot: usize,
+        seen: u64,
+        slice: std::time::Duration,
+        pace: &mut Backoff,
+    ) {
         if let Some(s) = self.slot(slot)
             && s.arrivals.load(SeqCst) == seen
         {
-            futex_wait(futex_word(&s.arrivals), seen as u32, slice);
+            pace.wait(s, seen, slice);
         }
     }
 
@@ -216,7 +249,7 @@ impl Doorbells {
     /// sender whose [`Doorbells::ring`] said so (its count made the sleep's word stale).
     pub fn wake(&self, agent: usize) {
         if let Some(s) = self.slot(agent) {
-            futex_wake(futex_word(&s.arrivals));
+            wake_sleepers(s);
         }
     }
 
@@ -227,7 +260,7 @@ impl Doorbells {
     pub fn nudge(&self, agent: usize) {
         if let Some(s) = self.slot(agent) {
             s.arrivals.fetch_add(1, SeqCst);
-            futex_wake(futex_word(&s.arrivals));
+            wake_sleepers(s);
         }
     }
 
@@ -252,6 +285,97 @@ fn ask(s: &Slot, count: u64) -> Option<u64> {
     s.target.store(count, SeqCst);
     let now = s.arrivals.load(SeqCst);
     (now < count).then_some(now)
+}
+
+/// Wakes whoever sleeps on `s`, after the count that should wake them was made; no
+/// system call when nobody sleeps (a waiter still polling sees the count itself).
+fn wake_sleepers(s: &Slot) {
+    if s.sleepers.load(SeqCst) != 0 {
+        futex_wake(futex_word(&s.arrivals));
+    }
+}
+
+/// At most how long a wait polls its count before it sleeps: a few times what waking
+/// a process whose core went idle costs here (a futex round trip across the two cores
+/// took 60 us, so one wake-up about 30 us), long enough for most of the waits of a few
+/// agents to end while polling (in one run at N = 4, 30531 of the agents' 32962 waits
+/// and 4204 of the coordinator's 4715 did), short enough that a poll in vain costs
+/// little.
+/// The core is given to any other process between polls, so what a poll takes is
+/// time nobody else on that core wanted.
+pub const SPIN_BUDGET: std::time::Duration = std::time::Duration::from_micros(100);
+
+/// A waiter polls only while its recent waits were shorter than this on average
+/// ([`Backoff`]): the waits of a few agents (at N = 4 most end within 100 us), not
+/// those of dozens or hundreds sharing two cores (at N = 16 most took 200 us or more,
+/// at 64 and above every wait sleeps at once).
+pub const SPIN_WORTH: std::time::Duration = std::time::Duration::from_micros(150);
+
+/// One waiter's recent waits (one per kind of wait: an agent's tick, its peers; the
+/// coordinator's commands), which decide whether its next wait polls before it sleeps
+/// (see the module doc). It starts as if its waits were long: a waiter polls only
+/// once it has seen short ones.
+#[derive(Debug, Clone, Copy)]
+pub struct Backoff {
+    /// A moving average of the waits' lengths, in nanoseconds (each new wait a
+    /// quarter of it).
+    recent_ns: u64,
+}
+
+impl Default for Backoff {
+    fn default() -> Self {
+        Backoff {
+            recent_ns: 1_000_000,
+        }
+    }
+}
+
+impl Backoff {
+    /// Whether the next wait polls before it sleeps.
+    pub fn polls(&self) -> bool {
+        self.recent_ns < SPIN_WORTH.as_nanos() as u64
+    }
+
+    /// A wait that took `took` (from its start until its count moved, or its sleep
+    /// ended).
+    pub fn record(&mut self, took: std::time::Duration) {
+        let took = u64::try_from(took.as_nanos()).unwrap_or(u64::MAX);
+        self.recent_ns = (self.recent_ns / 4)
+            .saturating_mul(3)
+            .saturating_add(took / 4);
+    }
+
+    /// Waits while `s`'s count is `seen`: polls it first if recent waits were short,
+    /// then sleeps at most `slice`; records how long it took.
+    fn wait(&mut self, s: &Slot, seen: u64, slice: std::time::Duration) {
+        let began = std::time::Instant::now();
+        if !(self.polls() && poll(&s.arrivals, seen, began + SPIN_BUDGET)) {
+            // Counted as a sleeper before the count is read for the last time: a
+            // sender that counts after that read sees the sleeper and wakes it.
+            s.sleepers.fetch_add(1, SeqCst);
+            futex_wait(futex_word(&s.arrivals), seen as u32, slice);
+            s.sleepers.fetch_sub(1, SeqCst);
+        }
+        self.record(began.elapsed());
+    }
+}
+
+/// Polls `count` until it is no longer `seen` (true) or `until` passes (false), giving
+/// the core to any other process that can run on it between polls.
+fn poll(count: &AtomicU64, seen: u64, until: std::time::Instant) -> bool {
+    loop {
+        for _ in 0..64 {
+            if count.load(SeqCst) != seen {
+                return true;
+            }
+            std::hint::spin_loop();
+        }
+        // Safety: a plain system call without arguments.
+        unsafe { libc::sched_yield() };
+        if std::time::Instant::now() >= until {
+            return count.load(SeqCst) != seen;
+        }
+    }
 }
 
 /// The 32 bits of `count` a futex waits on: its low half.
@@ -403,7 +527,7 @@ mod tests {
         // Reached already: no sleep at all.
         me.ring(1);
         let t = std::time::Instant::now();
-        me.sleep_until(1, 1, slice);
+        me.sleep_until(1, 1, slice, &mut Backoff::default());
         assert!(t.elapsed() < slice / 4);
         // Two senders in another thread; the sleeper wakes at the second's word.
         let seen = me.arrivals(1);
@@ -418,7 +542,7 @@ mod tests {
                 peer.wake(1);
             });
             while me.arrivals(1) < seen + 2 {
-                me.sleep_until(1, seen + 2, slice);
+                me.sleep_until(1, seen + 2, slice, &mut Backoff::default());
             }
         });
         assert!(
@@ -428,10 +552,135 @@ mod tests {
         );
         // Nobody rings: the slice ends the sleep.
         let t = std::time::Instant::now();
-        me.sleep_until(1, me.arrivals(1) + 1, std::time::Duration::from_millis(30));
+        me.sleep_until(
+            1,
+            me.arrivals(1) + 1,
+            std::time::Duration::from_millis(30),
+            &mut Backoff::default(),
+        );
         assert!(t.elapsed() >= std::time::Duration::from_millis(25));
         // A zero slice never blocks.
-        me.sleep_until(1, me.arrivals(1) + 1, std::time::Duration::ZERO);
+        me.sleep_until(
+            1,
+            me.arrivals(1) + 1,
+            std::time::Duration::ZERO,
+            &mut Backoff::default(),
+        );
+    }
+
+    /// A waiter polls only once its recent waits were short, and stops as soon as
+    /// they are long again; it starts as if they were long.
+    #[test]
+    fn a_waiter_polls_only_while_its_recent_waits_were_short() {
+        let us = std::time::Duration::from_micros;
+        let mut pace = Backoff::default();
+        assert!(!pace.polls(), "a new waiter sleeps at once");
+        for _ in 0..20 {
+            pace.record(us(30));
+        }
+        assert!(pace.polls(), "after short waits: {pace:?}");
+        // Waits of a crowded run (hundreds of microseconds) end the polling within a
+        // few waits, and one long wait among short ones does not start it.
+        pace.record(us(1000));
+        assert!(!pace.polls(), "{pace:?}");
+        for _ in 0..20 {
+            pace.record(us(400));
+        }
+        pace.record(us(10));
+        assert!(!pace.polls(), "{pace:?}");
+        // A wait that slept its whole slice saturates nothing.
+        pace.record(std::time::Duration::MAX);
+        assert!(!pace.polls());
+    }
+
+    /// A waiter whose waits are long sleeps on the futex, without polling: over three
+    /// waits of 40 ms its thread used a small part of that time on the CPU (a poll in
+    /// every wait would use at least a budget each, a poll in a loop all 120 ms).
+    /// With a sender that always woke, this fails if the sleeper count were missing
+    /// (the wake skipped: each wait would run to its 20 s slice).
+    #[test]
+    fn a_waiter_of_long_waits_sleeps_and_is_woken_though_wakes_skip_nobody() {
+        let (p, _u) = prefix("long");
+        let me = Doorbells::create(&p, 1).unwrap();
+        let slice = std::time::Duration::from_secs(20);
+        let mut pace = Backoff::default();
+        let (cpu, wall) = std::thread::scope(|s| {
+            s.spawn(|| {
+                let peer = Doorbells::open(&p, 1).unwrap();
+                for k in 1..=3 {
+                    std::thread::sleep(std::time::Duration::from_millis(40));
+                    if peer.ring(0) {
+                        peer.wake(0);
+                    }
+                    assert_eq!(peer.arrivals(0), k);
+                }
+            });
+            let (cpu, wall) = (thread_cpu(), std::time::Instant::now());
+            for k in 1..=3 {
+                while me.arrivals(0) < k {
+                    me.sleep_until(0, k, slice, &mut pace);
+                }
+                assert_eq!(me.slot(0).unwrap().sleepers.load(SeqCst), 0);
+            }
+            (thread_cpu() - cpu, wall.elapsed())
+        });
+        assert!(!pace.polls(), "{pace:?}");
+        assert!(wall < slice / 4, "woken, not timed out: {wall:?}");
+        assert!(
+            cpu < std::time::Duration::from_millis(20),
+            "{cpu:?} on the CPU in {wall:?} of waits"
+        );
+    }
+
+    /// The calling thread's CPU time.
+    fn thread_cpu() -> std::time::Duration {
+        let mut t = libc::timespec {
+            tv_sec: 0,
+            tv_nsec: 0,
+        };
+        // Safety: `t` is written by the call.
+        unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
+        std::time::Duration::new(t.tv_sec as u64, t.tv_nsec as u32)
+    }
+
+    /// A waiter of short waits polls: its count moved by another thread within the
+    /// budget ends the wait with nobody asleep, so the sender's wake-up is skipped;
+    /// and a poll in vain ends in a sleep that the sender's wake ends.
+    #[test]
+    fn a_waiter_of_short_waits_polls_and_sleeps_when_the_poll_is_in_vain() {
+        let (p, _u) = prefix("short");
+        let me = Doorbells::create(&p, 1).unwrap();
+        let slice = std::time::Duration::from_secs(20);
+        let mut pace = Backoff::default();
+        for _ in 0..20 {
+            pace.record(std::time::Duration::from_micros(20));
+        }
+        assert!(pace.polls());
+        // The count already moved: the poll sees it at once.
+        me.ring(0);
+        let t = std::time::Instant::now();
+        me.sleep_while(0, 0, slice, &mut pace);
+        assert!(t.elapsed() < slice / 4);
+        // Nobody counts for 300 ms, far past the budget: the wait goes to sleep, is
+        // counted a sleeper, and the nudge wakes it.
+        let seen = me.arrivals(0);
+        let t = std::time::Instant::now();
+        std::thread::scope(|s| {
+            s.spawn(|| {
+                let peer = Doorbells::open(&p, 1).unwrap();
+                let slot = peer.slot(0).unwrap();
+                while slot.sleepers.load(SeqCst) == 0 {
+                    std::thread::sleep(std::time::Duration::from_millis(1));
+                }
+                std::thread::sleep(std::time::Duration::from_millis(300));
+                peer.nudge(0);
+            });
+            while me.arrivals(0) == seen {
+                me.sleep_while(0, seen, slice, &mut pace);
+            }
+        });
+        assert!(t.elapsed() < slice / 4, "woken: {:?}", t.elapsed());
+        assert!(!pace.polls(), "a long wait ends the polling: {pace:?}");
     }
 
     #[test]
@@ -443,7 +692,12 @@ mod tests {
         // must not wait for the slice.
         Doorbells::open(&p, 1).unwrap().nudge(0);
         let t = std::time::Instant::now();
-        me.sleep_until(0, target, std::time::Duration::from_secs(20));
+        me.sleep_until(
+            0,
+            target,
+            std::time::Duration::from_secs(20),
+            &mut Backoff::default(),
+        );
         assert!(t.elapsed() < std::time::Duration::from_secs(5));
     }
 
@@ -483,7 +737,7 @@ mod tests {
                 std::thread::spawn(move || {
                     let mine = Doorbells::open(&p, 3).unwrap();
                     let started = std::time::Instant::now();
-                    mine.sleep_while(mine.ticks(), seen, slice);
+                    mine.sleep_while(mine.ticks(), seen, slice, &mut Backoff::default());
                     started.elapsed()
                 })
             })
@@ -504,7 +758,7 @@ mod tests {
             );
         }
         let started = std::time::Instant::now();
-        world.sleep_while(world.ticks(), seen, slice);
+        world.sleep_while(world.ticks(), seen, slice, &mut Backoff::default());
         assert!(
             started.elapsed() < slice / 4,
             "slept on a count already passed"

@@ -690,8 +690,10 @@ mod tests {
             let bells = super::super::doorbell::Doorbells::open(&prefix, agents).unwrap();
             let started = std::time::Instant::now();
             match how {
-                Sleep::Until(count) => bells.sleep_until(slot, count, slice),
-                Sleep::While(seen) => bells.sleep_while(slot, seen, slice),
+                Sleep::Until(count) => {
+                    bells.sleep_until(slot, count, slice, &mut Default::default())
+                }
+                Sleep::While(seen) => bells.sleep_while(slot, seen, slice, &mut Default::default()),
             }
             started.elapsed()
         })
