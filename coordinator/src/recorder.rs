@@ -287,25 +287,18 @@ impl Behind {
     }
 }
 
-/// Puts the calling thread at the lowest scheduling priority, Linux's `SCHED_IDLE`
-/// (nice 19 where that is refused): the recorder computes the logged true costs and
-/// writes the files, which nothing in a step waits for, so it takes what the agents
-/// leave idle rather than a core they are waiting for. Nice 19 is not enough for
-/// that: a nice-19 thread keeps its core for its time slice when an agent wakes there
-/// (at N = 4, 2.5 ms stalls of the lockstep, a fifth of a run's wall time), where a
-/// `SCHED_IDLE` one is preempted at once and its core counts as idle when the
-/// scheduler places a woken agent. The queue's bound ([`BEHIND_STEPS`]) keeps it from
-/// falling far behind: the step loop waits for it then, and the time it takes is in
-/// `step_seconds` (the loop ends when the recorder has written every step). Best
-/// effort: the thread runs at the normal priority where it can be lowered neither way.
+/// Puts the calling thread at the lowest scheduling priority (nice 19): the recorder
+/// computes the logged true costs and writes the files, which nothing in a step waits
+/// for, so it takes what the agents leave idle rather than a core they are waiting
+/// for. The queue's bound ([`BEHIND_STEPS`]) keeps it from falling far behind: the
+/// step loop waits for it then, and the time it takes is in `step_seconds` (the loop
+/// ends when the recorder has written every step). Best effort: the thread runs at
+/// the normal priority where it cannot be lowered.
 fn lowest_priority() {
-    // SAFETY: plain system calls on the calling thread; `param` outlives the call.
+    // SAFETY: plain system calls on the calling thread, with no pointers.
     unsafe {
-        let thread = libc::syscall(libc::SYS_gettid) as libc::pid_t;
-        let param = libc::sched_param { sched_priority: 0 };
-        if libc::sched_setscheduler(thread, libc::SCHED_IDLE, &param) != 0
-            && libc::setpriority(libc::PRIO_PROCESS, thread as libc::id_t, 19) != 0
-        {
+        let thread = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        if libc::setpriority(libc::PRIO_PROCESS, thread, 19) != 0 {
             tracing::debug!("the recorder's thread keeps the normal priority");
         }
     }

@@ -50,7 +50,7 @@
 //! process that can run there between polls (`sched_yield`), and sleeps only if the
 //! count has not moved by then; a sender wakes only sleepers (each slot counts its
 //! [`Slot::sleepers`]), so a wait that ends while polling costs no system call on
-//! either side. Every other wait (waits of hundreds of agents, hundreds of
+//! either side. Every other wait (waits of dozens or hundreds of agents, hundreds of
 //! microseconds and more) sleeps at once: a waiter polls only while its recent waits
 //! ([`Backoff`]) were shorter than [`SPIN_WORTH`]. The sleeper count keeps the
 //! contract: a sleeper counts itself before it reads the count it sleeps on, and a
@@ -307,8 +307,8 @@ pub const SPIN_BUDGET: std::time::Duration = std::time::Duration::from_micros(10
 
 /// A waiter polls only while its recent waits were shorter than this on average
 /// ([`Backoff`]): the waits of a few agents (at N = 4 most end within 100 us), not
-/// those of dozens or hundreds sharing two cores (at N = 16 most took 200 us or more,
-/// at 64 and above every wait sleeps at once).
+/// those of dozens or hundreds sharing two cores (at N = 16 most took 200 us or more
+/// and one or two waits per agent polled in a run; at N = 64 none did).
 pub const SPIN_WORTH: std::time::Duration = std::time::Duration::from_micros(150);
 
 /// One waiter's recent waits (one per kind of wait: an agent's tick, its peers; the

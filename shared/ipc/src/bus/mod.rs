@@ -1,6 +1,8 @@
 //! The transport of a distributed run: fixed-size messages over iceoryx2 shared
 //! memory; every wait sleeps until something arrives (no busy polling, which starves a
-//! 2-core machine running many processes), on the run's doorbells (see [`doorbell`]):
+//! 2-core machine running many processes; a wait whose recent waits were a few dozen
+//! microseconds polls for at most 100 us first, yielding its core, see
+//! [`doorbell::Backoff`]), on the run's doorbells (see [`doorbell`]):
 //! an agent waits for its tick on the ticks' slot, which the world rings once a step's
 //! ticks are out, and for its peers on its own, where the sender of the last message
 //! it waits for wakes it; the coordinator waits for the step's commands on the world's.
