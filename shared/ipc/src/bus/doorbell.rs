@@ -71,7 +71,9 @@ struct Slot {
     /// many channels at once.
     by_event: AtomicU64,
     /// How many sleep on this slot's futex right now: a sender makes the wake-up
-    /// system call only when someone does.
+    /// system call only when someone does. A sleeper killed in its sleep leaves its
+    /// count behind: senders then make the call for nobody, as they all did before the
+    /// count, which costs a system call and loses no wake-up.
     sleepers: AtomicU64,
 }
 
