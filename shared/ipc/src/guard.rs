@@ -36,6 +36,7 @@ static LAST_PET: AtomicU64 = AtomicU64::new(0);
 static INSTALLED: AtomicBool = AtomicBool::new(false);
 /// SIGCHLDs received, plus one once the handler is in (0: no handler, nothing known).
 static CHILD_EXITS: AtomicU64 = AtomicU64::new(0);
+static WATCHING_CHILDREN: AtomicBool = AtomicBool::new(false);
 static PREVIOUS_CHLD: AtomicUsize = AtomicUsize::new(0);
 static PREVIOUS_CHLD_FLAGS: AtomicUsize = AtomicUsize::new(0);
 /// The process's name in messages (a leaked string, set once before the handlers).
@@ -209,19 +210,21 @@ fn chain(
     }
 }
 
+/// Installs `handler` for `sig` (with `SA_SIGINFO | SA_ONSTACK` and `flags`); the
+/// action it replaced, or `None` if the kernel refused.
 fn set_handler(
     sig: libc::c_int,
     handler: extern "C" fn(libc::c_int, *mut libc::siginfo_t, *mut libc::c_void),
-) -> libc::sigaction {
+    flags: libc::c_int,
+) -> Option<libc::sigaction> {
     // Safety: a zeroed sigaction is valid; the handler has the SA_SIGINFO signature.
     unsafe {
         let mut new: libc::sigaction = std::mem::zeroed();
         new.sa_sigaction = handler as usize;
-        new.sa_flags = libc::SA_SIGINFO | libc::SA_ONSTACK;
+        new.sa_flags = libc::SA_SIGINFO | libc::SA_ONSTACK | flags;
         libc::sigemptyset(&mut new.sa_mask);
         let mut old: libc::sigaction = std::mem::zeroed();
-        libc::sigaction(sig, &new, &mut old);
-        old
+        (libc::sigaction(sig, &new, &mut old) == 0).then_some(old)
     }
 }
 
@@ -240,12 +243,13 @@ pub fn install(who: &str) {
         PAGE.store(page as usize, Ordering::Relaxed);
     }
     for (k, sig) in [libc::SIGINT, libc::SIGTERM].into_iter().enumerate() {
-        let old = set_handler(sig, on_termination);
-        PREVIOUS[k].store(old.sa_sigaction, Ordering::Relaxed);
-        PREVIOUS_FLAGS[k].store(old.sa_flags as usize, Ordering::Relaxed);
+        if let Some(old) = set_handler(sig, on_termination, 0) {
+            PREVIOUS[k].store(old.sa_sigaction, Ordering::Relaxed);
+            PREVIOUS_FLAGS[k].store(old.sa_flags as usize, Ordering::Relaxed);
+        }
     }
-    set_handler(libc::SIGBUS, on_fault);
-    set_handler(libc::SIGSEGV, on_fault);
+    set_handler(libc::SIGBUS, on_fault, 0);
+    set_handler(libc::SIGSEGV, on_fault, 0);
 }
 
 extern "C" fn on_child(sig: libc::c_int, info: *mut libc::siginfo_t, ctx: *mut libc::c_void) {
@@ -257,24 +261,19 @@ extern "C" fn on_child(sig: libc::c_int, info: *mut libc::siginfo_t, ctx: *mut l
 /// parent asks the kernel whether a child has exited only after one has: the
 /// coordinator checked every live agent at every step and every wake of its
 /// collection, one `wait4` each (in a 4-agent run 1.5% of every sample, `perf`, on
-/// the step's critical path; at 256 agents 256 calls a step and more). A SIGCHLD handler installed before is
-/// still called. Once per process; later calls do nothing.
+/// the step's critical path; at 256 agents 256 calls a step and more). A SIGCHLD
+/// handler installed before is still called. Once per process; later calls do
+/// nothing (a second install would chain to our own handler, which would then call
+/// itself).
 pub fn watch_children() {
-    if CHILD_EXITS.load(Ordering::SeqCst) != 0 {
+    if WATCHING_CHILDREN.swap(true, Ordering::AcqRel) {
         return;
     }
-    // Safety: as in `set_handler`; SA_RESTART so that no other system call of the
-    // process fails with EINTR for a child's exit, SA_NOCLDSTOP as stops are no exits.
-    let old = unsafe {
-        let mut new: libc::sigaction = std::mem::zeroed();
-        new.sa_sigaction = on_child as *const () as usize;
-        new.sa_flags = libc::SA_SIGINFO | libc::SA_ONSTACK | libc::SA_RESTART | libc::SA_NOCLDSTOP;
-        libc::sigemptyset(&mut new.sa_mask);
-        let mut old: libc::sigaction = std::mem::zeroed();
-        if libc::sigaction(libc::SIGCHLD, &new, &mut old) != 0 {
-            return;
-        }
-        old
+    // SA_RESTART so that no other system call of the process fails with EINTR for a
+    // child's exit, SA_NOCLDSTOP as stops are no exits.
+    let flags = libc::SA_RESTART | libc::SA_NOCLDSTOP;
+    let Some(old) = set_handler(libc::SIGCHLD, on_child, flags) else {
+        return;
     };
     PREVIOUS_CHLD.store(old.sa_sigaction, Ordering::Relaxed);
     PREVIOUS_CHLD_FLAGS.store(old.sa_flags as usize, Ordering::Relaxed);
