@@ -38,7 +38,10 @@ step_seconds() { python3 -c "import json,sys; print(json.load(open(sys.argv[1]))
 # opens most of its links), the run's first step, the peer messages each agent sent per
 # step, and the run's start-up and shut-down. One run per case is noisy on a shared
 # 2-core machine (the same binary's wall time moves by +-15%); a ratio is taken within
-# a pair, run right after its simulate.
+# a pair, run right after its simulate. Then where the time went (summary.json's `cpu`):
+# CPU per agent and step in the reference's step loop (`cpu sim`, us) and in the agent
+# processes (`cpu run`), how often an agent slept per step (`sleeps`), and how many of the
+# cores the run kept busy (`busy`).
 row() { # LABEL DIR (holding sim-K and run-K for K = 1..PAIRS)
   python3 - "$1" "$2" "$pairs" <<'PY'
 import json, statistics, sys
@@ -54,15 +57,18 @@ for k in range(1, pairs + 1):
                      ratio=b["step_seconds"] / a["step_seconds"], later=later(b) / later(a),
                      first=b.get("first_step_seconds", 0.0),
                      per=b["traffic"]["peer_messages_sent"] / (b["agents"] * steps),
-                     start=b["startup_seconds"], stop=b["shutdown_seconds"]))
+                     start=b["startup_seconds"], stop=b["shutdown_seconds"],
+                     cpu_sim=a["cpu"]["agent_step_micros"], cpu_run=b["cpu"]["agent_step_micros"],
+                     sleeps=b["cpu"]["sleeps_per_agent_step"], busy=b["cpu"]["busy_cores"]))
 m = {k: med(r[k] for r in rows) for k in rows[0]}
 ratios = sorted(r["ratio"] for r in rows)
 spread = f"{ratios[0]:.2f}-{ratios[-1]:.2f}"
 print(f"{label:>17} {rows[0]['steps']:6d} {m['sim']:11.1f} {m['run']:9.1f} {m['ratio']:6.2f} {spread:>11} {m['later']:7.2f} "
-      f"{m['first']:7.2f} {m['per']:9.1f} {m['start']:8.2f} {m['stop']:8.2f}")
+      f"{m['first']:7.2f} {m['per']:9.1f} {m['start']:8.2f} {m['stop']:8.2f} "
+      f"{m['cpu_sim']:7.1f} {m['cpu_run']:7.1f} {m['sleeps']:6.2f} {m['busy']:5.2f}")
 PY
 }
-header() { printf '%17s %6s %11s %9s %6s %11s %7s %7s %9s %8s %8s\n' case steps "simulate/s" "run/s" ratio "ratio range" "after 1" "1st s" "msgs/a/s" "start s" "stop s"; }
+header() { printf '%17s %6s %11s %9s %6s %11s %7s %7s %9s %8s %8s %7s %7s %6s %5s\n' case steps "simulate/s" "run/s" ratio "ratio range" "after 1" "1st s" "msgs/a/s" "start s" "stop s" "cpu sim" "cpu run" sleeps busy; }
 # A price case: PAIRS alternated pairs of `simulate` and `run` of SCENARIO (extra
 # arguments go to both), then its row.
 price() { # LABEL TAG SCENARIO [ARGS...]
@@ -128,7 +134,9 @@ if [ "${1:-all}" = hosts ]; then hosts_case; exit 0; fi
 echo "everyone hears everyone (TVD-D1; msgs/a/s: peer messages each agent sent per step;"
 echo "medians of $pairs alternated pairs, PAIRS=K to change; steps enough that a case's first"
 echo "step, where a run opens most of its links, weighs in as in a run of the scenario's length:"
-echo "'after 1' leaves it out, '1st s' is its time):"
+echo "'after 1' leaves it out, '1st s' is its time; 'cpu sim' and 'cpu run' CPU us per agent and"
+echo "step in the reference and in the agent processes, 'sleeps' an agent's sleeps per step,"
+echo "'busy' the cores the run kept busy):"
 header
 for spec in "4 3000" "16 600" "64 300"; do
   set -- $spec

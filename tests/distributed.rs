@@ -281,6 +281,16 @@ fn sixty_four_agent_processes_on_two_cores() {
     let (_, rows) = read_csv(&out.join("agents.csv"));
     assert_eq!(rows.len(), 64 * 15, "every agent answered every step");
     assert_eq!(agent_pids(&out).len(), 64);
+    // Each agent sleeps about once per wait of its step (its tick, its peers' states,
+    // their round values), not once per message: 63 states a step reach each.
+    let cpu = &read_json(&out.join("summary.json"))["cpu"];
+    assert_eq!(cpu["measured_agents"], 64, "{cpu}");
+    let sleeps = cpu["sleeps_per_agent_step"].as_f64().unwrap();
+    assert!(sleeps > 0.5 && sleeps < 8.0, "{cpu}");
+    assert!(cpu["agent_step_micros"].as_f64().unwrap() > 0.0, "{cpu}");
+    let busy = cpu["busy_cores"].as_f64().unwrap();
+    let cores = std::thread::available_parallelism().unwrap().get() as f64;
+    assert!(busy > 0.0 && busy <= cores + 0.5, "{cpu}");
     let sim = tmp.path().join("swarm-sim");
     coordinator_ok("simulate", &s, None, &sim);
     assert_eq!(first_difference(&sim, &out), None);

@@ -270,6 +270,16 @@ impl Fleet {
     }
 
     /// The host of the current incarnation of `id`, if that host is lost.
+    /// The processes of the agents this coordinator started on this machine and that
+    /// are still in the run.
+    pub fn local_pids(&self) -> Vec<u32> {
+        self.members
+            .iter()
+            .filter(|m| m.child.is_some() && m.host.is_none() && m.left.is_none())
+            .map(|m| m.pid)
+            .collect()
+    }
+
     pub fn lost_host(&mut self, id: usize) -> Option<String> {
         let m = self.members.iter().rev().find(|m| m.id == id)?;
         m.host.as_ref()?;

@@ -5,6 +5,7 @@
 
 mod arena_svg;
 mod compare;
+mod cpu;
 mod csv_file;
 mod events;
 mod export_mcap;

@@ -323,6 +323,10 @@ pub struct Summary {
     /// of the run left in shared memory.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub shutdown_seconds: Option<f64>,
+    /// The step loop's processor time: CPU per agent-step, how often agents slept, how
+    /// many cores were busy (see [`crate::cpu`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cpu: Option<crate::cpu::CpuSummary>,
     /// The smallest distance between two robots over the run (m).
     pub min_separation: f64,
     /// Commands the barrier certificates changed, over all agents and steps.
@@ -595,6 +599,7 @@ impl Summary {
             first_step_seconds: None,
             startup_seconds: None,
             shutdown_seconds: None,
+            cpu: None,
             min_separation: f64::INFINITY,
             barrier_interventions: 0,
             barrier_fallbacks: 0,

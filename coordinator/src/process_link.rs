@@ -72,6 +72,11 @@ impl ProcessLink {
     }
 
     /// The hosts of a run that spans machines.
+    /// The agent processes started on this machine and still in the run.
+    pub fn local_agent_pids(&self) -> Vec<u32> {
+        self.fleet.local_pids()
+    }
+
     pub fn hosts(&self) -> Option<&coverage_hosts::world::Hosts> {
         self.fleet.hosts()
     }

@@ -22,6 +22,8 @@ pub struct Recorder {
     pub events: EventLog,
     pub traffic: Option<TrafficLog>,
     pub totals: RunTotals,
+    /// Steps of live agents, summed over the steps recorded.
+    pub agent_steps: usize,
     /// What broke exactness so far (late messages are added from the traffic at the
     /// end).
     pub degraded: crate::output::Degraded,
@@ -52,6 +54,7 @@ impl Recorder {
             events: EventLog::create(out)?,
             traffic: with_traffic.then(|| TrafficLog::create(out)).transpose()?,
             totals: RunTotals::default(),
+            agent_steps: 0,
             degraded: Default::default(),
             unauthenticated: 0,
             replayed: 0,
@@ -67,6 +70,7 @@ impl Recorder {
     /// One step: its events, its traffic, its rows.
     pub fn record(&mut self, r: &StepRecord) -> Result<()> {
         self.record_events(&r.events, Some(&r.alive))?;
+        self.agent_steps += r.alive.iter().filter(|&&a| a).count();
         if let Some(t) = &mut self.traffic {
             for &(i, bytes) in &r.world_traffic.ticks {
                 t.tick_sent(i, bytes);

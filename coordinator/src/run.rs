@@ -380,6 +380,7 @@ fn drive(plan: Plan<'_>) -> Result<Summary> {
     let bar = progress(scenario.steps, &controller.to_string());
     let mut lines =
         ProgressLines::new(scenario.steps, &format!("{} / {controller}", scenario.name));
+    let cpu_before = crate::cpu::Before::read(&stepper.link().local_agent_pids());
     let stepping = Instant::now();
     let mut failure = None;
     let mut interrupted = false;
@@ -421,6 +422,7 @@ fn drive(plan: Plan<'_>) -> Result<Summary> {
     let step_seconds = stepping.elapsed().as_secs_f64();
     let startup_seconds = stepping.duration_since(started).as_secs_f64();
     let stepped = Instant::now();
+    let cpu = cpu_before.summary(rec.agent_steps, step_seconds);
     bar.finish_and_clear();
     // What the unfinished step had already changed (kills, restarts, joins) is logged.
     let mut pending = refused_events;
@@ -481,6 +483,7 @@ fn drive(plan: Plan<'_>) -> Result<Summary> {
     summary.first_step_seconds = first_step;
     summary.startup_seconds = Some(startup_seconds);
     summary.shutdown_seconds = Some(shutdown_seconds);
+    summary.cpu = Some(cpu);
     summary.steps = scenario.steps;
     summary.traffic = rec
         .traffic

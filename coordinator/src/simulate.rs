@@ -85,6 +85,8 @@ pub fn simulate(
     let mut lines =
         ProgressLines::new(scenario.steps, &format!("{} / {controller}", scenario.name));
     let mut first_step = None;
+    let cpu_before = crate::cpu::Usage::of_this_thread();
+    let process_before = crate::cpu::Usage::of_this_process();
     while !engine.is_done() {
         let r = engine
             .step()
@@ -95,6 +97,7 @@ pub fn simulate(
         lines.step(r.step + 1, rec.events.rows.len());
     }
     let step_seconds = started.elapsed().as_secs_f64();
+    let cpu = crate::cpu::in_process(cpu_before, process_before, rec.agent_steps, step_seconds);
     let f = engine.final_state()?;
     rec.write_final(&f)?;
     rec.totals.finish(f.cost);
@@ -109,6 +112,7 @@ pub fn simulate(
     );
     summary.step_seconds = step_seconds;
     summary.first_step_seconds = first_step;
+    summary.cpu = Some(cpu);
     rec.judge(&mut summary);
     finish_run(out, scenario, &controller.to_string(), &rec, &mut summary)?;
     Ok(summary)
