@@ -11,18 +11,17 @@ const DEADLINE: Duration = Duration::from_secs(300);
 
 /// A copy of a shipped scenario with fewer steps (and optionally other agents).
 fn scenario_copy(dir: &Path, name: &str, steps: usize, agents: Option<&str>) -> PathBuf {
-    let mut text = std::fs::read_to_string(scenario(name)).unwrap();
-    text = text.replace("steps = 1500", &format!("steps = {steps}"));
-    if let Some(a) = agents {
-        let start = text.find("[agents]").unwrap();
-        let end = text[start + 1..]
-            .find("\n[")
-            .map_or(text.len(), |e| start + 1 + e);
-        text.replace_range(start..end, &format!("[agents]\n{a}\n"));
-    }
-    let path = dir.join(format!("{steps}-{name}"));
-    std::fs::write(&path, text).unwrap();
-    path
+    write_edited(dir.join(format!("{steps}-{name}")), name, |text| {
+        let mut text = with_steps(&text, steps);
+        if let Some(a) = agents {
+            let start = text.find("[agents]").unwrap();
+            let end = text[start + 1..]
+                .find("\n[")
+                .map_or(text.len(), |e| start + 1 + e);
+            text.replace_range(start..end, &format!("[agents]\n{a}\n"));
+        }
+        text
+    })
 }
 
 fn ok(o: &std::process::Output) {

@@ -17,10 +17,7 @@ use std::time::{Duration, Instant};
 
 /// A copy of a shipped scenario with its text edited by `edit`.
 fn edited(dir: &Path, name: &str, edit: impl Fn(String) -> String) -> PathBuf {
-    let text = edit(std::fs::read_to_string(scenario(name)).unwrap());
-    let path = dir.join(format!("edited-{name}"));
-    std::fs::write(&path, text).unwrap();
-    path
+    write_edited(dir.join(format!("edited-{name}")), name, edit)
 }
 
 /// `events.csv` without the columns only a distributed run knows (incarnation, detail).

@@ -26,24 +26,9 @@ fn free_port(lab: &Lab) -> u16 {
 
 /// A copy of a shipped scenario with `steps` steps.
 fn scenario_copy(dir: &Path, name: &str, steps: usize) -> PathBuf {
-    let text = std::fs::read_to_string(scenario(name)).unwrap();
-    let text = regex_steps(&text, steps);
-    let path = dir.join(format!("{steps}-{name}"));
-    std::fs::write(&path, text).unwrap();
-    path
-}
-
-fn regex_steps(text: &str, steps: usize) -> String {
-    text.lines()
-        .map(|l| {
-            if l.starts_with("steps = ") {
-                format!("steps = {steps}")
-            } else {
-                l.to_string()
-            }
-        })
-        .collect::<Vec<_>>()
-        .join("\n")
+    write_edited(dir.join(format!("{steps}-{name}")), name, |text| {
+        with_steps(&text, steps)
+    })
 }
 
 /// `agent host --once` on host `k` of `lab`, named `h<k>`, its log in `dir`.

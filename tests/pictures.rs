@@ -3,7 +3,7 @@
 //! without an error; `export --mcap` writes a recording the `mcap` crate reads back
 //! with the channels, schemas, counts and time order it promises.
 
-use coverage_e2e::{coordinator, coordinator_ok, read_csv, scenario};
+use coverage_e2e::{coordinator, coordinator_ok, read_csv, write_edited};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
@@ -11,11 +11,10 @@ use std::time::Duration;
 const DEADLINE: Duration = Duration::from_secs(120);
 
 fn short_copy(dir: &Path, name: &str, from: &str, to: &str) -> PathBuf {
-    let text = std::fs::read_to_string(scenario(name)).unwrap();
-    assert!(text.contains(from), "{name} has no `{from}`");
-    let path = dir.join(name);
-    std::fs::write(&path, text.replace(from, to)).unwrap();
-    path
+    write_edited(dir.join(name), name, |text| {
+        assert!(text.contains(from), "{name} has no `{from}`");
+        text.replace(from, to)
+    })
 }
 
 fn ok(args: &[&str]) -> String {

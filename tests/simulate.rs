@@ -1,17 +1,13 @@
 //! End to end: the real `coordinator` binary runs scenarios, compares controllers,
 //! inspects a configuration and refuses bad input with errors that name the field.
 
-use coverage_e2e::{coordinator, coordinator_ok, read_csv, scenario};
+use coverage_e2e::{coordinator, coordinator_ok, read_csv, scenario, with_steps, write_edited};
 use std::time::Duration;
 
 const DEADLINE: Duration = Duration::from_secs(120);
 
 fn short_copy(dir: &std::path::Path, name: &str, steps: usize) -> std::path::PathBuf {
-    let text = std::fs::read_to_string(scenario(name)).unwrap();
-    let text = text.replace("steps = 1500", &format!("steps = {steps}"));
-    let path = dir.join(name);
-    std::fs::write(&path, text).unwrap();
-    path
+    write_edited(dir.join(name), name, |text| with_steps(&text, steps))
 }
 
 #[test]

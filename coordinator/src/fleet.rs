@@ -241,7 +241,22 @@ impl Fleet {
     }
 
     /// Whether the current incarnation of `id` has exited; if so, how (for the log).
+    /// A child is asked about only after a SIGCHLD since it was last found running
+    /// (see [`Member::running_at`]).
     pub fn exit_status(&mut self, id: usize) -> Option<String> {
+        self.exit_status_asking(id, false)
+    }
+
+    /// [`Fleet::exit_status`], asking the kernel whatever the count of child exits
+    /// says: for an agent awaited and silent for a while, whose exit must not wait for
+    /// a SIGCHLD that its handler has not counted yet (in one run of the CI suite a
+    /// killed agent was found out only after its peers had waited the whole health
+    /// window; asked each wait slice once silent, it is found within one).
+    pub fn exit_status_now(&mut self, id: usize) -> Option<String> {
+        self.exit_status_asking(id, true)
+    }
+
+    fn exit_status_asking(&mut self, id: usize, always: bool) -> Option<String> {
         let m = self.members.iter_mut().rev().find(|m| m.id == id)?;
         if m.host.is_some() {
             let incarnation = m.incarnation;
@@ -250,7 +265,7 @@ impl Fleet {
         match &mut m.child {
             Some(c) => {
                 let exits = coverage_ipc::guard::child_exits();
-                if exits.is_some() && m.running_at == exits {
+                if !always && exits.is_some() && m.running_at == exits {
                     return None;
                 }
                 match c.try_wait() {
@@ -378,5 +393,56 @@ mod tests {
         child.kill().unwrap();
         child.wait().unwrap();
         assert!(!is_agent_process(pid, 3));
+    }
+
+    /// An exit whose SIGCHLD is not counted (the count read after it, as if the
+    /// handler had not run yet) is unseen by the gated check, and seen when asked now.
+    #[test]
+    fn an_exit_the_count_missed_is_found_when_asked_now() {
+        coverage_ipc::guard::watch_children();
+        let dir = tempfile::tempdir().unwrap();
+        let mut fleet = Fleet::new(PathBuf::from("/bin/true"), dir.path());
+        let before = coverage_ipc::guard::child_exits();
+        let child = Command::new("true").spawn().unwrap();
+        fleet.members.push(Member {
+            id: 0,
+            incarnation: 0,
+            pid: child.id(),
+            child: Some(child),
+            host: None,
+            joined: 0,
+            left: None,
+            running_at: None,
+        });
+        // Exited and counted (other tests' children count too)...
+        let pid = fleet.members[0].pid;
+        let zombie = || {
+            std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| {
+                s.rsplit(')')
+                    .next()
+                    .is_some_and(|r| r.trim_start().starts_with('Z'))
+            })
+        };
+        let start = Instant::now();
+        while !(zombie() && coverage_ipc::guard::child_exits() != before)
+            && start.elapsed() < Duration::from_secs(10)
+        {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        std::thread::sleep(Duration::from_millis(50));
+        // ...then the count taken as if read before its exit: the gated check asks
+        // nothing (tried again should another child's exit move the count meanwhile).
+        let hidden = (0..20).any(|_| {
+            fleet.members[0].running_at = coverage_ipc::guard::child_exits();
+            fleet.exit_status(0).is_none()
+        });
+        assert!(
+            hidden,
+            "the gated check never took the count for a running child's"
+        );
+        let status = fleet
+            .exit_status_now(0)
+            .expect("asked now, the exit is seen");
+        assert!(status.contains("exit status: 0"), "{status}");
     }
 }

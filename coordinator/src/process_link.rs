@@ -27,6 +27,11 @@ const READY_TIMEOUT: Duration = Duration::from_secs(30);
 
 /// How long stopped agents get to exit before they are killed.
 const STOP_GRACE: Duration = Duration::from_secs(2);
+/// How long an awaited agent may be silent before the kernel is asked whether it
+/// exited at every wake of the collection, whatever the count of SIGCHLDs says
+/// ([`Fleet::exit_status_now`](crate::fleet::Fleet::exit_status_now)): well past a
+/// step's usual length, well within the health window.
+const ASK_EXIT_AFTER: Duration = Duration::from_millis(250);
 
 const COMMAND_BYTES: usize = std::mem::size_of::<CommandMsg>();
 const TICK_BYTES: usize = std::mem::size_of::<TickMsg>();
@@ -161,7 +166,11 @@ impl ProcessLink {
             Missing::Exited(format!("its channel is damaged ({what}); killed"))
         } else if let Some(host) = self.fleet.lost_host(a) {
             Missing::HostLost(host)
-        } else if let Some(status) = self.fleet.exit_status(a) {
+        } else if let Some(status) = if silent >= ASK_EXIT_AFTER {
+            self.fleet.exit_status_now(a)
+        } else {
+            self.fleet.exit_status(a)
+        } {
             Missing::Exited(status)
         } else if silent >= health {
             Missing::Hung(silent)

@@ -14,6 +14,29 @@ pub fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
+/// The shipped scenario `name` edited by `edit`, written to `to`; returns `to`.
+pub fn write_edited(to: PathBuf, name: &str, edit: impl FnOnce(String) -> String) -> PathBuf {
+    let text = std::fs::read_to_string(scenario(name)).unwrap();
+    std::fs::write(&to, edit(text)).unwrap();
+    to
+}
+
+/// `text` (a scenario) with its `steps = ...` line set to `steps`.
+pub fn with_steps(text: &str, steps: usize) -> String {
+    let mut out: Vec<String> = text
+        .lines()
+        .map(|l| {
+            if l.starts_with("steps = ") {
+                format!("steps = {steps}")
+            } else {
+                l.to_string()
+            }
+        })
+        .collect();
+    out.push(String::new());
+    out.join("\n")
+}
+
 /// A scenario file shipped in `scenarios/`.
 pub fn scenario(name: &str) -> PathBuf {
     root().join("scenarios").join(name)
