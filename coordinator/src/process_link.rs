@@ -236,21 +236,40 @@ impl ProcessLink {
 /// `AgentCore::round_peers`). From then on every agent that has answered the step is
 /// named to those still waiting as gone from it (it sends nothing more in it), so every
 /// wait ends.
+///
+/// Every word names everyone named so far in the step, not only who is new: a waiting
+/// agent's tick queue keeps the newest words, and words come as fast as agents answer
+/// (one per answer to every agent still waiting), faster than a busy agent among dozens
+/// drains them. A word pushed out unread then loses nothing the next one does not say
+/// again. With words of the new names alone, one of them pushed out left its reader
+/// waiting for a peer long done, until the health window (in one run of ten of a
+/// 64-agent run with six kills, `under_a_radius_agents_killed_mid_step_leave_no_wait_hanging`).
 #[derive(Debug, Default)]
 struct Irregular {
     on: bool,
+    /// Everyone named so far in the step, ascending.
+    named: Vec<AgentId>,
 }
 
 impl Irregular {
+    fn name(&mut self, agents: impl IntoIterator<Item = AgentId>) -> Vec<AgentId> {
+        self.named.extend(agents);
+        self.named.sort_unstable();
+        self.named.dedup();
+        self.named.clone()
+    }
+
     /// The word for those still waiting when `gone` are out: them, and, the first
-    /// time, every agent that has `answered` so far.
+    /// time, every agent that has `answered` so far, with everyone named before.
     fn out(&mut self, gone: &[AgentId], answered: impl Iterator<Item = AgentId>) -> Vec<AgentId> {
-        let mut word = gone.to_vec();
-        if !self.on {
-            self.on = true;
-            word.extend(answered);
-        }
-        word
+        let first = !self.on;
+        self.on = true;
+        let answered: Vec<AgentId> = if first {
+            answered.collect()
+        } else {
+            Vec::new()
+        };
+        self.name(gone.iter().copied().chain(answered))
     }
 
     /// Everyone still waiting was told to go on without the others.
@@ -258,10 +277,10 @@ impl Irregular {
         self.on = true;
     }
 
-    /// The agents to name as done after a drain in which `answered` came in: none
-    /// while the step is regular.
-    fn answered<'a>(&self, answered: &'a [AgentId]) -> Option<&'a [AgentId]> {
-        (self.on && !answered.is_empty()).then_some(answered)
+    /// The word after a drain in which `answered` came in (with everyone named
+    /// before): none while the step is regular.
+    fn answered(&mut self, answered: &[AgentId]) -> Option<Vec<AgentId>> {
+        (self.on && !answered.is_empty()).then(|| self.name(answered.iter().copied()))
     }
 
     /// How many more commands should wake the world while `waiting` agents have not
@@ -447,7 +466,7 @@ impl CoordinatorLink for ProcessLink {
             }
             if let Some(done) = irregular.answered(&answered) {
                 for &b in &waiting {
-                    self.bus.send_gone(b, step, done)?;
+                    self.bus.send_gone(b, step, &done)?;
                     out.sent.push((b, TICK_BYTES));
                 }
             }
@@ -652,7 +671,7 @@ mod tests {
 
     #[test]
     fn a_regular_step_names_nobody_done_and_wakes_on_the_last_command() {
-        let w = Irregular::default();
+        let mut w = Irregular::default();
         assert_eq!(w.answered(&[3, 4]), None);
         assert_eq!(w.commands_to_wake(5), 5);
     }
@@ -661,18 +680,39 @@ mod tests {
     fn once_an_agent_is_out_every_answer_is_named_to_those_waiting() {
         let mut w = Irregular::default();
         // Agent 7 died while 1 and 2 had answered: the word names all three.
-        assert_eq!(w.out(&[7], [1, 2].into_iter()), vec![7, 1, 2]);
+        assert_eq!(w.out(&[7], [1, 2].into_iter()), vec![1, 2, 7]);
         assert_eq!(w.commands_to_wake(5), 1);
-        // From then on each answer is named, and a later death names only itself.
-        assert_eq!(w.answered(&[4]), Some(&[4][..]));
+        // From then on each answer is named, with everyone named before.
+        assert_eq!(w.answered(&[4]), Some(vec![1, 2, 4, 7]));
         assert_eq!(w.answered(&[]), None);
-        assert_eq!(w.out(&[8], [1, 2, 4].into_iter()), vec![8]);
+        assert_eq!(w.out(&[8], [1, 2, 4].into_iter()), vec![1, 2, 4, 7, 8]);
+    }
+
+    /// A waiting agent keeps only the newest words: whichever of a step's words it
+    /// reads last names everyone any earlier word named.
+    #[test]
+    fn every_word_says_again_what_the_words_before_it_said() {
+        let mut w = Irregular::default();
+        let mut words = vec![w.out(&[30], [3].into_iter())];
+        for a in [5, 6, 9, 2] {
+            words.extend(w.answered(&[a]));
+        }
+        words.push(w.out(&[31], std::iter::empty()));
+        for (k, word) in words.iter().enumerate() {
+            for earlier in &words[..k] {
+                assert!(
+                    earlier.iter().all(|a| word.contains(a)),
+                    "{word:?} misses {earlier:?}"
+                );
+            }
+        }
+        assert_eq!(words.last().unwrap(), &vec![2, 3, 5, 6, 9, 30, 31]);
     }
 
     #[test]
     fn a_stall_makes_the_step_irregular_too() {
         let mut w = Irregular::default();
         w.stalled();
-        assert_eq!(w.answered(&[0]), Some(&[0][..]));
+        assert_eq!(w.answered(&[0]), Some(vec![0]));
     }
 }

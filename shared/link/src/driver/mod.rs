@@ -297,7 +297,10 @@ impl AgentDriver {
             && step.is_none_or(|n| n == s.step)
         {
             s.waiting.retain(|j| !peers.contains(j));
+            // A word repeats the names of the words before it.
             s.gone.extend(peers);
+            s.gone.sort_unstable();
+            s.gone.dedup();
         }
         self.close_phase_if_done(link)
     }
