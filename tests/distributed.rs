@@ -12,7 +12,8 @@ const DEADLINE: Duration = Duration::from_secs(300);
 /// A copy of a shipped scenario with fewer steps (and optionally other agents).
 fn scenario_copy(dir: &Path, name: &str, steps: usize, agents: Option<&str>) -> PathBuf {
     write_edited(dir.join(format!("{steps}-{name}")), name, |text| {
-        let mut text = with_steps(&text, steps);
+        // `over_steps = 1500` (a spread's schedule) shortens with the run, as it always did.
+        let mut text = text.replace("steps = 1500", &format!("steps = {steps}"));
         if let Some(a) = agents {
             let start = text.find("[agents]").unwrap();
             let end = text[start + 1..]

@@ -1,13 +1,16 @@
 //! End to end: the real `coordinator` binary runs scenarios, compares controllers,
 //! inspects a configuration and refuses bad input with errors that name the field.
 
-use coverage_e2e::{coordinator, coordinator_ok, read_csv, scenario, with_steps, write_edited};
+use coverage_e2e::{coordinator, coordinator_ok, read_csv, scenario, write_edited};
 use std::time::Duration;
 
 const DEADLINE: Duration = Duration::from_secs(120);
 
 fn short_copy(dir: &std::path::Path, name: &str, steps: usize) -> std::path::PathBuf {
-    write_edited(dir.join(name), name, |text| with_steps(&text, steps))
+    // `over_steps = 1500` (a spread's schedule) shortens with the run, as it always did.
+    write_edited(dir.join(name), name, |text| {
+        text.replace("steps = 1500", &format!("steps = {steps}"))
+    })
 }
 
 #[test]

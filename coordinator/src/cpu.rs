@@ -131,9 +131,12 @@ impl Before {
         }
     }
 
-    /// The summary block, reading every process again: over `agent_steps` (the
-    /// agents' steps in the loop, summed) and `step_seconds` of wall time.
-    pub fn summary(&self, agent_steps: usize, step_seconds: f64) -> CpuSummary {
+    /// The summary block, reading every process again: over `agent_steps` (the live
+    /// agents' steps in the loop, summed), `steps` (the loop's steps) and
+    /// `step_seconds` of wall time. The figures per agent-step are given only when
+    /// they are exact: every agent-step of the loop was one of the processes read at
+    /// both ends (none killed, restarted, started by hand or on another host).
+    pub fn summary(&self, agent_steps: usize, steps: usize, step_seconds: f64) -> CpuSummary {
         let mut agents = Usage::default();
         let mut measured = 0;
         for &(pid, before) in &self.agents {
@@ -148,13 +151,14 @@ impl Before {
         }
         let world = Usage::of_this_process().since(self.world);
         let step_loop = Usage::of_this_thread().since(self.step_loop);
-        // The agents' steps of the processes measured (those that ran the whole loop).
-        let steps = agent_steps as f64 * measured as f64 / self.agents.len().max(1) as f64;
-        let per_step = |x: f64| (steps > 0.0).then(|| x / steps);
+        let whole =
+            measured > 0 && measured == self.agents.len() && agent_steps == measured * steps;
+        let per_step = |x: f64| (whole && steps > 0).then(|| x / agent_steps as f64);
+        let read = measured > 0;
         CpuSummary {
             agent_step_micros: per_step(agents.cpu_seconds * 1e6),
-            agents_seconds: Some(agents.cpu_seconds),
-            agents_kernel_share: (agents.cpu_seconds > 0.0)
+            agents_seconds: read.then_some(agents.cpu_seconds),
+            agents_kernel_share: (read && agents.cpu_seconds > 0.0)
                 .then(|| agents.system_seconds / agents.cpu_seconds),
             world_seconds: world.cpu_seconds,
             step_loop_seconds: step_loop.cpu_seconds,
@@ -201,7 +205,9 @@ pub struct CpuSummary {
     /// CPU time per agent and step (us): in a distributed run the agent processes'
     /// (the world's work is in `world_seconds`), in process the step loop's thread,
     /// which does every agent's step and the physics. Their ratio is how much dearer
-    /// the same steps are in processes, apart from waiting.
+    /// the same steps are in processes, apart from waiting. A distributed run gives it
+    /// (and the sleeps and yields per agent-step) only when every agent-step was of a
+    /// process read at both ends of the loop.
     pub agent_step_micros: Option<f64>,
     /// The agent processes of this host, summed (distributed runs).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -261,17 +267,21 @@ mod tests {
     fn a_process_read_through_proc_shows_the_cpu_time_it_spent() {
         let me = std::process::id();
         let before = Usage::of_process(me).expect("this process's /proc files");
+        // 300 ms of this thread's CPU, however long the machine takes to give it.
+        let thread = Usage::of_this_thread();
         let started = std::time::Instant::now();
         let mut x = 0u64;
-        while started.elapsed() < std::time::Duration::from_millis(300) {
-            x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+        while Usage::of_this_thread().since(thread).cpu_seconds < 0.3
+            && started.elapsed() < std::time::Duration::from_secs(30)
+        {
+            for _ in 0..10_000 {
+                x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+            }
         }
-        // A sleep is a voluntary switch of the main thread, if this test runs on it;
-        // on a test thread the main thread's counts need not move.
         let after = Usage::of_process(me).unwrap();
         let spent = after.since(before).cpu_seconds;
-        // Clock ticks are 10 ms at most; 300 ms of spinning shows as at least 200.
-        assert!(spent >= 0.2, "{spent} s of CPU read for 300 ms of work");
+        // Clock ticks are 10 ms at most: 300 ms of CPU shows as at least 250.
+        assert!(spent >= 0.25, "{spent} s of CPU read for 300 ms of work");
         assert!(Usage::of_this_process().cpu_seconds >= spent);
         assert_eq!(Usage::of_process(u32::MAX), None);
     }

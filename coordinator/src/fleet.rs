@@ -33,7 +33,12 @@ pub struct Member {
     /// The count of child exits ([`coverage_ipc::guard::child_exits`]) read before the
     /// kernel last said this child runs: while it is unchanged, it still does.
     pub running_at: Option<u64>,
+    /// When [`Fleet::exit_status_now`] last asked the kernel about it.
+    pub asked_at: Option<Instant>,
 }
+
+/// How often [`Fleet::exit_status_now`] asks the kernel about one agent at most.
+const ASK_AGAIN_AFTER: Duration = Duration::from_millis(100);
 
 /// `agents.json` rows.
 #[derive(Debug, Serialize)]
@@ -170,6 +175,7 @@ impl Fleet {
                 joined: step,
                 left: None,
                 running_at: None,
+                asked_at: None,
             });
             return Ok(pid);
         }
@@ -200,6 +206,7 @@ impl Fleet {
             joined: step,
             left: None,
             running_at: None,
+            asked_at: None,
         });
         Ok(pid)
     }
@@ -215,6 +222,7 @@ impl Fleet {
             joined: step,
             left: None,
             running_at: None,
+            asked_at: None,
         });
     }
 
@@ -249,11 +257,20 @@ impl Fleet {
 
     /// [`Fleet::exit_status`], asking the kernel whatever the count of child exits
     /// says: for an agent awaited and silent for a while, whose exit must not wait for
-    /// a SIGCHLD that its handler has not counted yet (in one run of the CI suite a
+    /// a SIGCHLD that its handler has not counted yet (in one run of the suite a
     /// killed agent was found out only after its peers had waited the whole health
-    /// window; asked each wait slice once silent, it is found within one).
+    /// window). At most once per [`ASK_AGAIN_AFTER`] for each agent (once a step is
+    /// irregular its collection wakes for every command); the counted check between.
     pub fn exit_status_now(&mut self, id: usize) -> Option<String> {
-        self.exit_status_asking(id, true)
+        let now = Instant::now();
+        let m = self.members.iter_mut().rev().find(|m| m.id == id)?;
+        let due = m
+            .asked_at
+            .is_none_or(|t| now.saturating_duration_since(t) >= ASK_AGAIN_AFTER);
+        if due {
+            m.asked_at = Some(now);
+        }
+        self.exit_status_asking(id, due)
     }
 
     fn exit_status_asking(&mut self, id: usize, always: bool) -> Option<String> {
@@ -284,7 +301,6 @@ impl Fleet {
         }
     }
 
-    /// The host of the current incarnation of `id`, if that host is lost.
     /// The processes of the agents this coordinator started on this machine and that
     /// are still in the run.
     pub fn local_pids(&self) -> Vec<u32> {
@@ -295,6 +311,7 @@ impl Fleet {
             .collect()
     }
 
+    /// The host of the current incarnation of `id`, if that host is lost.
     pub fn lost_host(&mut self, id: usize) -> Option<String> {
         let m = self.members.iter().rev().find(|m| m.id == id)?;
         m.host.as_ref()?;
@@ -413,6 +430,7 @@ mod tests {
             joined: 0,
             left: None,
             running_at: None,
+            asked_at: None,
         });
         // Exited and counted (other tests' children count too)...
         let pid = fleet.members[0].pid;

@@ -76,12 +76,12 @@ impl ProcessLink {
         }
     }
 
-    /// The hosts of a run that spans machines.
     /// The agent processes started on this machine and still in the run.
     pub fn local_agent_pids(&self) -> Vec<u32> {
         self.fleet.local_pids()
     }
 
+    /// The hosts of a run that spans machines.
     pub fn hosts(&self) -> Option<&coverage_hosts::world::Hosts> {
         self.fleet.hosts()
     }
@@ -272,9 +272,11 @@ impl Irregular {
         self.name(gone.iter().copied().chain(answered))
     }
 
-    /// Everyone still waiting was told to go on without the others.
-    fn stalled(&mut self) {
+    /// Everyone still waiting was told to go on without the others, when `answered`
+    /// had answered: they are named in every later word.
+    fn stalled(&mut self, answered: impl Iterator<Item = AgentId>) {
         self.on = true;
+        self.name(answered);
     }
 
     /// The word after a drain in which `answered` came in (with everyone named
@@ -503,7 +505,9 @@ impl CoordinatorLink for ProcessLink {
                     out.sent.push((b, TICK_BYTES));
                     out.stalled.push(b);
                 }
-                irregular.stalled();
+                // Later words name everyone who had answered too, should this one
+                // be pushed out unread.
+                irregular.stalled(got.iter().map(|(a, _)| *a));
                 progress = now;
                 continue;
             }
@@ -712,7 +716,7 @@ mod tests {
     #[test]
     fn a_stall_makes_the_step_irregular_too() {
         let mut w = Irregular::default();
-        w.stalled();
-        assert_eq!(w.answered(&[0]), Some(vec![0]));
+        w.stalled([4].into_iter());
+        assert_eq!(w.answered(&[0]), Some(vec![0, 4]));
     }
 }

@@ -315,6 +315,7 @@ fn drive(plan: Plan<'_>) -> Result<Summary> {
         grace: SIGNAL_GRACE,
         stuck: Some(STUCK),
         orphaned: None,
+        every: Duration::from_millis(100),
     }
     .start();
     write_json_atomically(
@@ -422,7 +423,7 @@ fn drive(plan: Plan<'_>) -> Result<Summary> {
     let step_seconds = stepping.elapsed().as_secs_f64();
     let startup_seconds = stepping.duration_since(started).as_secs_f64();
     let stepped = Instant::now();
-    let cpu = cpu_before.summary(rec.agent_steps, step_seconds);
+    let cpu = cpu_before.summary(rec.agent_steps, rec.totals.steps, step_seconds);
     bar.finish_and_clear();
     // What the unfinished step had already changed (kills, restarts, joins) is logged.
     let mut pending = refused_events;

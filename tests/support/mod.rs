@@ -21,8 +21,12 @@ pub fn write_edited(to: PathBuf, name: &str, edit: impl FnOnce(String) -> String
     to
 }
 
-/// `text` (a scenario) with its `steps = ...` line set to `steps`.
+/// `text` (a scenario) with its `steps = ...` line set to `steps` (it must have one).
 pub fn with_steps(text: &str, steps: usize) -> String {
+    assert!(
+        text.lines().any(|l| l.starts_with("steps = ")),
+        "the scenario has no `steps = ` line"
+    );
     let mut out: Vec<String> = text
         .lines()
         .map(|l| {

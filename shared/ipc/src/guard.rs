@@ -297,18 +297,13 @@ pub struct Watchdog {
     pub stuck: Option<Duration>,
     /// Whether the coordinator this process serves is gone.
     pub orphaned: Option<Box<dyn Fn() -> bool + Send>>,
+    /// How often it looks (every look wakes its thread). A limit is acted on up to
+    /// two looks after it passes: one to see the cause, one past the limit counted
+    /// from there.
+    pub every: Duration,
 }
 
 impl Watchdog {
-    /// How often it looks: eight times within its shortest limit, between 50 ms and
-    /// 1 s. Every look wakes its thread: every 100 ms, 256 agents' watchdogs took 3.5%
-    /// of a 256-agent run's samples (`perf`), for limits of seconds. A limit is kept
-    /// to within one period.
-    fn period(&self) -> Duration {
-        let shortest = self.stuck.map_or(self.grace, |s| s.min(self.grace));
-        (shortest / 8).clamp(Duration::from_millis(50), Duration::from_secs(1))
-    }
-
     /// Starts the watchdog thread; it lives as long as the process.
     pub fn start(self) {
         pet();
@@ -327,9 +322,8 @@ impl Watchdog {
         let mut asked: Option<Instant> = None;
         let mut orphaned_since: Option<Instant> = None;
         let mut last = Instant::now();
-        let period = self.period();
         loop {
-            std::thread::sleep(period);
+            std::thread::sleep(self.every);
             if last.elapsed() >= Duration::from_secs(2) {
                 // The whole process was stopped (SIGSTOP, a suspended machine), not
                 // stuck: count from now.
@@ -432,21 +426,6 @@ pub fn within<T: Send + 'static>(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn a_watchdog_looks_eight_times_within_its_shortest_limit_and_at_most_each_second() {
-        let dog = |grace: u64, stuck: Option<u64>| Watchdog {
-            grace: Duration::from_millis(grace),
-            stuck: stuck.map(Duration::from_millis),
-            orphaned: None,
-        };
-        // An agent's: 3 s of grace.
-        assert_eq!(dog(3000, None).period(), Duration::from_millis(375));
-        // The coordinator's: 8 s of grace, stuck after 60 s.
-        assert_eq!(dog(8000, Some(60_000)).period(), Duration::from_secs(1));
-        assert_eq!(dog(8000, Some(800)).period(), Duration::from_millis(100));
-        assert_eq!(dog(10, None).period(), Duration::from_millis(50));
-    }
 
     /// A child's exit changes the count, so a parent that reads it before asking the
     /// kernel never takes an exited child for a running one.
