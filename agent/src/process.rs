@@ -24,7 +24,9 @@ use std::time::Duration;
 /// damaged segment never ends by itself).
 const ORPHAN_GRACE: Duration = Duration::from_secs(3);
 
-/// How often an agent's watchdog looks (see `guard::Watchdog::every`).
+/// How often an agent's watchdog looks (see `guard::Watchdog::every`). It is a
+/// backstop: the step loop itself notices a gone coordinator and the signals. Every
+/// 100 ms, 256 agents' watchdogs took 3.5% of a 256-agent run's samples.
 const WATCHDOG_EVERY: Duration = Duration::from_millis(375);
 
 /// How long a superseded agent stays on the bus before it leaves, so that the
@@ -111,8 +113,6 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
             Some(p) => std::os::unix::process::parent_id() != p,
             None => !crate::coordinator_pid_alive(coordinator_pid),
         })),
-        // A backstop: the step loop itself notices a gone coordinator and signals.
-        // Every 100 ms, 256 agents' watchdogs took 3.5% of a 256-agent run's samples.
         every: WATCHDOG_EVERY,
     }
     .start();

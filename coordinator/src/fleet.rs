@@ -262,18 +262,12 @@ impl Fleet {
     /// window). At most once per [`ASK_AGAIN_AFTER`] for each agent (once a step is
     /// irregular its collection wakes for every command); the counted check between.
     pub fn exit_status_now(&mut self, id: usize) -> Option<String> {
-        let now = Instant::now();
-        let m = self.members.iter_mut().rev().find(|m| m.id == id)?;
-        let due = m
-            .asked_at
-            .is_none_or(|t| now.saturating_duration_since(t) >= ASK_AGAIN_AFTER);
-        if due {
-            m.asked_at = Some(now);
-        }
-        self.exit_status_asking(id, due)
+        self.exit_status_asking(id, true)
     }
 
-    fn exit_status_asking(&mut self, id: usize, always: bool) -> Option<String> {
+    /// `now`: ask the kernel whatever the count says, if not asked in the last
+    /// [`ASK_AGAIN_AFTER`].
+    fn exit_status_asking(&mut self, id: usize, now: bool) -> Option<String> {
         let m = self.members.iter_mut().rev().find(|m| m.id == id)?;
         if m.host.is_some() {
             let incarnation = m.incarnation;
@@ -281,8 +275,15 @@ impl Fleet {
         }
         match &mut m.child {
             Some(c) => {
+                let at = Instant::now();
+                let ask_now = now
+                    && m.asked_at
+                        .is_none_or(|t| at.saturating_duration_since(t) >= ASK_AGAIN_AFTER);
+                if ask_now {
+                    m.asked_at = Some(at);
+                }
                 let exits = coverage_ipc::guard::child_exits();
-                if !always && exits.is_some() && m.running_at == exits {
+                if !ask_now && exits.is_some() && m.running_at == exits {
                     return None;
                 }
                 match c.try_wait() {

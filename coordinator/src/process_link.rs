@@ -262,14 +262,11 @@ impl Irregular {
     /// The word for those still waiting when `gone` are out: them, and, the first
     /// time, every agent that has `answered` so far, with everyone named before.
     fn out(&mut self, gone: &[AgentId], answered: impl Iterator<Item = AgentId>) -> Vec<AgentId> {
-        let first = !self.on;
-        self.on = true;
-        let answered: Vec<AgentId> = if first {
-            answered.collect()
-        } else {
-            Vec::new()
-        };
-        self.name(gone.iter().copied().chain(answered))
+        if !self.on {
+            self.on = true;
+            self.named.extend(answered);
+        }
+        self.name(gone.iter().copied())
     }
 
     /// Everyone still waiting was told to go on without the others, when `answered`
