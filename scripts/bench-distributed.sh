@@ -70,14 +70,15 @@ PY
 }
 header() { printf '%17s %6s %11s %9s %6s %11s %7s %7s %9s %8s %8s %7s %7s %6s %5s\n' case steps "simulate/s" "run/s" ratio "ratio range" "after 1" "1st s" "msgs/a/s" "start s" "stop s" "cpu sim" "cpu run" sleeps busy; }
 # A price case: PAIRS alternated pairs of `simulate` and `run` of SCENARIO (extra
-# arguments go to both), then its row.
+# arguments go to both, RUN_ARGS to `run` alone), then its row.
 price() { # LABEL TAG SCENARIO [ARGS...]
   local label=$1 tag=$2 scen=$3
   shift 3
   mkdir -p "$work/$tag"
   for k in $(seq 1 "$pairs"); do
     "$bin" simulate "$scen" "$@" --out "$work/$tag/sim-$k" > /dev/null
-    "$bin" run "$scen" "$@" --out "$work/$tag/run-$k" > /dev/null
+    # shellcheck disable=SC2086 # RUN_ARGS: words for `run` alone (e.g. --peers queues)
+    "$bin" run "$scen" "$@" ${RUN_ARGS:-} --out "$work/$tag/run-$k" > /dev/null
   done
   row "$label" "$work/$tag"
 }
@@ -144,13 +145,16 @@ for spec in "4 3000" "16 600" "64 300"; do
 done
 
 echo
-echo "0.6 m communication radius (scenarios/swarm-64.toml as it is, 300 steps, and its placement with more agents):"
+echo "0.6 m communication radius (scenarios/swarm-64.toml as it is, 300 steps, and its placement with more agents;"
+echo "peer messages on boards, as by default, and for 64 on queues):"
 header
 for spec in "64 300" "256 300"; do
   set -- $spec
   sed -e "s/^steps = 300/steps = $2/" -e "s/^count = 64/count = $1/" scenarios/swarm-64.toml > "$work/swarm$1.toml"
   price "swarm N = $1" "swarm$1" "$work/swarm$1.toml"
 done
+# The same on queues (by default a run with a radius hands peer messages over on boards).
+RUN_ARGS="--peers queues" price "swarm 64, queues" "swarmq64" "$work/swarm64.toml"
 
 echo
 echo "adaptive discovery (scenarios/swarm-64-adaptive.toml with more or fewer agents; exact cells):"

@@ -359,9 +359,59 @@ fn one_hundred_and_twenty_eight_agent_processes_are_exact() {
         }
         ok(&coordinator(&args, "", DEADLINE));
     }
-    assert_eq!(read_json(&run.join("summary.json"))["exact"], true);
+    let summary = read_json(&run.join("summary.json"));
+    assert_eq!(summary["exact"], true);
+    assert_eq!(
+        summary["peers"], "board",
+        "a radius on one host: boards by default"
+    );
     assert_eq!(first_difference(&sim, &run), None);
     assert!(leftovers(&run_name(&run)).is_empty());
+}
+
+/// Boards keep each agent's newest message of each kind, which is all a lockstep
+/// phase needs: not what a wall-clock loop or a relay between hosts takes. Asked for
+/// there, the run is refused before anything is made, in words that name the flags.
+#[test]
+fn boards_are_refused_on_the_wall_clock_and_across_hosts() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("never");
+    let p = out.to_str().unwrap();
+    let wall = coordinator(
+        &["run", "--peers", "board", "--clock", "wall", "--out", p],
+        "",
+        DEADLINE,
+    );
+    assert!(!wall.status.success());
+    let said = String::from_utf8_lossy(&wall.stderr);
+    assert!(said.contains("--peers board with --clock wall"), "{said}");
+    let key = tmp.path().join("base.key");
+    ok(&coordinator(
+        &["key", "new", key.to_str().unwrap()],
+        "",
+        DEADLINE,
+    ));
+    let hosts = coordinator(
+        &[
+            "run",
+            "--peers",
+            "board",
+            "--listen",
+            "tcp/127.0.0.1:0",
+            "--hosts",
+            "1",
+            "--key",
+            key.to_str().unwrap(),
+            "--out",
+            p,
+        ],
+        "",
+        DEADLINE,
+    );
+    assert!(!hosts.status.success());
+    let said = String::from_utf8_lossy(&hosts.stderr);
+    assert!(said.contains("--peers board with --hosts"), "{said}");
+    assert!(!out.exists(), "a refused run made its folder");
 }
 
 /// The largest coordinate difference between two runs' trajectories.
@@ -395,8 +445,23 @@ fn adaptive_discovery_runs_exact_cells_over_a_few_links_through_a_kill() {
         tmp.path().join("all"),
     );
     let p = |s: &Path| s.to_str().unwrap().to_string();
+    // By default on boards; the queues too, into each recipient's inbox.
+    let queued = tmp.path().join("queued");
     ok(&coordinator(
         &["run", &p(&adaptive), "--out", &p(&run), "--strict"],
+        "",
+        DEADLINE,
+    ));
+    ok(&coordinator(
+        &[
+            "run",
+            &p(&adaptive),
+            "--out",
+            &p(&queued),
+            "--strict",
+            "--peers",
+            "queues",
+        ],
         "",
         DEADLINE,
     ));
@@ -405,6 +470,14 @@ fn adaptive_discovery_runs_exact_cells_over_a_few_links_through_a_kill() {
         "",
         DEADLINE,
     ));
+    assert_eq!(read_json(&run.join("summary.json"))["peers"], "board");
+    assert_eq!(read_json(&queued.join("summary.json"))["peers"], "queues");
+    assert_eq!(
+        first_difference(&sim, &queued),
+        None,
+        "queues against simulate"
+    );
+    assert!(leftovers(&run_name(&queued)).is_empty());
     ok(&coordinator(
         &["simulate", &p(&everyone), "--out", &p(&all)],
         "",

@@ -10,7 +10,7 @@ use coverage_core::controller::Controller;
 use coverage_core::discovery::Discovery;
 use coverage_ipc::bus::{AgentBus, AgentEndpoint, PeerRoute, RunBus, clean_up_run};
 use coverage_ipc::guard;
-use coverage_ipc::runfile::{RunClock, RunFile};
+use coverage_ipc::runfile::{PeerPlane, RunClock, RunFile};
 use coverage_link::auth::RunKey;
 use coverage_link::driver::{AgentDriver, DriverConfig, DriverError, advance};
 use coverage_link::link::LinkError;
@@ -70,9 +70,22 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
     // When everyone hears everyone: multicast (one publish reaches them all). With a
     // radius or adaptive discovery, unicast to the linked agents, connecting as
     // neighbours appear.
-    let route = match scenario.discovery {
-        Discovery::Everyone => PeerRoute::Multicast,
-        Discovery::Radius(_) | Discovery::Adaptive { .. } => PeerRoute::Unicast,
+    // Or, when the run says so, on each agent's board (lockstep only: a board keeps
+    // the newest message of each kind, which is all a lockstep phase needs).
+    let route = match (file.peers, scenario.discovery) {
+        (PeerPlane::Board, _) => {
+            if file.clock != RunClock::Lockstep {
+                anyhow::bail!(
+                    "agent {id}: {}: peer messages on boards need a lockstep run, and this one is on the wall clock",
+                    dir.join(RunFile::NAME).display(),
+                );
+            }
+            PeerRoute::Board
+        }
+        (PeerPlane::Queues, Discovery::Everyone) => PeerRoute::Multicast,
+        (PeerPlane::Queues, Discovery::Radius(_) | Discovery::Adaptive { .. }) => {
+            PeerRoute::Unicast
+        }
     };
     let endpoint = AgentEndpoint {
         id,

@@ -38,6 +38,14 @@ enum ClockArg {
     Wall,
 }
 
+/// `coordinator run --peers`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum PeersArg {
+    Auto,
+    Queues,
+    Board,
+}
+
 #[derive(Parser)]
 #[command(
     name = "coordinator",
@@ -170,6 +178,14 @@ enum Command {
         /// With --clock wall: physics steps per second (default 1 / dt).
         #[arg(long, value_name = "HZ")]
         rate: Option<f64>,
+        /// How agents hand each other their peer messages: queues (into each
+        /// recipient's inbox, or once to everyone) or board (each agent writes its
+        /// newest state and round values once, on its own board, and each recipient
+        /// reads them there; lockstep on one host only); auto: board where it is
+        /// allowed and agents hear only some of the others (a radius, adaptive
+        /// discovery), else queues.
+        #[arg(long, value_enum, default_value_t = PeersArg::Auto)]
+        peers: PeersArg,
         /// Span machines: listen on this zenoh locator (e.g. tcp/10.0.0.1:7447; may be
         /// given more than once) for `agent host` daemons, and run every agent on one
         /// of them. Needs --hosts and --key.
@@ -377,6 +393,7 @@ fn run(cli: Cli) -> Result<()> {
             key,
             clock,
             rate,
+            peers,
             listen,
             hosts,
             host_wait_s,
@@ -420,6 +437,11 @@ fn run(cli: Cli) -> Result<()> {
                     wait: std::time::Duration::from_secs(host_wait_s),
                     place: place.clone(),
                 }),
+                peers: match peers {
+                    PeersArg::Auto => None,
+                    PeersArg::Queues => Some(coverage_ipc::runfile::PeerPlane::Queues),
+                    PeersArg::Board => Some(coverage_ipc::runfile::PeerPlane::Board),
+                },
             };
             let (summary, dir) = run::run(&effective.scenario, &effective.text, &opts)?;
             println!("{}", simulate::one_line(&summary, &dir));

@@ -361,6 +361,10 @@ pub struct Summary {
     pub exact: Option<bool>,
     /// "lockstep", or "wall" (`coordinator run --clock wall`).
     pub clock: String,
+    /// How the agents handed each other their peer messages: "queues" or "board"
+    /// (`coordinator run --peers`); absent for `simulate`, whose agents share memory.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub peers: Option<String>,
     /// The wall clock: the physics rate achieved, loop periods, message and command
     /// ages.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -613,6 +617,7 @@ impl Summary {
             stale_reports: 0,
             exact: Some(true),
             clock: "lockstep".into(),
+            peers: None,
             wall: None,
             degraded: Degraded::default(),
             rejected_messages: 0,

@@ -16,10 +16,11 @@ use crate::recorder::{Behind, Recorder};
 use crate::simulate::{ProgressLines, finish_run, progress};
 use anyhow::{Context, Result, bail};
 use coverage_core::controller::Controller;
+use coverage_core::discovery::Discovery;
 use coverage_ipc::bus::{CoordinatorBus, RunBus, clean_up_run};
 use coverage_ipc::codec::MAX_BUS_AGENTS;
 use coverage_ipc::guard;
-use coverage_ipc::runfile::{RunClock, RunFile, Transport};
+use coverage_ipc::runfile::{PeerPlane, RunClock, RunFile, Transport};
 use coverage_link::auth::RunKey;
 use coverage_link::link::{Clock, CoordinatorLink, Lockstep, WallClock};
 use coverage_sim::scenario::Scenario;
@@ -44,6 +45,9 @@ pub struct RunOptions {
     pub wall_rate: Option<f64>,
     /// `--listen ENDPOINT --hosts K`: every agent on one of `K` hosts.
     pub hosts: Option<HostsOptions>,
+    /// `--peers`: how agents hand each other their peer messages (`None`: the best
+    /// the run allows, see [`peer_plane`]).
+    pub peers: Option<PeerPlane>,
 }
 
 /// Where the hosts of a run that spans machines join it.
@@ -118,6 +122,18 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
             );
         }
     }
+    if opts.peers == Some(PeerPlane::Board) {
+        if opts.wall_rate.is_some() {
+            bail!(
+                "--peers board with --clock wall: a board keeps only each agent's newest message of each kind, which is all a lockstep phase needs but not a wall-clock loop; use --peers queues"
+            );
+        }
+        if opts.hosts.is_some() {
+            bail!(
+                "--peers board with --hosts: boards are shared memory on one host, and the hosts' relays forward queues; use --peers queues"
+            );
+        }
+    }
     let deadline = opts.health_timeout;
     let n = scenario.agents();
     if n > MAX_BUS_AGENTS {
@@ -165,6 +181,7 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
             key_salt,
             health_timeout: deadline,
             wall_rate: opts.wall_rate,
+            peers: peer_plane(scenario, opts),
             text,
             joined,
         })
@@ -189,6 +206,25 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
         Err(e) => eprintln!("run `{name}`: shared memory not cleaned: {e}"),
     }
     result.map(|s| (s, out))
+}
+
+/// How the agents of a run hand each other their peer messages: as `--peers` says,
+/// else on boards when the run allows them (lockstep, one host) and agents hear only
+/// some of the others (a radius, adaptive discovery): there each recipient otherwise
+/// has a queue per sender and each sender a port per recipient, and the boards took
+/// 0.77-0.85 of the step time of `swarm-64` and of 256 agents under its radius (paired
+/// runs). When everyone hears everyone a message goes out once by multicast anyway, and
+/// boards, with a reader per peer to open, gained nothing.
+pub fn peer_plane(scenario: &Scenario, opts: &RunOptions) -> PeerPlane {
+    if let Some(p) = opts.peers {
+        return p;
+    }
+    let one_host_lockstep = opts.wall_rate.is_none() && opts.hosts.is_none();
+    if one_host_lockstep && scenario.discovery != Discovery::Everyone {
+        PeerPlane::Board
+    } else {
+        PeerPlane::Queues
+    }
 }
 
 /// Checks the options of a run across hosts: a key, a count that fits the run, and a
@@ -256,6 +292,7 @@ struct Plan<'a> {
     key_salt: Option<u64>,
     health_timeout: Duration,
     wall_rate: Option<f64>,
+    peers: PeerPlane,
     /// The scenario's text (the run's `scenario.toml`).
     text: &'a str,
     joined: Option<Joined>,
@@ -298,12 +335,18 @@ fn drive(plan: Plan<'_>) -> Result<Summary> {
         key_salt,
         health_timeout,
         wall_rate,
+        peers,
         text,
         joined,
     } = plan;
     let started = Instant::now();
     let n = bus_id.agents;
-    let bus = CoordinatorBus::create(bus_id, key).context("cannot create the run's services")?;
+    let mut bus =
+        CoordinatorBus::create(bus_id, key).context("cannot create the run's services")?;
+    if peers == PeerPlane::Board {
+        bus.create_boards()
+            .context("cannot create the agents' boards")?;
+    }
     tracing::info!(
         seconds = started.elapsed().as_secs_f64(),
         "services created"
@@ -334,6 +377,7 @@ fn drive(plan: Plan<'_>) -> Result<Summary> {
                 None => RunClock::Lockstep,
                 Some(rate_hz) => RunClock::Wall { rate_hz },
             },
+            peers,
         },
     )?;
     let fleet = match joined {
@@ -496,6 +540,7 @@ fn drive(plan: Plan<'_>) -> Result<Summary> {
     summary.stale_reports = stats.stale_reports;
     summary.network_faults = network_faults;
     summary.hosts = hosts;
+    summary.peers = Some(peers.name().to_string());
     rec.judge(&mut summary);
     if let Some(wall) = wall_report {
         // Not a replay of anything: there is nothing for it to be exact against.

@@ -258,6 +258,7 @@ pub fn study(
             base_key: None,
             wall_rate: Some(1.0 / effective.scenario.dt),
             hosts: None,
+            peers: None,
         };
         let row = crate::run::run(&effective.scenario, &effective.text, &opts)
             .with_context(|| format!("{}", dir.display()))

@@ -254,9 +254,10 @@ pub struct PeerMsg {
     pub value: [f64; 2],
     /// 1 when `filter` carries the sender's consensus-filter information.
     pub has_filter: u32,
-    /// The way it was sent: [`PeerMsg::UNICAST`] into the recipient's inbox, or
-    /// [`PeerMsg::MULTICAST`] to everyone; a receiver takes it only from that way (so a
-    /// copy moved to the other is refused), and counts sequence numbers per way.
+    /// The way it was sent: [`PeerMsg::UNICAST`] into the recipient's inbox,
+    /// [`PeerMsg::MULTICAST`] to everyone, or [`PeerMsg::BOARD`] on the sender's board;
+    /// a receiver takes it only from that way (so a copy moved to another is refused),
+    /// and counts sequence numbers per way.
     pub route: u32,
     /// `u` (4), `U` (16, row-major) and `xbar` (4) of the state round.
     pub filter: [f64; 24],
@@ -671,6 +672,29 @@ impl PeerMsg {
     pub const UNICAST: u32 = 0;
     /// Sent once on the run's multicast service (`peer`).
     pub const MULTICAST: u32 = 1;
+    /// Written once to the sender's board (`board.<i>`), read there by each recipient.
+    pub const BOARD: u32 = 2;
+
+    /// The entry of a sender's board that holds a message of `phase` (0: the state,
+    /// `1 + r`: round `r`): its state, and its round values by the round's parity. Two
+    /// round entries suffice: a sender writes round `r + 2` only after it has every
+    /// neighbour's round `r + 1`, which each neighbour sends only after reading round
+    /// `r`; and its next state only after every command of the step.
+    pub fn board_entry(phase: u32) -> u32 {
+        if phase == 0 { 0 } else { 1 + (phase - 1) % 2 }
+    }
+
+    /// How many entries a board has ([`PeerMsg::board_entry`]).
+    pub const BOARD_ENTRIES: u32 = 3;
+
+    /// The phase this message is of (0: a state, `1 + r`: round `r`).
+    pub fn phase(&self) -> u32 {
+        if self.kind == PeerKind::State as u32 {
+            0
+        } else {
+            self.round.saturating_add(1)
+        }
+    }
 
     /// `msg` on the wire; `header` carries the step, sender and incarnation.
     pub fn encode(header: Header, msg: &PeerMessage) -> PeerMsg {

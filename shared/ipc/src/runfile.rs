@@ -28,6 +28,36 @@ pub struct RunFile {
     /// How the run keeps time (lockstep when absent).
     #[serde(default)]
     pub clock: RunClock,
+    /// How agents hand each other their peer messages (queues when absent).
+    #[serde(default, skip_serializing_if = "PeerPlane::is_queues")]
+    pub peers: PeerPlane,
+}
+
+/// How agents hand each other their peer messages on one host.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PeerPlane {
+    /// Publish-subscribe queues: into each recipient's inbox, or once to everyone.
+    #[default]
+    Queues,
+    /// Each agent's board: the newest message of each kind, written once however many
+    /// read it, read by each recipient in place (lockstep on one host only; see
+    /// `coverage_ipc::bus`).
+    Board,
+}
+
+impl PeerPlane {
+    fn is_queues(&self) -> bool {
+        *self == PeerPlane::Queues
+    }
+
+    /// The name `coordinator run --peers` takes.
+    pub fn name(&self) -> &'static str {
+        match self {
+            PeerPlane::Queues => "queues",
+            PeerPlane::Board => "board",
+        }
+    }
 }
 
 /// How a run keeps time: every agent acts on the world's tick, in lockstep, or on its

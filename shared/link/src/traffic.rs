@@ -202,10 +202,13 @@ impl StepTraffic {
 const DENSE_PEERS: usize = 4096;
 
 /// Counts per peer and kind: a slot per agent id (the hot path, once per message),
-/// a map for the rest.
+/// a map for the rest; the step's report walks only the slots counted in this step
+/// (`touched`), not one per agent of the run.
 #[derive(Debug, Clone, Default)]
 struct PerPeer {
     dense: Vec<[Count; 4]>,
+    /// The dense slots counted since the last [`PerPeer::take`], each once.
+    touched: Vec<u32>,
     other: BTreeMap<(u32, Kind), Count>,
 }
 
@@ -216,7 +219,11 @@ impl PerPeer {
                 if self.dense.len() <= p {
                     self.dense.resize(p + 1, [Count::default(); 4]);
                 }
-                &mut self.dense[p][kind as usize]
+                let slot = &mut self.dense[p];
+                if slot.iter().all(|c| c.messages == 0) {
+                    self.touched.push(peer);
+                }
+                &mut slot[kind as usize]
             }
             None => self.other.entry((peer, kind)).or_default(),
         };
@@ -227,12 +234,13 @@ impl PerPeer {
     /// The flows counted, by kind then peer, leaving the counts empty.
     fn take(&mut self) -> Vec<Flow> {
         let mut flows = Vec::new();
+        self.touched.sort_unstable();
         for kind in Kind::ALL {
-            for (peer, counts) in self.dense.iter_mut().enumerate() {
-                let count = &mut counts[kind as usize];
+            for &peer in &self.touched {
+                let count = &mut self.dense[peer as usize][kind as usize];
                 if count.messages > 0 {
                     flows.push(Flow {
-                        peer: peer as u32,
+                        peer,
                         kind,
                         count: std::mem::take(count),
                     });
@@ -245,6 +253,7 @@ impl PerPeer {
                     .map(|(&(peer, kind), &count)| Flow { peer, kind, count }),
             );
         }
+        self.touched.clear();
         self.other.clear();
         flows
     }
@@ -502,6 +511,43 @@ mod tests {
         assert_eq!(t.peers_sent(), 2);
         let two = t.sent.iter().find(|f| f.peer == 2).unwrap();
         assert_eq!(two.count.messages, 2);
+    }
+
+    #[test]
+    fn a_step_reports_its_flows_by_kind_then_peer_and_the_next_starts_empty() {
+        let mut c = TrafficCounter::default();
+        for (peer, kind) in [
+            (9, Kind::Round),
+            (3, Kind::State),
+            (9, Kind::State),
+            (3, Kind::Round),
+            (0, Kind::State),
+            (9, Kind::State),
+        ] {
+            c.sent(peer, kind, 10);
+        }
+        let flows = |t: &StepTraffic| -> Vec<(Kind, u32, u64)> {
+            t.sent
+                .iter()
+                .map(|f| (f.kind, f.peer, f.count.messages))
+                .collect()
+        };
+        let first = c.take(1, 0, 0);
+        use Kind::{Round, State};
+        assert_eq!(
+            flows(&first),
+            vec![
+                (State, 0, 1),
+                (State, 3, 1),
+                (State, 9, 2),
+                (Round, 3, 1),
+                (Round, 9, 1)
+            ]
+        );
+        c.sent(5, Kind::Round, 10);
+        c.sent(3, Kind::Round, 10);
+        assert_eq!(flows(&c.take(2, 0, 0)), vec![(Round, 3, 1), (Round, 5, 1)]);
+        assert!(c.take(3, 0, 0).sent.is_empty());
     }
 
     #[test]

@@ -18,6 +18,8 @@ use coverage_link::link::{AgentLink, Inbound, Wait};
 use coverage_link::netfault::NetFaults;
 use coverage_link::proto::{AgentId, FromAgent, PeerMessage, ToAgent};
 use coverage_link::traffic::{COORDINATOR_PEER, Kind};
+use iceoryx2::port::reader::{BlackboardValue, EntryHandle, Reader};
+use iceoryx2::port::writer::{EntryHandleMut, Writer};
 use std::collections::VecDeque;
 use std::time::Instant;
 
@@ -30,6 +32,97 @@ pub enum PeerRoute {
     /// One publish on `peer` reaches every agent, and each linked recipient's doorbell
     /// is rung: N - 1 times cheaper to send when everyone is linked anyway (no radius).
     Multicast,
+    /// Written once to the sender's own board `board.i` (its newest state, its newest
+    /// round value of each parity, see [`PeerMsg::board_entry`]), each recipient's
+    /// doorbell rung; a recipient reads the entry of the phase it collects from each
+    /// peer it awaits, in place, and takes it if it is newer than all it has taken
+    /// from that peer. No queue, no per-pair port on the sending side, no walk over
+    /// connections on receipt. The newest value is all a board keeps, which is all a
+    /// lockstep step needs: a sender overwrites an entry only after every recipient has
+    /// read it (a next state only after every command of the step; a round two rounds
+    /// on only after every neighbour's round in between). So lockstep on one host
+    /// only. The inbox is still drained: whatever comes there is judged and counted,
+    /// and a restarted agent sends there (a board's entries take one writing process
+    /// in the board's life).
+    Board,
+}
+
+/// An agent's own board, to write ([`PeerRoute::Board`]).
+struct OwnBoard {
+    entries: Vec<EntryHandleMut<ipc::Service, u32, PeerMsg>>,
+    _writer: Writer<ipc::Service, u32>,
+    _service: BoardFactory,
+}
+
+/// A peer's board, to read.
+struct PeerBoard {
+    entries: Vec<EntryHandle<ipc::Service, u32, PeerMsg>>,
+    _reader: Reader<ipc::Service, u32>,
+    _service: BoardFactory,
+    /// What each entry held when last read: not read again while it is unchanged.
+    last: Vec<Option<BlackboardValue<PeerMsg>>>,
+    /// The newest message taken from this peer: (incarnation, sequence number). An
+    /// entry not newer holds what was taken already, or what came before it.
+    newest: (u32, u64),
+}
+
+impl OwnBoard {
+    fn open(node: &Node<ipc::Service>, id: usize) -> Result<Self, BusError> {
+        let service = board(node, id, None)?;
+        let writer = service
+            .writer_builder()
+            .create()
+            .map_err(ipc("board writer"))?;
+        let entries = (0..PeerMsg::BOARD_ENTRIES)
+            .map(|k| writer.entry::<PeerMsg>(&k).map_err(ipc("board entry")))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(OwnBoard {
+            entries,
+            _writer: writer,
+            _service: service,
+        })
+    }
+}
+
+impl PeerBoard {
+    fn open(node: &Node<ipc::Service>, of: usize) -> Result<Self, BusError> {
+        let service = board(node, of, None)?;
+        let reader = service
+            .reader_builder()
+            .create()
+            .map_err(ipc("board reader"))?;
+        let entries = (0..PeerMsg::BOARD_ENTRIES)
+            .map(|k| reader.entry::<PeerMsg>(&k).map_err(ipc("board entry")))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(PeerBoard {
+            last: entries.iter().map(|_| None).collect(),
+            entries,
+            _reader: reader,
+            _service: service,
+            newest: (0, 0),
+        })
+    }
+
+    /// The message of `phase` of `step` on this board, if the entry changed since it
+    /// was last read, is of that step and is newer than all taken from this peer. An
+    /// entry of an earlier step is what its peer wrote then, maybe for others (it was
+    /// not linked to this agent, or not its neighbour): not a message to this agent,
+    /// and not late; its peer has not written this step's yet.
+    fn fresh(&mut self, step: u64, phase: u32) -> Option<PeerMsg> {
+        let k = PeerMsg::board_entry(phase) as usize;
+        let entry = &self.entries[k];
+        if self.last[k]
+            .as_ref()
+            .is_some_and(|v| entry.is_up_to_date(v))
+        {
+            return None;
+        }
+        let value = entry.get();
+        let m = *value;
+        self.last[k] = Some(value);
+        let h = &m.header;
+        (h.tick == step && (h.incarnation, h.seq) > self.newest).then_some(m)
+    }
 }
 
 struct Multicast {
@@ -68,6 +161,11 @@ pub struct AgentBus {
     /// the ones a relay stands in for (on another host; see [`super::doorbell`]).
     waker: Waker,
     multicast: Option<Multicast>,
+    /// With [`PeerRoute::Board`]: this agent's board (its first incarnation's), and its
+    /// peers', each opened the first time a phase awaits that peer.
+    board: Option<OwnBoard>,
+    reads_boards: bool,
+    peer_boards: std::collections::BTreeMap<usize, PeerBoard>,
     /// Every agent's wake-up counters: a peer is notified once per wait of its, not
     /// once per message (see [`super::doorbell`]).
     bells: Doorbells,
@@ -134,7 +232,7 @@ impl AgentBus {
         };
         let node = run.node(&format!("agent-{id}"), cleaning)?;
         let multicast = match at.route {
-            PeerRoute::Unicast => None,
+            PeerRoute::Unicast | PeerRoute::Board => None,
             PeerRoute::Multicast => {
                 let svc = pubsub::<PeerMsg>(&node, "peer", None)?;
                 Some(Multicast {
@@ -161,6 +259,16 @@ impl AgentBus {
             outboxes: Default::default(),
             waker: Waker::default(),
             multicast,
+            // A board's entries take one writing process in the board's life: iceoryx2
+            // (0.10) keeps a killed writer's claim on each entry. So only the first
+            // incarnation writes its board; a restarted one sends into its recipients'
+            // inboxes, which every agent drains anyway.
+            board: match at.route {
+                PeerRoute::Board if at.incarnation == 0 => Some(OwnBoard::open(&node, id)?),
+                _ => None,
+            },
+            reads_boards: at.route == PeerRoute::Board,
+            peer_boards: Default::default(),
             bells: Doorbells::open(&run.prefix(), run.agents)?,
             tick_pace: Backoff::default(),
             peer_pace: Backoff::default(),
@@ -323,6 +431,38 @@ impl AgentBus {
         Ok(())
     }
 
+    /// Reads, from the board of each peer in `expected` (opened the first time), the
+    /// entry of `phase` of `step` into `pending` if it is fresh ([`PeerBoard::fresh`]), judged at
+    /// the gate. Every board is there from the run's start (the coordinator makes them).
+    fn drain_boards(
+        &mut self,
+        step: u64,
+        phase: u32,
+        expected: &[AgentId],
+    ) -> Result<(), BusError> {
+        if !self.reads_boards {
+            return Ok(());
+        }
+        for &j in expected {
+            if !self.peer_boards.contains_key(&j) {
+                // Opening takes a fraction of a millisecond, and a first step opens
+                // one per peer heard: keep telling the coordinator this agent is alive.
+                self.beat_if_due()?;
+                self.peer_boards.insert(j, PeerBoard::open(&self.node, j)?);
+            }
+            let b = self.peer_boards.get_mut(&j).expect("opened above");
+            let Some(m) = b.fresh(step, phase) else {
+                continue;
+            };
+            let taken = admit(&mut self.gate, &m, PeerMsg::BOARD);
+            if matches!(taken, Inbound::Peer(..)) {
+                b.newest = (m.header.incarnation, m.header.seq);
+            }
+            self.pending.push_back(taken);
+        }
+        Ok(())
+    }
+
     /// Waits for a tick, asleep on the ticks' doorbell (the world nudges it once a
     /// step's ticks are all out); gives up with `CoordinatorGone` when none came for a
     /// while and the coordinator's node is not alive.
@@ -381,8 +521,14 @@ impl AgentBus {
     /// stopped), within step `step`, while `missing` messages are awaited; sleeps until
     /// the last of them lands (see [`super::doorbell`]); tells the coordinator it is
     /// alive every [`HEARTBEAT`] meanwhile.
-    fn wait_peers(&mut self, step: u64, missing: usize) -> Result<Inbound, BusError> {
+    fn wait_peers(
+        &mut self,
+        step: u64,
+        phase: u32,
+        expected: &[AgentId],
+    ) -> Result<Inbound, BusError> {
         let me = self.id as usize;
+        let missing = expected.len();
         loop {
             if let Some(m) = self.pending.pop_front() {
                 return Ok(m);
@@ -392,6 +538,7 @@ impl AgentBus {
             self.drain_ticks()?;
             let word = self.pending.len();
             self.drain_peers()?;
+            self.drain_boards(step, phase, expected)?;
             // The world's word after the peers' messages drained with it: whatever a
             // peer sent before the world said it is gone (or done with the step) is
             // in the inbox by now, and is taken first.
@@ -453,6 +600,25 @@ impl AgentBus {
     }
 }
 
+impl AgentBus {
+    /// Sends `wire` (sealed here) by multicast when it goes to every linked agent and
+    /// the route has it, else into each recipient's inbox.
+    fn send_queued(&mut self, to: &[AgentId], mut wire: PeerMsg) -> Result<(), BusError> {
+        let everyone = !to.is_empty() && to == self.linked.as_slice();
+        if let Some(m) = self.multicast.as_ref().filter(|_| everyone) {
+            wire.route = PeerMsg::MULTICAST;
+            let wire = wire.seal(&self.key);
+            return m.publisher.send_copy(wire).map(|_| ()).map_err(ipc("send"));
+        }
+        let wire = wire.seal(&self.key);
+        self.open_outboxes(to)?;
+        for &j in to {
+            self.outboxes[&j].send_copy(wire).map_err(ipc("send"))?;
+        }
+        Ok(())
+    }
+}
+
 /// One peer message that came by `route` through the gate: decoded, or why it was
 /// refused.
 fn admit(gate: &mut codec::Gate, m: &PeerMsg, route: u32) -> Inbound {
@@ -471,22 +637,12 @@ impl AgentLink for AgentBus {
     fn send_peers(&mut self, to: &[AgentId], msg: &PeerMessage) -> Result<(), BusError> {
         self.step = msg.step;
         let mut wire = PeerMsg::encode(self.header(msg.step), msg);
-        let everyone = !to.is_empty() && to == self.linked.as_slice();
-        let multicast = self.multicast.as_ref().filter(|_| everyone);
-        if multicast.is_some() {
-            wire.route = PeerMsg::MULTICAST;
-        }
-        let wire = wire.seal(&self.key);
-        match multicast {
-            Some(m) => {
-                m.publisher.send_copy(wire).map_err(ipc("send"))?;
-            }
-            None => {
-                self.open_outboxes(to)?;
-                for &j in to {
-                    self.outboxes[&j].send_copy(wire).map_err(ipc("send"))?;
-                }
-            }
+        if let Some(b) = &self.board {
+            wire.route = PeerMsg::BOARD;
+            let wire = wire.seal(&self.key);
+            b.entries[PeerMsg::board_entry(wire.phase()) as usize].update_with_copy(wire);
+        } else {
+            self.send_queued(to, wire)?;
         }
         for &j in to {
             self.waker.ring(&self.node, &self.bells, j)?;
@@ -519,7 +675,11 @@ impl AgentLink for AgentBus {
     fn recv(&mut self, wait: Wait<'_>) -> Result<Option<Inbound>, BusError> {
         match wait {
             Wait::Tick => self.wait_tick().map(Some),
-            Wait::Peers { step, expected, .. } => self.wait_peers(step, expected.len()).map(Some),
+            Wait::Peers {
+                step,
+                phase,
+                expected,
+            } => self.wait_peers(step, phase, expected).map(Some),
             Wait::World => Err(BusError::Unsupported("the centralised law's velocities")),
             Wait::Until(turn) => self.wait_until(turn),
         }
@@ -652,6 +812,83 @@ mod tests {
         }
         assert_eq!(theirs.len(), 1, "{theirs:?}");
         assert!(theirs[0].contains("State"), "{theirs:?}");
+        drop((zero, one, two, world));
+        remove_run_objects(&run);
+    }
+
+    /// On boards a message is written once and read in place by each peer that awaits
+    /// it: a state reaches both its recipients and a round the one it is for; an
+    /// unchanged entry is not taken twice; an entry of an earlier step (written then,
+    /// for others) is not taken in a later one; a restarted sender (its sequence
+    /// numbers start again under its next incarnation) sends into the inboxes, and is
+    /// heard there.
+    #[test]
+    fn on_boards_each_awaiting_peer_takes_the_newest_of_its_phase_once() {
+        let (run, key, mut world) = world_of("bd", 3);
+        world.create_boards().unwrap();
+        let open = |id, incarnation| {
+            let at = AgentEndpoint {
+                route: PeerRoute::Board,
+                incarnation,
+                ..endpoint(&world, &key, id)
+            };
+            AgentBus::open(&run, &at).unwrap()
+        };
+        let (mut zero, mut one, mut two) = (open(0, 0), open(1, 0), open(2, 0));
+        let state = |step, incarnation, x| PeerMessage {
+            step,
+            incarnation,
+            body: PeerBody::State(std::sync::Arc::new(coverage_core::agent::StateMsg {
+                sender: 0,
+                position: Vec2::new(x, -0.2),
+                filter: None,
+            })),
+        };
+        let round = PeerMessage {
+            step: 0,
+            incarnation: 0,
+            body: PeerBody::Round(RoundMsg {
+                sender: 0,
+                round: 0,
+                value: Vec2::new(0.3, 0.4),
+            }),
+        };
+        // What `bus` takes from agent 0 for `phase` of `step`, now: from its board and
+        // its own inbox.
+        let take = |bus: &mut AgentBus, step, phase| -> Vec<String> {
+            bus.drain_peers().unwrap();
+            bus.drain_boards(step, phase, &[0]).unwrap();
+            bus.pending
+                .drain(..)
+                .map(|m| match m {
+                    Inbound::Peer(m, _) => match &m.body {
+                        PeerBody::State(s) => format!("state {} at {}", m.step, s.position.x),
+                        PeerBody::Round(r) => format!("round {} of {}", r.round, m.step),
+                    },
+                    other => format!("{other:?}"),
+                })
+                .collect()
+        };
+        zero.send_peers(&[1, 2], &state(0, 0, 0.1)).unwrap();
+        zero.send_peers(&[1], &round).unwrap();
+        assert_eq!(take(&mut one, 0, 0), ["state 0 at 0.1"]);
+        assert!(take(&mut one, 0, 0).is_empty(), "taken twice");
+        assert_eq!(take(&mut one, 0, 1), ["round 0 of 0"]);
+        assert_eq!(take(&mut two, 0, 0), ["state 0 at 0.1"]);
+        // Step 1's state goes to agent 1 alone; in step 2 agent 2 finds it, and takes
+        // nothing until agent 0 writes step 2's.
+        zero.send_peers(&[1], &state(1, 0, 0.2)).unwrap();
+        assert_eq!(take(&mut one, 1, 0), ["state 1 at 0.2"]);
+        assert!(
+            take(&mut two, 2, 0).is_empty(),
+            "an earlier step's entry taken"
+        );
+        // Agent 0 restarts: its next incarnation sends step 2's state, by the inboxes.
+        drop(zero);
+        let mut zero = open(0, 1);
+        assert!(zero.board.is_none() && zero.reads_boards);
+        zero.send_peers(&[2], &state(2, 1, 0.3)).unwrap();
+        assert_eq!(take(&mut two, 2, 0), ["state 2 at 0.3"]);
         drop((zero, one, two, world));
         remove_run_objects(&run);
     }

@@ -41,6 +41,10 @@ pub(super) struct RunServices {
     // Kept so the agents' inboxes and the multicast service exist for the whole run.
     _peers: Vec<(PubSubFactory<PeerMsg>, EventFactory)>,
     _multicast: PubSubFactory<PeerMsg>,
+    /// The agents' boards, when their peer messages go there
+    /// ([`CoordinatorBus::create_boards`]): kept for the whole run, so that a
+    /// restarted agent writes the board its peers already read.
+    boards: Vec<BoardFactory>,
     _commands_event: EventFactory,
     /// The agents' wake-up counters, mapped for the run's length (the file is removed
     /// with the run's other objects).
@@ -90,6 +94,7 @@ impl RunServices {
             _peers: peers,
             _commands_event: commands_event,
             _multicast: multicast,
+            boards: Vec::new(),
             bells,
         })
     }
@@ -132,6 +137,18 @@ impl CoordinatorBus {
             replayed: std::cell::Cell::new(0),
             pace: Default::default(),
         })
+    }
+
+    /// Creates every agent's board, for a run whose peer messages go there
+    /// ([`PeerRoute::Board`](super::PeerRoute::Board)): read by any agent, its
+    /// restarted self and a tool, before dead readers are cleaned.
+    pub fn create_boards(&mut self) -> Result<(), BusError> {
+        let (n, nodes) = (self.run.agents, self.run.max_nodes());
+        let readers = 2 * n + 4;
+        self.services.boards = (0..n)
+            .map(|i| board(&self.services.node, i, Some((readers, nodes))))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(())
     }
 
     /// The coordinator node's id, for agents to check it is alive.

@@ -181,6 +181,36 @@ type SliceFactory =
     iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], ()>;
 type EventFactory = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
 type Sub<T> = Subscriber<ipc::Service, T, ()>;
+type BoardFactory = iceoryx2::service::port_factory::blackboard::PortFactory<ipc::Service, u32>;
+
+/// Agent `i`'s board (`board.<i>`, [`PeerRoute::Board`]): its newest state and round
+/// values ([`PeerMsg::board_entry`]), each entry starting as a message of sequence
+/// number 0, which no sender sends. `limits` (readers, nodes) creates it; `None` opens
+/// it.
+fn board(
+    node: &Node<ipc::Service>,
+    i: usize,
+    limits: Option<(usize, usize)>,
+) -> Result<BoardFactory, BusError> {
+    let name = ServiceName::new(&format!("board.{i}")).map_err(ipc("service name"))?;
+    let b = node.service_builder(&name);
+    match limits {
+        Some((readers, nodes)) => {
+            let mut c = b
+                .blackboard_creator::<u32>()
+                .max_readers(readers)
+                .max_nodes(nodes);
+            for key in 0..PeerMsg::BOARD_ENTRIES {
+                c = c.add::<PeerMsg>(key, PeerMsg::default());
+            }
+            c.create().map_err(ipc("create board"))
+        }
+        None => b
+            .blackboard_opener::<u32>()
+            .open()
+            .map_err(ipc("open board")),
+    }
+}
 
 /// How many messages a subscriber's queue holds (the oldest unread is replaced past
 /// it): a phase's message from each sender, a few phases ahead.
