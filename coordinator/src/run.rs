@@ -211,10 +211,10 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
 /// How the agents of a run hand each other their peer messages: as `--peers` says,
 /// else on boards when the run allows them (lockstep, one host) and agents hear only
 /// some of the others (a radius, adaptive discovery): there each recipient otherwise
-/// has a queue per sender and each sender a port per recipient, and the boards took
-/// 0.77-0.85 of the step time of `swarm-64` and of 256 agents under its radius (paired
-/// runs). When everyone hears everyone a message goes out once by multicast anyway, and
-/// boards, with a reader per peer to open, gained nothing.
+/// has a queue per sender and each sender a port per recipient, and the boards took a
+/// median 0.83 of the step time of `swarm-64` (5 paired runs) and 0.77 and 0.84 of 256
+/// agents' under its radius. When everyone hears everyone a message goes out once by
+/// multicast anyway, and boards, with a reader per peer to open, gained nothing.
 pub fn peer_plane(scenario: &Scenario, opts: &RunOptions) -> PeerPlane {
     if let Some(p) = opts.peers {
         return p;
