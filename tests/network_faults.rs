@@ -79,19 +79,45 @@ fn run_equals_simulate_under_every_network_fault_kind() {
             base,
             &format!("[[faults.network]]\n{fault}"),
         );
-        let (sim, dist) = (
+        let (sim, dist, boards) = (
             tmp.path().join(format!("sim-{name}")),
             tmp.path().join(format!("run-{name}")),
+            tmp.path().join(format!("boards-{name}")),
         );
         coordinator_ok("simulate", &s, None, &sim);
         coordinator_ok("run", &s, None, &dist);
+        // The same on boards: faults are played at the receiving end, whatever the way.
+        let on_boards = coordinator(
+            &[
+                "run",
+                s.to_str().unwrap(),
+                "--peers",
+                "board",
+                "--out",
+                boards.to_str().unwrap(),
+            ],
+            "",
+            std::time::Duration::from_secs(300),
+        );
+        assert!(on_boards.status.success(), "{name}: {on_boards:?}");
         for file in ["trajectories.csv", "agents.csv", "costs.csv", "events.csv"] {
             assert_eq!(
                 read_csv(&sim.join(file)),
                 read_csv(&dist.join(file)),
                 "{name}: {file} differs"
             );
+            assert_eq!(
+                read_csv(&sim.join(file)),
+                read_csv(&boards.join(file)),
+                "{name}: {file} differs on boards"
+            );
         }
+        assert_eq!(
+            read_json(&boards.join("summary.json"))["exact"],
+            true,
+            "{name}"
+        );
+        assert!(leftovers(&run_name(&boards)).is_empty());
         let summary = read_json(&dist.join("summary.json"));
         assert_eq!(summary["exact"], true, "{name}: {summary}");
         assert_eq!(summary["rejected_messages"], 0, "{name}: {summary}");
