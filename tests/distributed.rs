@@ -477,6 +477,12 @@ fn adaptive_discovery_runs_exact_cells_over_a_few_links_through_a_kill() {
         None,
         "queues against simulate"
     );
+    // Each way counts the same messages: every one sent is received and judged.
+    assert_eq!(
+        read_csv(&run.join("traffic.csv")),
+        read_csv(&queued.join("traffic.csv")),
+        "boards and queues count the traffic alike"
+    );
     assert!(leftovers(&run_name(&queued)).is_empty());
     ok(&coordinator(
         &["simulate", &p(&everyone), "--out", &p(&all)],
