@@ -923,6 +923,54 @@ fn a_soak_of_chaos_kills_restarts_and_pauses_on_twelve_agents_stays_exact() {
     assert!(leftovers(&run_name(&out)).is_empty());
 }
 
+/// Under a radius the agents hand their messages over on boards, which only an
+/// agent's first incarnation writes: restarted agents send by the queues, beside peers
+/// still on their boards. Dozens of chaos kills and restarts later, the run is exact
+/// and equal to the reference bit for bit, its traffic consistent, nothing left.
+#[test]
+fn chaos_kills_and_restarts_on_boards_under_a_radius_stay_exact() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = write_edited(tmp.path().join("swarm.toml"), "swarm-64.toml", |t| {
+        with_steps(&t, 120)
+    });
+    let chaos = [
+        "--chaos-kill-rate",
+        "0.006",
+        "--chaos-restart-after",
+        "5",
+        "--chaos-min-alive",
+        "32",
+    ];
+    let (out, sim) = (tmp.path().join("run"), tmp.path().join("sim"));
+    for (sub, dir) in [("run", &out), ("simulate", &sim)] {
+        let mut args = vec![sub, s.to_str().unwrap(), "--out", dir.to_str().unwrap()];
+        args.extend(chaos);
+        if sub == "run" {
+            args.push("--strict");
+        }
+        let o = coordinator(&args, "", Duration::from_secs(300));
+        assert!(
+            o.status.success(),
+            "{sub}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    }
+    let summary = read_json(&out.join("summary.json"));
+    assert_eq!(summary["peers"], "board");
+    assert_eq!(summary["exact"], true, "{}", summary["degraded"]);
+    let ev = events(&out);
+    let kills = ev.iter().filter(|r| r[1] == "kill").count();
+    let restarts = ev.iter().filter(|r| r[1] == "restart").count();
+    assert!(
+        kills >= 20 && restarts >= 15,
+        "{kills} kills, {restarts} restarts"
+    );
+    same_files(&sim, &out, &COMPARED[..3]);
+    assert_eq!(events(&sim), events(&out));
+    traffic_is_consistent(&out);
+    assert!(leftovers(&run_name(&out)).is_empty());
+}
+
 #[test]
 fn with_every_agent_dead_the_cost_is_undefined_never_zero() {
     let tmp = tempfile::tempdir().unwrap();
