@@ -845,6 +845,18 @@ fn try_signal(pid: u32, sig: &str) {
         .status();
 }
 
+/// Checks that the run in `out` is exact and had at least `kills` kills and `restarts`
+/// restarts; returns how many restarts.
+fn exact_with_kills_and_restarts(out: &Path, kills: usize, restarts: usize) -> usize {
+    let summary = read_json(&out.join("summary.json"));
+    assert_eq!(summary["exact"], true, "{}", summary["degraded"]);
+    let ev = events(out);
+    let count = |kind: &str| ev.iter().filter(|r| r[1] == kind).count();
+    let (k, r) = (count("kill"), count("restart"));
+    assert!(k >= kills && r >= restarts, "{k} kills, {r} restarts");
+    r
+}
+
 #[test]
 fn a_soak_of_chaos_kills_restarts_and_pauses_on_twelve_agents_stays_exact() {
     let tmp = tempfile::tempdir().unwrap();
@@ -891,15 +903,7 @@ fn a_soak_of_chaos_kills_restarts_and_pauses_on_twelve_agents_stays_exact() {
         String::from_utf8_lossy(&o.stderr)
     );
     assert!(pauses >= 5, "only {pauses} pauses");
-    let summary = read_json(&out.join("summary.json"));
-    assert_eq!(summary["exact"], true, "{}", summary["degraded"]);
-    let ev = events(&out);
-    let kills = ev.iter().filter(|r| r[1] == "kill").count();
-    let restarts = ev.iter().filter(|r| r[1] == "restart").count();
-    assert!(
-        kills >= 100 && restarts >= 90,
-        "{kills} kills, {restarts} restarts"
-    );
+    let restarts = exact_with_kills_and_restarts(&out, 100, 90);
     // The faults are the scenario's: the reference plays the same ones.
     let sim = tmp.path().join("sim");
     let mut args = vec![
@@ -955,16 +959,8 @@ fn chaos_kills_and_restarts_on_boards_under_a_radius_stay_exact() {
             String::from_utf8_lossy(&o.stderr)
         );
     }
-    let summary = read_json(&out.join("summary.json"));
-    assert_eq!(summary["peers"], "board");
-    assert_eq!(summary["exact"], true, "{}", summary["degraded"]);
-    let ev = events(&out);
-    let kills = ev.iter().filter(|r| r[1] == "kill").count();
-    let restarts = ev.iter().filter(|r| r[1] == "restart").count();
-    assert!(
-        kills >= 20 && restarts >= 15,
-        "{kills} kills, {restarts} restarts"
-    );
+    assert_eq!(read_json(&out.join("summary.json"))["peers"], "board");
+    exact_with_kills_and_restarts(&out, 20, 15);
     same_files(&sim, &out, &COMPARED[..3]);
     assert_eq!(events(&sim), events(&out));
     traffic_is_consistent(&out);
