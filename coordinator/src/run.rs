@@ -212,9 +212,9 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
 /// else on boards when the run allows them (lockstep, one host) and agents hear only
 /// some of the others (a radius, adaptive discovery): there each recipient otherwise
 /// has a queue per sender and each sender a port per recipient, and the boards took a
-/// median 0.83 of the step time of `swarm-64` (5 paired runs) and 0.77 and 0.84 of 256
-/// agents' under its radius. When everyone hears everyone a message goes out once by
-/// multicast anyway, and boards, with a reader per peer to open, gained nothing.
+/// median 0.83 of the step time of `swarm-64` (5 paired runs), and 0.77 and 0.84 of that
+/// of 256 agents under its radius. When everyone hears everyone a message goes out once
+/// by multicast anyway, and boards, with a reader per peer to open, gained nothing.
 pub fn peer_plane(scenario: &Scenario, opts: &RunOptions) -> PeerPlane {
     if let Some(p) = opts.peers {
         return p;
