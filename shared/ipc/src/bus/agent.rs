@@ -20,6 +20,7 @@ use coverage_link::proto::{AgentId, FromAgent, PeerMessage, ToAgent};
 use coverage_link::traffic::{COORDINATOR_PEER, Kind};
 use iceoryx2::port::reader::{BlackboardValue, EntryHandle, Reader};
 use iceoryx2::port::writer::{EntryHandleMut, Writer};
+use iceoryx2::prelude::ZeroCopySend;
 use std::collections::VecDeque;
 use std::time::Instant;
 
@@ -43,8 +44,88 @@ pub enum PeerRoute {
     /// on only after every neighbour's round in between). So lockstep on one host
     /// only. The inbox is still drained: whatever comes there is judged and counted,
     /// and a restarted agent sends there (a board's entries take one writing process
-    /// in the board's life).
+    /// in the board's life). The ticks come on the agent's tick board (`tickboard.i`,
+    /// written by the coordinator alone), not on `tick.i`.
     Board,
+}
+
+/// A board to read, and what each of its entries held when last read: an entry is not
+/// read again while it is unchanged.
+struct ReadBoard<T: Copy + ZeroCopySend + 'static> {
+    entries: Vec<EntryHandle<ipc::Service, u32, T>>,
+    last: Vec<Option<BlackboardValue<T>>>,
+    _reader: Reader<ipc::Service, u32>,
+    _service: BoardFactory,
+}
+
+impl<T: Copy + ZeroCopySend + 'static> ReadBoard<T> {
+    /// A reader of entries `0..n` of `service`.
+    fn open(service: BoardFactory, n: u32) -> Result<Self, BusError> {
+        let reader = service
+            .reader_builder()
+            .create()
+            .map_err(ipc("board reader"))?;
+        let entries = (0..n)
+            .map(|k| reader.entry::<T>(&k).map_err(ipc("board entry")))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(ReadBoard {
+            last: entries.iter().map(|_| None).collect(),
+            entries,
+            _reader: reader,
+            _service: service,
+        })
+    }
+
+    /// Entry `k`'s value, if it changed since it was last read.
+    fn changed(&mut self, k: usize) -> Option<T> {
+        let entry = &self.entries[k];
+        if self.last[k]
+            .as_ref()
+            .is_some_and(|v| entry.is_up_to_date(v))
+        {
+            return None;
+        }
+        let value = entry.get();
+        let m = *value;
+        self.last[k] = Some(value);
+        Some(m)
+    }
+}
+
+/// This agent's tick board, to read: its step's tick and the world's newest word.
+struct TickBoard {
+    board: ReadBoard<TickMsg>,
+    /// The newest sequence number taken (or there when this agent joined: a
+    /// predecessor's).
+    newest: u64,
+}
+
+impl TickBoard {
+    fn open(node: &Node<ipc::Service>, id: usize) -> Result<Self, BusError> {
+        let mut board = ReadBoard::<TickMsg>::open(tick_board(node, id, None)?, 2)?;
+        let newest = (0..2)
+            .filter_map(|k| board.changed(k))
+            .map(|m| m.header.seq)
+            .max()
+            .unwrap_or(0);
+        Ok(TickBoard { board, newest })
+    }
+
+    /// What changed and is newer than all taken, oldest first, into `out`.
+    fn fresh(&mut self, out: &mut Vec<TickMsg>) {
+        let start = out.len();
+        for k in 0..2 {
+            if let Some(m) = self.board.changed(k)
+                && m.header.seq > self.newest
+            {
+                out.push(m);
+            }
+        }
+        out[start..].sort_by_key(|m| m.header.seq);
+        if let Some(m) = out.last() {
+            self.newest = self.newest.max(m.header.seq);
+        }
+    }
 }
 
 /// An agent's own board, to write ([`PeerRoute::Board`]).
@@ -56,11 +137,7 @@ struct OwnBoard {
 
 /// A peer's board, to read.
 struct PeerBoard {
-    entries: Vec<EntryHandle<ipc::Service, u32, PeerMsg>>,
-    _reader: Reader<ipc::Service, u32>,
-    _service: BoardFactory,
-    /// What each entry held when last read: not read again while it is unchanged.
-    last: Vec<Option<BlackboardValue<PeerMsg>>>,
+    board: ReadBoard<PeerMsg>,
     /// The newest message taken from this peer: (incarnation, sequence number). An
     /// entry not newer holds what was taken already, or what came before it.
     newest: (u32, u64),
@@ -73,9 +150,7 @@ impl OwnBoard {
             .writer_builder()
             .create()
             .map_err(ipc("board writer"))?;
-        let entries = (0..PeerMsg::BOARD_ENTRIES)
-            .map(|k| writer.entry::<PeerMsg>(&k).map_err(ipc("board entry")))
-            .collect::<Result<Vec<_>, _>>()?;
+        let entries = writer_entries::<PeerMsg>(&writer, PeerMsg::BOARD_ENTRIES)?;
         Ok(OwnBoard {
             entries,
             _writer: writer,
@@ -86,19 +161,8 @@ impl OwnBoard {
 
 impl PeerBoard {
     fn open(node: &Node<ipc::Service>, of: usize) -> Result<Self, BusError> {
-        let service = board(node, of, None)?;
-        let reader = service
-            .reader_builder()
-            .create()
-            .map_err(ipc("board reader"))?;
-        let entries = (0..PeerMsg::BOARD_ENTRIES)
-            .map(|k| reader.entry::<PeerMsg>(&k).map_err(ipc("board entry")))
-            .collect::<Result<Vec<_>, _>>()?;
         Ok(PeerBoard {
-            last: entries.iter().map(|_| None).collect(),
-            entries,
-            _reader: reader,
-            _service: service,
+            board: ReadBoard::open(board(node, of, None)?, PeerMsg::BOARD_ENTRIES)?,
             newest: (0, 0),
         })
     }
@@ -109,17 +173,7 @@ impl PeerBoard {
     /// not linked to this agent, or not its neighbour): not a message to this agent,
     /// and not late; its peer has not written this step's yet.
     fn fresh(&mut self, step: u64, phase: u32) -> Option<PeerMsg> {
-        let k = PeerMsg::board_entry(phase) as usize;
-        let entry = &self.entries[k];
-        if self.last[k]
-            .as_ref()
-            .is_some_and(|v| entry.is_up_to_date(v))
-        {
-            return None;
-        }
-        let value = entry.get();
-        let m = *value;
-        self.last[k] = Some(value);
+        let m = self.board.changed(PeerMsg::board_entry(phase) as usize)?;
         let h = &m.header;
         (h.tick == step && (h.incarnation, h.seq) > self.newest).then_some(m)
     }
@@ -166,6 +220,7 @@ pub struct AgentBus {
     board: Option<OwnBoard>,
     reads_boards: bool,
     peer_boards: std::collections::BTreeMap<usize, PeerBoard>,
+    tick_board: Option<TickBoard>,
     /// Every agent's wake-up counters: a peer is notified once per wait of its, not
     /// once per message (see [`super::doorbell`]).
     bells: Doorbells,
@@ -269,6 +324,10 @@ impl AgentBus {
             },
             reads_boards: at.route == PeerRoute::Board,
             peer_boards: Default::default(),
+            tick_board: match at.route {
+                PeerRoute::Board => Some(TickBoard::open(&node, id)?),
+                _ => None,
+            },
             bells: Doorbells::open(&run.prefix(), run.agents)?,
             tick_pace: Backoff::default(),
             peer_pace: Backoff::default(),
@@ -369,8 +428,13 @@ impl AgentBus {
     /// Drains the tick inbox into `pending`, decoded.
     fn drain_ticks(&mut self) -> Result<(), BusError> {
         self.buf_ticks.clear();
-        while let Some(s) = self.tick.receive().map_err(ipc("receive tick"))? {
-            self.buf_ticks.push(*s);
+        match &mut self.tick_board {
+            Some(b) => b.fresh(&mut self.buf_ticks),
+            None => {
+                while let Some(s) = self.tick.receive().map_err(ipc("receive tick"))? {
+                    self.buf_ticks.push(*s);
+                }
+            }
         }
         for k in 0..self.buf_ticks.len() {
             let decoded = self.gate.tick(&self.buf_ticks[k]);
@@ -890,6 +954,51 @@ mod tests {
         zero.send_peers(&[2], &state(2, 1, 0.3)).unwrap();
         assert_eq!(take(&mut two, 2, 0), ["state 2 at 0.3"]);
         drop((zero, one, two, world));
+        remove_run_objects(&run);
+    }
+
+    /// On boards the coordinator writes each agent's tick (and its word within a step)
+    /// to the agent's tick board: the agent takes each once, the newest word when two
+    /// came before it looked (each names everyone named before it), and a restarted
+    /// agent does not take what was written for its predecessor.
+    #[test]
+    fn on_boards_ticks_come_once_and_a_restarted_agent_skips_its_predecessors() {
+        let (run, key, mut world) = world_of("tb", 2);
+        world.create_boards().unwrap();
+        let open = |incarnation| {
+            let at = AgentEndpoint {
+                route: PeerRoute::Board,
+                incarnation,
+                ..endpoint(&world, &key, 0)
+            };
+            AgentBus::open(&run, &at).unwrap()
+        };
+        let mut zero = open(0);
+        let now = |bus: &mut AgentBus| -> Vec<String> {
+            bus.drain_ticks().unwrap();
+            bus.pending
+                .drain(..)
+                .map(|m| match m {
+                    Inbound::World(ToAgent::Tick(t), _) => format!("tick {}", t.step),
+                    Inbound::World(ToAgent::Gone { peers, .. }, _) => format!("gone {peers:?}"),
+                    other => format!("{other:?}"),
+                })
+                .collect()
+        };
+        world.send_tick(0, &tick_of(0, vec![1])).unwrap();
+        assert_eq!(now(&mut zero), ["tick 0"]);
+        assert!(now(&mut zero).is_empty(), "a tick taken twice");
+        world.send_gone(0, 0, &[1]).unwrap();
+        world.send_gone(0, 0, &[1]).unwrap();
+        world.send_tick(0, &tick_of(1, vec![1])).unwrap();
+        assert_eq!(now(&mut zero), ["gone [1]", "tick 1"]);
+        // Killed, and started again: step 1's tick was its predecessor's.
+        drop(zero);
+        let mut again = open(1);
+        assert!(now(&mut again).is_empty(), "took its predecessor's tick");
+        world.send_tick(0, &tick_of(2, vec![1])).unwrap();
+        assert_eq!(now(&mut again), ["tick 2"]);
+        drop((again, world));
         remove_run_objects(&run);
     }
 

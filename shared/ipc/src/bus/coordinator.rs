@@ -45,6 +45,9 @@ pub(super) struct RunServices {
     /// ([`CoordinatorBus::create_boards`]): kept for the whole run, so that a
     /// restarted agent writes the board its peers already read.
     boards: Vec<BoardFactory>,
+    /// With boards, each agent's ticks too: (its step tick, the world's word), written
+    /// here alone.
+    tick_boards: Vec<TickWriter>,
     _commands_event: EventFactory,
     /// The agents' wake-up counters, mapped for the run's length (the file is removed
     /// with the run's other objects).
@@ -95,9 +98,17 @@ impl RunServices {
             _commands_event: commands_event,
             _multicast: multicast,
             boards: Vec::new(),
+            tick_boards: Vec::new(),
             bells,
         })
     }
+}
+
+/// The writer of one agent's tick board.
+pub(super) struct TickWriter {
+    entries: Vec<iceoryx2::port::writer::EntryHandleMut<ipc::Service, u32, TickMsg>>,
+    _writer: iceoryx2::port::writer::Writer<ipc::Service, u32>,
+    _service: BoardFactory,
 }
 
 /// The coordinator's end: creates every service of the run.
@@ -148,6 +159,21 @@ impl CoordinatorBus {
         self.services.boards = (0..n)
             .map(|i| board(&self.services.node, i, Some((readers, nodes))))
             .collect::<Result<Vec<_>, _>>()?;
+        self.services.tick_boards = (0..n)
+            .map(|i| {
+                let service = tick_board(&self.services.node, i, Some((readers, nodes)))?;
+                let writer = service
+                    .writer_builder()
+                    .create()
+                    .map_err(ipc("tick board writer"))?;
+                let entries = writer_entries::<TickMsg>(&writer, 2)?;
+                Ok(TickWriter {
+                    entries,
+                    _writer: writer,
+                    _service: service,
+                })
+            })
+            .collect::<Result<Vec<_>, BusError>>()?;
         Ok(())
     }
 
@@ -231,6 +257,11 @@ impl CoordinatorBus {
     /// [`BusError::Damaged`], so the world can declare the agent dead and go on.
     fn send_to(&self, agent: usize, msg: TickMsg) -> Result<(), BusError> {
         let msg = msg.seal(&self.key);
+        if let Some(b) = self.services.tick_boards.get(agent) {
+            let k = usize::from(msg.kind != crate::codec::TickKind::Step as u32);
+            b.entries[k].update_with_copy(msg);
+            return Ok(());
+        }
         let publisher = &self.services.ticks[agent];
         let (node, bells) = (&self.services.node, &self.services.bells);
         std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
