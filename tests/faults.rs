@@ -946,19 +946,8 @@ fn chaos_kills_and_restarts_on_boards_under_a_radius_stay_exact() {
         "32",
     ];
     let (out, sim) = (tmp.path().join("run"), tmp.path().join("sim"));
-    for (sub, dir) in [("run", &out), ("simulate", &sim)] {
-        let mut args = vec![sub, s.to_str().unwrap(), "--out", dir.to_str().unwrap()];
-        args.extend(chaos);
-        if sub == "run" {
-            args.push("--strict");
-        }
-        let o = coordinator(&args, "", Duration::from_secs(300));
-        assert!(
-            o.status.success(),
-            "{sub}: {}",
-            String::from_utf8_lossy(&o.stderr)
-        );
-    }
+    coordinator_ok_with("run", &s, &[&chaos[..], &["--strict"]].concat(), &out);
+    coordinator_ok_with("simulate", &s, &chaos, &sim);
     assert_eq!(read_json(&out.join("summary.json"))["peers"], "board");
     exact_with_kills_and_restarts(&out, 20, 15);
     same_files(&sim, &out, &COMPARED[..3]);

@@ -87,19 +87,7 @@ fn run_equals_simulate_under_every_network_fault_kind() {
         coordinator_ok("simulate", &s, None, &sim);
         coordinator_ok("run", &s, None, &dist);
         // The same on boards: faults are played at the receiving end, whatever the way.
-        let on_boards = coordinator(
-            &[
-                "run",
-                s.to_str().unwrap(),
-                "--peers",
-                "board",
-                "--out",
-                boards.to_str().unwrap(),
-            ],
-            "",
-            std::time::Duration::from_secs(300),
-        );
-        assert!(on_boards.status.success(), "{name}: {on_boards:?}");
+        coordinator_ok_with("run", &s, &["--peers", "board"], &boards);
         for file in ["trajectories.csv", "agents.csv", "costs.csv", "events.csv"] {
             assert_eq!(
                 read_csv(&sim.join(file)),

@@ -235,10 +235,19 @@ pub fn agent_pids(run_dir: &Path) -> Vec<u32> {
 
 /// `coordinator SUBCOMMAND SCENARIO [--controller C] --out OUT`, which must succeed.
 pub fn coordinator_ok(subcommand: &str, scenario: &Path, controller: Option<&str>, out: &Path) {
+    let controller = controller.map(|c| ["--controller", c]);
+    coordinator_ok_with(
+        subcommand,
+        scenario,
+        controller.as_ref().map_or(&[], |c| c),
+        out,
+    )
+}
+
+/// `coordinator SUBCOMMAND SCENARIO EXTRA... --out OUT`, which must succeed.
+pub fn coordinator_ok_with(subcommand: &str, scenario: &Path, extra: &[&str], out: &Path) {
     let mut args = vec![subcommand, scenario.to_str().expect("utf-8 path")];
-    if let Some(c) = controller {
-        args.extend(["--controller", c]);
-    }
+    args.extend(extra);
     args.extend(["--out", out.to_str().expect("utf-8 path")]);
     let o = coordinator(&args, "", Duration::from_secs(300));
     assert!(

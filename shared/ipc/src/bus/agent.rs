@@ -10,6 +10,7 @@
 //! it waits it tells the coordinator, every [`HEARTBEAT`], that it is alive, so the
 //! coordinator can tell it from an agent that hangs.
 
+use super::board::AgentBoards;
 use super::doorbell::{Backoff, Doorbells};
 use super::*;
 use crate::codec::{self, Header, Sealed};
@@ -18,9 +19,6 @@ use coverage_link::link::{AgentLink, Inbound, Wait};
 use coverage_link::netfault::NetFaults;
 use coverage_link::proto::{AgentId, FromAgent, PeerMessage, ToAgent};
 use coverage_link::traffic::{COORDINATOR_PEER, Kind};
-use iceoryx2::port::reader::{BlackboardValue, EntryHandle, Reader};
-use iceoryx2::port::writer::{EntryHandleMut, Writer};
-use iceoryx2::prelude::ZeroCopySend;
 use std::collections::VecDeque;
 use std::time::Instant;
 
@@ -47,136 +45,6 @@ pub enum PeerRoute {
     /// in the board's life). The ticks come on the agent's tick board (`tickboard.i`,
     /// written by the coordinator alone), not on `tick.i`.
     Board,
-}
-
-/// A board to read, and what each of its entries held when last read: an entry is not
-/// read again while it is unchanged.
-struct ReadBoard<T: Copy + ZeroCopySend + 'static> {
-    entries: Vec<EntryHandle<ipc::Service, u32, T>>,
-    last: Vec<Option<BlackboardValue<T>>>,
-    _reader: Reader<ipc::Service, u32>,
-    _service: BoardFactory,
-}
-
-impl<T: Copy + ZeroCopySend + 'static> ReadBoard<T> {
-    /// A reader of entries `0..n` of `service`.
-    fn open(service: BoardFactory, n: u32) -> Result<Self, BusError> {
-        let reader = service
-            .reader_builder()
-            .create()
-            .map_err(ipc("board reader"))?;
-        let entries = (0..n)
-            .map(|k| reader.entry::<T>(&k).map_err(ipc("board entry")))
-            .collect::<Result<Vec<_>, _>>()?;
-        Ok(ReadBoard {
-            last: entries.iter().map(|_| None).collect(),
-            entries,
-            _reader: reader,
-            _service: service,
-        })
-    }
-
-    /// Entry `k`'s value, if it changed since it was last read.
-    fn changed(&mut self, k: usize) -> Option<T> {
-        let entry = &self.entries[k];
-        if self.last[k]
-            .as_ref()
-            .is_some_and(|v| entry.is_up_to_date(v))
-        {
-            return None;
-        }
-        let value = entry.get();
-        let m = *value;
-        self.last[k] = Some(value);
-        Some(m)
-    }
-}
-
-/// This agent's tick board, to read: its step's tick and the world's newest word.
-struct TickBoard {
-    board: ReadBoard<TickMsg>,
-    /// The newest sequence number taken (or there when this agent joined: a
-    /// predecessor's).
-    newest: u64,
-}
-
-impl TickBoard {
-    fn open(node: &Node<ipc::Service>, id: usize) -> Result<Self, BusError> {
-        let mut board = ReadBoard::<TickMsg>::open(tick_board(node, id, None)?, 2)?;
-        let newest = (0..2)
-            .filter_map(|k| board.changed(k))
-            .map(|m| m.header.seq)
-            .max()
-            .unwrap_or(0);
-        Ok(TickBoard { board, newest })
-    }
-
-    /// What changed and is newer than all taken, oldest first, into `out`.
-    fn fresh(&mut self, out: &mut Vec<TickMsg>) {
-        let start = out.len();
-        for k in 0..2 {
-            if let Some(m) = self.board.changed(k)
-                && m.header.seq > self.newest
-            {
-                out.push(m);
-            }
-        }
-        out[start..].sort_by_key(|m| m.header.seq);
-        if let Some(m) = out.last() {
-            self.newest = self.newest.max(m.header.seq);
-        }
-    }
-}
-
-/// An agent's own board, to write ([`PeerRoute::Board`]).
-struct OwnBoard {
-    entries: Vec<EntryHandleMut<ipc::Service, u32, PeerMsg>>,
-    _writer: Writer<ipc::Service, u32>,
-    _service: BoardFactory,
-}
-
-/// A peer's board, to read.
-struct PeerBoard {
-    board: ReadBoard<PeerMsg>,
-    /// The newest message taken from this peer: (incarnation, sequence number). An
-    /// entry not newer holds what was taken already, or what came before it.
-    newest: (u32, u64),
-}
-
-impl OwnBoard {
-    fn open(node: &Node<ipc::Service>, id: usize) -> Result<Self, BusError> {
-        let service = board(node, id, None)?;
-        let writer = service
-            .writer_builder()
-            .create()
-            .map_err(ipc("board writer"))?;
-        let entries = writer_entries::<PeerMsg>(&writer, PeerMsg::BOARD_ENTRIES)?;
-        Ok(OwnBoard {
-            entries,
-            _writer: writer,
-            _service: service,
-        })
-    }
-}
-
-impl PeerBoard {
-    fn open(node: &Node<ipc::Service>, of: usize) -> Result<Self, BusError> {
-        Ok(PeerBoard {
-            board: ReadBoard::open(board(node, of, None)?, PeerMsg::BOARD_ENTRIES)?,
-            newest: (0, 0),
-        })
-    }
-
-    /// The message of `phase` of `step` on this board, if the entry changed since it
-    /// was last read, is of that step and is newer than all taken from this peer. An
-    /// entry of an earlier step is what its peer wrote then, maybe for others (it was
-    /// not linked to this agent, or not its neighbour): not a message to this agent,
-    /// and not late; its peer has not written this step's yet.
-    fn fresh(&mut self, step: u64, phase: u32) -> Option<PeerMsg> {
-        let m = self.board.changed(PeerMsg::board_entry(phase) as usize)?;
-        let h = &m.header;
-        (h.tick == step && (h.incarnation, h.seq) > self.newest).then_some(m)
-    }
 }
 
 struct Multicast {
@@ -215,12 +83,8 @@ pub struct AgentBus {
     /// the ones a relay stands in for (on another host; see [`super::doorbell`]).
     waker: Waker,
     multicast: Option<Multicast>,
-    /// With [`PeerRoute::Board`]: this agent's board (its first incarnation's), and its
-    /// peers', each opened the first time a phase awaits that peer.
-    board: Option<OwnBoard>,
-    reads_boards: bool,
-    peer_boards: std::collections::BTreeMap<usize, PeerBoard>,
-    tick_board: Option<TickBoard>,
+    /// With [`PeerRoute::Board`]: its boards (see [`super::board`]).
+    boards: Option<AgentBoards>,
     /// Every agent's wake-up counters: a peer is notified once per wait of its, not
     /// once per message (see [`super::doorbell`]).
     bells: Doorbells,
@@ -314,18 +178,11 @@ impl AgentBus {
             outboxes: Default::default(),
             waker: Waker::default(),
             multicast,
-            // A board's entries take one writing process in the board's life: iceoryx2
-            // (0.10) keeps a killed writer's claim on each entry. So only the first
-            // incarnation writes its board; a restarted one sends into its recipients'
-            // inboxes, which every agent drains anyway.
-            board: match at.route {
-                PeerRoute::Board if at.incarnation == 0 => Some(OwnBoard::open(&node, id)?),
-                _ => None,
-            },
-            reads_boards: at.route == PeerRoute::Board,
-            peer_boards: Default::default(),
-            tick_board: match at.route {
-                PeerRoute::Board => Some(TickBoard::open(&node, id)?),
+            // Only the first incarnation writes its board (see `super::board`); a
+            // restarted one sends into its recipients' inboxes, which every agent
+            // drains anyway.
+            boards: match at.route {
+                PeerRoute::Board => Some(AgentBoards::open(&node, id, at.incarnation)?),
                 _ => None,
             },
             bells: Doorbells::open(&run.prefix(), run.agents)?,
@@ -428,8 +285,8 @@ impl AgentBus {
     /// Drains the tick inbox into `pending`, decoded.
     fn drain_ticks(&mut self) -> Result<(), BusError> {
         self.buf_ticks.clear();
-        match &mut self.tick_board {
-            Some(b) => b.fresh(&mut self.buf_ticks),
+        match &mut self.boards {
+            Some(b) => b.ticks.fresh(&mut self.buf_ticks),
             None => {
                 while let Some(s) = self.tick.receive().map_err(ipc("receive tick"))? {
                     self.buf_ticks.push(*s);
@@ -504,17 +361,17 @@ impl AgentBus {
         phase: u32,
         expected: &[AgentId],
     ) -> Result<(), BusError> {
-        if !self.reads_boards {
-            return Ok(());
-        }
         for &j in expected {
-            if !self.peer_boards.contains_key(&j) {
+            let Some(boards) = &self.boards else {
+                return Ok(());
+            };
+            if !boards.has(j) {
                 // Opening takes a fraction of a millisecond, and a first step opens
                 // one per peer heard: keep telling the coordinator this agent is alive.
                 self.beat_if_due()?;
-                self.peer_boards.insert(j, PeerBoard::open(&self.node, j)?);
             }
-            let b = self.peer_boards.get_mut(&j).expect("opened above");
+            let boards = self.boards.as_mut().expect("on boards");
+            let b = boards.peer(&self.node, j)?;
             let Some(m) = b.fresh(step, phase) else {
                 continue;
             };
@@ -701,10 +558,10 @@ impl AgentLink for AgentBus {
     fn send_peers(&mut self, to: &[AgentId], msg: &PeerMessage) -> Result<(), BusError> {
         self.step = msg.step;
         let mut wire = PeerMsg::encode(self.header(msg.step), msg);
-        if let Some(b) = &self.board {
+        if let Some(own) = self.boards.as_ref().and_then(|b| b.own.as_ref()) {
             wire.route = PeerMsg::BOARD;
             let wire = wire.seal(&self.key);
-            b.entries[PeerMsg::board_entry(wire.phase()) as usize].update_with_copy(wire);
+            own.write(PeerMsg::board_entry(wire.phase()) as usize, wire);
         } else {
             self.send_queued(to, wire)?;
         }
@@ -811,6 +668,22 @@ mod tests {
         }
     }
 
+    /// Agent `id` as `incarnation`, on boards, joined to `world`.
+    fn on_boards(
+        run: &RunBus,
+        world: &CoordinatorBus,
+        key: &RunKey,
+        id: usize,
+        incarnation: u32,
+    ) -> AgentBus {
+        let at = AgentEndpoint {
+            route: PeerRoute::Board,
+            incarnation,
+            ..endpoint(world, key, id)
+        };
+        AgentBus::open(run, &at).unwrap()
+    }
+
     /// On the multicast route a message to every linked agent goes out once on
     /// `peer`, one to fewer (a round to the Voronoi neighbours alone) into each of
     /// their inboxes; a receiver takes both ways in any order (each way's sequence
@@ -890,14 +763,7 @@ mod tests {
     fn on_boards_each_awaiting_peer_takes_the_newest_of_its_phase_once() {
         let (run, key, mut world) = world_of("bd", 3);
         world.create_boards().unwrap();
-        let open = |id, incarnation| {
-            let at = AgentEndpoint {
-                route: PeerRoute::Board,
-                incarnation,
-                ..endpoint(&world, &key, id)
-            };
-            AgentBus::open(&run, &at).unwrap()
-        };
+        let open = |id, incarnation| on_boards(&run, &world, &key, id, incarnation);
         let (mut zero, mut one, mut two) = (open(0, 0), open(1, 0), open(2, 0));
         let state = |step, incarnation, x| PeerMessage {
             step,
@@ -950,7 +816,7 @@ mod tests {
         // Agent 0 restarts: its next incarnation sends step 2's state, by the inboxes.
         drop(zero);
         let mut zero = open(0, 1);
-        assert!(zero.board.is_none() && zero.reads_boards);
+        assert!(zero.boards.as_ref().is_some_and(|b| b.own.is_none()));
         zero.send_peers(&[2], &state(2, 1, 0.3)).unwrap();
         assert_eq!(take(&mut two, 2, 0), ["state 2 at 0.3"]);
         drop((zero, one, two, world));
@@ -965,14 +831,7 @@ mod tests {
     fn on_boards_ticks_come_once_and_a_restarted_agent_skips_its_predecessors() {
         let (run, key, mut world) = world_of("tb", 2);
         world.create_boards().unwrap();
-        let open = |incarnation| {
-            let at = AgentEndpoint {
-                route: PeerRoute::Board,
-                incarnation,
-                ..endpoint(&world, &key, 0)
-            };
-            AgentBus::open(&run, &at).unwrap()
-        };
+        let open = |incarnation| on_boards(&run, &world, &key, 0, incarnation);
         let mut zero = open(0);
         let now = |bus: &mut AgentBus| -> Vec<String> {
             bus.drain_ticks().unwrap();

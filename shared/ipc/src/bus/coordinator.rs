@@ -2,6 +2,7 @@
 //! [`ControlSender`] for requests against a live run, [`Injector`] for feeding it bad
 //! input.
 
+use super::board::{BoardFactory, WriteBoard, board, tick_board};
 use super::doorbell::Doorbells;
 use super::*;
 use crate::codec::{
@@ -47,7 +48,7 @@ pub(super) struct RunServices {
     boards: Vec<BoardFactory>,
     /// With boards, each agent's ticks too: (its step tick, the world's word), written
     /// here alone.
-    tick_boards: Vec<TickWriter>,
+    tick_boards: Vec<WriteBoard<TickMsg>>,
     _commands_event: EventFactory,
     /// The agents' wake-up counters, mapped for the run's length (the file is removed
     /// with the run's other objects).
@@ -104,13 +105,6 @@ impl RunServices {
     }
 }
 
-/// The writer of one agent's tick board.
-pub(super) struct TickWriter {
-    entries: Vec<iceoryx2::port::writer::EntryHandleMut<ipc::Service, u32, TickMsg>>,
-    _writer: iceoryx2::port::writer::Writer<ipc::Service, u32>,
-    _service: BoardFactory,
-}
-
 /// The coordinator's end: creates every service of the run.
 pub struct CoordinatorBus {
     run: RunBus,
@@ -162,18 +156,9 @@ impl CoordinatorBus {
         self.services.tick_boards = (0..n)
             .map(|i| {
                 let service = tick_board(&self.services.node, i, Some((readers, nodes)))?;
-                let writer = service
-                    .writer_builder()
-                    .create()
-                    .map_err(ipc("tick board writer"))?;
-                let entries = writer_entries::<TickMsg>(&writer, 2)?;
-                Ok(TickWriter {
-                    entries,
-                    _writer: writer,
-                    _service: service,
-                })
+                WriteBoard::open(service, 2)
             })
-            .collect::<Result<Vec<_>, BusError>>()?;
+            .collect::<Result<Vec<_>, _>>()?;
         Ok(())
     }
 
@@ -259,7 +244,7 @@ impl CoordinatorBus {
         let msg = msg.seal(&self.key);
         if let Some(b) = self.services.tick_boards.get(agent) {
             let k = usize::from(msg.kind != crate::codec::TickKind::Step as u32);
-            b.entries[k].update_with_copy(msg);
+            b.write(k, msg);
             return Ok(());
         }
         let publisher = &self.services.ticks[agent];

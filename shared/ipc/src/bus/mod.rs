@@ -42,6 +42,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 mod agent;
+mod board;
 mod coordinator;
 mod doorbell;
 pub mod relay;
@@ -181,71 +182,6 @@ type SliceFactory =
     iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], ()>;
 type EventFactory = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
 type Sub<T> = Subscriber<ipc::Service, T, ()>;
-type BoardFactory = iceoryx2::service::port_factory::blackboard::PortFactory<ipc::Service, u32>;
-/// A blackboard service `name` of `entries` entries (keys `0..entries`), each starting
-/// as `initial`; `limits` (readers, nodes) creates it, `None` opens it.
-fn blackboard<T: ZeroCopySend + Copy + std::fmt::Debug + 'static>(
-    node: &Node<ipc::Service>,
-    name: &str,
-    entries: u32,
-    initial: T,
-    limits: Option<(usize, usize)>,
-) -> Result<BoardFactory, BusError> {
-    let name = ServiceName::new(name).map_err(ipc("service name"))?;
-    let b = node.service_builder(&name);
-    match limits {
-        Some((readers, nodes)) => {
-            let mut c = b
-                .blackboard_creator::<u32>()
-                .max_readers(readers)
-                .max_nodes(nodes);
-            for key in 0..entries {
-                c = c.add::<T>(key, initial);
-            }
-            c.create().map_err(ipc("create board"))
-        }
-        None => b
-            .blackboard_opener::<u32>()
-            .open()
-            .map_err(ipc("open board")),
-    }
-}
-
-/// Agent `i`'s board (`board.<i>`, [`PeerRoute::Board`]): its newest state and round
-/// values ([`PeerMsg::board_entry`]), each entry starting as a message of sequence
-/// number 0, which no sender sends. `limits` (readers, nodes) creates it; `None` opens
-/// it.
-fn board(
-    node: &Node<ipc::Service>,
-    i: usize,
-    limits: Option<(usize, usize)>,
-) -> Result<BoardFactory, BusError> {
-    let (name, n) = (format!("board.{i}"), PeerMsg::BOARD_ENTRIES);
-    blackboard(node, &name, n, PeerMsg::default(), limits)
-}
-
-/// Agent `i`'s tick board (`tickboard.<i>`): entry 0 its step's tick, entry 1 the
-/// world's newest word within a step (a `Gone`, naming everyone so far, or the `Stop`),
-/// each starting as a message of sequence number 0. Written by the coordinator alone.
-fn tick_board(
-    node: &Node<ipc::Service>,
-    i: usize,
-    limits: Option<(usize, usize)>,
-) -> Result<BoardFactory, BusError> {
-    let zero: TickMsg = bytemuck::Zeroable::zeroed();
-    blackboard(node, &format!("tickboard.{i}"), 2, zero, limits)
-}
-
-/// The handles to write entries `0..n` of `writer`'s board.
-fn writer_entries<T: ZeroCopySend + Copy + 'static>(
-    writer: &iceoryx2::port::writer::Writer<ipc::Service, u32>,
-    n: u32,
-) -> Result<Vec<iceoryx2::port::writer::EntryHandleMut<ipc::Service, u32, T>>, BusError> {
-    (0..n)
-        .map(|k| writer.entry::<T>(&k).map_err(ipc("board entry")))
-        .collect()
-}
-
 /// How many messages a subscriber's queue holds (the oldest unread is replaced past
 /// it): a phase's message from each sender, a few phases ahead.
 const QUEUE: usize = 8;
