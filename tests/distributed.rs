@@ -46,6 +46,19 @@ fn run_reproduces_simulate_bit_for_bit_for_every_controller() {
         if let Some(d) = first_difference(&sim, &dist) {
             panic!("{controller}: first difference {d}");
         }
+        // On boards by default; by multicast on queues too, everyone hearing everyone.
+        let queued = tmp.path().join(format!("queued-{controller}"));
+        coordinator_ok_with(
+            "run",
+            &s,
+            &["--controller", controller, "--peers", "queues"],
+            &queued,
+        );
+        if let Some(d) = first_difference(&sim, &queued) {
+            panic!("{controller} on queues: first difference {d}");
+        }
+        assert_eq!(read_json(&dist.join("summary.json"))["peers"], "board");
+        assert_eq!(read_json(&queued.join("summary.json"))["peers"], "queues");
         let (a, b) = (
             read_json(&sim.join("summary.json")),
             read_json(&dist.join("summary.json")),
@@ -280,6 +293,7 @@ fn sixty_four_agent_processes_on_two_cores() {
     coordinator_ok("run", &s, None, &out);
     let (_, rows) = read_csv(&out.join("agents.csv"));
     assert_eq!(rows.len(), 64 * 15, "every agent answered every step");
+    assert_eq!(read_json(&out.join("summary.json"))["peers"], "board");
     assert_eq!(agent_pids(&out).len(), 64);
     // Each agent sleeps about once per wait of its step (its tick, its peers' states,
     // their round values), not once per message: 63 states a step reach each.

@@ -197,10 +197,17 @@ fn with_schedule(dir: &Path, steps: usize, schedule: &str) -> PathBuf {
 
 /// Starts a long run of six agents with `schedule` for faults.
 fn long_run(dir: &Path, schedule: &str) -> (std::process::Child, PathBuf) {
+    long_run_with(dir, schedule, &[])
+}
+
+/// [`long_run`] with more arguments for `run`.
+fn long_run_with(dir: &Path, schedule: &str, extra: &[&str]) -> (std::process::Child, PathBuf) {
     let s = with_schedule(dir, 1_000_000, schedule);
     // Under `runs/` so that tools can name the run by its name from `dir`.
     let out = dir.join("runs").join("long");
-    let child = spawn_coordinator(&["run", s.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let mut args = vec!["run", s.to_str().unwrap(), "--out", out.to_str().unwrap()];
+    args.extend(extra);
+    let child = spawn_coordinator(&args);
     wait_for_rows(&out.join("costs.csv"), 30, Duration::from_secs(60));
     (child, out)
 }
@@ -511,12 +518,15 @@ fn same_trajectories_as_the_reference(
 
 /// The messages of the found attacks on a live run, as an outsider who can open its
 /// services but has no key sends them: unsealed, or under a real message's header
-/// (and MAC) with other content, or copies of real messages sent again.
+/// (and MAC) with other content, or copies of real messages sent again. On queues,
+/// where an outsider can read what members send (ticks on `tick.i`, states by
+/// multicast on `peer`) and put copies into them: on boards the ticks and states it
+/// would copy are not on those services, and what it puts on `tick.i` is not read.
 #[test]
 fn forged_stolen_and_replayed_messages_of_an_outsider_change_nothing() {
     let tmp = tempfile::tempdir().unwrap();
     let schedule = "[[faults.kill]]\nagent = 1\nstep = 5\nrestart = 10\n";
-    let (child, out) = long_run(tmp.path(), schedule);
+    let (child, out) = long_run_with(tmp.path(), schedule, &["--peers", "queues"]);
     let file = coverage_ipc::runfile::RunFile::load(&out).unwrap();
     let bus = RunBus {
         name: file.name.clone(),

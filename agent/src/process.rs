@@ -129,6 +129,12 @@ pub fn run(dir: &Path, id: usize, incarnation: u32, spawned: bool) -> Result<Exi
         every: WATCHDOG_EVERY,
     }
     .start();
+    if scenario.discovery == Discovery::Everyone {
+        // Everyone hears everyone from the first step: open the peers' boards now, in
+        // the start-up, not one by one in the first step.
+        link.open_boards_of((0..file.agents).filter(|&j| j != id))
+            .with_context(|| format!("agent {id}: cannot open its peers' boards"))?;
+    }
     link.announce()?;
     tracing::info!(agent = id, incarnation, run = %file.name, "joined");
     let driver_config = DriverConfig {

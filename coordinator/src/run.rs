@@ -16,7 +16,6 @@ use crate::recorder::{Behind, Recorder};
 use crate::simulate::{ProgressLines, finish_run, progress};
 use anyhow::{Context, Result, bail};
 use coverage_core::controller::Controller;
-use coverage_core::discovery::Discovery;
 use coverage_ipc::bus::{CoordinatorBus, RunBus, clean_up_run};
 use coverage_ipc::codec::MAX_BUS_AGENTS;
 use coverage_ipc::guard;
@@ -181,7 +180,7 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
             key_salt,
             health_timeout: deadline,
             wall_rate: opts.wall_rate,
-            peers: peer_plane(scenario, opts),
+            peers: peer_plane(opts),
             text,
             joined,
         })
@@ -209,18 +208,21 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
 }
 
 /// How the agents of a run hand each other their peer messages: as `--peers` says,
-/// else on boards when the run allows them (lockstep, one host) and agents hear only
-/// some of the others (a radius, adaptive discovery): there each recipient otherwise
-/// has a queue per sender and each sender a port per recipient, and the boards took a
-/// median 0.83 of the step time of `swarm-64` (5 paired runs), and 0.77 and 0.84 of that
-/// of 256 agents under its radius. When everyone hears everyone a message goes out once
-/// by multicast anyway, and boards, with a reader per peer to open, gained nothing.
-pub fn peer_plane(scenario: &Scenario, opts: &RunOptions) -> PeerPlane {
+/// else on boards when the run allows them (lockstep, one host). With queues each
+/// recipient has a queue per sender it hears (or, when everyone hears everyone, one
+/// multicast subscription whose every receive looks through all N - 1 senders'
+/// connections) and each sender a port per recipient. Paired against queues (the same
+/// binary, alternated), boards took a median 0.83 of the step time of `swarm-64` (5
+/// pairs), 0.77 and 0.84 of that of 256 agents under its radius, 0.88 at N = 16 and
+/// 0.97 at N = 4 with everyone hearing everyone (6 and 8 pairs); at N = 64 with
+/// everyone hearing everyone 0.66 (5 pairs, against the commit before, whose auto
+/// choice there was queues), once each agent opens its peers' boards in its start-up
+/// rather than in the first step.
+pub fn peer_plane(opts: &RunOptions) -> PeerPlane {
     if let Some(p) = opts.peers {
         return p;
     }
-    let one_host_lockstep = opts.wall_rate.is_none() && opts.hosts.is_none();
-    if one_host_lockstep && scenario.discovery != Discovery::Everyone {
+    if opts.wall_rate.is_none() && opts.hosts.is_none() {
         PeerPlane::Board
     } else {
         PeerPlane::Queues

@@ -115,6 +115,11 @@ pub struct AgentBus {
     network_epoch: u32,
     /// The wall clock: the turn whose last drain is done.
     drained_for: Option<Instant>,
+    /// The peers' wait this agent last drained for without sleeping since: its step,
+    /// phase and the doorbell's count read before that drain. While the count has not
+    /// moved, another drain for the same wait finds nothing that drain did not (every
+    /// sender counts after it writes), so the wait goes back to sleep without one.
+    drained_at: Option<(u64, u32, u64)>,
 }
 
 const PEER_BYTES: usize = std::mem::size_of::<PeerMsg>();
@@ -182,7 +187,7 @@ impl AgentBus {
             // restarted one sends into its recipients' inboxes, which every agent
             // drains anyway.
             boards: match at.route {
-                PeerRoute::Board => Some(AgentBoards::open(&node, id, at.incarnation)?),
+                PeerRoute::Board => Some(AgentBoards::open(&node, id, at.incarnation, run.agents)?),
                 _ => None,
             },
             bells: Doorbells::open(&run.prefix(), run.agents)?,
@@ -205,6 +210,7 @@ impl AgentBus {
             pending: VecDeque::new(),
             buf_ticks: Vec::new(),
             drained_for: None,
+            drained_at: None,
             network_file: at.network_file.clone(),
             network_epoch: 0,
         })
@@ -225,6 +231,23 @@ impl AgentBus {
             incarnation: self.incarnation,
             mac: [0; 32],
         }
+    }
+
+    /// On boards, opens the boards of `peers` now rather than the first time a phase
+    /// awaits each (when an agent will hear them all from its first step: everyone
+    /// hearing everyone), so the first step does not open them one by one; nothing
+    /// otherwise.
+    pub fn open_boards_of(
+        &mut self,
+        peers: impl IntoIterator<Item = usize>,
+    ) -> Result<(), BusError> {
+        let Some(boards) = self.boards.as_mut() else {
+            return Ok(());
+        };
+        for j in peers {
+            boards.peer(&self.node, j)?;
+        }
+        Ok(())
     }
 
     /// Tells the coordinator this process is up and takes ticks.
@@ -456,16 +479,19 @@ impl AgentBus {
             }
             // Before the drain: whatever is missing after it lands after this count.
             let seen = self.bells.arrivals(me);
-            self.drain_ticks()?;
-            let word = self.pending.len();
-            self.drain_peers()?;
-            self.drain_boards(step, phase, expected)?;
-            // The world's word after the peers' messages drained with it: whatever a
-            // peer sent before the world said it is gone (or done with the step) is
-            // in the inbox by now, and is taken first.
-            self.pending.rotate_left(word);
-            if let Some(m) = self.pending.pop_front() {
-                return Ok(m);
+            if self.drained_at != Some((step, phase, seen)) {
+                self.drained_at = Some((step, phase, seen));
+                self.drain_ticks()?;
+                let word = self.pending.len();
+                self.drain_peers()?;
+                self.drain_boards(step, phase, expected)?;
+                // The world's word after the peers' messages drained with it: whatever
+                // a peer sent before the world said it is gone (or done with the step)
+                // is in the inbox by now, and is taken first.
+                self.pending.rotate_left(word);
+                if let Some(m) = self.pending.pop_front() {
+                    return Ok(m);
+                }
             }
             self.step = step;
             self.stay_in_touch()?;
@@ -477,6 +503,9 @@ impl AgentBus {
                 WAIT_SLICE,
                 &mut self.peer_pace,
             );
+            // After a sleep, drain again whatever the count says: a sender killed
+            // between its write and its count leaves a message the count never tells.
+            self.drained_at = None;
         }
     }
 

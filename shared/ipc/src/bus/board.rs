@@ -214,7 +214,8 @@ impl PeerBoard {
 pub(super) struct AgentBoards {
     pub(super) own: Option<WriteBoard<PeerMsg>>,
     pub(super) ticks: TickBoard,
-    peers: std::collections::BTreeMap<usize, PeerBoard>,
+    /// By peer id; `None` until opened.
+    peers: Vec<Option<PeerBoard>>,
 }
 
 impl AgentBoards {
@@ -222,6 +223,7 @@ impl AgentBoards {
         node: &Node<ipc::Service>,
         id: usize,
         incarnation: u32,
+        agents: usize,
     ) -> Result<Self, BusError> {
         let own = match incarnation {
             0 => Some(WriteBoard::open(
@@ -233,13 +235,13 @@ impl AgentBoards {
         Ok(AgentBoards {
             own,
             ticks: TickBoard::open(node, id)?,
-            peers: Default::default(),
+            peers: (0..agents).map(|_| None).collect(),
         })
     }
 
     /// Whether peer `j`'s board is open here.
     pub(super) fn has(&self, j: usize) -> bool {
-        self.peers.contains_key(&j)
+        self.peers.get(j).is_some_and(Option::is_some)
     }
 
     /// Peer `j`'s board, opened if it is not yet.
@@ -248,11 +250,13 @@ impl AgentBoards {
         node: &Node<ipc::Service>,
         j: usize,
     ) -> Result<&mut PeerBoard, BusError> {
-        match self.peers.entry(j) {
-            std::collections::btree_map::Entry::Occupied(b) => Ok(b.into_mut()),
-            std::collections::btree_map::Entry::Vacant(v) => {
-                Ok(v.insert(PeerBoard::open(node, j)?))
-            }
+        let slot = self.peers.get_mut(j).ok_or_else(|| BusError::Damaged {
+            agent: j,
+            what: "no such agent in this run".into(),
+        })?;
+        if slot.is_none() {
+            *slot = Some(PeerBoard::open(node, j)?);
         }
+        Ok(slot.as_mut().expect("opened above"))
     }
 }

@@ -37,6 +37,9 @@
 //! recipient does not wait for (a later phase) only make it wake early; a wake is
 //! never late. On the futex the second read is the value the sleep waits on: a sender
 //! counting between the read and the sleep changes it, and the sleep returns at once.
+//! A recipient whose drained messages are used up, with the count unmoved since the
+//! read before that drain (same wait), sleeps without draining again: nothing was
+//! counted since. After a sleep it drains whatever the count says.
 //! Every sleep still ends after a slice, so a damaged counter costs time, never a
 //! hang.
 //!
