@@ -68,6 +68,11 @@ pub fn termination_requested() -> bool {
     TERMINATION.load(Ordering::Relaxed)
 }
 
+/// Whether [`install`] ran in this process (its handlers then see SIGINT and SIGTERM).
+pub fn installed() -> bool {
+    INSTALLED.load(Ordering::Acquire)
+}
+
 /// Kills `pid` too if this process must end abruptly.
 pub fn register_child(pid: u32) {
     for slot in &CHILDREN {

@@ -413,9 +413,26 @@ fn send_bytes(publisher: &SlicePub, bytes: &[u8]) -> Result<(), BusError> {
 
 /// Checks for SIGINT/SIGTERM without sleeping.
 fn check_termination(node: &Node<ipc::Service>) -> Result<(), BusError> {
+    // iceoryx2's check is a system call (a sleep of zero) and two locks, and every
+    // wait checks: once the guard's handlers are in, a signal sets its flag, so one
+    // check of iceoryx2's own (which saw any signal before them) is enough.
+    static ASKED_ICEORYX2: std::sync::atomic::AtomicBool =
+        std::sync::atomic::AtomicBool::new(false);
+    if crate::guard::installed() && ASKED_ICEORYX2.load(std::sync::atomic::Ordering::Relaxed) {
+        return match crate::guard::termination_requested() {
+            true => Err(BusError::Terminated),
+            false => Ok(()),
+        };
+    }
+    let installed = crate::guard::installed();
     match node.wait(Duration::ZERO) {
         Err(iceoryx2::node::NodeWaitFailure::TerminationRequest) => Err(BusError::Terminated),
-        _ => Ok(()),
+        _ => {
+            if installed {
+                ASKED_ICEORYX2.store(true, std::sync::atomic::Ordering::Relaxed);
+            }
+            Ok(())
+        }
     }
 }
 
