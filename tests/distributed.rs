@@ -337,13 +337,8 @@ fn agents_flag_gives_that_many_processes_whatever_comments_the_file_holds() {
     let s = tmp.path().join("commented.toml");
     std::fs::write(&s, text).unwrap();
     let (run, sim) = (tmp.path().join("run"), tmp.path().join("sim"));
-    let path = s.to_str().unwrap();
     for (sub, out) in [("run", &run), ("simulate", &sim)] {
-        ok(&coordinator(
-            &[sub, path, "--agents", "7", "--out", out.to_str().unwrap()],
-            "",
-            DEADLINE,
-        ));
+        coordinator_ok_with(sub, &s, &["--agents", "7"], out);
     }
     assert_eq!(agent_pids(&run).len(), 7);
     assert_eq!(read_json(&run.join("summary.json"))["agents"], 7);
@@ -364,20 +359,14 @@ fn one_hundred_and_twenty_eight_agent_processes_are_exact() {
         .replace("count = 64", "count = 128");
     let s = tmp.path().join("swarm.toml");
     std::fs::write(&s, text).unwrap();
-    let path = s.to_str().unwrap();
     let (run, sim) = (tmp.path().join("run"), tmp.path().join("sim"));
-    for (sub, out) in [("run", &run), ("simulate", &sim)] {
-        let mut args = vec![sub, path, "--out", out.to_str().unwrap()];
-        if sub == "run" {
-            args.push("--strict");
-        }
-        ok(&coordinator(&args, "", DEADLINE));
-    }
+    coordinator_ok_with("run", &s, &["--strict"], &run);
+    coordinator_ok_with("simulate", &s, &[], &sim);
     let summary = read_json(&run.join("summary.json"));
     assert_eq!(summary["exact"], true);
     assert_eq!(
         summary["peers"], "board",
-        "a radius on one host: boards by default"
+        "lockstep on one host: boards by default"
     );
     assert_eq!(first_difference(&sim, &run), None);
     assert!(leftovers(&run_name(&run)).is_empty());
@@ -458,32 +447,16 @@ fn adaptive_discovery_runs_exact_cells_over_a_few_links_through_a_kill() {
         tmp.path().join("sim"),
         tmp.path().join("all"),
     );
-    let p = |s: &Path| s.to_str().unwrap().to_string();
     // By default on boards; the queues too, into each recipient's inbox.
     let queued = tmp.path().join("queued");
-    ok(&coordinator(
-        &["run", &p(&adaptive), "--out", &p(&run), "--strict"],
-        "",
-        DEADLINE,
-    ));
-    ok(&coordinator(
-        &[
-            "run",
-            &p(&adaptive),
-            "--out",
-            &p(&queued),
-            "--strict",
-            "--peers",
-            "queues",
-        ],
-        "",
-        DEADLINE,
-    ));
-    ok(&coordinator(
-        &["simulate", &p(&adaptive), "--out", &p(&sim)],
-        "",
-        DEADLINE,
-    ));
+    coordinator_ok_with("run", &adaptive, &["--strict"], &run);
+    coordinator_ok_with(
+        "run",
+        &adaptive,
+        &["--strict", "--peers", "queues"],
+        &queued,
+    );
+    coordinator_ok_with("simulate", &adaptive, &[], &sim);
     assert_eq!(read_json(&run.join("summary.json"))["peers"], "board");
     assert_eq!(read_json(&queued.join("summary.json"))["peers"], "queues");
     assert_eq!(
@@ -498,11 +471,7 @@ fn adaptive_discovery_runs_exact_cells_over_a_few_links_through_a_kill() {
         "boards and queues count the traffic alike"
     );
     assert!(leftovers(&run_name(&queued)).is_empty());
-    ok(&coordinator(
-        &["simulate", &p(&everyone), "--out", &p(&all)],
-        "",
-        DEADLINE,
-    ));
+    coordinator_ok_with("simulate", &everyone, &[], &all);
     assert_eq!(first_difference(&sim, &run), None, "run against simulate");
     let gap = largest_gap(&all, &run);
     assert!(gap <= 1e-12, "adaptive against everyone: {gap:e}");
