@@ -120,6 +120,14 @@ pub struct AgentBus {
     /// moved, another drain for the same wait finds nothing that drain did not (every
     /// sender counts after it writes), so the wait goes back to sleep without one.
     drained_at: Option<(u64, u32, u64)>,
+    /// The next step and this agent's doorbell count read as it sent its command of the
+    /// step before: no peer's state of that next step was counted before it (a peer
+    /// sends one only after that step's tick, which the world sends once it has this
+    /// command), so the states' wait may sleep at once until every awaited state is
+    /// counted after it, without a first drain that would find only some.
+    quiet: Option<(u64, u64)>,
+    /// Drains made for peers' waits (for the tests).
+    drains: u64,
 }
 
 const PEER_BYTES: usize = std::mem::size_of::<PeerMsg>();
@@ -211,6 +219,8 @@ impl AgentBus {
             buf_ticks: Vec::new(),
             drained_for: None,
             drained_at: None,
+            quiet: None,
+            drains: 0,
             network_file: at.network_file.clone(),
             network_epoch: 0,
         })
@@ -473,6 +483,22 @@ impl AgentBus {
     ) -> Result<Inbound, BusError> {
         let me = self.id as usize;
         let missing = expected.len();
+        if let Some((next, count)) = self.quiet.take()
+            && phase == 0
+            && next == step
+            && self.pending.is_empty()
+        {
+            // Whatever counted since `count` only wakes it early; after the sleep it
+            // drains as after any.
+            self.step = step;
+            self.stay_in_touch()?;
+            self.bells.sleep_until(
+                me,
+                count + missing.max(1) as u64,
+                WAIT_SLICE,
+                &mut self.peer_pace,
+            );
+        }
         loop {
             if let Some(m) = self.pending.pop_front() {
                 return Ok(m);
@@ -481,6 +507,7 @@ impl AgentBus {
             let seen = self.bells.arrivals(me);
             if self.drained_at != Some((step, phase, seen)) {
                 self.drained_at = Some((step, phase, seen));
+                self.drains += 1;
                 self.drain_ticks()?;
                 let word = self.pending.len();
                 self.drain_peers()?;
@@ -614,6 +641,7 @@ impl AgentLink for AgentBus {
         }
         let header = self.header(out.step);
         self.last_beat = Instant::now();
+        self.quiet = Some((out.step + 1, self.bells.arrivals(self.id as usize)));
         let command = CommandMsg::encode(header, out, std::process::id()).seal(&self.key);
         self.cmd.send_copy(command).map_err(ipc("send command"))?;
         // The coordinator is woken once, by the last command it awaits (see
@@ -779,6 +807,95 @@ mod tests {
         assert_eq!(theirs.len(), 1, "{theirs:?}");
         assert!(theirs[0].contains("State"), "{theirs:?}");
         drop((zero, one, two, world));
+        remove_run_objects(&run);
+    }
+
+    /// The states' wait after a command sleeps before any drain: every state of the
+    /// next step is counted after the command, so one drain, once all are counted,
+    /// takes them all (a drain as the wait began would find none of the states, sent
+    /// a moment later, and a second would take them); states counted before the
+    /// command (no run sends them so) are still taken, after the slice the sleep ends
+    /// with.
+    #[test]
+    fn the_states_after_a_command_are_taken_in_one_drain() {
+        let (run, key, mut world) = world_of("qt", 3);
+        world.create_boards().unwrap();
+        let node = world.node_id();
+        let at = move |id| AgentEndpoint {
+            id,
+            incarnation: 0,
+            coordinator_node: node,
+            parent: None,
+            route: PeerRoute::Board,
+            key: key.clone(),
+            network_file: None,
+        };
+        let state = |sender, step| PeerMessage {
+            step,
+            incarnation: 0,
+            body: PeerBody::State(std::sync::Arc::new(coverage_core::agent::StateMsg {
+                sender,
+                position: Vec2::new(0.1 * sender as f64, -0.2),
+                filter: None,
+            })),
+        };
+        let output = |step| {
+            FromAgent::Output(Box::new(coverage_link::proto::StepOutput {
+                step,
+                incarnation: 0,
+                command: coverage_core::agent::Command {
+                    velocity: Vec2::zeros(),
+                    unicycle: None,
+                },
+                report: coverage_link::proto::StepReport::paused(None),
+                lost: Vec::new(),
+                rejoined: Vec::new(),
+                traffic: None,
+            }))
+        };
+        let mut one = AgentBus::open(&run, &at(1)).unwrap();
+        // Agents 0 and 2 send their states of each step told, a moment after it is.
+        let (tell, told) = mpsc::channel::<u64>();
+        let (peers_run, peers_at) = (run.clone(), at.clone());
+        let peers = std::thread::spawn(move || {
+            let mut others = [0, 2].map(|id| AgentBus::open(&peers_run, &peers_at(id)).unwrap());
+            for step in told {
+                std::thread::sleep(Duration::from_millis(20));
+                for (bus, id) in others.iter_mut().zip([0, 2]) {
+                    bus.send_peers(&[1], &state(id, step)).unwrap();
+                }
+            }
+        });
+        let expected = [0, 2];
+        let take = |bus: &mut AgentBus, step| -> (Vec<usize>, u64) {
+            let before = bus.drains;
+            let mut got: Vec<usize> = (0..2)
+                .map(|_| {
+                    let wait = Wait::Peers {
+                        step,
+                        phase: 0,
+                        expected: &expected,
+                    };
+                    match bus.recv(wait).unwrap() {
+                        Some(Inbound::Peer(m, _)) => m.sender(),
+                        other => panic!("{other:?}"),
+                    }
+                })
+                .collect();
+            got.sort_unstable();
+            (got, bus.drains - before)
+        };
+        one.send_world(&output(0)).unwrap();
+        tell.send(1).unwrap();
+        assert_eq!(take(&mut one, 1), (vec![0, 2], 1));
+        // Counted before the command.
+        tell.send(2).unwrap();
+        std::thread::sleep(Duration::from_millis(100));
+        one.send_world(&output(1)).unwrap();
+        assert_eq!(take(&mut one, 2).0, [0, 2]);
+        drop(tell);
+        peers.join().unwrap();
+        drop((one, world));
         remove_run_objects(&run);
     }
 

@@ -39,7 +39,10 @@
 //! counting between the read and the sleep changes it, and the sleep returns at once.
 //! A recipient whose drained messages are used up, with the count unmoved since the
 //! read before that drain (same wait), sleeps without draining again: nothing was
-//! counted since. After a sleep it drains whatever the count says.
+//! counted since. After a sleep it drains whatever the count says. The wait for a
+//! step's states may take `seen` from before the step's tick (the agent's count as it
+//! sent its command): no state of the step can be counted before it, so it sleeps at
+//! once, and drains once when all are in.
 //! Every sleep still ends after a slice, so a damaged counter costs time, never a
 //! hang.
 //!
