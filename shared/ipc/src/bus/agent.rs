@@ -490,14 +490,7 @@ impl AgentBus {
         {
             // Whatever counted since `count` only wakes it early; after the sleep it
             // drains as after any.
-            self.step = step;
-            self.stay_in_touch()?;
-            self.bells.sleep_until(
-                me,
-                count + missing.max(1) as u64,
-                WAIT_SLICE,
-                &mut self.peer_pace,
-            );
+            self.sleep_for_peers(step, count + missing.max(1) as u64)?;
         }
         loop {
             if let Some(m) = self.pending.pop_front() {
@@ -520,20 +513,23 @@ impl AgentBus {
                     return Ok(m);
                 }
             }
-            self.step = step;
-            self.stay_in_touch()?;
-            // On the doorbell: the sender of the last awaited message wakes it, and the
-            // world with its word (a peer gone, the run stopped).
-            self.bells.sleep_until(
-                me,
-                seen + missing.max(1) as u64,
-                WAIT_SLICE,
-                &mut self.peer_pace,
-            );
-            // After a sleep, drain again whatever the count says: a sender killed
-            // between its write and its count leaves a message the count never tells.
-            self.drained_at = None;
+            self.sleep_for_peers(step, seen + missing.max(1) as u64)?;
         }
+    }
+
+    /// Sleeps on this agent's doorbell until its count reaches `target` (the sender of
+    /// the last awaited message wakes it, and the world with its word: a peer gone, the
+    /// run stopped), after telling the coordinator it is alive if due. After a sleep the
+    /// wait drains again whatever the count says: a sender killed between its write and
+    /// its count leaves a message the count never tells.
+    fn sleep_for_peers(&mut self, step: u64, target: u64) -> Result<(), BusError> {
+        self.step = step;
+        self.stay_in_touch()?;
+        let me = self.id as usize;
+        self.bells
+            .sleep_until(me, target, WAIT_SLICE, &mut self.peer_pace);
+        self.drained_at = None;
+        Ok(())
     }
 
     /// Between waits: SIGINT/SIGTERM and the parent checked, the coordinator's node at
