@@ -16,6 +16,7 @@ use crate::recorder::{Behind, Recorder};
 use crate::simulate::{ProgressLines, finish_run, progress};
 use anyhow::{Context, Result, bail};
 use coverage_core::controller::Controller;
+use coverage_core::discovery::Discovery;
 use coverage_ipc::bus::{CoordinatorBus, RunBus, clean_up_run};
 use coverage_ipc::codec::MAX_BUS_AGENTS;
 use coverage_ipc::guard;
@@ -180,7 +181,7 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
             key_salt,
             health_timeout: deadline,
             wall_rate: opts.wall_rate,
-            peers: peer_plane(opts),
+            peers: peer_plane(scenario, opts),
             text,
             joined,
         })
@@ -208,7 +209,8 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
 }
 
 /// How the agents of a run hand each other their peer messages: as `--peers` says,
-/// else on boards when the run allows them (lockstep, one host). With queues each
+/// else on boards when the run allows them (lockstep, one host), but for everyone
+/// hearing everyone only up to [`BOARDS_EVERYONE_MAX`] agents. With queues each
 /// recipient has a queue per sender it hears (or, when everyone hears everyone, one
 /// multicast subscription whose every receive looks through all N - 1 senders'
 /// connections) and each sender a port per recipient. Paired against queues (the same
@@ -218,16 +220,25 @@ pub fn run(scenario: &Scenario, text: &str, opts: &RunOptions) -> Result<(Summar
 /// everyone hearing everyone 0.66 (5 pairs, against the commit before, whose auto
 /// choice there was queues), once each agent opens its peers' boards in its start-up
 /// rather than in the first step.
-pub fn peer_plane(opts: &RunOptions) -> PeerPlane {
+pub fn peer_plane(scenario: &Scenario, opts: &RunOptions) -> PeerPlane {
     if let Some(p) = opts.peers {
         return p;
     }
-    if opts.wall_rate.is_none() && opts.hosts.is_none() {
+    let one_host_lockstep = opts.wall_rate.is_none() && opts.hosts.is_none();
+    let everyone = scenario.discovery == Discovery::Everyone;
+    if one_host_lockstep && !(everyone && scenario.agents() > BOARDS_EVERYONE_MAX) {
         PeerPlane::Board
     } else {
         PeerPlane::Queues
     }
 }
+
+/// The most agents for which everyone hearing everyone goes on boards by default: each
+/// agent opens a reader on every other's board in its start-up, N (N - 1) in all. At
+/// N = 64 the start-up took 0.65-1.0 s against 0.3-0.5 s on queues; at N = 256 (one
+/// run of 30 steps each way) 11.2 s against 3.2 s, for a step loop of 2.65 s against
+/// 5.87 s (its first step 0.16 s against 2.36 s).
+pub const BOARDS_EVERYONE_MAX: usize = 64;
 
 /// Checks the options of a run across hosts: a key, a count that fits the run, and a
 /// `--place` that names one host per agent (its host names, if given).
@@ -566,4 +577,65 @@ fn drive(plan: Plan<'_>) -> Result<Summary> {
         );
     }
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn options() -> RunOptions {
+        RunOptions {
+            controller: None,
+            out: None,
+            force: false,
+            health_timeout: Duration::from_secs(1),
+            base_key: None,
+            wall_rate: None,
+            hosts: None,
+            peers: None,
+        }
+    }
+
+    fn scenario(agents: usize, communication: &str) -> Scenario {
+        let text = format!(
+            "steps = 5\n[agents]\ncount = {agents}\nplacement = \"random\"\n{communication}"
+        );
+        Scenario::parse(&text, Path::new("test.toml")).unwrap()
+    }
+
+    /// Boards by default in lockstep on one host; with everyone hearing everyone only
+    /// up to `BOARDS_EVERYONE_MAX` agents (each opens every other's board); queues on
+    /// the wall clock, and whatever `--peers` says.
+    #[test]
+    fn peers_go_on_boards_where_the_run_allows_and_the_opens_stay_few() {
+        let radius = "[communication]\nradius = 0.6\n";
+        let most = BOARDS_EVERYONE_MAX;
+        for (agents, comm, want) in [
+            (4, "", PeerPlane::Board),
+            (most, "", PeerPlane::Board),
+            (most + 1, "", PeerPlane::Queues),
+            (most + 1, radius, PeerPlane::Board),
+        ] {
+            let s = scenario(agents, comm);
+            assert_eq!(
+                peer_plane(&s, &options()),
+                want,
+                "{agents} agents, {comm:?}"
+            );
+        }
+        let s = scenario(4, "");
+        let wall = RunOptions {
+            wall_rate: Some(30.0),
+            ..options()
+        };
+        assert_eq!(peer_plane(&s, &wall), PeerPlane::Queues);
+        let asked = RunOptions {
+            peers: Some(PeerPlane::Board),
+            ..options()
+        };
+        assert_eq!(
+            peer_plane(&scenario(most + 1, ""), &asked),
+            PeerPlane::Board
+        );
+    }
 }
