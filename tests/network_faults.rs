@@ -79,15 +79,26 @@ fn run_equals_simulate_under_every_network_fault_kind() {
             base,
             &format!("[[faults.network]]\n{fault}"),
         );
-        let (sim, dist, boards) = (
+        let (sim, dist, queued) = (
             tmp.path().join(format!("sim-{name}")),
             tmp.path().join(format!("run-{name}")),
-            tmp.path().join(format!("boards-{name}")),
+            tmp.path().join(format!("queued-{name}")),
         );
         coordinator_ok("simulate", &s, None, &sim);
+        // On boards, by default in lockstep on one host; the same on queues: faults are
+        // played at the receiving end, whatever the way.
         coordinator_ok("run", &s, None, &dist);
-        // The same on boards: faults are played at the receiving end, whatever the way.
-        coordinator_ok_with("run", &s, &["--peers", "board"], &boards);
+        coordinator_ok_with("run", &s, &["--peers", "queues"], &queued);
+        assert_eq!(
+            read_json(&dist.join("summary.json"))["peers"],
+            "board",
+            "{name}"
+        );
+        assert_eq!(
+            read_json(&queued.join("summary.json"))["peers"],
+            "queues",
+            "{name}"
+        );
         for file in ["trajectories.csv", "agents.csv", "costs.csv", "events.csv"] {
             assert_eq!(
                 read_csv(&sim.join(file)),
@@ -96,16 +107,16 @@ fn run_equals_simulate_under_every_network_fault_kind() {
             );
             assert_eq!(
                 read_csv(&sim.join(file)),
-                read_csv(&boards.join(file)),
-                "{name}: {file} differs on boards"
+                read_csv(&queued.join(file)),
+                "{name}: {file} differs on queues"
             );
         }
         assert_eq!(
-            read_json(&boards.join("summary.json"))["exact"],
+            read_json(&queued.join("summary.json"))["exact"],
             true,
             "{name}"
         );
-        assert!(leftovers(&run_name(&boards)).is_empty());
+        assert!(leftovers(&run_name(&queued)).is_empty());
         let summary = read_json(&dist.join("summary.json"));
         assert_eq!(summary["exact"], true, "{name}: {summary}");
         assert_eq!(summary["rejected_messages"], 0, "{name}: {summary}");
