@@ -105,10 +105,13 @@ fn whole_rows(path: &Path) -> usize {
     n
 }
 
-/// Starts a run, damages the `suffix` segments chosen by `pick` as `how` says, and
-/// checks the bounds of the module doc; returns what the coordinator said on stderr.
+/// Starts a run with its peer messages on `peers` (`board`, the default in lockstep on
+/// one host, or `queues`), damages the `suffix` segments chosen by `pick` as `how`
+/// says, and checks the bounds of the module doc; returns what the coordinator said on
+/// stderr.
 fn damaged_run(
     label: &str,
+    peers: &str,
     suffix: &str,
     pick: impl Fn(Vec<PathBuf>) -> Vec<PathBuf>,
     how: Damage,
@@ -116,8 +119,14 @@ fn damaged_run(
     let tmp = tempfile::tempdir().unwrap();
     let s = long_scenario(tmp.path());
     let out = tmp.path().join("run");
-    let mut child =
-        spawn_coordinator(&["run", s.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let mut child = spawn_coordinator(&[
+        "run",
+        s.to_str().unwrap(),
+        "--peers",
+        peers,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     let coordinator_pid = child.id();
     // Read what it says as it says it: a full pipe must not be what stops it.
     let stderr = drain(child.stderr.take().unwrap());
@@ -157,37 +166,56 @@ fn damaged_run(
     stderr
 }
 
+/// The ways peer messages go: each damage is tried on both, since each has segments
+/// the other has not (boards' entries; queues' per-pair connections).
+const PLANES: [&str; 2] = ["board", "queues"];
+
 #[test]
 fn a_truncated_connection_segment_hangs_nothing_and_leaves_nothing() {
-    damaged_run(
-        "one .connection truncated",
-        ".connection",
-        |f| f[..1].to_vec(),
-        Damage::Truncate,
-    );
+    for peers in PLANES {
+        damaged_run(
+            &format!("one .connection truncated, on {peers}"),
+            peers,
+            ".connection",
+            |f| f[..1].to_vec(),
+            Damage::Truncate,
+        );
+    }
 }
 
 #[test]
 fn many_truncated_segments_hang_nothing_and_leave_nothing() {
-    let said = damaged_run(
-        "eight .connection truncated",
-        ".connection",
-        |f| f.into_iter().take(8).collect(),
-        Damage::Truncate,
-    );
-    assert!(said.contains("shared memory damaged") || said.contains("transport failed"));
-    damaged_run("every .data truncated", ".data", |f| f, Damage::Truncate);
+    for peers in PLANES {
+        let said = damaged_run(
+            &format!("eight .connection truncated, on {peers}"),
+            peers,
+            ".connection",
+            |f| f.into_iter().take(8).collect(),
+            Damage::Truncate,
+        );
+        assert!(said.contains("shared memory damaged") || said.contains("transport failed"));
+        damaged_run(
+            &format!("every .data truncated, on {peers}"),
+            peers,
+            ".data",
+            |f| f,
+            Damage::Truncate,
+        );
+    }
 }
 
 #[test]
 fn garbage_over_segments_hangs_nothing_and_leaves_nothing() {
-    for suffix in [".connection", ".data", ".dynamic"] {
-        damaged_run(
-            &format!("garbage over every {suffix}"),
-            suffix,
-            |f| f,
-            Damage::Overwrite,
-        );
+    for peers in PLANES {
+        for suffix in [".connection", ".data", ".dynamic"] {
+            damaged_run(
+                &format!("garbage over every {suffix}, on {peers}"),
+                peers,
+                suffix,
+                |f| f,
+                Damage::Overwrite,
+            );
+        }
     }
 }
 
