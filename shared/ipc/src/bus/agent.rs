@@ -394,17 +394,20 @@ impl AgentBus {
         phase: u32,
         expected: &[AgentId],
     ) -> Result<(), BusError> {
+        if self.boards.is_none() {
+            return Ok(());
+        }
         for &j in expected {
-            let Some(boards) = &self.boards else {
-                return Ok(());
-            };
-            if !boards.has(j) {
+            if !self.boards.as_ref().is_some_and(|b| b.has(j)) {
                 // Opening takes a fraction of a millisecond, and a first step opens
                 // one per peer heard: keep telling the coordinator this agent is alive.
                 self.beat_if_due()?;
             }
-            let boards = self.boards.as_mut().expect("on boards");
-            let b = boards.peer(&self.node, j)?;
+            let b = self
+                .boards
+                .as_mut()
+                .expect("on boards")
+                .peer(&self.node, j)?;
             let Some(m) = b.fresh(step, phase) else {
                 continue;
             };

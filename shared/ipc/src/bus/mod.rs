@@ -418,13 +418,14 @@ fn check_termination(node: &Node<ipc::Service>) -> Result<(), BusError> {
     // check of iceoryx2's own (which saw any signal before them) is enough.
     static ASKED_ICEORYX2: std::sync::atomic::AtomicBool =
         std::sync::atomic::AtomicBool::new(false);
-    if crate::guard::installed() && ASKED_ICEORYX2.load(std::sync::atomic::Ordering::Relaxed) {
-        return match crate::guard::termination_requested() {
-            true => Err(BusError::Terminated),
-            false => Ok(()),
+    let installed = crate::guard::installed();
+    if installed && ASKED_ICEORYX2.load(std::sync::atomic::Ordering::Relaxed) {
+        return if crate::guard::termination_requested() {
+            Err(BusError::Terminated)
+        } else {
+            Ok(())
         };
     }
-    let installed = crate::guard::installed();
     match node.wait(Duration::ZERO) {
         Err(iceoryx2::node::NodeWaitFailure::TerminationRequest) => Err(BusError::Terminated),
         _ => {
