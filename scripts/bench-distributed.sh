@@ -34,7 +34,8 @@ scenario() { # N STEPS
 step_seconds() { python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['step_seconds'])" "$1/summary.json"; }
 # One table row from the pairs of simulate and run folders of a case (PAIRS of each,
 # alternated): the median of each column over the pairs, with the ratio's range: steps
-# per second of each, their ratio, the same ratio without the first step (where a run
+# per second of each, their ratio, what a step of the run cost more than the reference's
+# (`over us`, the median of the pairs' differences), the same ratio without the first step (where a run
 # opens most of its links), the run's first step, the peer messages each agent sent per
 # step, and the run's start-up and shut-down. One run per case is noisy on a shared
 # 2-core machine (the same binary's wall time moves by +-15%); a ratio is taken within
@@ -42,8 +43,8 @@ step_seconds() { python3 -c "import json,sys; print(json.load(open(sys.argv[1]))
 # CPU per agent and step in the reference's step loop (`cpu sim`, us) and in the agent
 # processes (`cpu run`), how often an agent slept per step (`sleeps`), and how many of the
 # cores the run kept busy (`busy`).
-row() { # LABEL DIR (holding sim-K and run-K for K = 1..PAIRS)
-  python3 - "$1" "$2" "$pairs" <<'PY'
+row() { # LABEL DIR PAIRS (DIR holding sim-K and run-K for K = 1..PAIRS)
+  python3 - "$1" "$2" "$3" <<'PY'
 import json, statistics, sys
 label, base, pairs = sys.argv[1], sys.argv[2], int(sys.argv[3])
 med = statistics.median
@@ -55,6 +56,7 @@ for k in range(1, pairs + 1):
     steps = b["completed_steps"]
     rows.append(dict(steps=steps, sim=steps / a["step_seconds"], run=steps / b["step_seconds"],
                      ratio=b["step_seconds"] / a["step_seconds"], later=later(b) / later(a),
+                     over=(b["step_seconds"] - a["step_seconds"]) / steps * 1e6,
                      first=b.get("first_step_seconds", 0.0),
                      per=b["traffic"]["peer_messages_sent"] / (b["agents"] * steps),
                      start=b["startup_seconds"], stop=b["shutdown_seconds"],
@@ -63,24 +65,24 @@ for k in range(1, pairs + 1):
 m = {k: med(r[k] for r in rows) for k in rows[0]}
 ratios = sorted(r["ratio"] for r in rows)
 spread = f"{ratios[0]:.2f}-{ratios[-1]:.2f}"
-print(f"{label:>17} {rows[0]['steps']:6d} {m['sim']:11.1f} {m['run']:9.1f} {m['ratio']:6.2f} {spread:>11} {m['later']:7.2f} "
+print(f"{label:>17} {rows[0]['steps']:6d} {m['sim']:11.1f} {m['run']:9.1f} {m['ratio']:6.2f} {spread:>11} {m['over']:8.1f} {m['later']:7.2f} "
       f"{m['first']:7.2f} {m['per']:9.1f} {m['start']:8.2f} {m['stop']:8.2f} "
       f"{m['cpu_sim']:7.1f} {m['cpu_run']:7.1f} {m['sleeps']:6.2f} {m['busy']:5.2f}")
 PY
 }
-header() { printf '%17s %6s %11s %9s %6s %11s %7s %7s %9s %8s %8s %7s %7s %6s %5s\n' case steps "simulate/s" "run/s" ratio "ratio range" "after 1" "1st s" "msgs/a/s" "start s" "stop s" "cpu sim" "cpu run" sleeps busy; }
-# A price case: PAIRS alternated pairs of `simulate` and `run` of SCENARIO (extra
-# arguments go to both, RUN_ARGS to `run` alone), then its row.
+header() { printf '%17s %6s %11s %9s %6s %11s %8s %7s %7s %9s %8s %8s %7s %7s %6s %5s\n' case steps "simulate/s" "run/s" ratio "ratio range" "over us" "after 1" "1st s" "msgs/a/s" "start s" "stop s" "cpu sim" "cpu run" sleeps busy; }
+# A price case: PAIRS alternated pairs of `simulate` and `run` of SCENARIO (CASE_PAIRS
+# for this case alone; extra arguments go to both, RUN_ARGS to `run` alone), then its row.
 price() { # LABEL TAG SCENARIO [ARGS...]
-  local label=$1 tag=$2 scen=$3
+  local label=$1 tag=$2 scen=$3 n=${CASE_PAIRS:-$pairs}
   shift 3
   mkdir -p "$work/$tag"
-  for k in $(seq 1 "$pairs"); do
+  for k in $(seq 1 "$n"); do
     "$bin" simulate "$scen" "$@" --out "$work/$tag/sim-$k" > /dev/null
     # shellcheck disable=SC2086 # RUN_ARGS: words for `run` alone (e.g. --peers queues)
     "$bin" run "$scen" "$@" ${RUN_ARGS:-} --out "$work/$tag/run-$k" > /dev/null
   done
-  row "$label" "$work/$tag"
+  row "$label" "$work/$tag" "$n"
 }
 
 # Across hosts: `run` on one host against `run --listen --hosts 2` with every agent on one
@@ -133,15 +135,19 @@ PY
 echo "machine: $(nproc) cores, $(uname -m); $(date -u +%F)"
 if [ "${1:-all}" = hosts ]; then hosts_case; exit 0; fi
 echo "everyone hears everyone (TVD-D1; msgs/a/s: peer messages each agent sent per step;"
-echo "medians of $pairs alternated pairs, PAIRS=K to change; steps enough that a case's first"
+echo "medians of $pairs alternated pairs (N = 4: ${PAIRS4:-8}), PAIRS=K and PAIRS4=K to change; 'over us'"
+echo "what a step of the run cost more than the reference's; steps enough that a case's first"
 echo "step, where a run opens most of its links, weighs in as in a run of the scenario's length:"
 echo "'after 1' leaves it out, '1st s' is its time; 'cpu sim' and 'cpu run' CPU us per agent and"
 echo "step in the reference and in the agent processes, 'sleeps' an agent's sleeps per step,"
 echo "'busy' the cores the run kept busy):"
 header
+# N = 4 takes seconds a pair and is the noisiest case (a step of about 100 us, where
+# one stall of the machine's weighs most): PAIRS4 pairs (8 unless told), the others PAIRS.
 for spec in "4 3000" "16 600" "64 300"; do
   set -- $spec
-  price "N = $1" "n$1" "$(scenario "$1" "$2")" --controller tvd-d1
+  if [ "$1" = 4 ]; then n=${PAIRS4:-8}; else n=$pairs; fi
+  CASE_PAIRS=$n price "N = $1" "n$1" "$(scenario "$1" "$2")" --controller tvd-d1
 done
 
 echo

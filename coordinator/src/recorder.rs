@@ -221,14 +221,20 @@ fn count_dropped(t: &TrafficTotals, reason: DropReason) -> u64 {
 /// goes on to the next step's ticks, so writing the files overlaps the agents' work
 /// instead of lying between one step's commands and the next step's ticks.
 ///
-/// Contract: records are written in the order handed over, within [`WRITE_EVERY`] of
-/// their hand-over (a crash of the coordinator loses at most the records in flight,
-/// never what was written): the writer is not woken for each record, it looks for them
-/// every [`WRITE_EVERY`] while there are none, so a step costs no wake-up of it (at
-/// N = 4 each one was 1.5 of the 16.6 context switches of a step); the
-/// first failure ends the writer's thread, so the next [`Behind::record`] gives its
-/// record back, and is the one [`Behind::finish`] returns; [`Behind::finish`] writes
-/// what is still queued and gives the recorder back.
+/// Contract: records are written in the order handed over, each as soon as the writer
+/// gets a core after its hand-over (a crash of the coordinator loses at most the records
+/// in flight, never what was written): [`Behind::record`] wakes the writer, which sleeps
+/// whenever it has written everything handed over (an unpark makes a system call only
+/// when it sleeps); the first failure ends the writer's thread, so the next
+/// [`Behind::record`] gives its record back, and is the one [`Behind::finish`] returns;
+/// [`Behind::finish`] writes what is still queued and gives the recorder back.
+///
+/// Why a wake-up per record: a writer that looked for records every 10 ms instead (one
+/// wake-up less a step) wrote some 80 records at once at N = 4, and kept its core 1.4
+/// to 3.4 ms (`perf sched`) whenever a polling agent had yielded that core to it, the
+/// agent runnable behind it and the lockstep swarm leaving the other core idle: steps
+/// over 300 us were 1.2-2.5% of a run's steps and 19-30% of its step loop. Woken per
+/// record, it writes the records as they come (Design 9).
 pub struct Behind {
     queue: Option<std::sync::mpsc::SyncSender<StepRecord>>,
     thread: Option<std::thread::JoinHandle<(Recorder, Result<()>)>>,
@@ -236,10 +242,6 @@ pub struct Behind {
 
 /// How many steps may wait for the writer before the step loop waits for it.
 const BEHIND_STEPS: usize = 256;
-
-/// How long the writer sleeps once it has written every record handed over: the
-/// fastest runs make about 80 steps in that time, well within [`BEHIND_STEPS`].
-const WRITE_EVERY: std::time::Duration = std::time::Duration::from_millis(10);
 
 impl Behind {
     pub fn start(mut rec: Recorder) -> Result<Behind> {
@@ -256,8 +258,9 @@ impl Behind {
                                 return (rec, Err(e));
                             }
                         }
-                        // Unparked at once when the queue's other end goes.
-                        Err(TryRecvError::Empty) => std::thread::park_timeout(WRITE_EVERY),
+                        // Unparked by each hand-over, and when the queue's other
+                        // end goes.
+                        Err(TryRecvError::Empty) => std::thread::park(),
                         Err(TryRecvError::Disconnected) => return (rec, Ok(())),
                     }
                 }
@@ -272,10 +275,14 @@ impl Behind {
     /// Hands `r` over; gives it back once the writing has failed (see
     /// [`Behind::finish`]).
     pub fn record(&self, r: StepRecord) -> Result<(), Box<StepRecord>> {
-        match &self.queue {
+        let handed = match &self.queue {
             Some(q) => q.send(r).map_err(|e| Box::new(e.0)),
             None => Err(Box::new(r)),
+        };
+        if let Some(t) = &self.thread {
+            t.thread().unpark();
         }
+        handed
     }
 
     /// Waits until everything handed over is written; the recorder, and the first
@@ -374,8 +381,8 @@ mod tests {
         assert_eq!(files(beside.path()), lines);
     }
 
-    /// The writer is not woken for a record, yet writes it while the step loop goes on
-    /// (it looks every `WRITE_EVERY`): a crash keeps it.
+    /// The writer, woken by each hand-over, writes each record while the step loop goes
+    /// on, without the next record or the end: a crash keeps it.
     #[test]
     fn behind_writes_a_record_without_the_next_one_or_the_end() {
         let s = scenario();
