@@ -85,11 +85,28 @@ fn drain(mut from: impl std::io::Read + Send + 'static) -> std::thread::JoinHand
     })
 }
 
-/// Every line of a CSV has the header's number of fields.
+/// Every line of a CSV has the header's number of fields, and the file ends with its
+/// last line's end.
 fn whole_rows(path: &Path) -> usize {
+    let n = whole_rows_but_a_cut_last(path);
     let text = std::fs::read_to_string(path).unwrap();
-    let mut lines = text.lines();
+    assert!(text.ends_with('\n'), "{}: a cut last line", path.display());
+    n
+}
+
+/// [`whole_rows`] of a run whose coordinator was killed outright: a kill in the middle of
+/// a write leaves the last line cut where the kernel stopped copying (which every reader
+/// of a run's files leaves out), only that line, and with fewer fields than a row.
+fn whole_rows_but_a_cut_last(path: &Path) -> usize {
+    let text = std::fs::read_to_string(path).unwrap();
+    let (whole, cut) = text.split_at(text.rfind('\n').map_or(0, |k| k + 1));
+    let mut lines = whole.lines();
     let fields = lines.next().unwrap().split(',').count();
+    assert!(
+        cut.split(',').count() <= fields,
+        "{}: a cut last line longer than a row: {cut:?}",
+        path.display()
+    );
     let mut n = 0;
     for (k, l) in lines.enumerate() {
         assert_eq!(
@@ -101,7 +118,6 @@ fn whole_rows(path: &Path) -> usize {
         );
         n += 1;
     }
-    assert!(text.ends_with('\n'), "{}: a cut last line", path.display());
     n
 }
 
@@ -246,7 +262,7 @@ fn a_run_killed_whole_is_cleaned_of_every_object() {
     // Nothing of it is left to remove, and a second clean says so.
     let o = coordinator(&["clean", out.to_str().unwrap()], "", BOUND);
     assert!(String::from_utf8_lossy(&o.stdout).contains("nothing of it was left"));
-    whole_rows(&out.join("costs.csv"));
+    whole_rows_but_a_cut_last(&out.join("costs.csv"));
 }
 
 #[test]

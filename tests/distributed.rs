@@ -261,14 +261,15 @@ fn a_killed_coordinator_takes_every_agent_with_it_within_a_second() {
         "{:?}",
         leftovers(&run_name(&out))
     );
-    // The files hold every step completed before the kill, each row whole.
-    let (_, rows) = read_csv(&out.join("costs.csv"));
+    // The files hold every step completed before the kill, each row whole but the last
+    // line, which the kill may have cut mid-write (and every reader leaves out).
+    let (_, rows) = read_csv_whole(&out.join("costs.csv"));
     assert!(rows.len() >= 30);
     for (k, r) in rows.iter().enumerate() {
         assert_eq!(r[0], k.to_string());
         assert!(r[2].parse::<f64>().unwrap() > 0.0);
     }
-    let (_, traffic) = read_csv(&out.join("traffic.csv"));
+    let (_, traffic) = read_csv_whole(&out.join("traffic.csv"));
     let last: usize = rows.len() - 1;
     // Every agent's report of every completed step (a step's rows are flushed before
     // its cost row).
@@ -276,7 +277,7 @@ fn a_killed_coordinator_takes_every_agent_with_it_within_a_second() {
         let n = traffic.iter().filter(|r| r[0] == step.to_string()).count();
         assert_eq!(n, 4, "traffic rows of step {step}");
     }
-    let (_, agents) = read_csv(&out.join("agents.csv"));
+    let (_, agents) = read_csv_whole(&out.join("agents.csv"));
     assert!(agents.len() >= 4 * last);
 }
 

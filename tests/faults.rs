@@ -39,9 +39,16 @@ const COMPARED: [&str; 4] = [
 ];
 
 fn run_matches_simulate(dir: &Path, s: &Path) -> PathBuf {
+    run_matches_simulate_with(dir, s, &[])
+}
+
+/// [`run_matches_simulate`] with `run_args` for `run` alone (`--peers queues`).
+fn run_matches_simulate_with(dir: &Path, s: &Path, run_args: &[&str]) -> PathBuf {
     let (sim, dist) = (dir.join("sim"), dir.join("run"));
-    coordinator_ok("simulate", s, None, &sim);
-    coordinator_ok("run", s, None, &dist);
+    if !sim.exists() {
+        coordinator_ok("simulate", s, None, &sim);
+    }
+    coordinator_ok_with("run", s, run_args, &dist);
     same_files(&sim, &dist, &COMPARED);
     assert_eq!(events(&sim), events(&dist));
     dist
@@ -87,6 +94,9 @@ fn traffic_is_consistent(dir: &Path) -> u64 {
     checked
 }
 
+/// On boards, as a run of a few agents hearing everyone goes by default, and on the
+/// multicast queues (`--peers queues`), where peers killed and restarted are the
+/// same service's publishers gone and back.
 #[test]
 fn a_scheduled_kill_and_restart_match_the_reference_and_are_logged() {
     let tmp = tempfile::tempdir().unwrap();
@@ -95,7 +105,17 @@ fn a_scheduled_kill_and_restart_match_the_reference_and_are_logged() {
             .replace("step = 400", "step = 150")
             .replace("restart = 700", "restart = 300")
     });
-    let dist = run_matches_simulate(tmp.path(), &s);
+    for peers in ["board", "queues"] {
+        let dist = run_matches_simulate_with(tmp.path(), &s, &["--peers", peers]);
+        let summary = read_json(&dist.join("summary.json"));
+        assert_eq!(summary["peers"], peers);
+        kill_and_restart_are_logged(&dist);
+        std::fs::remove_dir_all(&dist).unwrap();
+    }
+}
+
+fn kill_and_restart_are_logged(dist: &Path) {
+    let dist = dist.to_path_buf();
 
     let ev = events(&dist);
     let at = |step: &str, event: &str| ev.iter().filter(|r| r[0] == step && r[1] == event).count();

@@ -116,8 +116,7 @@ pub fn markdown_table(scenario: &Scenario, summaries: &[Summary]) -> String {
 
 /// `(t, cost)` from a run's `costs.csv`.
 pub fn read_cost_series(path: &Path) -> Result<Vec<(f64, f64)>> {
-    let mut r =
-        csv::Reader::from_path(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut r = crate::history::csv_reader(path)?;
     let mut out = Vec::new();
     for row in r.deserialize::<(usize, f64, f64, f64, f64, Option<f64>)>() {
         let (_, t, c, _, _, _) = row.with_context(|| format!("bad row in {}", path.display()))?;

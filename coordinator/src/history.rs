@@ -126,7 +126,10 @@ struct SummaryHead {
 }
 
 /// The CSV file at `path` up to its last whole line: a run still going may be
-/// appending a step's rows as it is read.
+/// appending a step's rows as it is read, and a coordinator killed outright (SIGKILL)
+/// in the middle of a write leaves its last line cut where the kernel stopped copying
+/// (at a page boundary of the file). Every reader of a run's CSV files reads through
+/// this.
 pub fn csv_reader(path: &Path) -> Result<csv::Reader<std::io::Cursor<Vec<u8>>>> {
     let mut bytes =
         std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;

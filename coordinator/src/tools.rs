@@ -263,7 +263,7 @@ const NET_REFUSED: &str = coverage_sim::stepper::NET_REFUSED;
 
 /// Rows of `kind` in the run's events.csv.
 fn count_events(dir: &Path, kind: EventKind) -> usize {
-    let Ok(mut r) = csv::Reader::from_path(dir.join("events.csv")) else {
+    let Ok(mut r) = crate::history::csv_reader(&dir.join("events.csv")) else {
         return 0;
     };
     r.records()
@@ -275,7 +275,7 @@ fn count_events(dir: &Path, kind: EventKind) -> usize {
 /// The step and detail of the first row of `kind` after the first `after` of them.
 /// The rows of `kind` after the first `after`, as (step, detail).
 fn new_events(dir: &Path, kind: EventKind, after: usize) -> Vec<(String, String)> {
-    let Ok(mut r) = csv::Reader::from_path(dir.join("events.csv")) else {
+    let Ok(mut r) = crate::history::csv_reader(&dir.join("events.csv")) else {
         return Vec::new();
     };
     r.records()
@@ -287,7 +287,7 @@ fn new_events(dir: &Path, kind: EventKind, after: usize) -> Vec<(String, String)
 }
 
 fn count_kills(dir: &Path, agent: usize) -> usize {
-    let Ok(mut r) = csv::Reader::from_path(dir.join("events.csv")) else {
+    let Ok(mut r) = crate::history::csv_reader(&dir.join("events.csv")) else {
         return 0;
     };
     r.records()
@@ -329,8 +329,7 @@ impl AgentTally {
 pub fn traffic(run: &str, peers: bool) -> Result<String> {
     let dir = resolve_run(run)?;
     let path = dir.join("traffic.csv");
-    let mut reader =
-        csv::Reader::from_path(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut reader = crate::history::csv_reader(&path)?;
     let mut tally: BTreeMap<u32, AgentTally> = BTreeMap::new();
     for (k, row) in reader.deserialize::<Row>().enumerate() {
         let row = row.with_context(|| format!("{}: row {}", path.display(), k + 2))?;

@@ -100,7 +100,22 @@ pub fn coordinator(args: &[&str], stdin: &str, deadline: Duration) -> Output {
 
 /// Reads a CSV file into its header and rows of strings.
 pub fn read_csv(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
-    let mut r = csv::Reader::from_path(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    parse_csv(&std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())))
+}
+
+/// [`read_csv`] of a file up to its last whole line, as the coordinator's own readers
+/// take a run's files: a coordinator killed outright (SIGKILL) in the middle of a write
+/// leaves the file's last line cut where the kernel stopped copying. Only the last line
+/// can be cut: every line before it must be whole.
+pub fn read_csv_whole(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
+    let mut bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let whole = bytes.iter().rposition(|&b| b == b'\n').map_or(0, |k| k + 1);
+    bytes.truncate(whole);
+    parse_csv(&bytes)
+}
+
+fn parse_csv(bytes: &[u8]) -> (Vec<String>, Vec<Vec<String>>) {
+    let mut r = csv::Reader::from_reader(bytes);
     let header = r
         .headers()
         .expect("header")
