@@ -230,11 +230,12 @@ fn count_dropped(t: &TrafficTotals, reason: DropReason) -> u64 {
 /// [`Behind::finish`] writes what is still queued and gives the recorder back.
 ///
 /// Why a wake-up per record: a writer that looked for records every 10 ms instead (one
-/// wake-up less a step) wrote some 80 records at once at N = 4, and kept its core 1.4
-/// to 3.4 ms (`perf sched`) whenever a polling agent had yielded that core to it, the
-/// agent runnable behind it and the lockstep swarm leaving the other core idle: steps
-/// over 300 us were 1.2-2.5% of a run's steps and 19-30% of its step loop. Woken per
-/// record, it writes the records as they come (Design 9).
+/// wake-up less a step) wrote 10 ms of records at once (at N = 4 some 70 to 100 steps
+/// of 100-150 us), and kept its core 1.2 to 3.4 ms (`perf sched`) whenever a polling
+/// agent had yielded that core to it, the agent runnable behind it and the lockstep
+/// swarm leaving the other core idle: steps over 300 us were 1.2-2.5% of a run's steps
+/// and 17-34% of its step loop. Woken per record, it writes the records as they come
+/// (Design 9).
 pub struct Behind {
     queue: Option<std::sync::mpsc::SyncSender<StepRecord>>,
     thread: Option<std::thread::JoinHandle<(Recorder, Result<()>)>>,
