@@ -369,14 +369,17 @@ impl Backoff {
 }
 
 /// Polls `count` until it is no longer `seen` (true) or `until` passes (false), giving
-/// the core to any other process that can run on it between polls.
+/// the core to any other process that can run on it after every look.
+///
+/// Why after every look rather than after a run of spins: the processes of a run
+/// outnumber the cores, and the one a poll waits for may be waiting for this very core.
+/// Against 64 spins between yields (one binary, an environment switch, `step_seconds`
+/// after one `simulate`): N = 4 median 0.81 (8 rounds) and 0.865 (6 rounds), N = 16
+/// 0.92 (4 rounds); 256 spins took 1.22 times as long (6 rounds).
 fn poll(count: &AtomicU64, seen: u64, until: std::time::Instant) -> bool {
     loop {
-        for _ in 0..64 {
-            if count.load(SeqCst) != seen {
-                return true;
-            }
-            std::hint::spin_loop();
+        if count.load(SeqCst) != seen {
+            return true;
         }
         // Safety: a plain system call without arguments.
         unsafe { libc::sched_yield() };
