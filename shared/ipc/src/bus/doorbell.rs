@@ -374,7 +374,7 @@ impl Backoff {
 /// Why after every look rather than after a run of spins: the processes of a run
 /// outnumber the cores, and the one a poll waits for may be waiting for this very core.
 /// Against 64 spins between yields (one binary, an environment switch, `step_seconds`
-/// after one `simulate`): N = 4 median 0.81 (8 rounds) and 0.865 (6 rounds), N = 16
+/// after one `simulate`): N = 4 median 0.81 (8 rounds) and 0.86 (6 rounds), N = 16
 /// 0.92 (4 rounds); 256 spins took 1.22 times as long (6 rounds).
 fn poll(count: &AtomicU64, seen: u64, until: std::time::Instant) -> bool {
     loop {
