@@ -88,9 +88,12 @@ fn drain(mut from: impl std::io::Read + Send + 'static) -> std::thread::JoinHand
 /// Every line of a CSV has the header's number of fields, and the file ends with its
 /// last line's end.
 fn whole_rows(path: &Path) -> usize {
-    let n = whole_rows_but_a_cut_last(path);
-    let text = std::fs::read_to_string(path).unwrap();
-    assert!(text.ends_with('\n'), "{}: a cut last line", path.display());
+    let (n, cut) = rows_and_cut(path);
+    assert!(
+        cut.is_empty(),
+        "{}: a cut last line: {cut:?}",
+        path.display()
+    );
     n
 }
 
@@ -98,6 +101,13 @@ fn whole_rows(path: &Path) -> usize {
 /// a write leaves the last line cut where the kernel stopped copying (which every reader
 /// of a run's files leaves out), only that line, and with fewer fields than a row.
 fn whole_rows_but_a_cut_last(path: &Path) -> usize {
+    rows_and_cut(path).0
+}
+
+/// The whole rows of `path` after its header (each asserted to have the header's
+/// fields), and what follows its last newline (a cut line, asserted to have no more
+/// fields than a row; empty when the file ends with a newline).
+fn rows_and_cut(path: &Path) -> (usize, String) {
     let text = std::fs::read_to_string(path).unwrap();
     let (whole, cut) = text.split_at(text.rfind('\n').map_or(0, |k| k + 1));
     let mut lines = whole.lines();
@@ -118,7 +128,7 @@ fn whole_rows_but_a_cut_last(path: &Path) -> usize {
         );
         n += 1;
     }
-    n
+    (n, cut.to_string())
 }
 
 /// Starts a run with its peer messages on `peers` (`board`, the default in lockstep on

@@ -42,7 +42,10 @@ fn run_matches_simulate(dir: &Path, s: &Path) -> PathBuf {
     run_matches_simulate_with(dir, s, &[])
 }
 
-/// [`run_matches_simulate`] with `run_args` for `run` alone (`--peers queues`).
+/// [`run_matches_simulate`] with `run_args` for `run` alone (`--peers queues`). The
+/// reference is simulated once per `dir`: a later call with the same `dir` compares
+/// its run against the `dir/sim` an earlier call made (`run` takes the same scenario
+/// on any plane), and writes `dir/run` again, so the caller removes the one before.
 fn run_matches_simulate_with(dir: &Path, s: &Path, run_args: &[&str]) -> PathBuf {
     let (sim, dist) = (dir.join("sim"), dir.join("run"));
     if !sim.exists() {
@@ -115,9 +118,7 @@ fn a_scheduled_kill_and_restart_match_the_reference_and_are_logged() {
 }
 
 fn kill_and_restart_are_logged(dist: &Path) {
-    let dist = dist.to_path_buf();
-
-    let ev = events(&dist);
+    let ev = events(dist);
     let at = |step: &str, event: &str| ev.iter().filter(|r| r[0] == step && r[1] == event).count();
     assert_eq!(at("150", "kill"), 1);
     // Every survivor noticed at the kill's step, and saw it come back at the restart.
@@ -152,14 +153,14 @@ fn kill_and_restart_are_logged(dist: &Path) {
     let settle = f["settle"]["steps"].as_u64().unwrap();
     assert!(settle < 150, "{settle}");
     // Two incarnations of agent 4, the first gone.
-    let four = incarnations(&dist, 4);
+    let four = incarnations(dist, 4);
     assert_eq!(four.len(), 2);
     assert_eq!(four[1]["incarnation"], 1);
     assert_eq!(four[0]["left_step"], 150);
-    assert!(traffic_is_consistent(&dist) > 0);
+    assert!(traffic_is_consistent(dist) > 0);
     assert_eq!(summary["traffic"]["undelivered"], 0);
-    assert!(agent_pids(&dist).iter().all(|&p| !pid_alive(p)));
-    assert!(leftovers(&run_name(&dist)).is_empty());
+    assert!(agent_pids(dist).iter().all(|&p| !pid_alive(p)));
+    assert!(leftovers(&run_name(dist)).is_empty());
     // A kill against the finished run is refused, and leaves nothing behind either.
     let o = coordinator(
         &["kill", dist.to_str().unwrap(), "--agent", "1"],
@@ -169,9 +170,9 @@ fn kill_and_restart_are_logged(dist: &Path) {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("is not live"));
     assert!(
-        leftovers(&run_name(&dist)).is_empty(),
+        leftovers(&run_name(dist)).is_empty(),
         "{:?}",
-        leftovers(&run_name(&dist))
+        leftovers(&run_name(dist))
     );
 }
 

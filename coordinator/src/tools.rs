@@ -233,7 +233,7 @@ pub fn net(
     // It will be the run's fault number `known` (the scenario's and those added live
     // so far), unless another request comes first: then a later one.
     let known = scenario.faults.network.faults.len();
-    let seen = |kind: EventKind| count_events(&dir, kind);
+    let seen = |kind: EventKind| events_of(&dir, kind).len();
     let (starts, refusals) = (seen(EventKind::NetworkFault), seen(EventKind::Refused));
     request(
         &dir,
@@ -261,38 +261,32 @@ pub fn net(
 /// How the stepper's refusal of a live network fault begins (`refused` rows).
 const NET_REFUSED: &str = coverage_sim::stepper::NET_REFUSED;
 
-/// Rows of `kind` in the run's events.csv.
-fn count_events(dir: &Path, kind: EventKind) -> usize {
-    let Ok(mut r) = crate::history::csv_reader(&dir.join("events.csv")) else {
-        return 0;
-    };
-    r.records()
-        .flatten()
-        .filter(|row| &row[2] == kind.name())
-        .count()
-}
-
-/// The step and detail of the first row of `kind` after the first `after` of them.
-/// The rows of `kind` after the first `after`, as (step, detail).
-fn new_events(dir: &Path, kind: EventKind, after: usize) -> Vec<(String, String)> {
+/// The rows of `kind` in the run's events.csv, in order (none if there is no file
+/// yet): what [`kill`] and [`net`] look for once they asked.
+fn events_of(dir: &Path, kind: EventKind) -> Vec<csv::StringRecord> {
     let Ok(mut r) = crate::history::csv_reader(&dir.join("events.csv")) else {
         return Vec::new();
     };
     r.records()
         .flatten()
-        .filter(|row| row.len() > 7 && &row[2] == kind.name())
+        .filter(|row| row.get(2) == Some(kind.name()))
+        .collect()
+}
+
+/// The rows of `kind` after the first `after`, as (step, detail).
+fn new_events(dir: &Path, kind: EventKind, after: usize) -> Vec<(String, String)> {
+    events_of(dir, kind)
+        .iter()
+        .filter(|row| row.len() > 7)
         .skip(after)
         .map(|row| (row[0].to_string(), row[7].to_string()))
         .collect()
 }
 
 fn count_kills(dir: &Path, agent: usize) -> usize {
-    let Ok(mut r) = crate::history::csv_reader(&dir.join("events.csv")) else {
-        return 0;
-    };
-    r.records()
-        .flatten()
-        .filter(|row| &row[2] == EventKind::Kill.name() && row[3].parse() == Ok(agent))
+    events_of(dir, EventKind::Kill)
+        .iter()
+        .filter(|row| row.get(3).and_then(|a| a.parse().ok()) == Some(agent))
         .count()
 }
 

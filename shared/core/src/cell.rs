@@ -97,6 +97,7 @@ impl Cell {
             .map(|&(v, s)| (v, EdgeLabel::Wall(s)))
             .unzip();
         let mut coincident = Vec::new();
+        let mut scratch = Scratch::default();
         for &(id, p) in known {
             if !(p.x.is_finite() && p.y.is_finite()) {
                 return Err(CellError::NonFinite {
@@ -123,6 +124,7 @@ impl Cell {
             clip(
                 &mut vertices,
                 &mut labels,
+                &mut scratch,
                 origin,
                 normal,
                 EdgeLabel::Neighbour(id),
@@ -235,28 +237,71 @@ fn check_position(agent: usize, p: Vec2, arena: &Arena) -> Result<(), CellError>
     Ok(())
 }
 
+/// The polygon a clip builds, kept from one clip to the next of a cell: a cell is
+/// clipped once per known agent, and two fresh vectors each time were most of the
+/// allocations of an agent's step and of the true cost (64 cells of 64 sites: about
+/// 8000 a step).
+#[derive(Default)]
+struct Scratch {
+    vertices: Vec<Vec2>,
+    labels: Vec<EdgeLabel>,
+}
+
 /// Clips the labelled convex polygon to `{ q : (q - origin) . normal <= 0 }`; the new
 /// edge along the line gets `label`. Vertices within rounding of the line count as on
 /// it; zero-length edges are removed so every remaining edge has positive length.
+///
+/// A half-plane holding every vertex (most of the sites a cell is clipped by) leaves
+/// the polygon as it is, and only the zero-length edges are looked for again, in
+/// place: the same polygon, to the bit, as copying it through the loop below.
 fn clip(
     vertices: &mut Vec<Vec2>,
     labels: &mut Vec<EdgeLabel>,
+    scratch: &mut Scratch,
     origin: Vec2,
     normal: Vec2,
     label: EdgeLabel,
     scale: f64,
 ) {
-    let n = vertices.len();
-    if n == 0 {
+    if vertices.is_empty() {
         return;
     }
+    let side = side_of(origin, normal, scale);
+    let tol = LENGTH_TOLERANCE * scale;
+    if vertices.iter().all(|&q| side(q) <= 0.0) {
+        remove_short_edges(vertices, labels, tol);
+        return;
+    }
+    let (out_v, out_l) = (&mut scratch.vertices, &mut scratch.labels);
+    clip_into(vertices, labels, side, label, out_v, out_l);
+    remove_short_edges(out_v, out_l, tol);
+    std::mem::swap(vertices, out_v);
+    std::mem::swap(labels, out_l);
+}
+
+/// Which side of the line through `origin` with `normal` a point is on (positive:
+/// outside the kept half-plane); within rounding of the line, zero.
+fn side_of(origin: Vec2, normal: Vec2, scale: f64) -> impl Fn(Vec2) -> f64 {
     let snap = 1e-14 * normal.norm() * scale;
-    let side = |q: Vec2| {
+    move |q: Vec2| {
         let s = (q - origin).dot(&normal);
         if s.abs() <= snap { 0.0 } else { s }
-    };
-    let mut out_v = Vec::with_capacity(n + 1);
-    let mut out_l = Vec::with_capacity(n + 1);
+    }
+}
+
+/// The clip's loop: the polygon `vertices`/`labels` clipped to `side(q) <= 0` into
+/// `out_v`/`out_l` (cleared first), the new edge labelled `label`.
+fn clip_into(
+    vertices: &[Vec2],
+    labels: &[EdgeLabel],
+    side: impl Fn(Vec2) -> f64,
+    label: EdgeLabel,
+    out_v: &mut Vec<Vec2>,
+    out_l: &mut Vec<EdgeLabel>,
+) {
+    out_v.clear();
+    out_l.clear();
+    let n = vertices.len();
     for k in 0..n {
         let (a, b) = (vertices[k], vertices[(k + 1) % n]);
         let (sa, sb) = (side(a), side(b));
@@ -273,9 +318,6 @@ fn clip(
             out_l.push(labels[k]);
         }
     }
-    remove_short_edges(&mut out_v, &mut out_l, LENGTH_TOLERANCE * scale);
-    *vertices = out_v;
-    *labels = out_l;
 }
 
 /// Drops vertex `k` when it coincides with vertex `k + 1`: its zero-length edge goes
@@ -456,7 +498,79 @@ mod tests {
         assert_eq!(parry_cell.points().len(), ours.vertices.len());
     }
 
+    /// The clip as it was before [`Scratch`] and the early return: every clip copies
+    /// the polygon through the loop into two new vectors.
+    fn clip_by_copy(
+        vertices: &mut Vec<Vec2>,
+        labels: &mut Vec<EdgeLabel>,
+        origin: Vec2,
+        normal: Vec2,
+        label: EdgeLabel,
+        scale: f64,
+    ) {
+        if vertices.is_empty() {
+            return;
+        }
+        let side = side_of(origin, normal, scale);
+        let (mut out_v, mut out_l) = (Vec::new(), Vec::new());
+        clip_into(vertices, labels, side, label, &mut out_v, &mut out_l);
+        remove_short_edges(&mut out_v, &mut out_l, LENGTH_TOLERANCE * scale);
+        *vertices = out_v;
+        *labels = out_l;
+    }
+
+    /// Clips the arena by the bisectors of `sites` (from the first) both ways and
+    /// asserts the same polygon to the bit after every clip.
+    fn assert_clips_equal(sites: &[Vec2]) {
+        let arena = arena();
+        let scale = arena.diameter();
+        let (corners, walls): (Vec<Vec2>, Vec<EdgeLabel>) = arena
+            .corners()
+            .iter()
+            .map(|&(v, s)| (v, EdgeLabel::Wall(s)))
+            .unzip();
+        let (mut v, mut l) = (corners.clone(), walls.clone());
+        let (mut rv, mut rl) = (corners, walls);
+        let mut scratch = Scratch::default();
+        for (j, &p) in sites.iter().enumerate().skip(1) {
+            let gap = p - sites[0];
+            let (origin, normal) = (sites[0] + 0.5 * gap, gap);
+            let label = EdgeLabel::Neighbour(j);
+            clip(&mut v, &mut l, &mut scratch, origin, normal, label, scale);
+            clip_by_copy(&mut rv, &mut rl, origin, normal, label, scale);
+            let bits = |v: &[Vec2]| -> Vec<(u64, u64)> {
+                v.iter().map(|q| (q.x.to_bits(), q.y.to_bits())).collect()
+            };
+            assert_eq!(bits(&v), bits(&rv), "after the clip by site {j}");
+            assert_eq!(l, rl, "labels after the clip by site {j}");
+        }
+    }
+
+    #[test]
+    fn a_clip_in_place_is_the_clip_by_copy_to_the_bit() {
+        // Sites on a line through a corner and through an earlier crossing, and one a
+        // hair outside the cell: the snap and the short-edge removal both act.
+        assert_clips_equal(&[
+            Vec2::new(0.0, 0.0),
+            Vec2::new(0.8, 0.0),
+            Vec2::new(0.0, 0.6),
+            Vec2::new(0.8, 0.6),
+            Vec2::new(1.6, 1.2),
+            Vec2::new(0.8 + 1e-13, 0.0),
+            Vec2::new(-0.8, -0.6),
+            Vec2::new(3.0, 0.0),
+        ]);
+    }
+
     proptest! {
+        #[test]
+        fn clips_in_place_match_clips_by_copy(
+            raw in prop::collection::vec((-1.6f64..1.6, -1.0f64..1.0), 2..40),
+        ) {
+            let sites: Vec<Vec2> = raw.iter().map(|&(x, y)| Vec2::new(x, y)).collect();
+            assert_clips_equal(&sites);
+        }
+
         #[test]
         fn cells_partition_the_arena_like_nearest_site(
             raw in prop::collection::vec((-1.6f64..1.6, -1.0f64..1.0), 1..12),
