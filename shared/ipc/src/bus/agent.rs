@@ -200,7 +200,7 @@ impl AgentBus {
             },
             bells: Doorbells::open(&run.prefix(), run.agents)?,
             tick_pace: Backoff::default(),
-            peer_pace: Backoff::default(),
+            peer_pace: Backoff::yielding(),
             cmd: command_publisher(&node)?,
             report,
             run: run.clone(),

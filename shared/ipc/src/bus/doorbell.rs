@@ -57,8 +57,10 @@
 //! count has not moved by then; a sender wakes only sleepers (each slot counts its
 //! [`Slot::sleepers`]), so a wait that ends while polling costs no system call on
 //! either side. Every other wait (waits of dozens or hundreds of agents, hundreds of
-//! microseconds and more) sleeps at once: a waiter polls only while its recent waits
-//! ([`Backoff`]) were shorter than [`SPIN_WORTH`]. The sleeper count keeps the
+//! microseconds and more) sleeps at once, except that an agent's wait for its peers
+//! first gives its core away once ([`yield_once`]) and sleeps only if the count is
+//! still short then: a waiter polls only while its recent waits ([`Backoff`]) were
+//! shorter than [`SPIN_WORTH`]. The sleeper count keeps the
 //! contract: a sleeper counts itself before it reads the count it sleeps on, and a
 //! sender reads the sleepers after it counts, so either the sleeper sees the new count
 //! (and does not sleep) or the sender sees the sleeper (and wakes it).
@@ -231,7 +233,7 @@ impl Doorbells {
         if let Some(s) = self.slot(agent)
             && let Some(now) = ask(s, count)
         {
-            pace.wait(s, now, slice);
+            pace.wait(s, now, |c| c >= count, slice);
         }
     }
 
@@ -249,7 +251,7 @@ impl Doorbells {
         if let Some(s) = self.slot(slot)
             && s.arrivals.load(SeqCst) == seen
         {
-            pace.wait(s, seen, slice);
+            pace.wait(s, seen, |c| c != seen, slice);
         }
     }
 
@@ -328,17 +330,33 @@ pub struct Backoff {
     /// A moving average of the waits' lengths, in nanoseconds (each new wait a
     /// quarter of it).
     recent_ns: u64,
+    /// Whether a long wait gives its core away once before it sleeps
+    /// ([`Backoff::yielding`]).
+    yields: bool,
 }
 
 impl Default for Backoff {
     fn default() -> Self {
         Backoff {
             recent_ns: 1_000_000,
+            yields: false,
         }
     }
 }
 
 impl Backoff {
+    /// A waiter whose long waits give the core away once before they sleep
+    /// ([`yield_once`]): an agent's waits for its peers, whose senders are mostly
+    /// runnable on the same cores when the wait begins. (Not its wait for the tick,
+    /// which comes only after the world's serial part, nor the world's for the
+    /// commands: a yield there is in vain most of the time.)
+    pub fn yielding() -> Self {
+        Backoff {
+            yields: true,
+            ..Backoff::default()
+        }
+    }
+
     /// Whether the next wait polls before it sleeps.
     pub fn polls(&self) -> bool {
         self.recent_ns < SPIN_WORTH.as_nanos() as u64
@@ -353,15 +371,33 @@ impl Backoff {
             .saturating_add(took / 4);
     }
 
-    /// Waits while `s`'s count is `seen`: polls it first if recent waits were short,
-    /// then sleeps at most `slice`; records how long it took.
-    fn wait(&mut self, s: &Slot, seen: u64, slice: std::time::Duration) {
+    /// Waits while `s`'s count is `seen` (read last, and short of what the wait needs:
+    /// `done` of a count says whether it is enough): polls it first if recent waits
+    /// were short; else, for a [`Backoff::yielding`] waiter, gives the core away once
+    /// ([`yield_once`]) and is done if the count is by then; then sleeps at most
+    /// `slice` on the count read last. Records how long it took.
+    fn wait(
+        &mut self,
+        s: &Slot,
+        seen: u64,
+        done: impl Fn(u64) -> bool,
+        slice: std::time::Duration,
+    ) {
         let began = std::time::Instant::now();
-        if !(self.polls() && poll(&s.arrivals, seen, began + SPIN_BUDGET)) {
+        let mut last = seen;
+        let ended = if self.polls() {
+            poll(&s.arrivals, seen, began + SPIN_BUDGET)
+        } else if self.yields {
+            last = yield_once(&s.arrivals);
+            done(last)
+        } else {
+            false
+        };
+        if !ended {
             // Counted as a sleeper before the count is read for the last time: a
             // sender that counts after that read sees the sleeper and wakes it.
             s.sleepers.fetch_add(1, SeqCst);
-            futex_wait(futex_word(&s.arrivals), seen as u32, slice);
+            futex_wait(futex_word(&s.arrivals), last as u32, slice);
             s.sleepers.fetch_sub(1, SeqCst);
         }
         self.record(began.elapsed());
@@ -387,6 +423,20 @@ fn poll(count: &AtomicU64, seen: u64, until: std::time::Instant) -> bool {
             return count.load(SeqCst) != seen;
         }
     }
+}
+
+/// Gives the core to the processes that can run on it, once, then reads `count`.
+///
+/// Why before a long wait for peers sleeps: in a lockstep step the agents a wait
+/// needs are mostly runnable on the same two cores (the tick woke them all), and by
+/// the time the others there have had their turn the count is often where the wait
+/// needs it. Then nobody sleeps and nobody wakes anyone: no futex call on either side,
+/// no wake-up of a halted core. A wait whose count is still short sleeps as before,
+/// one system call later.
+fn yield_once(count: &AtomicU64) -> u64 {
+    // Safety: a plain system call without arguments.
+    unsafe { libc::sched_yield() };
+    count.load(SeqCst)
 }
 
 /// The 32 bits of `count` a futex waits on: its low half.
@@ -602,6 +652,45 @@ mod tests {
         // A wait that slept its whole slice saturates nothing.
         pace.record(std::time::Duration::MAX);
         assert!(!pace.polls());
+    }
+
+    /// A peers' wait that gives its core away before it sleeps ([`Backoff::yielding`])
+    /// loses no wake-up: whether the sender's last message lands before the yield ends
+    /// (then the wait does not sleep), between the yield and the sleep (the sleep's
+    /// count is stale and returns at once) or during the sleep (the sender wakes it),
+    /// the wait ends with the target reached, well within its 20 s slice.
+    #[test]
+    fn a_yield_before_a_sleep_loses_no_wake_up() {
+        let (p, _u) = prefix("yield");
+        let me = Doorbells::create(&p, 2).unwrap();
+        let mut pace = Backoff::yielding();
+        assert!(!pace.polls(), "a long wait: yields, then sleeps");
+        for round in 0..50u64 {
+            let seen = me.arrivals(0);
+            let peer = Doorbells::open(&p, 2).unwrap();
+            let sender = std::thread::spawn(move || {
+                for _ in 0..3 {
+                    if peer.ring(0) {
+                        peer.wake(0);
+                    }
+                    if round % 2 == 0 {
+                        std::thread::yield_now();
+                    }
+                }
+            });
+            let slice = std::time::Duration::from_secs(20);
+            let began = std::time::Instant::now();
+            while me.arrivals(0) < seen + 3 {
+                me.sleep_until(0, seen + 3, slice, &mut pace);
+            }
+            let took = began.elapsed();
+            assert!(
+                took < std::time::Duration::from_secs(10),
+                "round {round}: {took:?}"
+            );
+            sender.join().unwrap();
+            pace = Backoff::yielding();
+        }
     }
 
     /// A waiter whose waits are long sleeps on the futex, without polling: over three
