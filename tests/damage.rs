@@ -108,8 +108,10 @@ fn whole_rows_but_a_cut_last(path: &Path) -> usize {
 /// fields), and what follows its last newline (a cut line, asserted to have no more
 /// fields than a row; empty when the file ends with a newline).
 fn rows_and_cut(path: &Path) -> (usize, String) {
-    let text = std::fs::read_to_string(path).unwrap();
-    let (whole, cut) = text.split_at(text.rfind('\n').map_or(0, |k| k + 1));
+    let bytes = std::fs::read(path).unwrap();
+    let (whole, cut) = split_last_line(&bytes);
+    let text = |b| std::str::from_utf8(b).unwrap();
+    let (whole, cut) = (text(whole), text(cut));
     let mut lines = whole.lines();
     let fields = lines.next().unwrap().split(',').count();
     assert!(

@@ -108,10 +108,14 @@ pub fn read_csv(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
 /// leaves the file's last line cut where the kernel stopped copying. Only the last line
 /// can be cut: every line before it must be whole.
 pub fn read_csv_whole(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
-    let mut bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let whole = bytes.iter().rposition(|&b| b == b'\n').map_or(0, |k| k + 1);
-    bytes.truncate(whole);
-    parse_csv(&bytes)
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    parse_csv(split_last_line(&bytes).0)
+}
+
+/// `bytes` split after its last newline: its whole lines, and what follows them (a
+/// last line cut mid-write, or nothing when it ends with a newline).
+pub fn split_last_line(bytes: &[u8]) -> (&[u8], &[u8]) {
+    bytes.split_at(bytes.iter().rposition(|&b| b == b'\n').map_or(0, |k| k + 1))
 }
 
 fn parse_csv(bytes: &[u8]) -> (Vec<String>, Vec<Vec<String>>) {

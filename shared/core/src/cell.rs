@@ -91,11 +91,7 @@ impl Cell {
         check_position(owner, site, arena)?;
         let scale = arena.diameter();
         let coincident_dist = COINCIDENT_TOLERANCE * scale;
-        let (mut vertices, mut labels): (Vec<Vec2>, Vec<EdgeLabel>) = arena
-            .corners()
-            .iter()
-            .map(|&(v, s)| (v, EdgeLabel::Wall(s)))
-            .unzip();
+        let (mut vertices, mut labels) = arena_polygon(arena);
         let mut coincident = Vec::new();
         let mut scratch = Scratch::default();
         for &(id, p) in known {
@@ -217,6 +213,15 @@ impl Cell {
             self.vertices.iter().map(|&v| to_parry(v)).collect(),
         )
     }
+}
+
+/// The arena as a labelled polygon, every edge a wall: what a cell's clips start from.
+fn arena_polygon(arena: &Arena) -> (Vec<Vec2>, Vec<EdgeLabel>) {
+    arena
+        .corners()
+        .iter()
+        .map(|&(v, s)| (v, EdgeLabel::Wall(s)))
+        .unzip()
 }
 
 fn check_position(agent: usize, p: Vec2, arena: &Arena) -> Result<(), CellError> {
@@ -524,13 +529,8 @@ mod tests {
     fn assert_clips_equal(sites: &[Vec2]) {
         let arena = arena();
         let scale = arena.diameter();
-        let (corners, walls): (Vec<Vec2>, Vec<EdgeLabel>) = arena
-            .corners()
-            .iter()
-            .map(|&(v, s)| (v, EdgeLabel::Wall(s)))
-            .unzip();
-        let (mut v, mut l) = (corners.clone(), walls.clone());
-        let (mut rv, mut rl) = (corners, walls);
+        let (mut v, mut l) = arena_polygon(&arena);
+        let (mut rv, mut rl) = arena_polygon(&arena);
         let mut scratch = Scratch::default();
         for (j, &p) in sites.iter().enumerate().skip(1) {
             let gap = p - sites[0];
